@@ -1,0 +1,70 @@
+"""Build torchvol and its C++ extension ``torchvol._C``.
+
+Install with torch already present (the extension compiles against it):
+
+    pip install torch==2.13.0 setuptools wheel ninja
+    pip install --no-build-isolation -e ".[test]"
+
+The extension is optional: when it cannot be compiled (no compiler, or
+``TORCHVOL_BUILD_EXTENSION=0``) the package installs without it and falls back
+to its pure-torch paths; ``torchvol.has_extension()`` tells which you have.
+"""
+import os
+import sys
+import warnings
+from glob import glob
+
+from setuptools import find_packages, setup
+
+try:
+    from torch.utils.cpp_extension import BuildExtension, CppExtension
+except ImportError:  # torch missing from the build environment
+    sys.exit(
+        "torchvol: torch must be installed before building (pip install torch==2.13.0), and pip "
+        "must see it: use `pip install --no-build-isolation -e .`"
+    )
+
+
+class OptionalBuildExtension(BuildExtension):
+    """Builds ``torchvol._C`` when it can; warns and goes on without it when it cannot."""
+
+    def run(self):
+        try:
+            super().run()
+        except Exception as error:  # noqa: BLE001 - any failure means "no extension"
+            warnings.warn(f"torchvol: C++ extension not built ({error}); using the torch paths")
+
+    def build_extension(self, ext):
+        try:
+            super().build_extension(ext)
+        except Exception as error:  # noqa: BLE001
+            warnings.warn(f"torchvol: C++ extension not built ({error}); using the torch paths")
+
+
+build_extension = os.environ.get("TORCHVOL_BUILD_EXTENSION", "1") != "0"
+ext_modules = []
+if build_extension:
+    ext_modules.append(
+        CppExtension(
+            "torchvol._C",
+            sorted(glob("cpp_ext/*.cpp")),
+            extra_compile_args=["-O3", "-std=c++17"],
+        )
+    )
+
+setup(
+    name="torchvol",
+    version="0.1.0",
+    description="Differentiable volume rendering of the radiative transfer equation in PyTorch",
+    packages=find_packages(include=["torchvol", "torchvol.*"]),
+    python_requires=">=3.9",
+    install_requires=["torch>=2.4", "numpy"],
+    extras_require={
+        "examples": ["kornia", "imageio"],
+        "test": ["pytest", "kornia", "imageio"],
+        "bench": ["kornia", "imageio", "matplotlib"],
+    },
+    ext_modules=ext_modules,
+    cmdclass={"build_ext": OptionalBuildExtension.with_options(use_ninja=True)},
+    zip_safe=False,
+)

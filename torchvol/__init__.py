@@ -1,0 +1,31 @@
+"""torchvol: differentiable volume rendering of the radiative transfer equation in PyTorch.
+
+Public contract (DESIGN.md §3)::
+
+    rays = tv.Rays(origins, directions)
+    grid = tv.DenseGrid(density, bounds, emission=None, albedo=None)
+    out = tv.render(grid, rays, step_size=0.01, background=None)
+    out.radiance, out.transmittance
+"""
+from ._ext import has_extension
+from .grid import DenseGrid, Fields
+from .quadrature import QUADRATURES
+from .rays import Rays, rays_from_pinhole
+from .render import DEFAULT_MAX_SAMPLES, RenderOutput, VolumeRenderer, render
+from .transmittance import ESTIMATORS, transmittance
+
+__all__ = [
+    "Rays",
+    "rays_from_pinhole",
+    "DenseGrid",
+    "Fields",
+    "render",
+    "VolumeRenderer",
+    "RenderOutput",
+    "transmittance",
+    "ESTIMATORS",
+    "QUADRATURES",
+    "DEFAULT_MAX_SAMPLES",
+    "has_extension",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,206 @@
+"""``DenseGrid``: density, emission and albedo on a cell-centred grid in a box.
+
+Convention (DESIGN.md §2, that of Mitsuba 3's ``gridvolume``): ``density[k, j, i]``
+is the value at the centre of cell (i, j, k) of ``bounds``, x along the last axis;
+trilinear between centres; inside the box, positions past the outer centres take
+the border cell's value; outside the box every field is 0. This is
+``F.grid_sample(..., align_corners=False, padding_mode="border")`` inside the box.
+"""
+from typing import Callable, NamedTuple, Optional, Tuple, Union
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._checks import (
+    as_floating_tensor,
+    check_finite,
+    check_floating_tensor,
+    check_nonnegative,
+    check_same_float_dtype,
+    check_shape,
+)
+
+__all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
+
+#: How ``emission`` enters the transfer equation:
+#: ``"source"``: L_e is a source per unit length (seed eq. 二.7/二.9), the default;
+#: ``"color"``: the source is σ_t·c with c = emission (NeRF / PyTorch3D "colour").
+EMISSION_MODES = ("source", "color")
+
+Sampler = Callable[[Tensor], Tuple[Tensor, Optional[Tensor]]]
+
+
+class Fields(NamedTuple):
+    """Fields looked up at points `(...)`: density `(...)`, emission and albedo `(..., C)` or None."""
+
+    density: Tensor
+    emission: Optional[Tensor]
+    albedo: Optional[Tensor]
+
+
+class DenseGrid(nn.Module):
+    """A participating medium on a dense grid: extinction, emission, albedo.
+
+    The module keeps the tensors it is given (no copy), so gradients flow back
+    through them: ``DenseGrid(F.softplus(raw), bounds)`` built inside a training
+    step trains ``raw``. Tensors passed as ``nn.Parameter`` are registered as
+    parameters, others as buffers.
+
+    Args:
+        density: extinction σ_t = σ_a + σ_s per unit length, `(D, H, W)`, >= 0.
+        bounds: the box, `(2, 3)`: `[[xmin, ymin, zmin], [xmax, ymax, zmax]]`, min < max.
+        emission: `(C, D, H, W)`, how it enters is set by ``emission_mode``; None for none.
+        albedo: single-scattering albedo ρ = σ_s / σ_t in [0, 1]: a number, `(C,)` or
+            `(C, D, H, W)`; None for a purely absorbing medium.
+        emission_mode: ``"source"`` (default): ``emission`` is L_e, radiance emitted per
+            unit length (seed eq. 二.7); ``"color"``: the source is σ_t·c with
+            c = ``emission`` (NeRF / PyTorch3D).
+        validate: check values (finite, non-negative), which reads the data; pass
+            ``False`` when building a grid from known-good tensors every training step.
+
+    Example:
+        >>> grid = DenseGrid(torch.ones(4, 4, 4), [[-1.0, -1, -1], [1, 1, 1]])
+        >>> grid.lookup(torch.tensor([[0.0, 0, 0], [2.0, 0, 0]])).density
+        tensor([1., 0.])
+    """
+
+    def __init__(
+        self,
+        density: Tensor,
+        bounds: Union[Tensor, list, tuple],
+        emission: Optional[Tensor] = None,
+        albedo: Union[Tensor, float, None] = None,
+        emission_mode: str = "source",
+        validate: bool = True,
+    ):
+        super().__init__()
+        check_floating_tensor("density", density)
+        check_shape("density", density, "(D, H, W)", density.dim() == 3 and min(density.shape) > 0)
+        bounds = as_floating_tensor("bounds", bounds, like=density)
+        check_shape("bounds", bounds, "(2, 3)", bounds.shape == (2, 3))
+        check_same_float_dtype(("density", "bounds"), (density, bounds))
+        check_finite("bounds", bounds)
+        if not bool((bounds[0] < bounds[1]).all()):
+            raise ValueError(f"bounds must have min < max on every axis, got min {bounds[0].tolist()} max {bounds[1].tolist()}")
+        if emission_mode not in EMISSION_MODES:
+            raise ValueError(f"emission_mode must be one of {EMISSION_MODES}, got {emission_mode!r}")
+        spatial = tuple(density.shape)
+        if emission is not None:
+            check_floating_tensor("emission", emission)
+            check_shape(
+                "emission", emission, f"(C, {', '.join(map(str, spatial))}) to match density",
+                emission.dim() == 4 and tuple(emission.shape[1:]) == spatial and emission.shape[0] > 0,
+            )
+            check_same_float_dtype(("density", "emission"), (density, emission))
+        if albedo is not None:
+            albedo = as_floating_tensor("albedo", albedo, like=density)
+            check_shape(
+                "albedo", albedo, f"(), (C,) or (C, {', '.join(map(str, spatial))})",
+                albedo.dim() in (0, 1) or (albedo.dim() == 4 and tuple(albedo.shape[1:]) == spatial),
+            )
+            check_same_float_dtype(("density", "albedo"), (density, albedo))
+        if validate:
+            check_nonnegative("density", density)
+            check_finite("density", density)
+            if emission is not None:
+                check_finite("emission", emission)
+            if albedo is not None:
+                check_finite("albedo", albedo)
+                if not bool(((albedo >= 0) & (albedo <= 1)).all()):
+                    raise ValueError(f"albedo must lie in [0, 1], got values outside it (shape {tuple(albedo.shape)})")
+        self.emission_mode = emission_mode
+        self._keep("density", density)
+        self._keep("emission", emission)
+        self._keep("albedo", albedo)
+        self.register_buffer("bounds", bounds)
+
+    def _keep(self, name: str, value: Optional[Tensor]) -> None:
+        if isinstance(value, nn.Parameter):
+            self.register_parameter(name, value)
+        else:
+            self.register_buffer(name, value)
+
+    @property
+    def resolution(self) -> Tuple[int, int, int]:
+        """`(D, H, W)`."""
+        return tuple(self.density.shape)
+
+    @property
+    def channels(self) -> Optional[int]:
+        """C of ``emission``, or None without emission."""
+        return None if self.emission is None else self.emission.shape[0]
+
+    def extra_repr(self) -> str:
+        return (
+            f"resolution={self.resolution}, channels={self.channels}, emission_mode={self.emission_mode!r}, "
+            f"albedo={'none' if self.albedo is None else tuple(self.albedo.shape)}, "
+            f"bounds={self.bounds.tolist()}, dtype={self.density.dtype}"
+        )
+
+    def sampler(self, emission: bool = True) -> Sampler:
+        """A function ``points -> (density, emission)`` for points known to lie in the box.
+
+        The renderer calls this once per render: the fields are stacked into one
+        volume here so each lookup is a single ``grid_sample``. Points past the
+        box faces (rounding) take the border value; callers clip to the box first.
+
+        Args:
+            emission: also look up emission (when the grid has it).
+
+        Returns:
+            ``sample(points (P, 3)) -> (density (P,), emission (P, C) or None)``.
+        """
+        with_emission = emission and self.emission is not None
+        fields = [self.density[None]] + ([self.emission] if with_emission else [])
+        volume = torch.cat(fields, dim=0) if with_emission else fields[0]  # (1 + C, D, H, W)
+        bounds = self.bounds
+
+        def sample(points: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
+            values = _trilinear(volume, bounds, points)  # (1 + C, P)
+            return values[0], (values[1:].transpose(0, 1) if with_emission else None)
+
+        return sample
+
+    def lookup(self, points: Tensor) -> Fields:
+        """Fields at arbitrary points; 0 outside the box.
+
+        Args:
+            points: `(..., 3)` world positions.
+
+        Returns:
+            :class:`Fields` with density `(...)`, emission `(..., C)` or None,
+            albedo `(..., C)` (or `(...)` for a scalar albedo) or None.
+        """
+        check_floating_tensor("points", points)
+        check_shape("points", points, "(..., 3)", points.dim() >= 1 and points.shape[-1] == 3)
+        batch = points.shape[:-1]
+        flat = points.reshape(-1, 3)
+        inside = ((flat >= self.bounds[0]) & (flat <= self.bounds[1])).all(dim=-1)
+        density, emission = self.sampler()(flat)
+        zero = torch.zeros((), dtype=density.dtype, device=density.device)
+        density = torch.where(inside, density, zero).reshape(batch)
+        if emission is not None:
+            emission = torch.where(inside[:, None], emission, zero).reshape(*batch, -1)
+        albedo = None
+        if self.albedo is not None:
+            if self.albedo.dim() == 4:
+                albedo = _trilinear(self.albedo, self.bounds, flat).transpose(0, 1)
+            else:
+                albedo = self.albedo.expand(*flat.shape[:1], *self.albedo.shape)
+            albedo = torch.where(inside.reshape(-1, *([1] * (albedo.dim() - 1))), albedo, zero)
+            albedo = albedo.reshape(*batch, *albedo.shape[1:])
+        return Fields(density, emission, albedo)
+
+
+def _trilinear(volume: Tensor, bounds: Tensor, points: Tensor) -> Tensor:
+    """Cell-centred trilinear lookup of `(C, D, H, W)` at points `(P, 3)` -> `(C, P)`.
+
+    Points past the outer cell centres take the border value (also a little
+    outside the box, which only rounding produces for clipped samples).
+    """
+    coords = (points - bounds[0]) * (2.0 / (bounds[1] - bounds[0])) - 1.0  # box -> [-1, 1]
+    values = F.grid_sample(
+        volume[None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=False
+    )
+    return values.reshape(volume.shape[0], -1)
