@@ -1,0 +1,323 @@
+"""Fit a density grid to images of a procedural volume, end to end with torchvol.
+
+The example builds a smoke-like volume in code (Gaussian blobs and a tilted
+torus in the box [-1, 1]^3), renders it with torchvol from a ring of pinhole
+cameras looking at the origin, and then recovers it from those images alone:
+a dense grid of raw values ``raw``, with density ``softplus(raw)``, is fitted
+by Adam to batches of random pixels, each rendered differentiably through
+``tv.render``. The medium only absorbs, so each pixel is the transmittance
+along its ray times a coloured background, ``T * (1.0, 0.9, 0.8)``.
+
+Every sixth view is held out of training; at the end the fitted grid renders
+those views and the script reports their mean PSNR next to that of the grid it
+started from.
+
+Run it from the repository root (about two minutes on two CPU cores)::
+
+    python examples/fit_density.py
+    python examples/fit_density.py --steps 3000 --grid 64 --out /tmp/fit   # longer, finer
+
+It writes to ``--out`` (default ``outputs/fit_density``):
+
+* ``heldout.png``: held-out views, targets on the top row, fitted below;
+* ``turntable.gif``: the fitted volume on a 24-frame orbit of the ring;
+* ``turntable_compare.gif``: the same orbit, ground truth left, fitted right.
+"""
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import imageio.v2 as imageio
+import kornia
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+import torchvol as tv
+
+#: The box holding both the true and the fitted volume, `[[xmin, ymin, zmin], [xmax, ymax, zmax]]`.
+BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+#: Radiance behind the volume; coloured so all three channels carry the same transmittance at different scales.
+BACKGROUND = (1.0, 0.9, 0.8)
+#: Every HOLDOUT_EVERY-th camera of the ring is kept for evaluation only.
+HOLDOUT_EVERY = 6
+#: Frames in the turntable GIFs.
+TURNTABLE_FRAMES = 24
+#: Cameras sit on a ring of this radius, this high above the equator, looking at the origin.
+RING_RADIUS = 3.0
+RING_HEIGHT = 0.6
+#: Density the fitted grid starts from: thin enough that the first images are nearly background.
+INIT_DENSITY = 0.05
+
+
+# --------------------------------------------------------------------------- the scene
+
+
+def procedural_density(size: int) -> Tensor:
+    """A `(size, size, size)` density on the cells of ``BOUNDS``: three blobs and a tilted torus.
+
+    Everything is smooth and fades out well inside the box, so a coarser fitted
+    grid can represent it and nothing is cut off at the faces. Peaks are 5 to 9
+    per unit length, so transmittances through it span about 0.05 to 1.
+    """
+    centres = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2.0 - 1.0  # cell centres in [-1, 1]
+    z, y, x = torch.meshgrid(centres, centres, centres, indexing="ij")  # density[k, j, i]: x on the last axis
+    points = torch.stack([x, y, z], dim=-1)
+
+    density = torch.zeros(size, size, size)
+    blobs = (  # (centre, standard deviation, peak density)
+        ((0.30, 0.25, 0.15), 0.14, 6.0),
+        ((-0.35, -0.30, -0.15), 0.20, 4.0),
+        ((0.05, -0.40, 0.40), 0.09, 8.0),
+    )
+    for centre, sigma, peak in blobs:
+        r2 = (points - torch.tensor(centre)).square().sum(dim=-1)
+        density += peak * torch.exp(-0.5 * r2 / sigma**2)
+
+    # A torus of major radius 0.6 in the plane tilted 30 degrees about x: density
+    # falls off as a Gaussian of the distance to its core circle.
+    tilt = math.radians(30.0)
+    rotate_x = torch.tensor(
+        [[1.0, 0.0, 0.0], [0.0, math.cos(tilt), -math.sin(tilt)], [0.0, math.sin(tilt), math.cos(tilt)]]
+    )
+    local = points @ rotate_x  # world -> torus frame (row vectors, so this applies the inverse rotation)
+    ring_distance = torch.sqrt(torch.linalg.vector_norm(local[..., :2], dim=-1).sub(0.6).square() + local[..., 2].square())
+    density += 4.0 * torch.exp(-0.5 * (ring_distance / 0.06).square())
+    return density
+
+
+def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
+    """Camera-to-world `(4, 4)` of an OpenCV camera at ``eye`` looking at ``target``.
+
+    OpenCV axes: x right, y down, z forward, so the camera's z column is the
+    viewing direction and its y column points away from ``up``.
+    """
+    forward = F.normalize(target - eye, dim=0)
+    right = F.normalize(torch.linalg.cross(forward, up), dim=0)
+    down = torch.linalg.cross(forward, right)
+    cam_to_world = torch.eye(4)
+    cam_to_world[:3, :3] = torch.stack([right, down, forward], dim=1)
+    cam_to_world[:3, 3] = eye
+    return cam_to_world
+
+
+def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
+    """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on the ring.
+
+    The focal length frames the box's inscribed sphere with a little margin,
+    whatever the resolution. ``phase`` turns the whole ring by that fraction of
+    the spacing between cameras.
+    """
+    focal = 0.5 * resolution / math.tan(math.asin(1.1 / RING_RADIUS))
+    K = torch.tensor([[focal, 0.0, 0.5 * resolution], [0.0, focal, 0.5 * resolution], [0.0, 0.0, 1.0]])
+    up, target = torch.tensor([0.0, 0.0, 1.0]), torch.zeros(3)
+    poses = []
+    for view in range(n_views):
+        angle = 2.0 * math.pi * (view + phase) / n_views
+        eye = torch.tensor([RING_RADIUS * math.cos(angle), RING_RADIUS * math.sin(angle), RING_HEIGHT])
+        poses.append(look_at(eye, target, up))
+    return K.expand(n_views, 3, 3), torch.stack(poses)
+
+
+@torch.no_grad()
+def render_images(grid: tv.DenseGrid, rays: tv.Rays, step_size: float, background: Tensor) -> Tensor:
+    """Images `(..., H, W, 3)` of ``grid`` seen along ``rays`` `(..., H, W)`, without autograd."""
+    return tv.render(grid, rays, step_size, background=background).radiance.clamp(0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+def total_variation_3d(volume: Tensor) -> Tensor:
+    """Mean absolute difference between neighbouring cells along the three axes (kornia's TV is 2D only)."""
+    return (
+        (volume[1:] - volume[:-1]).abs().mean()
+        + (volume[:, 1:] - volume[:, :-1]).abs().mean()
+        + (volume[:, :, 1:] - volume[:, :, :-1]).abs().mean()
+    )
+
+
+def mean_psnr(images: Tensor, targets: Tensor) -> float:
+    """Mean over views `(V, H, W, C)` of the per-view PSNR (kornia pools one MSE over a whole batch)."""
+    return float(torch.stack([kornia.metrics.psnr(a, b, max_val=1.0) for a, b in zip(images, targets)]).mean())
+
+
+class ProgressBar:
+    """One self-overwriting line on stderr: a bar, step/total, loss, PSNR and iterations per second."""
+
+    def __init__(self, total: int, width: int = 24, min_interval: float = 0.1):
+        self.total, self.width, self.min_interval = total, width, min_interval
+        self.start = self.last = time.perf_counter()
+
+    def update(self, step: int, **metrics: float) -> None:
+        now = time.perf_counter()
+        if step < self.total and now - self.last < self.min_interval:  # redrawing is not free: throttle it
+            return
+        self.last = now
+        filled = int(self.width * step / self.total)
+        bar = "#" * filled + "-" * (self.width - filled)
+        fields = "  ".join(f"{name} {value:.4g}" for name, value in metrics.items())
+        rate = step / max(now - self.start, 1e-9)
+        sys.stderr.write(f"\r[{bar}] {step}/{self.total}  {fields}  {rate:.1f} it/s ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def fit(
+    rays: tv.Rays,
+    targets: Tensor,
+    args: argparse.Namespace,
+    raw: nn.Parameter,
+    bounds: Tensor,
+    background: Tensor,
+) -> float:
+    """Fit ``raw`` in place to the flat training rays `(N,)` and their pixels `(N, 3)`; returns the last loss."""
+    optimizer = torch.optim.Adam([raw], lr=args.lr)
+    # Decay the step size tenfold over the run: large steps find the shapes fast,
+    # small ones then settle the fine detail that the held-out PSNR measures.
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 0.1 ** (step / max(args.steps, 1)))
+    n_rays = targets.shape[0]
+    batch = min(args.batch_rays, n_rays)
+    progress = ProgressBar(args.steps)
+    loss = torch.tensor(float("nan"))
+    for step in range(1, args.steps + 1):
+        index = torch.randint(n_rays, (batch,), device=targets.device)
+        # Rebuilt every step so the graph runs from raw; the values are softplus outputs, so skip validation.
+        grid = tv.DenseGrid(F.softplus(raw), bounds, validate=False)
+        pred = tv.render(grid, rays[index], args.step_size, background=background).radiance
+        mse = F.mse_loss(pred, targets[index])
+        loss = mse + args.tv_weight * total_variation_3d(grid.density)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        progress.update(step, loss=float(loss), psnr=float(kornia.metrics.psnr(pred.detach(), targets[index], 1.0)))
+    progress.close()
+    return float(loss)
+
+
+# --------------------------------------------------------------------------- output
+
+
+def to_uint8(images: Tensor) -> np.ndarray:
+    """Float images in [0, 1] to uint8, nearest-upscaled so small renders are comfortable to look at."""
+    scale = max(1, 256 // images.shape[-2])
+    images = images.repeat_interleave(scale, dim=-3).repeat_interleave(scale, dim=-2)
+    return (images.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def save_outputs(
+    out: Path, targets: Tensor, fitted: Tensor, turntable_true: Tensor, turntable_fit: Tensor
+) -> Dict[str, str]:
+    """Write the held-out strip and the turntable GIFs; returns their paths by name."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "heldout": out / "heldout.png",
+        "turntable": out / "turntable.gif",
+        "turntable_compare": out / "turntable_compare.gif",
+    }
+    # (V, H, W, 3) per row -> one (2H, V*W, 3) image: targets above, fits below.
+    strip = torch.cat([torch.cat(list(targets), dim=1), torch.cat(list(fitted), dim=1)], dim=0)
+    imageio.imwrite(paths["heldout"], to_uint8(strip))
+    duration = 1000.0 / 12.0  # ms per frame: 12 frames per second
+    imageio.mimsave(paths["turntable"], list(to_uint8(turntable_fit)), duration=duration, loop=0)
+    compare = torch.cat([turntable_true, turntable_fit], dim=-2)  # side by side along the width
+    imageio.mimsave(paths["turntable_compare"], list(to_uint8(compare)), duration=duration, loop=0)
+    return {name: str(path) for name, path in paths.items()}
+
+
+# --------------------------------------------------------------------------- main
+
+
+def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--steps", type=int, default=1500, help="optimisation steps")
+    parser.add_argument("--resolution", type=int, default=64, help="image height and width in pixels")
+    parser.add_argument("--grid", type=int, default=48, help="cells per side of the fitted grid")
+    parser.add_argument("--true-grid", type=int, default=64, help="cells per side of the ground-truth grid")
+    parser.add_argument("--views", type=int, default=24, help="cameras on the ring (every 6th is held out)")
+    parser.add_argument("--batch-rays", type=int, default=4096, help="random training rays per step")
+    parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on the raw grid")
+    parser.add_argument("--tv-weight", type=float, default=1e-4, help="weight of the 3D total-variation term")
+    parser.add_argument("--step-size", type=float, default=2.0 / 64, help="render step in world units")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--out", type=Path, default=Path("outputs/fit_density"), help="output directory")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    args = parser.parse_args(argv)
+    if args.views < 2:
+        parser.error("--views must be at least 2: one to hold out and one to train on")
+    for name in ("steps", "resolution", "grid", "true_grid", "batch_rays"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    return args
+
+
+def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
+    """Run the example; returns the held-out and initial PSNR (dB), per-view PSNRs, seconds and output paths."""
+    args = parse_args(argv)
+    started = time.perf_counter()
+    torch.manual_seed(args.seed)
+    device = torch.device(args.device)
+    bounds = torch.tensor(BOUNDS, device=device)
+    background = torch.tensor(BACKGROUND, device=device)
+
+    # Ground truth: the procedural volume, rendered by torchvol from every camera.
+    true_grid = tv.DenseGrid(procedural_density(args.true_grid).to(device), bounds)
+    K, cam_to_world = ring_cameras(args.views, args.resolution)
+    rays = tv.rays_from_pinhole(K.to(device), cam_to_world.to(device), args.resolution, args.resolution)
+    images = render_images(true_grid, rays, args.step_size, background)  # (V, H, W, 3)
+
+    heldout = torch.arange(args.views, device=device) % HOLDOUT_EVERY == 0
+    train_rays, train_pixels = rays[~heldout].reshape(-1), images[~heldout].reshape(-1, 3)
+    test_rays, test_images = rays[heldout], images[heldout]
+
+    raw = nn.Parameter(torch.full((args.grid,) * 3, math.log(math.expm1(INIT_DENSITY)), device=device))
+    initial = render_images(tv.DenseGrid(F.softplus(raw.detach()), bounds), test_rays, args.step_size, background)
+    initial_psnr = mean_psnr(initial, test_images)
+    print(
+        f"{args.views} views at {args.resolution}x{args.resolution} ({int(heldout.sum())} held out); "
+        f"fitting a {args.grid}^3 grid to a {args.true_grid}^3 one for {args.steps} steps"
+    )
+
+    final_loss = fit(train_rays, train_pixels, args, raw, bounds, background)
+
+    fitted_grid = tv.DenseGrid(F.softplus(raw.detach()), bounds)
+    fitted = render_images(fitted_grid, test_rays, args.step_size, background)
+    per_view = [float(kornia.metrics.psnr(a, b, max_val=1.0)) for a, b in zip(fitted, test_images)]
+    heldout_psnr = sum(per_view) / len(per_view)
+
+    # Turntable frames sit half-way between ring cameras, so none of them was trained on.
+    K_turn, pose_turn = ring_cameras(TURNTABLE_FRAMES, args.resolution, phase=0.5)
+    turn_rays = tv.rays_from_pinhole(K_turn.to(device), pose_turn.to(device), args.resolution, args.resolution)
+    paths = save_outputs(
+        args.out,
+        test_images,
+        fitted,
+        render_images(true_grid, turn_rays, args.step_size, background),
+        render_images(fitted_grid, turn_rays, args.step_size, background),
+    )
+
+    seconds = time.perf_counter() - started
+    print(f"held-out PSNR {heldout_psnr:.2f} dB (initial grid {initial_psnr:.2f} dB); per view: "
+          + ", ".join(f"{p:.2f}" for p in per_view))
+    print(f"wrote {', '.join(paths.values())}")
+    print(f"wall time {seconds:.1f} s")
+    return {
+        "heldout_psnr": heldout_psnr,
+        "initial_psnr": initial_psnr,
+        "heldout_psnr_per_view": per_view,
+        "final_loss": final_loss,
+        "seconds": seconds,
+        "outputs": paths,
+    }
+
+
+if __name__ == "__main__":
+    main()

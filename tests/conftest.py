@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+import torch
+
+DTYPES = [torch.float32, torch.float64]
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+# Tolerances for comparisons against float64 closed forms, per dtype.
+RTOL = {torch.float32: 2e-5, torch.float64: 1e-11}
+
+
+@pytest.fixture(params=DTYPES, ids=["float32", "float64"])
+def dtype(request):
+    return request.param
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return torch.device(request.param)
+
+
+def box_path_length(origins: np.ndarray, directions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Length of each ray's path inside the box, float64 numpy, written independently of torchvol.
+
+    Uses the slab method on the unit directions, with rays parallel to an axis
+    handled by testing the origin coordinate against that slab.
+    """
+    o = np.asarray(origins, np.float64)
+    d = np.asarray(directions, np.float64)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    t_lo = np.full(o.shape[0], -np.inf)
+    t_hi = np.full(o.shape[0], np.inf)
+    for axis in range(3):
+        da, oa = d[:, axis], o[:, axis]
+        parallel = da == 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (lo[axis] - oa) / da
+            t2 = (hi[axis] - oa) / da
+        t_min, t_max = np.minimum(t1, t2), np.maximum(t1, t2)
+        outside = parallel & ((oa < lo[axis]) | (oa > hi[axis]))
+        t_min = np.where(parallel, np.where(outside, np.inf, -np.inf), t_min)
+        t_max = np.where(parallel, np.where(outside, -np.inf, np.inf), t_max)
+        t_lo, t_hi = np.maximum(t_lo, t_min), np.minimum(t_hi, t_max)
+    t_lo = np.maximum(t_lo, 0.0)
+    return np.clip(t_hi - t_lo, 0.0, None)
+
+
+def random_rays(n: int, generator: torch.Generator, spread: float = 3.0, axis_aligned: int = 0):
+    """Random origins in [-spread, spread]^3 (some inside a unit-ish box) and random directions.
+
+    The first ``axis_aligned`` rays get directions along +-x, +-y, +-z (zero components).
+    """
+    origins = (torch.rand(n, 3, generator=generator, dtype=torch.float64) * 2 - 1) * spread
+    directions = torch.randn(n, 3, generator=generator, dtype=torch.float64)
+    for r in range(min(axis_aligned, n)):
+        directions[r] = 0
+        directions[r, r % 3] = 1.0 if (r // 3) % 2 == 0 else -1.0
+    return origins, directions

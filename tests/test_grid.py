@@ -1,0 +1,111 @@
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import torchvol as tv
+
+BOUNDS = [[-1.0, -0.5, 0.0], [1.0, 1.5, 3.0]]
+
+
+def trilinear_reference(volume: np.ndarray, bounds, points: np.ndarray) -> np.ndarray:
+    """Cell-centred trilinear with border clamp inside the box and 0 outside (DESIGN.md §2), in numpy."""
+    lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
+    D, H, W = volume.shape
+    size = np.array([W, H, D])
+    out = np.zeros(len(points))
+    for n, p in enumerate(points):
+        if np.any(p < lo) or np.any(p > hi):
+            continue
+        u = np.clip((p - lo) / (hi - lo) * size - 0.5, 0, size - 1)  # continuous index (x, y, z)
+        i0 = np.minimum(np.floor(u).astype(int), size - 2).clip(0)
+        f = u - i0
+        value = 0.0
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    k, j, i = (min(i0[2] + dz, D - 1), min(i0[1] + dy, H - 1), min(i0[0] + dx, W - 1))
+                    weight = (f[0] if dx else 1 - f[0]) * (f[1] if dy else 1 - f[1]) * (f[2] if dz else 1 - f[2])
+                    value += weight * volume[k, j, i]
+        out[n] = value
+    return out
+
+
+def test_cell_centres_hold_the_grid_values(dtype):
+    density = torch.rand(3, 4, 5, dtype=dtype)
+    grid = tv.DenseGrid(density, BOUNDS)
+    lo, hi = torch.tensor(BOUNDS, dtype=dtype)
+    k, j, i = torch.meshgrid(torch.arange(3), torch.arange(4), torch.arange(5), indexing="ij")
+    index = torch.stack([i, j, k], dim=-1).to(dtype)  # x along the last axis
+    centres = lo + (index + 0.5) / torch.tensor([5, 4, 3], dtype=dtype) * (hi - lo)
+    torch.testing.assert_close(grid.lookup(centres).density, density)
+
+
+def test_trilinear_border_clamp_and_zero_outside_match_reference():
+    generator = torch.Generator().manual_seed(0)
+    density = torch.rand(3, 4, 5, generator=generator, dtype=torch.float64)
+    grid = tv.DenseGrid(density, BOUNDS)
+    lo, hi = torch.tensor(BOUNDS, dtype=torch.float64)
+    points = lo + (torch.rand(400, 3, generator=generator, dtype=torch.float64) * 1.4 - 0.2) * (hi - lo)
+    # points on the faces and corners are inside (border value), just past them outside (0)
+    corner = torch.stack([lo, hi, (lo + hi) / 2 * torch.tensor([1, 1, 0.0]) + torch.tensor([0, 0, 1.0]) * hi])
+    outward = torch.tensor([[-1.0, -1, -1], [1, 1, 1], [0, 0, 1]], dtype=torch.float64) * 1e-9
+    points = torch.cat([points, corner, corner + outward])
+    expected = trilinear_reference(density.numpy(), BOUNDS, points.numpy())
+    np.testing.assert_allclose(grid.lookup(points).density.numpy(), expected, rtol=1e-12, atol=1e-12)
+    assert (expected[-3:] == 0).all() and (expected[-6:-3] > 0).all()
+
+
+def test_emission_and_albedo_lookup_channels_last():
+    density = torch.rand(2, 3, 4)
+    emission = torch.rand(3, 2, 3, 4)
+    albedo = torch.rand(3, 2, 3, 4)
+    grid = tv.DenseGrid(density, BOUNDS, emission=emission, albedo=albedo)
+    points = torch.tensor([[0.0, 0.5, 1.5], [9.0, 0.0, 0.0]])
+    fields = grid.lookup(points)
+    assert fields.emission.shape == (2, 3) and fields.albedo.shape == (2, 3)
+    for c in range(3):
+        single = tv.DenseGrid(emission[c], BOUNDS).lookup(points).density
+        torch.testing.assert_close(fields.emission[:, c], single)
+        torch.testing.assert_close(fields.albedo[:, c], tv.DenseGrid(albedo[c], BOUNDS).lookup(points).density)
+    assert (fields.emission[1] == 0).all() and (fields.albedo[1] == 0).all()
+    scalar = tv.DenseGrid(density, BOUNDS, albedo=0.7).lookup(points).albedo
+    torch.testing.assert_close(scalar, torch.tensor([0.7, 0.0]))
+
+
+def test_parameters_registered_and_gradients_flow_through_given_tensors():
+    raw = torch.nn.Parameter(torch.zeros(2, 2, 2))
+    grid = tv.DenseGrid(raw, BOUNDS)
+    assert dict(grid.named_parameters())["density"] is raw
+    raw2 = torch.nn.Parameter(torch.zeros(2, 2, 2))
+    grid = tv.DenseGrid(F.softplus(raw2), BOUNDS, validate=False)  # built in a training step
+    assert list(grid.parameters()) == []
+    grid.lookup(torch.zeros(1, 3) + 0.1).density.sum().backward()
+    assert raw2.grad is not None and raw2.grad.abs().sum() > 0
+    assert "density" in grid.state_dict()
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [
+        (dict(density=torch.ones(2, 2)), ValueError, r"density must have shape \(D, H, W\), got \(2, 2\)"),
+        (dict(density=torch.ones(2, 0, 2)), ValueError, r"density must have shape \(D, H, W\), got \(2, 0, 2\)"),
+        (dict(density=torch.ones(2, 2, 2, dtype=torch.int32)), TypeError, "density must be a floating-point"),
+        (dict(density=-torch.ones(2, 2, 2)), ValueError, r"density must be non-negative.*8 bad entries.*\(2, 2, 2\)"),
+        (dict(density=torch.full((2, 2, 2), float("nan"))), ValueError, "density must be non-negative and not NaN"),
+        (dict(density=torch.full((2, 2, 2), float("inf"))), ValueError, "density must be finite"),
+        (dict(bounds=[[0.0, 0, 0]]), ValueError, r"bounds must have shape \(2, 3\), got \(1, 3\)"),
+        (dict(bounds=[[0.0, 0, 1], [1, 1, 1]]), ValueError, "bounds must have min < max"),
+        (dict(bounds="box"), TypeError, "bounds must be a tensor or a sequence"),
+        (dict(emission=torch.ones(3, 2, 2)), ValueError, r"emission must have shape \(C, 2, 2, 2\).*got \(3, 2, 2\)"),
+        (dict(emission=torch.ones(1, 2, 2, 2, dtype=torch.float64)), TypeError, "emission has dtype torch.float64"),
+        (dict(albedo=torch.ones(2, 3, 3, 3)), ValueError, r"albedo must have shape.*got \(2, 3, 3, 3\)"),
+        (dict(albedo=1.5), ValueError, r"albedo must lie in \[0, 1\]"),
+        (dict(emission_mode="nerf"), ValueError, "emission_mode must be one of"),
+    ],
+)
+def test_bad_grid_raises(kwargs, error, message):
+    args = dict(density=torch.ones(2, 2, 2), bounds=[[0.0, 0, 0], [1, 1, 1]])
+    args.update(kwargs)
+    with pytest.raises(error, match=message):
+        tv.DenseGrid(**args)
