@@ -38,6 +38,7 @@ import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -128,7 +129,7 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
-def timed(fn, device, min_repeats: int, min_total_s: float = 1.0, max_repeats: int = 10) -> float:
+def timed(fn, device, min_repeats: int, min_total_s: float, max_repeats: int = 10) -> float:
     """Median wall time (s) of ``fn()`` after one warm-up; at least ``min_repeats`` runs and ~min_total_s."""
     fn()
     sync(device)
@@ -193,8 +194,10 @@ def memory_worker(cfg: dict) -> dict:
     rays = make_rays(cfg["rays"], device)
     density.requires_grad_(True)
     emission.requires_grad_(True)
-    # Load the code paths (lazy library init) on a handful of rays before taking the baseline.
-    fwd_bwd(density, emission, rays[:2, :2], cfg["step"], cfg["rule"], cfg["max_samples"])
+    # Load the code paths (lazy library init) on a few central rays (they hit the box: a batch
+    # that misses it entirely has a radiance without grad_fn) before taking the baseline.
+    c = cfg["rays"] // 2
+    fwd_bwd(density, emission, rays[c - 1:c + 1, c - 1:c + 1], cfg["step"], cfg["rule"], cfg["max_samples"])
     density.grad = emission.grad = None
     gc.collect()
     malloc_trim()
@@ -241,6 +244,18 @@ def measure_memory(cfg: dict, density, emission, rays) -> dict:
 # --------------------------------------------------------------------------- main
 
 
+def torchvol_source() -> str:
+    """Where torchvol was imported from, with its git commit and whether its files differ from it."""
+    where = Path(tv.__file__).resolve().parent
+    try:
+        git = ["git", "-C", str(where)]
+        commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
+        dirty = subprocess.run(git + ["status", "--porcelain", "--", "."], capture_output=True, text=True, check=True)
+        return f"{where}, git {commit.stdout.strip()}{' + uncommitted changes' if dirty.stdout.strip() else ''}"
+    except (OSError, subprocess.CalledProcessError):
+        return str(where)
+
+
 def rel_rms(x, ref, mask):
     d = (x.double() - ref)[mask]
     return float(d.pow(2).mean().sqrt() / ref[mask].pow(2).mean().sqrt())
@@ -259,6 +274,8 @@ def main():
     parser.add_argument("--max-samples", type=int, default=tv.DEFAULT_MAX_SAMPLES, help="max_samples for the benchmarked renders")
     parser.add_argument("--ref-max-samples", type=int, default=1 << 21, help="max_samples for the float64 reference")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
+    parser.add_argument("--memory-jobs", type=int, default=2,
+                        help="CPU: memory-measuring subprocesses run at once, after the timings (default 2)")
     parser.add_argument("--out", default=None, help="output stem (default benchmarks/results/quadrature, quick: quadrature_quick)")
     parser.add_argument("--_memory-worker", dest="memory_worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -273,6 +290,7 @@ def main():
     n_rays = args.rays or (64 if args.quick else 256)
     steps = [2.0 / n for n in args.steps]
     threads = torch.get_num_threads()
+    min_total = 0.25 if args.quick else 1.0  # keep repeating (up to 10) until this many seconds
     out_stem = Path(args.out) if args.out else RESULTS / ("quadrature_quick" if args.quick else "quadrature")
     out_stem.parent.mkdir(parents=True, exist_ok=True)
 
@@ -283,9 +301,10 @@ def main():
     except (OSError, StopIteration):
         pass
     info = [
-        f"torch {torch.__version__}, torchvol {tv.__version__}, python {platform.python_version()}",
+        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
         f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else f" ({cpu}, {os.cpu_count()} cores)"),
-        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}",
+        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
+        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
         f"scene: {n_grid}³ density (max 10/unit) + 3-channel emission ('source') in [-1, 1]³, "
         f"{n_rays}×{n_rays} pinhole rays from distance 3, background {BACKGROUND}; benchmarked in float32, "
         f"max_samples {args.max_samples}",
@@ -336,22 +355,32 @@ def main():
             needed = float(torch.ceil(path / step).clamp(min=1).mean()) + (1 if rule == "trapezoid" else 0)
             err_rad = rel_rms(out.radiance, ref_rad, hit)
             err_T = float((out.transmittance.double() - ref_T).abs().max())
-            t_fwd = timed(lambda: fwd(grid, rays, step, rule, args.max_samples), device, args.repeats)
+            t_fwd = timed(lambda: fwd(grid, rays, step, rule, args.max_samples), device, args.repeats,
+                          min_total)
             t_bwd = timed(lambda: fwd_bwd(density_leaf, emission_leaf, rays, step, rule, args.max_samples), device,
-                          args.repeats)
+                          args.repeats, min_total)
             density_leaf.grad = emission_leaf.grad = None
-            mem = {"fwd_mb": float("nan"), "fwd_bwd_mb": float("nan")}
-            if not args.no_memory:
-                cfg = {"device": str(device), "threads": threads, "grid": n_grid, "rays": n_rays, "step": step,
-                       "rule": rule, "max_samples": args.max_samples}
-                mem = measure_memory(cfg, density, emission, rays)
             row = dict(rule=rule, step=step, lookups=lookups, needed=needed, t_fwd=t_fwd, t_bwd=t_bwd,
-                       err_rad=err_rad, err_T=err_T, **mem)
+                       err_rad=err_rad, err_T=err_T, fwd_mb=float("nan"), fwd_bwd_mb=float("nan"))
             rows.append(row)
             print(f"{rule:9s} {step_label(step):>6s}  lookups/ray {lookups:7.1f} (needed {needed:6.1f})  "
                   f"fwd {t_fwd * 1e3:8.1f} ms  fwd+bwd {t_bwd * 1e3:8.1f} ms  "
-                  f"peak {mem['fwd_mb']:7.1f} / {mem['fwd_bwd_mb']:7.1f} MB  "
                   f"rad err {err_rad:.2e}  T err {err_T:.2e}", flush=True)
+    del out, density_leaf, emission_leaf
+
+    # ---- peak memory, after all timings: fresh subprocesses on CPU (run `--memory-jobs` at a time)
+    if not args.no_memory:
+        t0 = time.perf_counter()
+        cfgs = [{"device": str(device), "threads": threads, "grid": n_grid, "rays": n_rays, "step": r["step"],
+                 "rule": r["rule"], "max_samples": args.max_samples} for r in rows]
+        jobs = 1 if device.type == "cuda" else max(1, args.memory_jobs)
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            mems = list(pool.map(lambda cfg: measure_memory(cfg, density, emission, rays), cfgs))
+        for r, mem in zip(rows, mems):
+            r.update(mem)
+            print(f"{r['rule']:9s} {step_label(r['step']):>6s}  peak memory fwd {mem['fwd_mb']:7.1f} MB, "
+                  f"fwd+bwd {mem['fwd_bwd_mb']:7.1f} MB")
+        print(f"peak memory measurements: {time.perf_counter() - t0:.0f} s", flush=True)
 
     # ---- convergence orders
     orders = {}
@@ -367,7 +396,8 @@ def main():
     total = time.perf_counter() - t_start
     finest = min(r["err_rad"] for r in rows)
     mem_kind = ("torch.cuda.max_memory_allocated above the allocation before the call" if device.type == "cuda"
-                else "increase of peak RSS (ru_maxrss) over the RSS after building the scene, fresh subprocess per config")
+                else "increase of peak RSS (ru_maxrss) over the RSS after building the scene, in a fresh "
+                     "subprocess per config, run after the timings")
 
     md = ["# Quadrature rules: run time against error", ""]
     md += [f"- {line}" for line in info]
@@ -378,7 +408,7 @@ def main():
         f"({finest / ref_err_rad:.0f}× below the smallest benchmarked radiance error)",
         f"- {n_hit} of {hit.numel()} rays hit the box (path in box: mean {float(path.mean()):.2f}, max "
         f"{float(path.max()):.2f}); errors and lookups/ray are over those rays",
-        f"- times: median of ≥{args.repeats} repeats after a warm-up; fwd under torch.no_grad, fwd+bwd = "
+        f"- times: median of ≥{args.repeats} repeats (more, up to 10, until ≥{min_total:g} s) after a warm-up; fwd under torch.no_grad, fwd+bwd = "
         f"DenseGrid(density, emission leaves) + render + radiance.sum().backward()",
         f"- peak memory: {mem_kind}",
         f"- lookups/ray: points passed to the grid sampler (padding included); needed: ceil(path/step) "
@@ -409,6 +439,7 @@ def main():
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
 
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
         for ax, key, title in ((axes[0], "t_fwd", "forward (no grad)"), (axes[1], "t_bwd", "forward + backward")):
@@ -420,6 +451,7 @@ def main():
                                 xytext=(4, 4), fontsize=7)
             ax.axhline(ref_err_rad, color="gray", ls=":", lw=1, label="reference error (est.)")
             ax.set_xlabel(f"{title} time [ms]")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_title(title)
             ax.grid(True, which="both", alpha=0.3)
         axes[0].set_ylabel("radiance relative RMS error")

@@ -1,6 +1,7 @@
 // torchvol._C: the operator schemas and an (empty) Python module so that
 // `import torchvol._C` loads the shared library and runs the registrations.
-// Python wrappers call the ops through torch.ops.torchvol.<op> (torchvol/ops.py).
+// Python wrappers call the ops through torch.ops.torchvol.<op> (torchvol/ops.py),
+// where their fake (meta) kernels, autograd formulas and torch twins live too.
 #include <Python.h>
 #include <torch/library.h>
 
@@ -17,4 +18,16 @@ TORCH_LIBRARY(torchvol, m) {
   // interval [t_near, t_far] of each ray inside the box, t_near clamped to 0
   // (rays starting inside), both 0 for rays that miss.
   m.def("ray_box_intersect(Tensor origins, Tensor directions, Tensor bounds) -> (Tensor, Tensor)");
+  // Empty-space skipping and early termination: which of each ray's fixed-step
+  // intervals touch an occupied coarse cell, up to where a lower bound of the
+  // optical depth passes stop_optical_depth. Packed result: (ray_index,
+  // interval_index, offsets) with offsets (R + 1,) per-ray starts.
+  m.def(
+      "occupied_intervals(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, "
+      "Tensor occupancy, Tensor minorant, Tensor grid_lo, Tensor inv_cell, float step, float margin, "
+      "float stop_optical_depth) -> (Tensor, Tensor, Tensor)");
+  // Exclusive cumulative sum within each segment [offsets[r], offsets[r + 1])
+  // of a packed array, accumulated in double; reverse=True sums from the end
+  // (that is the backward of the forward scan).
+  m.def("segmented_cumsum(Tensor values, Tensor offsets, bool reverse=False) -> Tensor");
 }

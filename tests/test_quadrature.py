@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from torchvol.quadrature import QUADRATURES, composite, exprel_neg, interval_means, place_intervals
+from torchvol.quadrature import QUADRATURES, composite, exprel_neg, interval_geometry, interval_means
 
 
 def test_exprel_neg_values_and_gradients_are_finite_and_accurate():
@@ -22,51 +22,55 @@ def test_exprel_neg_values_and_gradients_are_finite_and_accurate():
 
 @pytest.mark.parametrize("rule", QUADRATURES)
 def test_intervals_cover_the_path_exactly(rule):
-    lengths = torch.tensor([0.0, 0.05, 1.0, 2.37, 0.1], dtype=torch.float64)
+    lengths = torch.tensor([0.05, 1.0, 2.37, 0.1], dtype=torch.float64)
     step = 0.1
-    intervals = place_intervals(lengths, step, rule)
-    n = math.ceil(2.37 / step)
-    assert intervals.length.shape == (5, n)
-    torch.testing.assert_close(intervals.length.sum(dim=1), lengths)
-    assert bool((intervals.length <= step).all()) and bool((intervals.length >= 0).all())
-    assert bool((intervals.nodes <= lengths[:, None] + 1e-15).all())
-    if rule == "trapezoid":
-        assert intervals.nodes.shape == (5, n + 1)
-        torch.testing.assert_close(intervals.nodes[:, -1], lengths)
+    counts = torch.ceil(lengths / step).long()
+    ray = torch.repeat_interleave(torch.arange(4), counts)
+    k = torch.cat([torch.arange(int(n)) for n in counts])
+    intervals = interval_geometry(k, lengths[ray], step, rule)
+    total = torch.zeros(4, dtype=torch.float64).index_add(0, ray, intervals.length)
+    torch.testing.assert_close(total, lengths)
+    assert bool((intervals.length <= step).all()) and bool((intervals.length > 0).all())
+    assert bool((intervals.nodes >= intervals.start[:, None]).all())
+    assert bool((intervals.nodes <= (intervals.start + intervals.length)[:, None]).all())
+    assert intervals.nodes.shape == (len(k), 2 if rule == "trapezoid" else 1)
 
 
 def test_bad_rule_raises():
     with pytest.raises(ValueError, match="quadrature must be one of"):
-        place_intervals(torch.ones(2), 0.1, "simpson")
+        interval_geometry(torch.zeros(2, dtype=torch.long), torch.ones(2), 0.1, "simpson")
 
 
 def test_interval_means():
-    values = torch.tensor([[1.0, 3.0, 7.0]])
-    torch.testing.assert_close(interval_means(values, "trapezoid"), torch.tensor([[2.0, 5.0]]))
-    assert interval_means(values, "midpoint") is values
+    values = torch.tensor([[1.0, 3.0], [7.0, 9.0]])
+    torch.testing.assert_close(interval_means(values), torch.tensor([2.0, 8.0]))
+    torch.testing.assert_close(interval_means(values[:, :1]), torch.tensor([1.0, 7.0]))
 
 
 def test_composite_piecewise_constant_is_exact():
     # Two intervals: (σ=1, δ=0.5, L_e=2) then (σ=3, δ=0.25, L_e=5); exact integral by hand.
-    density = torch.tensor([[1.0, 3.0]], dtype=torch.float64)
-    length = torch.tensor([[0.5, 0.25]], dtype=torch.float64)
-    emission = torch.tensor([[[2.0], [5.0]]], dtype=torch.float64)
-    result = composite(density, length, emission)
+    # A second ray with no intervals gets zeros.
+    density = torch.tensor([1.0, 3.0], dtype=torch.float64)
+    length = torch.tensor([0.5, 0.25], dtype=torch.float64)
+    emission = torch.tensor([[2.0], [5.0]], dtype=torch.float64)
+    ray, offsets = torch.tensor([0, 0]), torch.tensor([0, 2, 2])
+    result = composite(density, length, ray, offsets, emission)
     t1 = math.exp(-0.5)
     expected = 2.0 * (1 - t1) + t1 * 5.0 / 3.0 * (1 - math.exp(-0.75))
-    assert result.emitted.item() == pytest.approx(expected, rel=1e-14)
-    assert result.optical_depth.item() == pytest.approx(1.25, rel=1e-15)
-    torch.testing.assert_close(result.transmittance_before, torch.tensor([[1.0, t1]], dtype=torch.float64))
+    assert result.emitted[0].item() == pytest.approx(expected, rel=1e-14)
+    assert result.optical_depth[0].item() == pytest.approx(1.25, rel=1e-15)
+    assert result.emitted[1].item() == 0 and result.optical_depth[1].item() == 0
+    torch.testing.assert_close(result.transmittance_before, torch.tensor([1.0, t1], dtype=torch.float64))
     torch.testing.assert_close(result.weights.sum(), torch.tensor(1 - math.exp(-1.25), dtype=torch.float64))
-    color = composite(density, length, emission, "color")
+    color = composite(density, length, ray, offsets, emission, "color")
     expected_color = 2.0 * (1 - t1) + t1 * 5.0 * (1 - math.exp(-0.75))
-    assert color.emitted.item() == pytest.approx(expected_color, rel=1e-14)
+    assert color.emitted[0].item() == pytest.approx(expected_color, rel=1e-14)
 
 
 def test_float32_optical_depth_accumulates_in_float64():
     n = 200_000
-    density = torch.full((1, n), 0.1, dtype=torch.float32)
-    length = torch.full((1, n), 1e-3, dtype=torch.float32)
-    result = composite(density, length)
+    density = torch.full((n,), 0.1, dtype=torch.float32)
+    length = torch.full((n,), 1e-3, dtype=torch.float32)
+    result = composite(density, length, torch.zeros(n, dtype=torch.long), torch.tensor([0, n]))
     exact = n * float(torch.tensor(0.1, dtype=torch.float32) * torch.tensor(1e-3, dtype=torch.float32))
     assert abs(result.optical_depth.item() - exact) / exact < 1e-6

@@ -11,7 +11,8 @@ from ._ext import has_extension
 from .grid import DenseGrid, Fields
 from .quadrature import QUADRATURES
 from .rays import Rays, rays_from_pinhole
-from .render import DEFAULT_MAX_SAMPLES, RenderOutput, VolumeRenderer, render
+from .render import DEFAULT_MAX_SAMPLES, DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render
+from .tracking import MajorantGrid
 from .transmittance import ESTIMATORS, transmittance
 
 __all__ = [
@@ -26,6 +27,8 @@ __all__ = [
     "ESTIMATORS",
     "QUADRATURES",
     "DEFAULT_MAX_SAMPLES",
+    "DEFAULT_STOP_TRANSMITTANCE",
+    "MajorantGrid",
     "has_extension",
 ]
 __version__ = "0.1.0"

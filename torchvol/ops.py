@@ -12,7 +12,14 @@ from torch import Tensor
 
 from ._ext import has_extension
 
-__all__ = ["ray_box_intersect", "ray_box_intersect_torch"]
+__all__ = [
+    "ray_box_intersect",
+    "ray_box_intersect_torch",
+    "occupied_intervals",
+    "occupied_intervals_torch",
+    "segmented_cumsum",
+    "segmented_cumsum_torch",
+]
 
 
 def ray_box_intersect_torch(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tuple[Tensor, Tensor]:
@@ -70,3 +77,178 @@ def ray_box_intersect(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tu
     if has_extension() and origins.device.type == "cpu":
         return torch.ops.torchvol.ray_box_intersect(origins, directions, bounds)
     return ray_box_intersect_torch(origins, directions, bounds)
+
+
+# --------------------------------------------------------------------------
+# Empty-space skipping and early termination: occupied_intervals
+# --------------------------------------------------------------------------
+
+
+def occupied_intervals_torch(
+    origins: Tensor,
+    directions: Tensor,
+    t_near: Tensor,
+    path_length: Tensor,
+    occupancy: Tensor,
+    minorant: Tensor,
+    grid_lo: Tensor,
+    inv_cell: Tensor,
+    step: float,
+    margin: float,
+    stop_optical_depth: float,
+    max_elements: int = 1 << 22,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Pure-torch twin of ``torch.ops.torchvol.occupied_intervals`` (same semantics, same numbers).
+
+    Each ray's path of length L inside the box is cut into intervals
+    ``[k step, min((k + 1) step, L)]`` from its entry point ``origins + t_near * directions``.
+    Interval k is kept when ``occupancy[i]`` is true at ``i``, the per-axis minimum of
+    the coarse-cell indices of its two end points widened by ``margin`` (the grids
+    are pooled so that this one cell stands for every cell the interval can touch).
+    Along each ray the kept intervals' ``minorant[i] * length`` is summed; the ray
+    stops after the interval where the sum reaches ``stop_optical_depth``.
+
+    Args:
+        origins, directions: `(R, 3)`.
+        t_near, path_length: `(R,)` box entry and length inside the box.
+        occupancy: pooled occupancy, bool `(Dc, Hc, Wc)`.
+        minorant: pooled lower bound of the density, `(Dc, Hc, Wc)`.
+        grid_lo: `(3,)` world position of the coarse grid's corner (x, y, z).
+        inv_cell: `(3,)` inverse coarse cell size per axis.
+        step: interval length; margin: widening of the end points (world units);
+        stop_optical_depth: early termination threshold (``inf`` never stops).
+        max_elements: rays are processed in chunks of about this many intervals.
+
+    Returns:
+        ``(ray_index (M,), interval_index (M,), offsets (R + 1,))``, int64; ray r's
+        intervals are ``offsets[r]:offsets[r + 1]``, in order along the ray.
+    """
+    n_rays = origins.shape[0]
+    dims = torch.tensor(occupancy.shape[::-1], device=origins.device)  # (W, H, D): x, y, z
+    n_per_ray = torch.ceil(path_length / step).to(torch.int64).clamp_min(0)
+    n_max = int(n_per_ray.max()) if n_rays else 0
+    rays_per_chunk = max(1, max_elements // max(n_max, 1))
+    ray_parts, interval_parts, count_parts = [], [], []
+    k = torch.arange(n_max, device=origins.device)
+    start = k.to(origins.dtype) * step
+    for lo in range(0, n_rays, rays_per_chunk):
+        sl = slice(lo, lo + rays_per_chunk)
+        length = path_length[sl, None]
+        delta = (length - start).clamp(min=0.0, max=step)
+        entry = origins[sl] + t_near[sl, None] * directions[sl]
+        direction = directions[sl, None, :]
+
+        def cell(s):
+            position = entry[:, None, :] + s[..., None] * direction
+            index = torch.floor((position - grid_lo) * inv_cell)
+            return torch.minimum(torch.maximum(index, torch.zeros_like(index)), (dims - 1).to(index.dtype)).long()
+
+        index = torch.minimum(cell(start - margin), cell(start + delta + margin))
+        flat = (index[..., 2] * dims[1] + index[..., 1]) * dims[0] + index[..., 0]
+        keep = (k < n_per_ray[sl, None]) & occupancy.reshape(-1)[flat]
+        bound = torch.where(keep, minorant.reshape(-1)[flat].double() * delta.double(), 0.0)
+        before = torch.cumsum(bound, dim=1) - bound  # lower bound of τ before each interval
+        keep &= before < stop_optical_depth
+        rows, cols = torch.nonzero(keep, as_tuple=True)
+        ray_parts.append(rows + lo)
+        interval_parts.append(cols)
+        count_parts.append(keep.sum(dim=1))
+    if not ray_parts:
+        empty = torch.zeros(0, dtype=torch.int64, device=origins.device)
+        return empty, empty, torch.zeros(1, dtype=torch.int64, device=origins.device)
+    counts = torch.cat(count_parts)
+    offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, dim=0)])
+    return torch.cat(ray_parts), torch.cat(interval_parts), offsets
+
+
+def occupied_intervals(
+    origins: Tensor,
+    directions: Tensor,
+    t_near: Tensor,
+    path_length: Tensor,
+    occupancy: Tensor,
+    minorant: Tensor,
+    grid_lo: Tensor,
+    inv_cell: Tensor,
+    step: float,
+    margin: float,
+    stop_optical_depth: float,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Kept intervals of each ray, packed: the C++ op on CPU, its torch twin elsewhere.
+
+    See :func:`occupied_intervals_torch` for the semantics. No gradients (it only
+    decides where samples go).
+    """
+    args = [t.detach() for t in (origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell)]
+    if has_extension() and origins.device.type == "cpu":
+        return torch.ops.torchvol.occupied_intervals(*args, float(step), float(margin), float(stop_optical_depth))
+    return occupied_intervals_torch(*args, step, margin, stop_optical_depth)
+
+
+# --------------------------------------------------------------------------
+# Segmented scans over packed samples
+# --------------------------------------------------------------------------
+
+
+def segmented_cumsum_torch(values: Tensor, offsets: Tensor, reverse: bool = False) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.segmented_cumsum``.
+
+    Exclusive cumulative sum of ``values`` within each segment
+    ``[offsets[r], offsets[r + 1])``, accumulated in float64 (each segment in its
+    own row of a padded matrix, so no scan runs across segments).
+
+    Args:
+        values: packed values `(M,)`.
+        offsets: int64 `(R + 1,)`, from 0 to M.
+        reverse: sum from the segment's end instead (the backward of the forward scan).
+
+    Returns:
+        `(M,)`, dtype of ``values``; differentiable.
+    """
+    counts = offsets[1:] - offsets[:-1]
+    n_segments = counts.shape[0]
+    if values.numel() == 0:
+        return values.clone()
+    segment = torch.repeat_interleave(torch.arange(n_segments, device=values.device), counts)
+    position = torch.arange(values.shape[0], device=values.device) - offsets[:-1][segment]
+    if reverse:
+        position = counts[segment] - 1 - position
+    width = int(counts.max())
+    acc = torch.float64 if values.device.type != "mps" else values.dtype
+    padded = values.new_zeros(n_segments, width, dtype=acc).index_put((segment, position), values.to(acc))
+    exclusive = torch.cumsum(padded, dim=1) - padded
+    return exclusive[segment, position].to(values.dtype)
+
+
+def segmented_cumsum(values: Tensor, offsets: Tensor, reverse: bool = False) -> Tensor:
+    """Exclusive per-segment cumulative sum (differentiable): the C++ op on CPU, its twin elsewhere."""
+    if has_extension() and values.device.type == "cpu":
+        return torch.ops.torchvol.segmented_cumsum(values, offsets, reverse)
+    return segmented_cumsum_torch(values, offsets, reverse)
+
+
+if has_extension():
+
+    @torch.library.register_fake("torchvol::occupied_intervals")
+    def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,
+                                 step, margin, stop_optical_depth):
+        n_kept = torch.library.get_ctx().new_dynamic_size()
+        index = origins.new_empty(n_kept, dtype=torch.int64)
+        return index, origins.new_empty(n_kept, dtype=torch.int64), origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)
+
+    @torch.library.register_fake("torchvol::segmented_cumsum")
+    def _segmented_cumsum_fake(values, offsets, reverse=False):
+        return torch.empty_like(values)
+
+    def _segmented_cumsum_setup(ctx, inputs, output):
+        ctx.save_for_backward(inputs[1])
+        ctx.reverse = inputs[2] if len(inputs) > 2 else False
+
+    def _segmented_cumsum_backward(ctx, grad):
+        # d/dv_i of Σ_{j<i} v_j over the segment: every later output sees v_i.
+        (offsets,) = ctx.saved_tensors
+        return torch.ops.torchvol.segmented_cumsum(grad.contiguous(), offsets, not ctx.reverse), None, None
+
+    torch.library.register_autograd(
+        "torchvol::segmented_cumsum", _segmented_cumsum_backward, setup_context=_segmented_cumsum_setup
+    )

@@ -1,8 +1,10 @@
 """Quadrature of the absorption–emission integral along rays, in small steps.
 
 Each function does one step and returns its intermediates (the nerfacc
-``volrend`` pattern), on a batched layout: `(R, N)` intervals per ray, padded
-with zero-length intervals, which contribute nothing.
+``volrend`` pattern), on a packed layout: the kept intervals of all rays in one
+flat array, ray r's intervals at ``offsets[r]:offsets[r + 1]`` in order along
+the ray, ``ray_index`` naming each interval's ray. Per-ray scans are segmented
+(``torchvol.ops.segmented_cumsum``), never one scan across rays.
 
 The integral (seed eq. 二.9/二.10, DESIGN.md §1) over a ray inside the box:
 
@@ -31,18 +33,20 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-__all__ = ["QUADRATURES", "Intervals", "place_intervals", "interval_means", "composite", "exprel_neg"]
+from .ops import segmented_cumsum
+
+__all__ = ["QUADRATURES", "Intervals", "interval_geometry", "interval_means", "composite", "exprel_neg"]
 
 QUADRATURES = ("midpoint", "trapezoid", "left")
 
 
 class Intervals(NamedTuple):
-    """Intervals along each ray, distances measured from the box entry.
+    """Packed intervals, distances measured from each ray's box entry.
 
     Attributes:
-        start: interval starts `(R, N)`.
-        length: interval lengths δ `(R, N)`, 0 for padding.
-        nodes: where the fields are looked up `(R, M)`, M = N (+1 for the trapezoid rule).
+        start: interval starts `(M,)`.
+        length: interval lengths δ `(M,)`, > 0.
+        nodes: where the fields are looked up: `(M, 1)`, or `(M, 2)` (both ends) for the trapezoid rule.
     """
 
     start: Tensor
@@ -50,46 +54,35 @@ class Intervals(NamedTuple):
     nodes: Tensor
 
 
-def place_intervals(path_length: Tensor, step: float, rule: str, n_intervals: Optional[int] = None) -> Intervals:
-    """Cut each ray's path through the box into intervals of length ``step``.
+def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float, rule: str) -> Intervals:
+    """Start, length and quadrature nodes of interval k of rays of length ``path_length``.
 
-    Distances are relative to the box entry and the last interval's length is
-    taken as ``path_length - k * step`` directly, so float32 does not lose the
-    short last step to large t values (DESIGN.md §6).
+    Interval k is ``[k step, min((k + 1) step, L)]`` from the box entry. Its length
+    is taken as ``L - k step`` directly, so float32 does not lose a short last
+    step to large t values (DESIGN.md §6).
 
     Args:
-        path_length: `(R,)` length of each ray inside the box, >= 0.
+        interval_index: k per interval `(M,)`, int64.
+        path_length: L of each interval's ray `(M,)`.
         step: interval length > 0.
         rule: one of ``QUADRATURES``.
-        n_intervals: N; default ``ceil(max(path_length) / step)`` (reads the data).
-
-    Returns:
-        :class:`Intervals` of shapes `(R, N)`, nodes `(R, N)` or `(R, N + 1)`.
     """
-    if n_intervals is None:
-        n_intervals = int(math.ceil(float(path_length.max()) / step)) if path_length.numel() else 0
-        n_intervals = max(n_intervals, 1)
-    k = torch.arange(n_intervals, dtype=path_length.dtype, device=path_length.device)
-    start = k * step  # (N,)
-    remaining = path_length[:, None] - start  # (R, N)
-    length = remaining.clamp(min=0.0, max=step)
-    start = torch.minimum(start.expand_as(remaining), path_length[:, None])
+    start = interval_index.to(path_length.dtype) * step
+    length = (path_length - start).clamp(min=0.0, max=step)
     if rule == "midpoint":
-        nodes = start + 0.5 * length
+        nodes = (start + 0.5 * length)[:, None]
     elif rule == "left":
-        nodes = start
+        nodes = start[:, None]
     elif rule == "trapezoid":
-        nodes = torch.cat([start, path_length[:, None]], dim=1)
+        nodes = torch.stack([start, start + length], dim=1)
     else:
         raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
     return Intervals(start, length, nodes)
 
 
-def interval_means(values: Tensor, rule: str) -> Tensor:
-    """Per-interval constants from node values: `(R, M, ...)` -> `(R, N, ...)`."""
-    if rule == "trapezoid":
-        return 0.5 * (values[:, :-1] + values[:, 1:])
-    return values
+def interval_means(values: Tensor) -> Tensor:
+    """Per-interval constant from node values: `(M, n_nodes, ...)` -> `(M, ...)` (mean over nodes)."""
+    return values[:, 0] if values.shape[1] == 1 else values.mean(dim=1)
 
 
 def exprel_neg(x: Tensor) -> Tensor:
@@ -116,13 +109,13 @@ def accumulation_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
 
 
 class Composite(NamedTuple):
-    """Result of :func:`composite` for `R` rays and `N` intervals.
+    """Result of :func:`composite` for `R` rays and `M` packed intervals.
 
     Attributes:
-        emitted: ∫ T L_e ds `(R, C)`, or None without emission.
-        optical_depth: total τ along each ray `(R,)`.
-        transmittance_before: T at the start of each interval `(R, N)`.
-        weights: probability of an interaction in each interval, T_k (1 - e^{-τ_k}) `(R, N)`.
+        emitted: ∫ T L_e ds per ray `(R, C)`, or None without emission.
+        optical_depth: τ along each ray `(R,)`.
+        transmittance_before: T at the start of each interval `(M,)`.
+        weights: probability of an interaction in each interval, T_k (1 - e^{-τ_k}) `(M,)`.
     """
 
     emitted: Optional[Tensor]
@@ -132,34 +125,40 @@ class Composite(NamedTuple):
 
 
 def composite(
-    density: Tensor, length: Tensor, emission: Optional[Tensor] = None, emission_mode: str = "source"
+    density: Tensor,
+    length: Tensor,
+    ray_index: Tensor,
+    offsets: Tensor,
+    emission: Optional[Tensor] = None,
+    emission_mode: str = "source",
 ) -> Composite:
     """Integrate piecewise-constant σ̄ (and L̄) exactly over each interval and sum along rays.
 
-    Transmittance is exp of the exclusive cumulative optical depth, accumulated
-    in float64 (DESIGN.md §6): never a product of (1 - α).
+    Transmittance is exp of the exclusive per-ray cumulative optical depth, scanned
+    and summed in float64 (DESIGN.md §6): never a product of (1 - α).
 
     Args:
-        density: σ̄ per interval `(R, N)`.
-        length: δ per interval `(R, N)`.
-        emission: L̄ per interval `(R, N, C)` or None.
+        density: σ̄ per interval `(M,)`.
+        length: δ per interval `(M,)`.
+        ray_index: ray of each interval `(M,)`, int64, sorted.
+        offsets: `(R + 1,)` per-ray starts in the packed arrays.
+        emission: L̄ per interval `(M, C)` or None.
         emission_mode: ``"source"``: emission is L_e per unit length; ``"color"``:
             the source is σ̄·c with c = emission.
-
-    Returns:
-        :class:`Composite`.
     """
+    n_rays = offsets.shape[0] - 1
     tau = density * length  # optical depth of each interval
     acc = accumulation_dtype(tau.dtype, tau.device)
-    tau_cum = torch.cumsum(tau.to(acc), dim=-1)
-    before = torch.cat([torch.zeros_like(tau_cum[:, :1]), tau_cum[:, :-1]], dim=-1)
+    before = segmented_cumsum(tau.to(acc), offsets)
     transmittance_before = torch.exp(-before).to(tau.dtype)
-    optical_depth = tau_cum[:, -1].to(tau.dtype)
+    optical_depth = tau.new_zeros(n_rays, dtype=acc).index_add(0, ray_index, tau.to(acc)).to(tau.dtype)
     weights = transmittance_before * -torch.expm1(-tau)
     emitted = None
     if emission is not None:
         if emission_mode == "color":
-            emitted = (weights[..., None] * emission).sum(dim=1)
+            per_interval = weights[:, None] * emission
         else:  # T_k L̄ δ (1 - e^{-τ}) / τ, finite as τ -> 0
-            emitted = ((transmittance_before * length * exprel_neg(tau))[..., None] * emission).sum(dim=1)
+            per_interval = (transmittance_before * length * exprel_neg(tau))[:, None] * emission
+        emitted = per_interval.new_zeros(n_rays, emission.shape[1], dtype=acc)
+        emitted = emitted.index_add(0, ray_index, per_interval.to(acc)).to(per_interval.dtype)
     return Composite(emitted, optical_depth, transmittance_before, weights)

@@ -2,11 +2,19 @@
 
 The pipeline, one call per arrow of DESIGN.md §4:
 
-    clip rays to the box  ->  place intervals  ->  look up fields  ->  integrate  ->  add background
+    clip rays to the box -> keep the intervals that touch occupied cells, up to
+    early termination -> look up fields -> integrate -> add background
 
-Rays that miss the box are dropped before any sample is placed (they cost
-nothing and get T = 1); the rest are marched in chunks of at most
-``max_samples`` field lookups, so batches larger than memory allows at once work.
+Intervals are the fixed steps of a full march from each ray's box entry;
+skipping only drops intervals in coarse cells where the field is exactly 0, so
+the answer is that of marching every step. Early termination drops what lies
+behind a point where a lower bound of the transmittance is below
+``stop_transmittance``; the radiance error this admits is at most
+``stop_transmittance`` times the radiance that could arrive from behind that
+point (background plus emission), and the transmittance error at most
+``stop_transmittance``. Rays that miss the box get no samples and T = 1.
+Samples are processed in chunks of at most ``max_samples`` field lookups, so
+batches larger than memory allows at once work.
 """
 import math
 from typing import NamedTuple, Optional, Sequence, Union
@@ -16,15 +24,26 @@ from torch import Tensor, nn
 
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
 from .grid import DenseGrid
-from .ops import ray_box_intersect
-from .quadrature import QUADRATURES, composite, interval_means, place_intervals
+from .ops import occupied_intervals, ray_box_intersect
+from .quadrature import QUADRATURES, composite, interval_geometry, interval_means
 from .rays import Rays
+from .tracking import MajorantGrid
 
-__all__ = ["render", "VolumeRenderer", "RenderOutput", "DEFAULT_MAX_SAMPLES", "integrate_rays"]
+__all__ = [
+    "render",
+    "VolumeRenderer",
+    "RenderOutput",
+    "integrate_rays",
+    "DEFAULT_MAX_SAMPLES",
+    "DEFAULT_STOP_TRANSMITTANCE",
+]
 
-#: Default cap on field lookups per chunk (about 2**22): with 4 channels in
+#: Default cap on field lookups per chunk (about 4 million): with 4 channels in
 #: float32, each chunk's intermediates take a few hundred MB with autograd.
 DEFAULT_MAX_SAMPLES = 1 << 22
+
+#: Default early-termination threshold on the transmittance (0 disables it).
+DEFAULT_STOP_TRANSMITTANCE = 1e-5
 
 
 class RenderOutput(NamedTuple):
@@ -80,69 +99,103 @@ def check_grid_and_rays(grid, rays) -> None:
     check_same_float_dtype(("grid.bounds", "rays.origins"), (grid.bounds, rays.origins))
 
 
-def check_march_settings(step_size, quadrature: str, max_samples) -> float:
+def check_march_settings(
+    step_size, quadrature: str, max_samples, stop_transmittance=0.0, majorant: Optional[MajorantGrid] = None
+) -> float:
     """Validate the marching settings shared by render and transmittance; returns the step."""
     step = check_positive_number("step_size", step_size)
     if quadrature not in QUADRATURES:
         raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
     if isinstance(max_samples, bool) or not isinstance(max_samples, int) or max_samples < 1:
         raise ValueError(f"max_samples must be an int >= 1, got {max_samples!r}")
+    if isinstance(stop_transmittance, bool) or not isinstance(stop_transmittance, (int, float)) or not (
+        0 <= stop_transmittance < 1
+    ):
+        raise ValueError(f"stop_transmittance must be a number in [0, 1), got {stop_transmittance!r}")
+    if majorant is not None and not isinstance(majorant, MajorantGrid):
+        raise TypeError(f"majorant must be a torchvol.MajorantGrid or None, got {type(majorant).__name__}")
     return step
 
 
-def _march(sample, emission_mode: str, origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor,
-           step: float, quadrature: str, max_samples: int):
-    """Integrate along flat rays `(R, 3)` that hit the box, entering at ``t_near`` for ``path_length``.
-
-    Returns (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)`).
-    """
-    n_intervals = max(1, int(math.ceil(float(path_length.max()) / step)))
-    rays_per_chunk = max(1, max_samples // (n_intervals + 1))
-    emitted, optical_depth, depth = [], [], []
-    for lo in range(0, origins.shape[0], rays_per_chunk):
-        sl = slice(lo, lo + rays_per_chunk)
-        intervals = place_intervals(path_length[sl], step, quadrature)
-        # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
-        entry = origins[sl] + t_near[sl, None] * directions[sl]
-        points = entry[:, None, :] + intervals.nodes[..., None] * directions[sl, None, :]
-        density, emission = sample(points.reshape(-1, 3))
-        n_rays, n_nodes = intervals.nodes.shape
-        density = interval_means(density.reshape(n_rays, n_nodes), quadrature)
-        if emission is not None:
-            emission = interval_means(emission.reshape(n_rays, n_nodes, -1), quadrature)
-        result = composite(density, intervals.length, emission, emission_mode)
-        midpoints = t_near[sl, None] + intervals.start + 0.5 * intervals.length
-        emitted.append(result.emitted)
-        optical_depth.append(result.optical_depth)
-        depth.append((result.weights * midpoints).sum(dim=1))
-    emitted = None if emitted[0] is None else torch.cat(emitted)
-    return emitted, torch.cat(optical_depth), torch.cat(depth)
+def _tracking_grids(grid, step: float, skip_empty: bool, stop_transmittance: float, majorant: Optional[MajorantGrid]):
+    """(occupancy, minorant, grid_lo, inv_cell, margin, stop_optical_depth) for ``occupied_intervals``."""
+    stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
+    # A full march (one cell, always occupied) when nothing is to be skipped, or when the
+    # field is a function that no majorant grid bounds.
+    no_bounds = majorant is None and not isinstance(grid, DenseGrid)
+    if no_bounds or (not skip_empty and stop_optical_depth == math.inf):
+        bounds = grid.bounds.detach()
+        occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
+        return occupancy, bounds.new_zeros(1, 1, 1), bounds[0], 1.0 / (bounds[1] - bounds[0]), 0.0, math.inf
+    if majorant is None:
+        majorant = MajorantGrid(grid)
+    else:
+        majorant.check_compatible(grid)
+    # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
+    margin = 1e-3 * float(majorant.cell.min())
+    occupancy, minorant = majorant.interval_lookup(step, margin, skip_empty)
+    return occupancy, minorant, majorant.lo, 1.0 / majorant.cell, margin, stop_optical_depth
 
 
-def integrate_rays(grid, origins: Tensor, directions: Tensor, step: float, quadrature: str, max_samples: int,
-                   emission: bool):
-    """Clip flat rays `(R, 3)` to the box, march those that hit, and scatter back.
-
-    Rays that miss get zero optical depth, emission and depth without any sample.
+def integrate_rays(
+    grid,
+    origins: Tensor,
+    directions: Tensor,
+    step: float,
+    quadrature: str,
+    emission: bool,
+    max_samples: int = DEFAULT_MAX_SAMPLES,
+    skip_empty: bool = True,
+    stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
+    majorant: Optional[MajorantGrid] = None,
+):
+    """Clip flat rays `(R, 3)` to the box, place and look up the kept intervals, integrate.
 
     Returns:
-        (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)`).
+        (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)`); rays that
+        miss the box get zeros without any sample.
     """
     t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
-    hit = torch.nonzero(t_far > t_near).squeeze(1)
-    optical_depth = origins.new_zeros(origins.shape[0])
-    depth = origins.new_zeros(origins.shape[0])
-    emitted = origins.new_zeros(origins.shape[0], grid.channels) if emission else None
-    if hit.numel():
-        e_hit, tau_hit, depth_hit = _march(
-            grid.sampler(emission=emission), getattr(grid, "emission_mode", "source"), origins[hit],
-            directions[hit], t_near[hit], (t_far - t_near)[hit], step, quadrature, max_samples,
-        )
-        optical_depth = optical_depth.index_copy(0, hit, tau_hit)
-        depth = depth.index_copy(0, hit, depth_hit)
-        if emitted is not None:
-            emitted = emitted.index_copy(0, hit, e_hit)
-    return emitted, optical_depth, depth
+    path_length = t_far - t_near
+    occupancy, minorant, grid_lo, inv_cell, margin, stop = _tracking_grids(
+        grid, step, skip_empty, stop_transmittance, majorant
+    )
+    ray_index, interval_index, offsets = occupied_intervals(
+        origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin, stop
+    )
+    sample = grid.sampler(emission=emission)
+    emission_mode = getattr(grid, "emission_mode", "source")
+    n_rays = origins.shape[0]
+    budget = max(1, max_samples // (2 if quadrature == "trapezoid" else 1))  # intervals per chunk
+    offsets_host = offsets.cpu()
+    emitted, optical_depth, depth = [], [], []
+    r0 = 0
+    while True:
+        # The longest run of whole rays whose intervals fit the budget (at least one ray).
+        r1 = int(torch.searchsorted(offsets_host, offsets_host[r0] + budget, right=True)) - 1
+        r1 = min(max(r1, r0 + 1), n_rays)
+        lo, hi = int(offsets_host[r0]), int(offsets_host[r1])
+        rays = ray_index[lo:hi] - r0
+        ray_slice = slice(r0, r1)
+        o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
+        intervals = interval_geometry(interval_index[lo:hi], length[rays], step, quadrature)
+        # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
+        entry = (o + t0[:, None] * d)[rays]
+        points = entry[:, None, :] + intervals.nodes[..., None] * d[rays, None, :]
+        density, emission_values = sample(points.reshape(-1, 3))
+        density = interval_means(density.reshape(intervals.nodes.shape))
+        if emission_values is not None:
+            emission_values = interval_means(emission_values.reshape(*intervals.nodes.shape, emission_values.shape[-1]))
+        result = composite(density, intervals.length, rays, offsets[r0 : r1 + 1] - lo, emission_values, emission_mode)
+        midpoints = t0[rays] + intervals.start + 0.5 * intervals.length
+        emitted.append(result.emitted)
+        optical_depth.append(result.optical_depth)
+        depth.append(result.optical_depth.new_zeros(r1 - r0).index_add(0, rays, result.weights * midpoints))
+        r0 = r1
+        if r0 >= n_rays:
+            break
+    emitted = None if emitted[0] is None else torch.cat(emitted)
+    return emitted, torch.cat(optical_depth), torch.cat(depth)
 
 
 def render(
@@ -155,6 +208,9 @@ def render(
     *,
     quadrature: str = "midpoint",
     max_samples: int = DEFAULT_MAX_SAMPLES,
+    skip_empty: bool = True,
+    stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
+    majorant: Optional[MajorantGrid] = None,
 ) -> RenderOutput:
     """Render rays through a medium: absorption, emission and background.
 
@@ -177,6 +233,15 @@ def render(
             (see :mod:`torchvol.quadrature`).
         max_samples: at most this many field lookups per chunk of rays; lower it
             to save memory. Default :data:`DEFAULT_MAX_SAMPLES`.
+        skip_empty: drop the intervals in coarse cells where the field is exactly 0
+            (the answer does not change; see :class:`MajorantGrid`).
+        stop_transmittance: stop a ray once a lower bound of its transmittance is
+            below this (0 never stops); the radiance error is at most this times
+            the radiance that could arrive from behind the stop. Default
+            :data:`DEFAULT_STOP_TRANSMITTANCE`.
+        majorant: a :class:`MajorantGrid` of ``grid`` to reuse (e.g. rebuilt every N
+            training steps); by default one is built for each call (a pooling
+            pass over the density, small next to the march).
 
     Returns:
         :class:`RenderOutput` with radiance `(..., C)` (C = emission channels, else
@@ -190,7 +255,7 @@ def render(
         True
     """
     check_grid_and_rays(grid, rays)
-    step = check_march_settings(step_size, quadrature, max_samples)
+    step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant)
     if len(tuple(lights)) or phase is not None:
         raise NotImplementedError("single scattering (lights, phase) is not implemented yet")
 
@@ -200,7 +265,8 @@ def render(
     background = _background(background, batch, rays.origins, channels)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
     emitted, optical_depth, depth = integrate_rays(
-        grid, origins, directions, step, quadrature, max_samples, emission=channels is not None
+        grid, origins, directions, step, quadrature, channels is not None, max_samples, skip_empty,
+        stop_transmittance, majorant,
     )
     if emitted is None:
         emitted = origins.new_zeros(origins.shape[0], n_channels)
@@ -218,9 +284,7 @@ class VolumeRenderer(nn.Module):
     """The ``nn.Module`` twin of :func:`render`: holds the settings, renders in ``forward``.
 
     Args:
-        step_size: see :func:`render`.
-        quadrature: see :func:`render`.
-        max_samples: see :func:`render`.
+        step_size, quadrature, max_samples, skip_empty, stop_transmittance: see :func:`render`.
         background: default background radiance (see :func:`render`); a
             ``forward`` argument overrides it.
 
@@ -237,14 +301,21 @@ class VolumeRenderer(nn.Module):
         quadrature: str = "midpoint",
         max_samples: int = DEFAULT_MAX_SAMPLES,
         background: Union[Tensor, float, Sequence[float], None] = None,
+        skip_empty: bool = True,
+        stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
     ):
         super().__init__()
-        self.step_size = check_march_settings(step_size, quadrature, max_samples)
+        self.step_size = check_march_settings(step_size, quadrature, max_samples, stop_transmittance)
         self.quadrature = quadrature
         self.max_samples = max_samples
         self.background = background
+        self.skip_empty = skip_empty
+        self.stop_transmittance = stop_transmittance
 
-    def forward(self, grid: DenseGrid, rays: Rays, lights: Sequence = (), phase=None, background=None) -> RenderOutput:
+    def forward(
+        self, grid: DenseGrid, rays: Rays, lights: Sequence = (), phase=None, background=None,
+        majorant: Optional[MajorantGrid] = None,
+    ) -> RenderOutput:
         return render(
             grid,
             rays,
@@ -254,7 +325,13 @@ class VolumeRenderer(nn.Module):
             self.background if background is None else background,
             quadrature=self.quadrature,
             max_samples=self.max_samples,
+            skip_empty=self.skip_empty,
+            stop_transmittance=self.stop_transmittance,
+            majorant=majorant,
         )
 
     def extra_repr(self) -> str:
-        return f"step_size={self.step_size}, quadrature={self.quadrature!r}, max_samples={self.max_samples}"
+        return (
+            f"step_size={self.step_size}, quadrature={self.quadrature!r}, max_samples={self.max_samples}, "
+            f"skip_empty={self.skip_empty}, stop_transmittance={self.stop_transmittance}"
+        )

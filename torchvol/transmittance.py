@@ -1,9 +1,12 @@
 """``transmittance``: T = exp(-∫ σ_t) along rays through the whole volume (seed eq. 二.4)."""
+from typing import Optional
+
 import torch
 from torch import Tensor
 
 from .grid import DenseGrid
 from .rays import Rays
+from .tracking import MajorantGrid
 from .render import DEFAULT_MAX_SAMPLES, check_grid_and_rays, check_march_settings, integrate_rays
 
 __all__ = ["transmittance", "ESTIMATORS"]
@@ -19,6 +22,9 @@ def transmittance(
     *,
     quadrature: str = "midpoint",
     max_samples: int = DEFAULT_MAX_SAMPLES,
+    skip_empty: bool = True,
+    stop_transmittance: float = 0.0,
+    majorant: Optional[MajorantGrid] = None,
 ) -> Tensor:
     """One transmittance estimate per ray, through the grid's box.
 
@@ -30,6 +36,8 @@ def transmittance(
         step_size: interval length for quadrature, > 0.
         quadrature: rule, see :func:`torchvol.render`.
         max_samples: field lookups per chunk, see :func:`torchvol.render`.
+        skip_empty, stop_transmittance, majorant: see :func:`torchvol.render`; early
+            termination is off by default here (T itself is the answer).
 
     Returns:
         `(...)` transmittance in [0, 1], differentiable with respect to density.
@@ -42,7 +50,9 @@ def transmittance(
     check_grid_and_rays(grid, rays)
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    step = check_march_settings(step_size, quadrature, max_samples)
+    step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant)
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    _, optical_depth, _ = integrate_rays(grid, origins, directions, step, quadrature, max_samples, emission=False)
+    _, optical_depth, _ = integrate_rays(
+        grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant
+    )
     return torch.exp(-optical_depth).reshape(rays.shape)

@@ -1,0 +1,158 @@
+// Empty-space skipping and early termination over a coarse occupancy grid.
+//
+// A ray's path through the box is cut into the same fixed-step intervals as a
+// full march ([k h, min((k + 1) h, L)] from the box entry), so skipping changes
+// nothing but the work: an interval is dropped only when every coarse cell it
+// can touch is empty, where the field is exactly 0. "Can touch" is the
+// per-axis index box of its (margin-widened) end points, looked up in grids
+// pooled over that box (torchvol/tracking.py), so one lookup per interval.
+// Early termination: a lower bound of the optical depth (the minorant of the
+// same box times the interval length, summed over kept intervals) is carried
+// along; the ray stops after the interval where it passes stop_optical_depth,
+// so everything dropped is weighted by T <= exp(-stop_optical_depth).
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <tuple>
+
+namespace torchvol {
+namespace {
+
+template <typename scalar_t>
+struct IntervalWalk {
+  const scalar_t* origins;
+  const scalar_t* directions;
+  const scalar_t* t_near;
+  const scalar_t* path_length;
+  const bool* occupancy;
+  const scalar_t* minorant;
+  scalar_t lo[3];
+  scalar_t inv_cell[3];
+  int64_t dims[3];  // (W, H, D) of the pooled grids: x, y, z
+  scalar_t step;
+  scalar_t margin;
+  double stop_optical_depth;
+
+  int64_t cell_index(scalar_t coordinate, int axis) const {
+    const scalar_t u = std::floor((coordinate - lo[axis]) * inv_cell[axis]);
+    // Clamp in floating point first: u may be far outside int64 for huge inputs.
+    const scalar_t clamped = std::min(std::max(u, scalar_t(0)), scalar_t(dims[axis] - 1));
+    return static_cast<int64_t>(clamped);
+  }
+
+  // Calls emit(k) for each kept interval of ray r, in order; returns the count.
+  template <typename Emit>
+  int64_t walk(int64_t r, Emit&& emit) const {
+    const scalar_t length = path_length[r];
+    if (!(length > scalar_t(0))) return 0;
+    scalar_t entry[3], dir[3];
+    for (int a = 0; a < 3; ++a) {
+      dir[a] = directions[3 * r + a];
+      entry[a] = origins[3 * r + a] + t_near[r] * dir[a];
+    }
+    const int64_t n_intervals = static_cast<int64_t>(std::ceil(length / step));
+    double optical_depth = 0.0;
+    int64_t count = 0;
+    for (int64_t k = 0; k < n_intervals; ++k) {
+      const scalar_t start = static_cast<scalar_t>(k) * step;
+      scalar_t delta = length - start;
+      delta = std::min(std::max(delta, scalar_t(0)), step);
+      const scalar_t a = start - margin;
+      const scalar_t b = start + delta + margin;
+      int64_t idx[3];
+      for (int axis = 0; axis < 3; ++axis) {
+        const int64_t ia = cell_index(entry[axis] + a * dir[axis], axis);
+        const int64_t ib = cell_index(entry[axis] + b * dir[axis], axis);
+        idx[axis] = std::min(ia, ib);
+      }
+      const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
+      if (!occupancy[flat]) continue;
+      emit(k, count);
+      ++count;
+      optical_depth += static_cast<double>(minorant[flat]) * static_cast<double>(delta);
+      if (optical_depth >= stop_optical_depth) break;
+    }
+    return count;
+  }
+};
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
+    const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near,
+    const at::Tensor& path_length, const at::Tensor& occupancy, const at::Tensor& minorant,
+    const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin,
+    double stop_optical_depth) {
+  TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
+              "occupied_intervals: origins must have shape (R, 3), got ", origins.sizes());
+  TORCH_CHECK(directions.sizes() == origins.sizes(),
+              "occupied_intervals: directions must have shape ", origins.sizes(), ", got ",
+              directions.sizes());
+  const int64_t n_rays = origins.size(0);
+  TORCH_CHECK(t_near.dim() == 1 && t_near.size(0) == n_rays && path_length.sizes() == t_near.sizes(),
+              "occupied_intervals: t_near and path_length must have shape (", n_rays, "), got ",
+              t_near.sizes(), " and ", path_length.sizes());
+  TORCH_CHECK(occupancy.dim() == 3 && occupancy.scalar_type() == at::kBool,
+              "occupied_intervals: occupancy must be a bool tensor (D, H, W), got ",
+              occupancy.scalar_type(), " ", occupancy.sizes());
+  TORCH_CHECK(minorant.sizes() == occupancy.sizes(),
+              "occupied_intervals: minorant must have the shape of occupancy ", occupancy.sizes(),
+              ", got ", minorant.sizes());
+  TORCH_CHECK(grid_lo.numel() == 3 && inv_cell.numel() == 3,
+              "occupied_intervals: grid_lo and inv_cell must have 3 entries");
+  const auto dtype = origins.scalar_type();
+  for (const auto* t : {&directions, &t_near, &path_length, &minorant, &grid_lo, &inv_cell}) {
+    TORCH_CHECK(t->scalar_type() == dtype, "occupied_intervals: all float inputs must have dtype ",
+                dtype, ", got ", t->scalar_type());
+  }
+  TORCH_CHECK(step > 0, "occupied_intervals: step must be > 0, got ", step);
+  const auto o = origins.contiguous(), d = directions.contiguous(), tn = t_near.contiguous(),
+             len = path_length.contiguous(), occ = occupancy.contiguous(), mn = minorant.contiguous(),
+             glo = grid_lo.contiguous(), ic = inv_cell.contiguous();
+  auto counts = at::zeros({n_rays + 1}, o.options().dtype(at::kLong));
+  at::Tensor ray_index, interval_index;
+  AT_DISPATCH_FLOATING_TYPES(dtype, "occupied_intervals", [&] {
+    IntervalWalk<scalar_t> walk{o.const_data_ptr<scalar_t>(), d.const_data_ptr<scalar_t>(),
+                                tn.const_data_ptr<scalar_t>(), len.const_data_ptr<scalar_t>(),
+                                occ.const_data_ptr<bool>(), mn.const_data_ptr<scalar_t>()};
+    for (int a = 0; a < 3; ++a) {
+      walk.lo[a] = glo.const_data_ptr<scalar_t>()[a];
+      walk.inv_cell[a] = ic.const_data_ptr<scalar_t>()[a];
+    }
+    walk.dims[0] = occ.size(2);
+    walk.dims[1] = occ.size(1);
+    walk.dims[2] = occ.size(0);
+    walk.step = static_cast<scalar_t>(step);
+    walk.margin = static_cast<scalar_t>(margin);
+    walk.stop_optical_depth = stop_optical_depth;
+    // Pass 1: count kept intervals per ray; pass 2 (after a scan) writes them.
+    int64_t* count_ptr = counts.mutable_data_ptr<int64_t>();
+    at::parallel_for(0, n_rays, 256, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
+    });
+    for (int64_t r = 0; r < n_rays; ++r) count_ptr[r + 1] += count_ptr[r];
+    const int64_t total = count_ptr[n_rays];
+    ray_index = at::empty({total}, counts.options());
+    interval_index = at::empty({total}, counts.options());
+    int64_t* ray_ptr = ray_index.mutable_data_ptr<int64_t>();
+    int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
+    at::parallel_for(0, n_rays, 256, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t base = count_ptr[r];
+        walk.walk(r, [&](int64_t k, int64_t i) {
+          ray_ptr[base + i] = r;
+          interval_ptr[base + i] = k;
+        });
+      }
+    });
+  });
+  return {ray_index, interval_index, counts};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("occupied_intervals", &occupied_intervals_cpu); }
+
+}  // namespace torchvol

@@ -1,0 +1,53 @@
+// Segmented (per-ray) exclusive scans over packed samples (DESIGN.md §6: one
+// scan per ray, never one float32 cumsum across rays). Accumulates in double.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+namespace torchvol {
+namespace {
+
+at::Tensor segmented_cumsum_cpu(const at::Tensor& values, const at::Tensor& offsets, bool reverse) {
+  TORCH_CHECK(values.dim() == 1, "segmented_cumsum: values must have shape (M,), got ", values.sizes());
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) >= 1 && offsets.scalar_type() == at::kLong,
+              "segmented_cumsum: offsets must be an int64 tensor (R + 1,), got ", offsets.scalar_type(),
+              " ", offsets.sizes());
+  const auto v = values.contiguous();
+  const auto off = offsets.contiguous();
+  const int64_t n_segments = off.size(0) - 1;
+  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  TORCH_CHECK(off_ptr[0] == 0 && off_ptr[n_segments] == v.size(0),
+              "segmented_cumsum: offsets must run from 0 to len(values) = ", v.size(0), ", got ",
+              off_ptr[0], " to ", off_ptr[n_segments]);
+  auto out = at::empty_like(v);
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "segmented_cumsum", [&] {
+    const scalar_t* in = v.const_data_ptr<scalar_t>();
+    scalar_t* o = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, n_segments, 1024, [&](int64_t begin, int64_t end) {
+      for (int64_t s = begin; s < end; ++s) {
+        const int64_t first = off_ptr[s], last = off_ptr[s + 1];
+        TORCH_CHECK(first <= last, "segmented_cumsum: offsets must be non-decreasing");
+        double running = 0.0;
+        if (!reverse) {
+          for (int64_t i = first; i < last; ++i) {
+            o[i] = static_cast<scalar_t>(running);
+            running += static_cast<double>(in[i]);
+          }
+        } else {
+          for (int64_t i = last - 1; i >= first; --i) {
+            o[i] = static_cast<scalar_t>(running);
+            running += static_cast<double>(in[i]);
+          }
+        }
+      }
+    });
+  });
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("segmented_cumsum", &segmented_cumsum_cpu); }
+
+}  // namespace torchvol

@@ -1,0 +1,153 @@
+"""Coarse grids for tracking: occupancy, majorant and minorant of a ``DenseGrid``.
+
+A coarse cell covers ``cell_size`` fine cells per axis. Its majorant (minorant)
+is the maximum (minimum) of the trilinear density over the whole cell: the
+field there is a convex combination of the fine values in the cell's
+*footprint* (the fine cells of the cell plus one ring around it, border
+clamped), so max/min over the footprint are exact bounds — conservative, never
+violated by the field the renderer looks up (pbrt-v4's majorant grid is the
+same idea). A cell is occupied where the majorant is above ``threshold``, or
+where emission is non-zero in ``"source"`` mode (emission there needs no density).
+
+The grids are derived state: :meth:`MajorantGrid.update` rebuilds them in place
+(two pooling ops over the density grid); a training loop can call
+:meth:`MajorantGrid.maybe_update` every step and have it rebuild every N steps.
+"""
+import math
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
+
+
+def _footprint_pool(volume: Tensor, cell_size: int, reduce_max: bool) -> Tensor:
+    """Max (or min) over each coarse cell's trilinear footprint: `(D, H, W)` -> `(Dc, Hc, Wc)`.
+
+    1-D picture: fine centres at (i + 0.5) Δ; coarse cell c spans [c s Δ, (c + 1) s Δ],
+    where the trilinear field uses fine indices c s - 1 ... (c + 1) s (clamped):
+    a window of s + 2 with stride s over the array padded by its border values.
+    """
+    s = cell_size
+    pads = []
+    for n in reversed(volume.shape):  # F.pad wants (W_left, W_right, H_left, H_right, D_left, D_right)
+        n_coarse = math.ceil(n / s)
+        pads += [1, n_coarse * s + 1 - n]
+    x = volume.detach()[None, None]
+    x = x if reduce_max else -x
+    pooled = F.max_pool3d(F.pad(x, pads, mode="replicate"), kernel_size=s + 2, stride=s)[0, 0]
+    return pooled if reduce_max else -pooled
+
+
+def footprint_max(volume: Tensor, cell_size: int) -> Tensor:
+    """Majorant per coarse cell of a cell-centred trilinear `(D, H, W)` field (no gradient)."""
+    return _footprint_pool(volume, cell_size, True)
+
+
+def footprint_min(volume: Tensor, cell_size: int) -> Tensor:
+    """Minorant per coarse cell of a cell-centred trilinear `(D, H, W)` field (no gradient)."""
+    return _footprint_pool(volume, cell_size, False)
+
+
+def _window_pool(volume: Tensor, span: int, pad_value: float, reduce_max: bool) -> Tensor:
+    """out[i] = reduce(volume[i : i + span + 1]) per axis (values past the end ignored)."""
+    if span == 0:
+        return volume
+    x = volume[None, None].to(torch.float64 if volume.dtype == torch.bool else volume.dtype)
+    x = x if reduce_max else -x
+    pad = pad_value if reduce_max else -pad_value
+    x = F.pad(x, [0, span] * 3, mode="constant", value=pad)
+    pooled = F.max_pool3d(x, kernel_size=span + 1, stride=1)[0, 0]
+    pooled = pooled if reduce_max else -pooled
+    return pooled > 0 if volume.dtype == torch.bool else pooled
+
+
+class MajorantGrid:
+    """Occupancy, majorant and minorant of a ``DenseGrid`` on a coarse grid.
+
+    Args:
+        grid: the :class:`~torchvol.DenseGrid` to bound.
+        cell_size: fine cells per coarse cell along each axis (default 8: a 128³
+            grid gets a 16³ coarse grid).
+        threshold: cells whose density majorant is <= this are empty (0: only
+            cells where the density is exactly 0; skipping is then exact).
+        update_every: :meth:`maybe_update` rebuilds every this many calls.
+
+    Attributes:
+        majorant, minorant: `(Dc, Hc, Wc)` bounds of the density over each coarse cell.
+        occupancy: bool `(Dc, Hc, Wc)`.
+        lo: `(3,)` corner of the coarse grid (the box's minimum corner).
+        cell: `(3,)` coarse cell size in world units (x, y, z).
+
+    Example:
+        >>> from torchvol import DenseGrid
+        >>> density = torch.zeros(16, 16, 16); density[4:6, 4:6, 4:6] = 1.0
+        >>> tracker = MajorantGrid(DenseGrid(density, [[0.0, 0, 0], [1, 1, 1]]), cell_size=4)
+        >>> tracker.occupancy.shape, int(tracker.occupancy.sum())
+        (torch.Size([4, 4, 4]), 8)
+    """
+
+    def __init__(self, grid, cell_size: int = 8, threshold: float = 0.0, update_every: int = 16):
+        if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < 1:
+            raise ValueError(f"cell_size must be an int >= 1, got {cell_size!r}")
+        if not (threshold >= 0):
+            raise ValueError(f"threshold must be >= 0, got {threshold!r}")
+        if isinstance(update_every, bool) or not isinstance(update_every, int) or update_every < 1:
+            raise ValueError(f"update_every must be an int >= 1, got {update_every!r}")
+        self.cell_size = cell_size
+        self.threshold = float(threshold)
+        self.update_every = update_every
+        self._calls = 0
+        self.update(grid)
+
+    @torch.no_grad()
+    def update(self, grid) -> "MajorantGrid":
+        """Rebuild every bound from the grid's current values (call after changing the density)."""
+        density = grid.density.detach()
+        self.majorant = footprint_max(density, self.cell_size)
+        self.minorant = footprint_min(density, self.cell_size)
+        occupied = self.majorant > self.threshold
+        if grid.emission is not None and grid.emission_mode == "source":
+            emission = grid.emission.detach().abs().amax(dim=0)
+            occupied |= footprint_max(emission, self.cell_size) > 0
+        self.occupancy = occupied
+        bounds = grid.bounds.detach()
+        fine_cell = (bounds[1] - bounds[0]) / torch.tensor(density.shape[::-1], dtype=bounds.dtype, device=bounds.device)
+        self.lo = bounds[0].clone()
+        self.cell = fine_cell * self.cell_size
+        self.resolution = tuple(density.shape)
+        return self
+
+    def maybe_update(self, grid) -> bool:
+        """Count a call and rebuild on every ``update_every``-th one; returns whether it rebuilt."""
+        self._calls += 1
+        if self._calls % self.update_every == 0:
+            self.update(grid)
+            return True
+        return False
+
+    @property
+    def occupied_fraction(self) -> float:
+        """Fraction of coarse cells that are occupied (reads the data)."""
+        return float(self.occupancy.float().mean())
+
+    def check_compatible(self, grid) -> None:
+        """ValueError if this was built for a grid of another resolution or box."""
+        if tuple(grid.density.shape) != self.resolution or not torch.equal(grid.bounds.detach()[0], self.lo):
+            raise ValueError(
+                f"majorant grid was built for resolution {self.resolution} with corner {self.lo.tolist()}, "
+                f"got a grid of resolution {tuple(grid.density.shape)} with corner {grid.bounds[0].tolist()}"
+            )
+
+    def interval_lookup(self, step: float, margin: float, skip_empty: bool) -> Tuple[Tensor, Tensor]:
+        """Occupancy and minorant pooled over the cells an interval of ``step`` can touch.
+
+        An interval shorter than a coarse cell spans at most 2 cells per axis, so
+        the windows are 2 wide; longer steps widen them. With ``skip_empty`` False
+        every cell counts as occupied (only early termination acts).
+        """
+        span = int(math.ceil((step + 2 * margin) / float(self.cell.min())))
+        occupancy = self.occupancy if skip_empty else torch.ones_like(self.occupancy)
+        return _window_pool(occupancy, span, 0.0, True), _window_pool(self.minorant, span, math.inf, False)
