@@ -7,8 +7,8 @@ emitting medium seen by one 256×256 pinhole camera, measures
   emission as leaf tensors requiring grad, loss = radiance.sum()), each the
   median of several repeats after a warm-up;
 * peak memory of the forward and of the forward+backward: on CPU the increase
-  of peak RSS (``ru_maxrss``) over the RSS after building the scene, each
-  config in a fresh subprocess; on CUDA ``torch.cuda.max_memory_allocated``;
+  of peak RSS (VmHWM; ``ru_maxrss`` off Linux) over the RSS after building the
+  scene, each config in a fresh subprocess; on CUDA ``torch.cuda.max_memory_allocated``;
 * field lookups per ray (counted at the sampler, padding included) and the
   lookups the rays actually need (``ceil(path / step)``, +1 for the trapezoid);
 * error against a converged float64 reference (the trapezoid rule at a much
@@ -142,19 +142,44 @@ def timed(fn, device, min_repeats: int, min_total_s: float, max_repeats: int = 1
     return statistics.median(times)
 
 
-def current_rss_kb() -> int:
+def _proc_status_kb(key: str):
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1])
     except OSError:
         pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return None
+
+
+def current_rss_kb() -> int:
+    rss = _proc_status_kb("VmRSS")
+    return rss if rss is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def peak_rss_kb() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
+    """Peak RSS in kB of this process since it started (or since :func:`reset_peak_rss`).
+
+    ``ru_maxrss`` would be the obvious source, but on Linux a child started from
+    a large process inherits the parent's RSS there (the kernel records the
+    pre-exec address space's high-water mark at execve), so a subprocess of this
+    benchmark would report the parent's ~0.5 GB as its own peak. VmHWM, the
+    high-water mark of the current address space, has no such carry-over; it is
+    the same quantity otherwise. ru_maxrss is the fallback off Linux.
+    """
+    hwm = _proc_status_kb("VmHWM")
+    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def reset_peak_rss() -> bool:
+    """Reset the peak RSS to the current RSS (Linux >= 4.0: write 5 to /proc/self/clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
 
 
 def malloc_trim():
@@ -201,11 +226,13 @@ def memory_worker(cfg: dict) -> dict:
     density.grad = emission.grad = None
     gc.collect()
     malloc_trim()
-    base = current_rss_kb()
+    base = current_rss_kb()  # the RSS with the scene built
+    reset_peak_rss()  # else the peak would include the scene building's transients
     fwd(tv.DenseGrid(density.detach(), BOUNDS, emission=emission.detach()), rays, cfg["step"], cfg["rule"], cfg["max_samples"])
     peak_fwd = peak_rss_kb()
     gc.collect()
     malloc_trim()
+    reset_peak_rss()
     fwd_bwd(density, emission, rays, cfg["step"], cfg["rule"], cfg["max_samples"])
     peak_bwd = peak_rss_kb()
     return {"fwd_mb": max(0, peak_fwd - base) / 1024, "fwd_bwd_mb": max(0, peak_bwd - base) / 1024}
@@ -396,8 +423,9 @@ def main():
     total = time.perf_counter() - t_start
     finest = min(r["err_rad"] for r in rows)
     mem_kind = ("torch.cuda.max_memory_allocated above the allocation before the call" if device.type == "cuda"
-                else "increase of peak RSS (ru_maxrss) over the RSS after building the scene, in a fresh "
-                     "subprocess per config, run after the timings")
+                else "increase of peak RSS (VmHWM, reset before each measurement; ru_maxrss is polluted in a child "
+                     "process, see peak_rss_kb) over the RSS after building the scene, in a fresh subprocess per "
+                     "config, run after the timings")
 
     md = ["# Quadrature rules: run time against error", ""]
     md += [f"- {line}" for line in info]

@@ -61,7 +61,7 @@ def procedural_density(size: int) -> Tensor:
     """A `(size, size, size)` density on the cells of ``BOUNDS``: three blobs and a tilted torus.
 
     Everything is smooth and fades out well inside the box, so a coarser fitted
-    grid can represent it and nothing is cut off at the faces. Peaks are 5 to 9
+    grid can represent it and nothing is cut off at the faces. Peaks are 3 to 8
     per unit length, so transmittances through it span about 0.05 to 1.
     """
     centres = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2.0 - 1.0  # cell centres in [-1, 1]
@@ -70,9 +70,9 @@ def procedural_density(size: int) -> Tensor:
 
     density = torch.zeros(size, size, size)
     blobs = (  # (centre, standard deviation, peak density)
-        ((0.30, 0.25, 0.15), 0.14, 6.0),
-        ((-0.35, -0.30, -0.15), 0.20, 4.0),
-        ((0.05, -0.40, 0.40), 0.09, 8.0),
+        ((0.30, 0.25, 0.15), 0.14, 5.0),
+        ((-0.35, -0.30, -0.15), 0.20, 3.5),
+        ((0.05, -0.40, 0.40), 0.09, 7.0),
     )
     for centre, sigma, peak in blobs:
         r2 = (points - torch.tensor(centre)).square().sum(dim=-1)
@@ -86,7 +86,7 @@ def procedural_density(size: int) -> Tensor:
     )
     local = points @ rotate_x  # world -> torus frame (row vectors, so this applies the inverse rotation)
     ring_distance = torch.sqrt(torch.linalg.vector_norm(local[..., :2], dim=-1).sub(0.6).square() + local[..., 2].square())
-    density += 4.0 * torch.exp(-0.5 * (ring_distance / 0.06).square())
+    density += 3.0 * torch.exp(-0.5 * (ring_distance / 0.06).square())
     return density
 
 
@@ -108,11 +108,11 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
 def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
     """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on the ring.
 
-    The focal length frames the box's inscribed sphere with a little margin,
-    whatever the resolution. ``phase`` turns the whole ring by that fraction of
+    The focal length frames a sphere of radius 0.95 about the origin, which
+    holds all of the volume's matter, whatever the resolution. ``phase`` turns the whole ring by that fraction of
     the spacing between cameras.
     """
-    focal = 0.5 * resolution / math.tan(math.asin(1.1 / RING_RADIUS))
+    focal = 0.5 * resolution / math.tan(math.asin(0.95 / RING_RADIUS))
     K = torch.tensor([[focal, 0.0, 0.5 * resolution], [0.0, focal, 0.5 * resolution], [0.0, 0.0, 1.0]])
     up, target = torch.tensor([0.0, 0.0, 1.0]), torch.zeros(3)
     poses = []
@@ -206,9 +206,8 @@ def fit(
 # --------------------------------------------------------------------------- output
 
 
-def to_uint8(images: Tensor) -> np.ndarray:
-    """Float images in [0, 1] to uint8, nearest-upscaled so small renders are comfortable to look at."""
-    scale = max(1, 256 // images.shape[-2])
+def to_uint8(images: Tensor, scale: int) -> np.ndarray:
+    """Float images `(..., H, W, 3)` in [0, 1] to uint8, each pixel repeated ``scale`` times along both axes."""
     images = images.repeat_interleave(scale, dim=-3).repeat_interleave(scale, dim=-2)
     return (images.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
 
@@ -218,6 +217,7 @@ def save_outputs(
 ) -> Dict[str, str]:
     """Write the held-out strip and the turntable GIFs; returns their paths by name."""
     out.mkdir(parents=True, exist_ok=True)
+    scale = max(1, 192 // targets.shape[-2])  # nearest-upscale small renders so they are comfortable to look at
     paths = {
         "heldout": out / "heldout.png",
         "turntable": out / "turntable.gif",
@@ -225,11 +225,11 @@ def save_outputs(
     }
     # (V, H, W, 3) per row -> one (2H, V*W, 3) image: targets above, fits below.
     strip = torch.cat([torch.cat(list(targets), dim=1), torch.cat(list(fitted), dim=1)], dim=0)
-    imageio.imwrite(paths["heldout"], to_uint8(strip))
+    imageio.imwrite(paths["heldout"], to_uint8(strip, scale))
     duration = 1000.0 / 12.0  # ms per frame: 12 frames per second
-    imageio.mimsave(paths["turntable"], list(to_uint8(turntable_fit)), duration=duration, loop=0)
+    imageio.mimsave(paths["turntable"], list(to_uint8(turntable_fit, scale)), duration=duration, loop=0)
     compare = torch.cat([turntable_true, turntable_fit], dim=-2)  # side by side along the width
-    imageio.mimsave(paths["turntable_compare"], list(to_uint8(compare)), duration=duration, loop=0)
+    imageio.mimsave(paths["turntable_compare"], list(to_uint8(compare, scale)), duration=duration, loop=0)
     return {name: str(path) for name, path in paths.items()}
 
 
@@ -293,7 +293,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
     per_view = [float(kornia.metrics.psnr(a, b, max_val=1.0)) for a, b in zip(fitted, test_images)]
     heldout_psnr = sum(per_view) / len(per_view)
 
-    # Turntable frames sit half-way between ring cameras, so none of them was trained on.
+    # The orbit is turned half a frame against the ring, so with the default 24 views no frame is a training view.
     K_turn, pose_turn = ring_cameras(TURNTABLE_FRAMES, args.resolution, phase=0.5)
     turn_rays = tv.rays_from_pinhole(K_turn.to(device), pose_turn.to(device), args.resolution, args.resolution)
     paths = save_outputs(

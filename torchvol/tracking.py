@@ -69,8 +69,9 @@ class MajorantGrid:
 
     Args:
         grid: the :class:`~torchvol.DenseGrid` to bound.
-        cell_size: fine cells per coarse cell along each axis (default 8: a 128³
-            grid gets a 16³ coarse grid).
+        cell_size: fine cells per coarse cell along each axis. The default 2 (a 128³
+            grid gets a 64³ coarse grid) skips tightly: the interval walk costs the
+            same at any coarse resolution, only the pooling pass grows.
         threshold: cells whose density majorant is <= this are empty (0: only
             cells where the density is exactly 0; skipping is then exact).
         update_every: :meth:`maybe_update` rebuilds every this many calls.
@@ -89,7 +90,7 @@ class MajorantGrid:
         (torch.Size([4, 4, 4]), 8)
     """
 
-    def __init__(self, grid, cell_size: int = 8, threshold: float = 0.0, update_every: int = 16):
+    def __init__(self, grid, cell_size: int = 2, threshold: float = 0.0, update_every: int = 16):
         if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < 1:
             raise ValueError(f"cell_size must be an int >= 1, got {cell_size!r}")
         if not (threshold >= 0):

@@ -1,0 +1,307 @@
+import math
+
+import pytest
+import torch
+
+import torchvol as tv
+from torchvol.ops import (
+    occupied_intervals,
+    occupied_intervals_torch,
+    ray_box_intersect,
+    segmented_cumsum,
+    segmented_cumsum_torch,
+)
+
+from conftest import random_rays
+
+needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
+BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+
+
+def sparse_grid(dtype, n=32, emission=False, seed=0):
+    """A few small blobs in an empty box: most coarse cells are empty."""
+    generator = torch.Generator().manual_seed(seed)
+    density = torch.zeros(n, n, n, dtype=torch.float64)
+    for _ in range(3):
+        c = torch.randint(2, n - 6, (3,), generator=generator)
+        density[c[0] : c[0] + 4, c[1] : c[1] + 3, c[2] : c[2] + 5] = torch.rand(4, 3, 5, generator=generator, dtype=torch.float64) * 8
+    e = None
+    if emission:
+        e = torch.zeros(2, n, n, n, dtype=torch.float64)
+        e[:, 3:6, 20:24, 10:14] = 2.0  # emission where there is no density ("source" mode)
+        e[0] += density * 0.3
+        e = e.to(dtype)
+    return tv.DenseGrid(density.to(dtype), BOUNDS, emission=e)
+
+
+def dense_grid(dtype, n=24):
+    z, y, x = torch.meshgrid(*(torch.linspace(-1, 1, n, dtype=torch.float64),) * 3, indexing="ij")
+    density = 1.0 + torch.sin(3 * x) ** 2 * 4 + y.abs()
+    return tv.DenseGrid(density.to(dtype), BOUNDS, emission=torch.stack([1 + z, 1 - y * 0.5]).to(dtype))
+
+
+def hard_rays(dtype, n=1500, seed=1):
+    """Random rays plus rays along cell faces, through cell corners (DDA ties), starting inside."""
+    generator = torch.Generator().manual_seed(seed)
+    origins, directions = random_rays(n, generator, spread=2.0, axis_aligned=12)
+    face = 2.0 / 16  # coarse cell size of a 32³ grid with cell_size 2 in a box of 2
+    special_o = torch.tensor(
+        [[-3.0, -1 + face, 0.1], [-3.0, -1 + face, -1 + face], [-2.0, -2.0, -2.0], [0.0, 0.0, 0.0],
+         [-1 + face, -3.0, -1 + 2 * face], [0.3, -0.2, 0.7], [-1.0, -1.0, 0.2], [-3.0, 1.0, 1.0]],
+        dtype=torch.float64,
+    )
+    special_d = torch.tensor(
+        [[1.0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.5, 0.2], [1.0, 1.0, 0.0],
+         [1.0, 0.0, 0.0]],
+        dtype=torch.float64,
+    )
+    origins = torch.cat([origins, special_o])
+    directions = torch.cat([directions, special_d])
+    return tv.Rays(origins.to(dtype), directions.to(dtype))
+
+
+# --------------------------------------------------------------------------- majorant grid
+
+
+def test_majorant_and_minorant_bound_the_field_everywhere(dtype):
+    grid = dense_grid(dtype, n=20)
+    grid_sparse = sparse_grid(dtype, n=20)
+    for g in (grid, grid_sparse):
+        for cell_size in (1, 3, 8):
+            tracker = tv.MajorantGrid(g, cell_size=cell_size)
+            points = torch.rand(20000, 3, dtype=dtype) * 2 - 1
+            sigma = g.lookup(points).density
+            index = torch.floor((points - tracker.lo) / tracker.cell).long()
+            index = torch.minimum(index, torch.tensor(tracker.majorant.shape[::-1]) - 1)
+            majorant = tracker.majorant[index[:, 2], index[:, 1], index[:, 0]]
+            minorant = tracker.minorant[index[:, 2], index[:, 1], index[:, 0]]
+            assert bool((sigma <= majorant * (1 + 1e-6) + 1e-6).all())
+            assert bool((sigma >= minorant * (1 - 1e-6) - 1e-6).all())
+            occupied = tracker.occupancy[index[:, 2], index[:, 1], index[:, 0]]
+            assert bool((sigma[~occupied] == 0).all())
+            # tight: the bounds are attained at a fine-cell centre of the footprint, not loose
+            assert float(tracker.majorant.max()) == pytest.approx(float(g.density.max()))
+
+
+def test_majorant_update_policy():
+    density = torch.zeros(16, 16, 16)
+    grid = tv.DenseGrid(density, BOUNDS)
+    tracker = tv.MajorantGrid(grid, cell_size=4, update_every=3)
+    assert tracker.occupied_fraction == 0
+    density[8, 8, 8] = 1.0  # the density changes in place during fitting
+    assert [tracker.maybe_update(grid) for _ in range(3)] == [False, False, True]
+    assert 0 < tracker.occupied_fraction < 0.2
+    with pytest.raises(ValueError, match=r"majorant grid was built for resolution \(16, 16, 16\)"):
+        tv.render(tv.DenseGrid(torch.zeros(8, 8, 8), BOUNDS), hard_rays(torch.float32, 4), 0.1, majorant=tracker)
+    for kwargs, message in [(dict(cell_size=0), "cell_size must be an int >= 1"), (dict(threshold=-1.0), "threshold"),
+                            (dict(update_every=0), "update_every")]:
+        with pytest.raises(ValueError, match=message):
+            tv.MajorantGrid(grid, **kwargs)
+
+
+# --------------------------------------------------------------------------- skipping is exact
+
+
+@pytest.mark.parametrize("quadrature", tv.QUADRATURES)
+@pytest.mark.parametrize("make_grid", [sparse_grid, dense_grid], ids=["sparse", "dense"])
+@pytest.mark.parametrize("step", [0.013, 0.05, 0.4])
+def test_skipping_gives_the_full_march_answer(make_grid, quadrature, step):
+    dtype = torch.float64
+    grid = make_grid(dtype)
+    rays = hard_rays(dtype)
+    full = tv.render(grid, rays, step, background=[0.3, 0.7], quadrature=quadrature, skip_empty=False, stop_transmittance=0)
+    skip = tv.render(grid, rays, step, background=[0.3, 0.7], quadrature=quadrature, skip_empty=True, stop_transmittance=0)
+    for a, b in zip(full, skip):
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+
+
+def test_skipping_gradients_match_the_full_march():
+    """Exact for every grid value that is not 0 and for parameters behind relu / softplus.
+
+    A zero grid value inside an empty coarse cell gets no gradient with skipping
+    (the full march gives it the gradient that would grow matter there); relu
+    has derivative 0 there anyway, and softplus / exp never give exactly 0.
+    """
+    dtype = torch.float64
+    base = sparse_grid(dtype, emission=True)
+    generator = torch.Generator().manual_seed(5)
+    raw_density = (base.density - (base.density == 0).to(dtype) * torch.rand(base.density.shape, generator=generator, dtype=dtype)).requires_grad_()
+    raw_emission = (base.emission - (base.emission == 0).to(dtype)).requires_grad_()
+    rays = hard_rays(dtype, n=600)
+    grads, value_grads = [], []
+    for skip in (False, True):
+        density, emission = torch.relu(raw_density), torch.relu(raw_emission)
+        grid = tv.DenseGrid(density, BOUNDS, emission=emission, validate=False)
+        out = tv.render(grid, rays, 0.03, background=0.5, skip_empty=skip, stop_transmittance=0)
+        loss = out.radiance.square().sum() + out.depth.sum()
+        grads.append(torch.autograd.grad(loss, (raw_density, raw_emission, density, emission)))
+    for a, b in zip(grads[0][:2], grads[1][:2]):  # parameters behind relu: exact everywhere
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+        assert a.abs().sum() > 0
+    for a, b, values in zip(grads[0][2:], grads[1][2:], (base.density, base.emission)):  # grid values that are not 0
+        nonzero = values != 0
+        torch.testing.assert_close(b[nonzero], a[nonzero], rtol=1e-12, atol=1e-12)
+
+
+def test_skipping_keeps_emission_where_density_is_zero():
+    grid = sparse_grid(torch.float64, emission=True)
+    tracker = tv.MajorantGrid(grid)
+    no_emission = tv.MajorantGrid(tv.DenseGrid(grid.density, BOUNDS))
+    assert tracker.occupied_fraction > no_emission.occupied_fraction
+
+
+def test_sparse_scene_places_far_fewer_samples():
+    grid = sparse_grid(torch.float32)
+    rays = hard_rays(torch.float32)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    tracker = tv.MajorantGrid(grid)
+    occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near)
+    kept = occupied_intervals(*args, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4, math.inf)[0]
+    everything = torch.ceil((t_far - t_near) / 0.01).sum()
+    assert 0 < kept.numel() < 0.1 * float(everything)
+
+
+# --------------------------------------------------------------------------- early termination
+
+
+def test_early_termination_error_is_within_its_bound():
+    dtype = torch.float64
+    z, y, x = torch.meshgrid(*(torch.linspace(-1, 1, 24, dtype=dtype),) * 3, indexing="ij")
+    density = 30.0 + 20 * torch.sin(4 * x) * torch.cos(3 * z)  # optically thick: most rays stop early
+    emission = (2.0 + torch.cos(5 * y))[None]
+    grid = tv.DenseGrid(density, BOUNDS, emission=emission)
+    rays = hard_rays(dtype, n=800)
+    full = tv.render(grid, rays, 0.01, background=1.0, stop_transmittance=0)
+    for eps in (1e-2, 1e-5):
+        stopped = tv.render(grid, rays, 0.01, background=1.0, stop_transmittance=eps)
+        # Behind the stop, at most background + (max emission / min density) can arrive.
+        bound = eps * (1.0 + float(emission.max()) / float(density.min()))
+        assert float((stopped.radiance - full.radiance).abs().max()) <= bound
+        assert float((stopped.transmittance - full.transmittance).abs().max()) <= eps
+        assert float((stopped.radiance - full.radiance).abs().max()) > 0  # it did stop some rays
+
+
+def test_early_termination_does_less_work():
+    dtype = torch.float32
+    grid = tv.DenseGrid(torch.full((16, 16, 16), 50.0), BOUNDS)
+    rays = hard_rays(dtype, n=200)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    tracker = tv.MajorantGrid(grid)
+    occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4)
+    never = occupied_intervals(*args, math.inf)[0].numel()
+    stopped = occupied_intervals(*args, -math.log(1e-5))[0].numel()
+    assert stopped < 0.5 * never
+    # T = exp(-50 s) reaches 1e-5 after s = 0.23: at most 24 intervals of 0.01 (+1) per ray.
+    counts = torch.bincount(occupied_intervals(*args, -math.log(1e-5))[0], minlength=len(t_near))
+    assert int(counts.max()) <= 25
+
+
+# --------------------------------------------------------------------------- C++ against torch twin
+
+
+@needs_extension
+@pytest.mark.parametrize("stop", [math.inf, 2.0])
+@pytest.mark.parametrize("step", [0.007, 0.05, 0.6])
+def test_occupied_intervals_cpp_matches_torch_twin(dtype, step, stop):
+    for grid in (sparse_grid(dtype), dense_grid(dtype)):
+        rays = hard_rays(dtype, n=700)
+        t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+        tracker = tv.MajorantGrid(grid, cell_size=5)
+        margin = 1e-3 * float(tracker.cell.min())
+        occupancy, minorant = tracker.interval_lookup(step, margin, True)
+        args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo,
+                1 / tracker.cell)
+        got = torch.ops.torchvol.occupied_intervals(*args, step, margin, stop)
+        want = occupied_intervals_torch(*args, step, margin, stop, max_elements=5000)
+        for g, w in zip(got, want):
+            assert torch.equal(g, w)
+
+
+@needs_extension
+def test_occupied_intervals_opcheck():
+    grid = sparse_grid(torch.float64)
+    rays = hard_rays(torch.float64, n=50)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    tracker = tv.MajorantGrid(grid)
+    occupancy, minorant = tracker.interval_lookup(0.05, 1e-4, True)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell,
+            0.05, 1e-4, 3.0)
+    torch.library.opcheck(torch.ops.torchvol.occupied_intervals.default, args,
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+@needs_extension
+def test_segmented_cumsum_cpp_matches_twin_opcheck_and_gradcheck(dtype):
+    generator = torch.Generator().manual_seed(3)
+    counts = torch.randint(0, 9, (40,), generator=generator)
+    counts[5] = 0
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+    values = torch.rand(int(counts.sum()), generator=generator, dtype=dtype)
+    for reverse in (False, True):
+        torch.testing.assert_close(
+            torch.ops.torchvol.segmented_cumsum(values, offsets, reverse), segmented_cumsum_torch(values, offsets, reverse)
+        )
+    v64 = values.double().requires_grad_()
+    torch.library.opcheck(torch.ops.torchvol.segmented_cumsum.default, (v64, offsets, False))
+    assert torch.autograd.gradcheck(lambda v: segmented_cumsum(v, offsets), (v64,))
+    assert torch.autograd.gradcheck(lambda v: segmented_cumsum_torch(v, offsets), (v64,))
+
+
+def test_segmented_cumsum_is_per_segment_not_global():
+    # A huge first segment must not cost the later ones their precision (float32, scanned in float64).
+    values = torch.cat([torch.full((1000,), 1e6), torch.full((3,), 1e-3)]).float()
+    offsets = torch.tensor([0, 1000, 1003])
+    for scan in (segmented_cumsum, segmented_cumsum_torch):
+        out = scan(values, offsets)
+        torch.testing.assert_close(out[-3:], torch.tensor([0.0, 1e-3, 2e-3]), rtol=1e-6, atol=0)
+
+
+@needs_extension
+def test_render_with_and_without_extension_agree():
+    import torchvol.ops as ops
+
+    grid = sparse_grid(torch.float64, emission=True)
+    rays = hard_rays(torch.float64, n=300)
+    with_ext = tv.render(grid, rays, 0.02, background=0.2)
+    original = ops.has_extension
+    try:
+        ops.has_extension = lambda: False
+        without = tv.render(grid, rays, 0.02, background=0.2)
+    finally:
+        ops.has_extension = original
+    for a, b in zip(with_ext, without):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- stress
+
+
+def test_stress_empty_and_all_occupied_and_long_rays():
+    rays = hard_rays(torch.float32, n=300)
+    empty = tv.DenseGrid(torch.zeros(16, 16, 16), BOUNDS)
+    out = tv.render(empty, rays, 0.01, background=1.0)
+    assert bool((out.transmittance == 1).all()) and bool((out.radiance == 1).all())
+    full = tv.DenseGrid(torch.full((16, 16, 16), 0.3), BOUNDS)
+    a = tv.render(full, rays, 0.01, skip_empty=True)
+    b = tv.render(full, rays, 0.01, skip_empty=False, stop_transmittance=0)
+    torch.testing.assert_close(a.transmittance, b.transmittance)
+    # 10^5 intervals on one ray: a 1000-unit box at step 0.01, mostly empty.
+    density = torch.zeros(4, 4, 64)
+    density[:, :, 30] = 0.01
+    long_grid = tv.DenseGrid(density, [[0.0, 0, 0], [1000.0, 1, 1]])
+    long_ray = tv.Rays(torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]]))
+    skip = tv.transmittance(long_grid, long_ray, step_size=0.01)
+    march = tv.transmittance(long_grid, long_ray, step_size=0.01, skip_empty=False)
+    torch.testing.assert_close(skip, march, rtol=1e-6, atol=0)
+    assert 0.5 < float(skip) < 1.0
+
+
+def test_bad_tracking_arguments():
+    grid = sparse_grid(torch.float32)
+    rays = hard_rays(torch.float32, n=4)
+    with pytest.raises(ValueError, match=r"stop_transmittance must be a number in \[0, 1\)"):
+        tv.render(grid, rays, 0.1, stop_transmittance=1.5)
+    with pytest.raises(TypeError, match="majorant must be a torchvol.MajorantGrid"):
+        tv.render(grid, rays, 0.1, majorant="grid")
