@@ -101,8 +101,9 @@ def make_rays(width: int, device, dtype=torch.float32) -> tv.Rays:
     right = torch.linalg.cross(down, forward)  # camera x, so that x × y = z
     cam_to_world = torch.eye(4, dtype=dt)
     cam_to_world[:3, 0], cam_to_world[:3, 1], cam_to_world[:3, 2], cam_to_world[:3, 3] = right, down, forward, eye
-    # The box's bounding sphere (radius √3) subtends tan = √3/√(9-3) ≈ 0.707 at distance 3.
-    f = (width / 2) / 0.75
+    # From this eye the box's corners project to |x/z| <= 0.595, |y/z| <= 0.684: tan(half fov) = 0.70
+    # frames the whole box with a small margin (about 40 % of the rays hit it).
+    f = (width / 2) / 0.70
     K = torch.tensor([[f, 0, width / 2], [0, f, width / 2], [0, 0, 1]], dtype=dt)
     return tv.rays_from_pinhole(K.to(device, dtype), cam_to_world.to(device, dtype), width, width)
 
@@ -129,8 +130,8 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
-def timed(fn, device, min_repeats: int, min_total_s: float, max_repeats: int = 10) -> float:
-    """Median wall time (s) of ``fn()`` after one warm-up; at least ``min_repeats`` runs and ~min_total_s."""
+def timed(fn, device, min_repeats: int, min_total_s: float, max_repeats: int = 10) -> tuple:
+    """(median, min) wall time (s) of ``fn()`` after one warm-up; at least ``min_repeats`` runs and ~min_total_s."""
     fn()
     sync(device)
     times = []
@@ -139,7 +140,7 @@ def timed(fn, device, min_repeats: int, min_total_s: float, max_repeats: int = 1
         fn()
         sync(device)
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def _proc_status_kb(key: str):
@@ -382,16 +383,17 @@ def main():
             needed = float(torch.ceil(path / step).clamp(min=1).mean()) + (1 if rule == "trapezoid" else 0)
             err_rad = rel_rms(out.radiance, ref_rad, hit)
             err_T = float((out.transmittance.double() - ref_T).abs().max())
-            t_fwd = timed(lambda: fwd(grid, rays, step, rule, args.max_samples), device, args.repeats,
+            (t_fwd, t_fwd_min) = timed(lambda: fwd(grid, rays, step, rule, args.max_samples), device, args.repeats,
                           min_total)
-            t_bwd = timed(lambda: fwd_bwd(density_leaf, emission_leaf, rays, step, rule, args.max_samples), device,
+            (t_bwd, t_bwd_min) = timed(lambda: fwd_bwd(density_leaf, emission_leaf, rays, step, rule, args.max_samples), device,
                           args.repeats, min_total)
             density_leaf.grad = emission_leaf.grad = None
             row = dict(rule=rule, step=step, lookups=lookups, needed=needed, t_fwd=t_fwd, t_bwd=t_bwd,
+                       t_fwd_min=t_fwd_min, t_bwd_min=t_bwd_min,
                        err_rad=err_rad, err_T=err_T, fwd_mb=float("nan"), fwd_bwd_mb=float("nan"))
             rows.append(row)
             print(f"{rule:9s} {step_label(step):>6s}  lookups/ray {lookups:7.1f} (needed {needed:6.1f})  "
-                  f"fwd {t_fwd * 1e3:8.1f} ms  fwd+bwd {t_bwd * 1e3:8.1f} ms  "
+                  f"fwd {t_fwd * 1e3:7.0f} ({t_fwd_min * 1e3:5.0f}) ms  fwd+bwd {t_bwd * 1e3:7.0f} ({t_bwd_min * 1e3:5.0f}) ms  "
                   f"rad err {err_rad:.2e}  T err {err_T:.2e}", flush=True)
     del out, density_leaf, emission_leaf
 
@@ -443,14 +445,15 @@ def main():
         f"(+1 for trapezoid), the lookups without padding to the longest ray",
         f"- total benchmark wall time {total:.0f} s",
         "",
-        "| rule | step | lookups/ray | needed | fwd ms | fwd+bwd ms | peak fwd MB | peak fwd+bwd MB | "
+        "| rule | step | lookups/ray | needed | fwd ms median (min) | fwd+bwd ms median (min) | peak fwd MB | peak fwd+bwd MB | "
         "radiance rel RMS err | T max abs err |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         md.append(
-            f"| {r['rule']} | {step_label(r['step'])} | {r['lookups']:.0f} | {r['needed']:.0f} | {r['t_fwd'] * 1e3:.0f} | "
-            f"{r['t_bwd'] * 1e3:.0f} | {r['fwd_mb']:.0f} | {r['fwd_bwd_mb']:.0f} | {r['err_rad']:.2e} | {r['err_T']:.2e} |"
+            f"| {r['rule']} | {step_label(r['step'])} | {r['lookups']:.0f} | {r['needed']:.0f} | "
+            f"{r['t_fwd'] * 1e3:.0f} ({r['t_fwd_min'] * 1e3:.0f}) | "
+            f"{r['t_bwd'] * 1e3:.0f} ({r['t_bwd_min'] * 1e3:.0f}) | {r['fwd_mb']:.0f} | {r['fwd_bwd_mb']:.0f} | {r['err_rad']:.2e} | {r['err_T']:.2e} |"
         )
     md += ["", "Observed convergence order, log(err(h) / err(h/2)) / log 2: radiance rel RMS (transmittance max abs)", ""]
     pairs = [f"{step_label(a)} → {step_label(b)}" for a, b, _, _ in orders[tv.QUADRATURES[0]]]

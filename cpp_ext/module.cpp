@@ -30,4 +30,15 @@ TORCH_LIBRARY(torchvol, m) {
   // of a packed array, accumulated in double; reverse=True sums from the end
   // (that is the backward of the forward scan).
   m.def("segmented_cumsum(Tensor values, Tensor offsets, bool reverse=False) -> Tensor");
+  // Tentative collisions of a Poisson process with piecewise-constant rate
+  // (the majorant, per coarse cell) along each ray, by a DDA walk over the
+  // coarse grid and exponential free flights inside each cell (Woodcock /
+  // delta tracking's proposal). Counter-based random numbers keyed by
+  // (seed, ray, draw): reproducible whatever the thread count. Also integrates
+  // a piecewise-constant control density along each ray (residual ratio
+  // tracking). Returns (ray_index, t, rate_at, control_at, offsets,
+  // control_optical_depth).
+  m.def(
+      "sample_collisions(Tensor origins, Tensor directions, Tensor t_near, Tensor t_far, Tensor rate, "
+      "Tensor control, Tensor grid_lo, Tensor cell, int seed) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }

@@ -5,7 +5,7 @@ carry gradients are computed by torch ops on what these return. Every op has a
 pure-torch reference with the same semantics, used where the extension is not
 loaded or the tensors live on a device the C++ kernels do not cover.
 """
-from typing import Tuple
+from typing import NamedTuple, Tuple
 
 import torch
 from torch import Tensor
@@ -19,6 +19,9 @@ __all__ = [
     "occupied_intervals_torch",
     "segmented_cumsum",
     "segmented_cumsum_torch",
+    "Collisions",
+    "sample_collisions",
+    "sample_collisions_torch",
 ]
 
 
@@ -252,3 +255,155 @@ if has_extension():
     torch.library.register_autograd(
         "torchvol::segmented_cumsum", _segmented_cumsum_backward, setup_context=_segmented_cumsum_setup
     )
+
+
+# --------------------------------------------------------------------------
+# Tentative collisions for delta / ratio / residual ratio tracking
+# --------------------------------------------------------------------------
+
+
+class Collisions(NamedTuple):
+    """Packed tentative collisions along rays (see :func:`sample_collisions`).
+
+    Attributes:
+        ray_index: `(M,)` int64, sorted, the collisions of ray r in order along it.
+        t: `(M,)` distance along the ray.
+        rate: `(M,)` the majorant (rate) of the cell where it happened.
+        control: `(M,)` the control density of that cell.
+        offsets: `(R + 1,)` per-ray starts.
+        control_optical_depth: `(R,)` ∫ control along the ray through the box.
+    """
+
+    ray_index: Tensor
+    t: Tensor
+    rate: Tensor
+    control: Tensor
+    offsets: Tensor
+    control_optical_depth: Tensor
+
+
+def sample_collisions_torch(
+    origins: Tensor,
+    directions: Tensor,
+    t_near: Tensor,
+    t_far: Tensor,
+    rate: Tensor,
+    control: Tensor,
+    grid_lo: Tensor,
+    cell: Tensor,
+    seed: int,
+) -> Collisions:
+    """Pure-torch twin of ``torch.ops.torchvol.sample_collisions``: the same walk, the same random numbers.
+
+    All rays advance in lockstep, one event (a collision or a cell crossing) per
+    iteration, with the Amanatides–Woo DDA over the coarse grid and exponential
+    free flights of rate ``rate[cell]`` inside each cell.
+
+    Args:
+        origins, directions: `(R, 3)`; t_near, t_far: `(R,)` the ray's span in the box.
+        rate: majorant per coarse cell `(Dc, Hc, Wc)`, >= 0.
+        control: control density per coarse cell, same shape (zeros for plain ratio tracking).
+        grid_lo: `(3,)` coarse grid corner; cell: `(3,)` coarse cell size (x, y, z).
+        seed: 32-bit seed.
+    """
+    from .random import ray_key, uniform53
+
+    dtype, device = origins.dtype, origins.device
+    n_rays = origins.shape[0]
+    dims = torch.tensor(rate.shape[::-1], device=device)  # (W, H, D)
+    length = t_far - t_near
+    entry = origins + t_near[:, None] * directions
+    idx = torch.floor((entry - grid_lo) / cell)
+    idx = torch.minimum(torch.maximum(idx, torch.zeros_like(idx)), (dims - 1).to(dtype)).long()
+    positive, negative = directions > 0, directions < 0
+    inf = torch.full_like(entry, float("inf"))
+    boundary = grid_lo + (idx + positive.long()).to(dtype) * cell
+    s_next = torch.where(positive | negative, (boundary - entry) / directions, inf)
+    s_delta = torch.where(positive, cell / directions, torch.where(negative, -cell / directions, inf))
+    step = positive.long() - negative.long()
+    key = ray_key(seed, torch.arange(n_rays, device=device))
+    draw = torch.zeros(n_rays, dtype=torch.int64, device=device)
+    s = torch.zeros_like(length)
+    x = torch.zeros_like(length)  # position of the flight within the current cell
+    in_flight = torch.zeros(n_rays, dtype=torch.bool, device=device)  # still sampling inside the cell
+    control_depth = torch.zeros(n_rays, dtype=torch.float64, device=device)
+    active = length > 0
+    records, iteration = [], 0
+    rate_flat, control_flat = rate.reshape(-1), control.reshape(-1)
+    rows = torch.arange(n_rays, device=device)
+    while bool(active.any()):
+        axis = torch.argmin(s_next, dim=1)  # first minimum, like the C++ comparisons
+        s_exit = torch.minimum(s_next[rows, axis], length)
+        flat = (idx[:, 2] * dims[1] + idx[:, 1]) * dims[0] + idx[:, 0]
+        mu, sigma_c = rate_flat[flat], control_flat[flat]
+        # Entering a cell: account for the control over it, start the flight at s.
+        entering = active & ~in_flight
+        seg = torch.where(entering & (s_exit > s), sigma_c.double() * (s_exit - s).double(), 0.0)
+        control_depth = control_depth + seg
+        x = torch.where(entering, s, x)
+        flying = active & (mu > 0)
+        u = uniform53(key, draw)
+        flight = (-torch.log1p(-u) / mu.double()).to(dtype)
+        x_new = torch.where(flying, x + flight, x)
+        draw = draw + flying.long()
+        collide = flying & (x_new < s_exit)
+        if bool(collide.any()):
+            r = rows[collide]
+            records.append((r, t_near[r] + x_new[r], mu[r], sigma_c[r], torch.full_like(r, iteration)))
+        x = x_new
+        in_flight = collide
+        leave = active & ~collide  # the flight passed the cell exit (or no flights here)
+        # Leave the cell: advance along the crossing axis.
+        s = torch.where(leave, s_exit, s)
+        onehot = torch.nn.functional.one_hot(axis, 3).bool() & leave[:, None]
+        idx = idx + onehot.long() * step
+        s_next = torch.where(onehot, s_next + s_delta, s_next)
+        outside = ((idx < 0) | (idx >= dims)).any(dim=1)
+        active = active & ~(leave & ((s >= length) | outside))
+        idx = torch.minimum(torch.maximum(idx, torch.zeros_like(idx)), dims - 1)
+        iteration += 1
+    counts = torch.zeros(n_rays, dtype=torch.int64, device=device)
+    if records:
+        ray_index, t, mu, sigma_c, order = (torch.cat(parts) for parts in zip(*records))
+        sort = torch.argsort(ray_index * (iteration + 1) + order)
+        ray_index, t, mu, sigma_c = ray_index[sort], t[sort], mu[sort], sigma_c[sort]
+        counts = torch.bincount(ray_index, minlength=n_rays)
+    else:
+        ray_index = torch.zeros(0, dtype=torch.int64, device=device)
+        t = mu = sigma_c = torch.zeros(0, dtype=dtype, device=device)
+    offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, dim=0)])
+    return Collisions(ray_index, t, mu, sigma_c, offsets, control_depth.to(dtype))
+
+
+def sample_collisions(
+    origins: Tensor,
+    directions: Tensor,
+    t_near: Tensor,
+    t_far: Tensor,
+    rate: Tensor,
+    control: Tensor,
+    grid_lo: Tensor,
+    cell: Tensor,
+    seed: int,
+) -> Collisions:
+    """Tentative collisions along rays: the C++ op on CPU, its torch twin elsewhere (no gradients)."""
+    args = [a.detach() for a in (origins, directions, t_near, t_far, rate, control, grid_lo, cell)]
+    if has_extension() and origins.device.type == "cpu":
+        return Collisions(*torch.ops.torchvol.sample_collisions(*args, int(seed) & 0xFFFFFFFF))
+    return sample_collisions_torch(*args, int(seed) & 0xFFFFFFFF)
+
+
+if has_extension():
+
+    @torch.library.register_fake("torchvol::sample_collisions")
+    def _sample_collisions_fake(origins, directions, t_near, t_far, rate, control, grid_lo, cell, seed):
+        n = torch.library.get_ctx().new_dynamic_size()
+        n_rays = origins.shape[0]
+        return (
+            origins.new_empty(n, dtype=torch.int64),
+            origins.new_empty(n),
+            origins.new_empty(n),
+            origins.new_empty(n),
+            origins.new_empty(n_rays + 1, dtype=torch.int64),
+            origins.new_empty(n_rays),
+        )

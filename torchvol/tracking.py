@@ -129,6 +129,18 @@ class MajorantGrid:
             return True
         return False
 
+    @torch.no_grad()
+    def violations(self, grid) -> int:
+        """Coarse cells where the grid's current density leaves [minorant, majorant] (reads the data).
+
+        Costs one rebuild's pooling; 0 means every bound still holds.
+        """
+        self.check_compatible(grid)
+        density = grid.density.detach()
+        above = footprint_max(density, self.cell_size) > self.majorant
+        below = footprint_min(density, self.cell_size) < self.minorant
+        return int((above | below).sum())
+
     @property
     def occupied_fraction(self) -> float:
         """Fraction of coarse cells that are occupied (reads the data)."""

@@ -1,17 +1,83 @@
-"""``transmittance``: T = exp(-∫ σ_t) along rays through the whole volume (seed eq. 二.4)."""
+"""``transmittance``: T = exp(-∫ σ_t) along rays through the whole volume (seed eq. 二.4–二.6).
+
+Estimators:
+
+``"quadrature"``
+    Deterministic: the same numbers as ``render(...).transmittance``.
+``"ratio_tracking"`` (Cramer 1978; Novák et al. 2014)
+    Tentative collisions x_i of a Poisson process with the majorant μ̄ as rate;
+    T̂ = Π_i (1 - σ(x_i)/μ̄(x_i)). Unbiased, differentiable in σ; for a
+    homogeneous medium Var = T² (exp(∫ σ²/μ̄) - 1).
+``"delta_tracking"`` (Woodcock et al. 1965)
+    The same collisions, each real with probability σ/μ̄; T̂ = 1 if none is real,
+    else 0. Unbiased, Var = T (1 - T); not differentiable (it is 0 or 1).
+``"residual_ratio_tracking"`` (Novák et al. 2014)
+    A control density σ_c per coarse cell (mid-range of its bounds) is
+    integrated exactly; ratio tracking handles the residual with the residual
+    majorant μ̄_r = (max - min) / 2: T̂ = exp(-∫σ_c) Π_i (1 - (σ(x_i) - σ_c)/μ̄_r).
+    Zero variance where the medium is homogeneous.
+
+The collisions come from the C++ tracker (``torchvol.ops.sample_collisions``)
+walking the coarse grid of a :class:`~torchvol.MajorantGrid`; densities are
+looked up in torch at those points. A density above its majorant (a majorant
+grid left stale while the density changed) is detected and raises, rather than
+silently biasing the estimate: a given majorant grid is checked against the
+grid's bounds, and every collision against its cell's majorant.
+"""
 from typing import Optional
 
 import torch
 from torch import Tensor
 
 from .grid import DenseGrid
+from .ops import ray_box_intersect, sample_collisions
+from .random import seed_from
 from .rays import Rays
-from .tracking import MajorantGrid
 from .render import DEFAULT_MAX_SAMPLES, check_grid_and_rays, check_march_settings, integrate_rays
+from .tracking import MajorantGrid
 
 __all__ = ["transmittance", "ESTIMATORS"]
 
-ESTIMATORS = ("quadrature",)
+ESTIMATORS = ("quadrature", "ratio_tracking", "delta_tracking", "residual_ratio_tracking")
+
+# Relative slack when checking densities against majorants (rounding in the lookups).
+_MAJORANT_SLACK = 1e-5
+
+
+def _tracking_estimate(grid: DenseGrid, origins: Tensor, directions: Tensor, estimator: str,
+                       majorant: MajorantGrid, seed: int):
+    """One tracking estimate per flat ray `(R,)`, and the number of density lookups per ray `(R,)`."""
+    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+    if estimator == "residual_ratio_tracking":
+        control = 0.5 * (majorant.majorant + majorant.minorant)
+        rate = 0.5 * (majorant.majorant - majorant.minorant)
+    else:
+        control = torch.zeros_like(majorant.majorant)
+        rate = majorant.majorant
+    collisions = sample_collisions(origins, directions, t_near, t_far, rate, control, majorant.lo, majorant.cell, seed)
+    n_rays = origins.shape[0]
+    points = origins[collisions.ray_index] + collisions.t[:, None] * directions[collisions.ray_index]
+    density, _ = grid.sampler(emission=False)(points)
+    residual = density - collisions.control
+    if bool((residual.abs() > collisions.rate * (1 + _MAJORANT_SLACK) + _MAJORANT_SLACK).any()):
+        bad = int((residual.abs() > collisions.rate * (1 + _MAJORANT_SLACK) + _MAJORANT_SLACK).sum())
+        raise ValueError(
+            f"density exceeds its majorant at {bad} of {residual.numel()} collisions: the MajorantGrid is stale; "
+            "call majorant.update(grid) after changing the density"
+        )
+    if estimator == "delta_tracking":
+        generator = torch.Generator(device=origins.device).manual_seed(seed)
+        u = torch.rand(density.shape, generator=generator, dtype=density.dtype, device=density.device)
+        real = (u * collisions.rate < density.detach()).to(torch.int64)
+        any_real = torch.zeros(n_rays, dtype=torch.int64, device=origins.device).index_add(0, collisions.ray_index, real)
+        estimate = (any_real == 0).to(origins.dtype)
+    else:
+        weights = 1.0 - residual / collisions.rate
+        estimate = torch.ones(n_rays, dtype=weights.dtype, device=weights.device)
+        estimate = estimate.scatter_reduce(0, collisions.ray_index, weights, reduce="prod", include_self=True)
+        estimate = estimate * torch.exp(-collisions.control_optical_depth)
+    lookups = collisions.offsets[1:] - collisions.offsets[:-1]
+    return estimate, lookups
 
 
 def transmittance(
@@ -25,26 +91,45 @@ def transmittance(
     skip_empty: bool = True,
     stop_transmittance: float = 0.0,
     majorant: Optional[MajorantGrid] = None,
-) -> Tensor:
+    generator: Optional[torch.Generator] = None,
+    seed: Optional[int] = None,
+    return_lookups: bool = False,
+    check_majorant: bool = True,
+):
     """One transmittance estimate per ray, through the grid's box.
 
     Args:
         grid: the medium.
         rays: rays of batch shape `(...)`.
-        estimator: ``"quadrature"``: deterministic, the same numbers as
-            ``render(...).transmittance`` with the same step and rule.
+        estimator: one of ``ESTIMATORS`` (see :mod:`torchvol.transmittance`):
+            ``"quadrature"`` (deterministic, default), ``"ratio_tracking"``,
+            ``"delta_tracking"``, ``"residual_ratio_tracking"`` (random, one sample per ray).
         step_size: interval length for quadrature, > 0.
-        quadrature: rule, see :func:`torchvol.render`.
-        max_samples: field lookups per chunk, see :func:`torchvol.render`.
-        skip_empty, stop_transmittance, majorant: see :func:`torchvol.render`; early
-            termination is off by default here (T itself is the answer).
+        quadrature, max_samples, skip_empty, stop_transmittance: quadrature settings,
+            see :func:`torchvol.render`; early termination is off by default here.
+        majorant: the :class:`MajorantGrid` whose coarse cells the trackers walk (and
+            whose occupancy quadrature skips); built from ``grid`` when None.
+        generator: draws the seed of the tracking estimators (torch's global
+            generator when None); seed: the seed itself, for reproducible runs.
+        return_lookups: also return the number of density lookups per ray `(...)`
+            (tracking estimators only).
+        check_majorant: verify that a given ``majorant`` still bounds the density
+            (one pooling pass). With False only the collision points are checked,
+            so density that grew in a cell the majorant calls empty (no
+            collisions there) goes unnoticed.
 
     Returns:
-        `(...)` transmittance in [0, 1], differentiable with respect to density.
+        `(...)` estimates (in [0, 1] except for residual ratio tracking, whose
+        weights may exceed 1), differentiable with respect to density for
+        quadrature and (residual) ratio tracking; with ``return_lookups``, a
+        pair ``(estimate, lookups)``.
 
     Example:
         >>> grid = DenseGrid(torch.full((2, 2, 2), 0.5), [[0.0, 0, 0], [1, 1, 1]])
         >>> transmittance(grid, Rays(torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0, 0]])))
+        tensor([0.6065])
+        >>> transmittance(grid, Rays(torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0, 0]])),
+        ...               "residual_ratio_tracking", seed=0)
         tensor([0.6065])
     """
     check_grid_and_rays(grid, rays)
@@ -52,7 +137,22 @@ def transmittance(
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant)
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    _, optical_depth, _ = integrate_rays(
-        grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant
-    )
-    return torch.exp(-optical_depth).reshape(rays.shape)
+    if estimator == "quadrature":
+        if return_lookups:
+            raise ValueError("return_lookups is for the tracking estimators")
+        _, optical_depth, _ = integrate_rays(
+            grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant
+        )
+        return torch.exp(-optical_depth).reshape(rays.shape)
+    if not isinstance(grid, DenseGrid) and majorant is None:
+        raise TypeError("tracking estimators need a DenseGrid (or a MajorantGrid passed as majorant)")
+    if majorant is None:
+        majorant = MajorantGrid(grid)
+    elif check_majorant and majorant.violations(grid):
+        raise ValueError(
+            f"density exceeds its majorant in {majorant.violations(grid)} coarse cells: the MajorantGrid is stale; "
+            "call majorant.update(grid) after changing the density"
+        )
+    estimate, lookups = _tracking_estimate(grid, origins, directions, estimator, majorant, seed_from(generator, seed))
+    estimate = estimate.reshape(rays.shape)
+    return (estimate, lookups.reshape(rays.shape)) if return_lookups else estimate

@@ -1,0 +1,180 @@
+// Tentative collisions for delta / ratio / residual ratio tracking over a
+// coarse majorant grid (Woodcock et al. 1965; Novák et al. 2014, "Residual
+// ratio tracking"; pbrt-v4's DDAMajorantIterator for the walk).
+//
+// Along each ray the rate mu is constant per coarse cell, so the collisions
+// of a Poisson process with rate mu are exponential free flights inside a
+// cell; crossing a cell face restarts the flight (memorylessness). Only the
+// positions are produced here; densities are looked up in torch at these
+// positions, so estimators stay differentiable with respect to density.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <tuple>
+#include <vector>
+
+#include "random.h"
+
+namespace torchvol {
+namespace {
+
+template <typename scalar_t>
+struct CollisionWalk {
+  const scalar_t* origins;
+  const scalar_t* directions;
+  const scalar_t* t_near;
+  const scalar_t* t_far;
+  const scalar_t* rate;
+  const scalar_t* control;
+  scalar_t lo[3];
+  scalar_t cell[3];
+  int64_t dims[3];  // x, y, z
+  uint32_t seed;
+
+  // Walks ray r; calls emit(t, rate, control) per collision; returns the
+  // control optical depth.
+  template <typename Emit>
+  double walk(int64_t r, Emit&& emit) const {
+    constexpr scalar_t inf = std::numeric_limits<scalar_t>::infinity();
+    const scalar_t t0 = t_near[r];
+    const scalar_t length = t_far[r] - t0;
+    if (!(length > scalar_t(0))) return 0.0;
+    scalar_t entry[3], dir[3], s_next[3], s_delta[3];
+    int64_t idx[3], step[3];
+    for (int a = 0; a < 3; ++a) {
+      dir[a] = directions[3 * r + a];
+      entry[a] = origins[3 * r + a] + t0 * dir[a];
+      const scalar_t u = std::floor((entry[a] - lo[a]) / cell[a]);
+      idx[a] = static_cast<int64_t>(std::min(std::max(u, scalar_t(0)), scalar_t(dims[a] - 1)));
+      if (dir[a] > scalar_t(0)) {
+        s_next[a] = (lo[a] + scalar_t(idx[a] + 1) * cell[a] - entry[a]) / dir[a];
+        s_delta[a] = cell[a] / dir[a];
+        step[a] = 1;
+      } else if (dir[a] < scalar_t(0)) {
+        s_next[a] = (lo[a] + scalar_t(idx[a]) * cell[a] - entry[a]) / dir[a];
+        s_delta[a] = -cell[a] / dir[a];
+        step[a] = -1;
+      } else {
+        s_next[a] = inf;
+        s_delta[a] = inf;
+        step[a] = 0;
+      }
+    }
+    const uint32_t key = ray_key(seed, static_cast<uint32_t>(r));
+    uint32_t draw = 0;
+    double control_depth = 0.0;
+    scalar_t s = 0;
+    while (s < length) {
+      int axis = 0;
+      if (s_next[1] < s_next[axis]) axis = 1;
+      if (s_next[2] < s_next[axis]) axis = 2;
+      const scalar_t s_exit = std::min(s_next[axis], length);
+      const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
+      const scalar_t mu = rate[flat];
+      const scalar_t sigma_c = control[flat];
+      if (s_exit > s) control_depth += static_cast<double>(sigma_c) * static_cast<double>(s_exit - s);
+      if (mu > scalar_t(0)) {
+        scalar_t x = s;
+        while (true) {
+          const double flight = -std::log1p(-uniform53(key, draw++)) / static_cast<double>(mu);
+          x = x + static_cast<scalar_t>(flight);
+          if (!(x < s_exit)) break;
+          emit(t0 + x, mu, sigma_c);
+        }
+      }
+      s = s_exit;
+      // Next cell; leaving the grid ends the walk (the box is inside the grid).
+      idx[axis] += step[axis];
+      s_next[axis] += s_delta[axis];
+      if (idx[axis] < 0 || idx[axis] >= dims[axis]) break;
+    }
+    return control_depth;
+  }
+};
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> sample_collisions_cpu(
+    const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near, const at::Tensor& t_far,
+    const at::Tensor& rate, const at::Tensor& control, const at::Tensor& grid_lo, const at::Tensor& cell,
+    int64_t seed) {
+  TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
+              "sample_collisions: origins must have shape (R, 3), got ", origins.sizes());
+  TORCH_CHECK(directions.sizes() == origins.sizes(), "sample_collisions: directions must have shape ",
+              origins.sizes(), ", got ", directions.sizes());
+  const int64_t n_rays = origins.size(0);
+  TORCH_CHECK(t_near.dim() == 1 && t_near.size(0) == n_rays && t_far.sizes() == t_near.sizes(),
+              "sample_collisions: t_near and t_far must have shape (", n_rays, "), got ", t_near.sizes(),
+              " and ", t_far.sizes());
+  TORCH_CHECK(rate.dim() == 3 && control.sizes() == rate.sizes(),
+              "sample_collisions: rate and control must be (D, H, W) grids of one shape, got ", rate.sizes(),
+              " and ", control.sizes());
+  TORCH_CHECK(grid_lo.numel() == 3 && cell.numel() == 3, "sample_collisions: grid_lo and cell need 3 entries");
+  const auto dtype = origins.scalar_type();
+  for (const auto* t : {&directions, &t_near, &t_far, &rate, &control, &grid_lo, &cell}) {
+    TORCH_CHECK(t->scalar_type() == dtype, "sample_collisions: all float inputs must have dtype ", dtype,
+                ", got ", t->scalar_type());
+  }
+  const auto o = origins.contiguous(), d = directions.contiguous(), tn = t_near.contiguous(),
+             tf = t_far.contiguous(), mu = rate.contiguous(), sc = control.contiguous(),
+             glo = grid_lo.contiguous(), c = cell.contiguous();
+  auto offsets = at::zeros({n_rays + 1}, o.options().dtype(at::kLong));
+  auto control_depth = at::empty({n_rays}, o.options());
+  at::Tensor ray_index, t, rate_at, control_at;
+  AT_DISPATCH_FLOATING_TYPES(dtype, "sample_collisions", [&] {
+    CollisionWalk<scalar_t> walk{o.const_data_ptr<scalar_t>(),  d.const_data_ptr<scalar_t>(),
+                                 tn.const_data_ptr<scalar_t>(), tf.const_data_ptr<scalar_t>(),
+                                 mu.const_data_ptr<scalar_t>(), sc.const_data_ptr<scalar_t>()};
+    for (int a = 0; a < 3; ++a) {
+      walk.lo[a] = glo.const_data_ptr<scalar_t>()[a];
+      walk.cell[a] = c.const_data_ptr<scalar_t>()[a];
+    }
+    walk.dims[0] = mu.size(2);
+    walk.dims[1] = mu.size(1);
+    walk.dims[2] = mu.size(0);
+    walk.seed = static_cast<uint32_t>(seed);
+    int64_t* off = offsets.mutable_data_ptr<int64_t>();
+    scalar_t* depth = control_depth.mutable_data_ptr<scalar_t>();
+    // Pass 1 counts (the same random numbers are drawn again in pass 2).
+    at::parallel_for(0, n_rays, 64, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        int64_t count = 0;
+        depth[r] = static_cast<scalar_t>(walk.walk(r, [&](scalar_t, scalar_t, scalar_t) { ++count; }));
+        off[r + 1] = count;
+      }
+    });
+    for (int64_t r = 0; r < n_rays; ++r) off[r + 1] += off[r];
+    const int64_t total = off[n_rays];
+    ray_index = at::empty({total}, offsets.options());
+    t = at::empty({total}, o.options());
+    rate_at = at::empty({total}, o.options());
+    control_at = at::empty({total}, o.options());
+    int64_t* ray_ptr = ray_index.mutable_data_ptr<int64_t>();
+    scalar_t* t_ptr = t.mutable_data_ptr<scalar_t>();
+    scalar_t* rate_ptr = rate_at.mutable_data_ptr<scalar_t>();
+    scalar_t* control_ptr = control_at.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, n_rays, 64, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        int64_t i = off[r];
+        walk.walk(r, [&](scalar_t tc, scalar_t m, scalar_t ctl) {
+          ray_ptr[i] = r;
+          t_ptr[i] = tc;
+          rate_ptr[i] = m;
+          control_ptr[i] = ctl;
+          ++i;
+        });
+      }
+    });
+  });
+  return {ray_index, t, rate_at, control_at, offsets, control_depth};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("sample_collisions", &sample_collisions_cpu); }
+
+}  // namespace torchvol
