@@ -246,7 +246,8 @@ def measure_memory(cfg: dict, density, emission, rays) -> dict:
         d = density.detach().clone().requires_grad_(True)
         e = emission.detach().clone().requires_grad_(True)
         for key, run in (
-            ("fwd_mb", lambda: fwd(tv.DenseGrid(d.detach(), BOUNDS, emission=e.detach()), rays, cfg["step"], cfg["rule"], cfg["max_samples"])),
+            ("fwd_mb", lambda: fwd(tv.DenseGrid(d.detach(), BOUNDS, emission=e.detach()), rays, cfg["step"],
+                                   cfg["rule"], cfg["max_samples"])),
             ("fwd_bwd_mb", lambda: fwd_bwd(d, e, rays, cfg["step"], cfg["rule"], cfg["max_samples"])),
         ):
             d.grad = e.grad = None
@@ -298,6 +299,7 @@ def main():
     parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256],
                         help="step sizes as divisions of the box width 2: step = 2/n (default 32 64 128 256)")
     parser.add_argument("--ref-steps", type=int, default=4096, help="reference step = 2/n (default 4096)")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     parser.add_argument("--repeats", type=int, default=3, help="minimum timed repeats per measurement (default 3)")
     parser.add_argument("--max-samples", type=int, default=tv.DEFAULT_MAX_SAMPLES, help="max_samples for the benchmarked renders")
     parser.add_argument("--ref-max-samples", type=int, default=1 << 21, help="max_samples for the float64 reference")
@@ -313,6 +315,8 @@ def main():
         return
 
     t_start = time.perf_counter()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     n_grid = args.grid or (32 if args.quick else 128)
     n_rays = args.rays or (64 if args.quick else 256)
@@ -330,7 +334,8 @@ def main():
         pass
     info = [
         f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
-        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else f" ({cpu}, {os.cpu_count()} cores)"),
+        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
+                              else f" ({cpu}, {os.cpu_count()} cores)"),
         f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
         f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
         f"scene: {n_grid}³ density (max 10/unit) + 3-channel emission ('source') in [-1, 1]³, "
@@ -438,7 +443,8 @@ def main():
         f"({finest / ref_err_rad:.0f}× below the smallest benchmarked radiance error)",
         f"- {n_hit} of {hit.numel()} rays hit the box (path in box: mean {float(path.mean()):.2f}, max "
         f"{float(path.max()):.2f}); errors and lookups/ray are over those rays",
-        f"- times: median of ≥{args.repeats} repeats (more, up to 10, until ≥{min_total:g} s) after a warm-up; fwd under torch.no_grad, fwd+bwd = "
+        f"- times: median (and min) of ≥{args.repeats} repeats (more, up to 10, until ≥{min_total:g} s) after a "
+        f"warm-up; fwd under torch.no_grad, fwd+bwd = "
         f"DenseGrid(density, emission leaves) + render + radiance.sum().backward()",
         f"- peak memory: {mem_kind}",
         f"- lookups/ray: points passed to the grid sampler (padding included); needed: ceil(path/step) "
@@ -453,7 +459,8 @@ def main():
         md.append(
             f"| {r['rule']} | {step_label(r['step'])} | {r['lookups']:.0f} | {r['needed']:.0f} | "
             f"{r['t_fwd'] * 1e3:.0f} ({r['t_fwd_min'] * 1e3:.0f}) | "
-            f"{r['t_bwd'] * 1e3:.0f} ({r['t_bwd_min'] * 1e3:.0f}) | {r['fwd_mb']:.0f} | {r['fwd_bwd_mb']:.0f} | {r['err_rad']:.2e} | {r['err_T']:.2e} |"
+            f"{r['t_bwd'] * 1e3:.0f} ({r['t_bwd_min'] * 1e3:.0f}) | {r['fwd_mb']:.0f} | {r['fwd_bwd_mb']:.0f} | "
+            f"{r['err_rad']:.2e} | {r['err_T']:.2e} |"
         )
     md += ["", "Observed convergence order, log(err(h) / err(h/2)) / log 2: radiance rel RMS (transmittance max abs)", ""]
     pairs = [f"{step_label(a)} → {step_label(b)}" for a, b, _, _ in orders[tv.QUADRATURES[0]]]

@@ -70,7 +70,7 @@ def test_emission_and_albedo_lookup_channels_last():
         torch.testing.assert_close(fields.albedo[:, c], tv.DenseGrid(albedo[c], BOUNDS).lookup(points).density)
     assert (fields.emission[1] == 0).all() and (fields.albedo[1] == 0).all()
     scalar = tv.DenseGrid(density, BOUNDS, albedo=0.7).lookup(points).albedo
-    torch.testing.assert_close(scalar, torch.tensor([0.7, 0.0]))
+    torch.testing.assert_close(scalar, torch.tensor([[0.7], [0.0]]))
 
 
 def test_parameters_registered_and_gradients_flow_through_given_tensors():

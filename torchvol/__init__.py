@@ -4,11 +4,13 @@ Public contract (DESIGN.md §3)::
 
     rays = tv.Rays(origins, directions)
     grid = tv.DenseGrid(density, bounds, emission=None, albedo=None)
-    out = tv.render(grid, rays, step_size=0.01, background=None)
+    out = tv.render(grid, rays, step_size=0.01, lights=(), phase=None, background=None)
     out.radiance, out.transmittance
 """
 from ._ext import has_extension
 from .grid import DenseGrid, Fields
+from .lights import DirectionalLight, Light, PointLight
+from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
 from .quadrature import QUADRATURES
 from .rays import Rays, rays_from_pinhole
 from .render import DEFAULT_MAX_SAMPLES, DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render
@@ -24,6 +26,13 @@ __all__ = [
     "VolumeRenderer",
     "RenderOutput",
     "transmittance",
+    "DirectionalLight",
+    "PointLight",
+    "Light",
+    "Isotropic",
+    "HenyeyGreenstein",
+    "Rayleigh",
+    "PhaseFunction",
     "ESTIMATORS",
     "QUADRATURES",
     "DEFAULT_MAX_SAMPLES",

@@ -162,6 +162,22 @@ class DenseGrid(nn.Module):
 
         return sample
 
+    def albedo_sampler(self) -> Optional[Callable[[Tensor], Tensor]]:
+        """A function ``points (P, 3) -> albedo (P, C)`` for points in the box (C = 1 for a
+        scalar albedo), or None for a grid without albedo."""
+        albedo, bounds = self.albedo, self.bounds
+        if albedo is None:
+            return None
+        if albedo.dim() == 4:
+            return lambda points: _trilinear(albedo, bounds, points).transpose(0, 1)
+        per_channel = albedo.reshape(1, -1)
+        return lambda points: per_channel.expand(points.shape[0], -1)
+
+    @property
+    def scatters(self) -> bool:
+        """Whether any albedo is non-zero (reads the data): only then do lights matter."""
+        return self.albedo is not None and bool((self.albedo.detach() != 0).any())
+
     def lookup(self, points: Tensor) -> Fields:
         """Fields at arbitrary points; 0 outside the box.
 
@@ -170,7 +186,7 @@ class DenseGrid(nn.Module):
 
         Returns:
             :class:`Fields` with density `(...)`, emission `(..., C)` or None,
-            albedo `(..., C)` (or `(...)` for a scalar albedo) or None.
+            albedo `(..., C)` (C = 1 for a scalar albedo) or None.
         """
         check_floating_tensor("points", points)
         check_shape("points", points, "(..., 3)", points.dim() >= 1 and points.shape[-1] == 3)
@@ -184,12 +200,7 @@ class DenseGrid(nn.Module):
             emission = torch.where(inside[:, None], emission, zero).reshape(*batch, -1)
         albedo = None
         if self.albedo is not None:
-            if self.albedo.dim() == 4:
-                albedo = _trilinear(self.albedo, self.bounds, flat).transpose(0, 1)
-            else:
-                albedo = self.albedo.expand(*flat.shape[:1], *self.albedo.shape)
-            albedo = torch.where(inside.reshape(-1, *([1] * (albedo.dim() - 1))), albedo, zero)
-            albedo = albedo.reshape(*batch, *albedo.shape[1:])
+            albedo = torch.where(inside[:, None], self.albedo_sampler()(flat), zero).reshape(*batch, -1)
         return Fields(density, emission, albedo)
 
 

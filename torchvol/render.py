@@ -17,7 +17,7 @@ Samples are processed in chunks of at most ``max_samples`` field lookups, so
 batches larger than memory allows at once work.
 """
 import math
-from typing import NamedTuple, Optional, Sequence, Union
+from typing import Callable, NamedTuple, Optional, Sequence, Union
 
 import torch
 from torch import Tensor, nn
@@ -27,6 +27,9 @@ from .grid import DenseGrid
 from .ops import occupied_intervals, ray_box_intersect
 from .quadrature import QUADRATURES, composite, interval_geometry, interval_means
 from .rays import Rays
+from .lights import Light
+from .phase import PhaseFunction
+from .scattering import SHADOW_MODES, InScattering
 from .tracking import MajorantGrid
 
 __all__ = [
@@ -148,15 +151,24 @@ def integrate_rays(
     skip_empty: bool = True,
     stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
     majorant: Optional[MajorantGrid] = None,
+    t_max: Optional[Tensor] = None,
+    scatter: Optional[Callable[[Tensor, Tensor], Tensor]] = None,
 ):
     """Clip flat rays `(R, 3)` to the box, place and look up the kept intervals, integrate.
+
+    Args:
+        t_max: `(R,)` rays end there if sooner than the box exit (shadow rays to a point light).
+        scatter: ``(points (P, 3), directions (P, 3)) -> (P, C)``, ρ Σ p E T_light at the
+            quadrature nodes; the source gains σ_t times it (``"color"`` mode: the colour gains it).
 
     Returns:
         (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)`); rays that
         miss the box get zeros without any sample.
     """
     t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
-    path_length = t_far - t_near
+    if t_max is not None:
+        t_far = torch.minimum(t_far, t_max.detach())
+    path_length = (t_far - t_near).clamp_min(0.0)
     occupancy, minorant, grid_lo, inv_cell, margin, stop = _tracking_grids(
         grid, step, skip_empty, stop_transmittance, majorant
     )
@@ -182,7 +194,13 @@ def integrate_rays(
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
         entry = (o + t0[:, None] * d)[rays]
         points = entry[:, None, :] + intervals.nodes[..., None] * d[rays, None, :]
-        density, emission_values = sample(points.reshape(-1, 3))
+        points = points.reshape(-1, 3)
+        density, emission_values = sample(points)
+        if scatter is not None:
+            view = d[rays, None, :].expand(-1, intervals.nodes.shape[1], -1).reshape(-1, 3)
+            scattered = scatter(points, view)
+            scattered = scattered if emission_mode == "color" else density[:, None] * scattered
+            emission_values = scattered if emission_values is None else emission_values + scattered
         density = interval_means(density.reshape(intervals.nodes.shape))
         if emission_values is not None:
             emission_values = interval_means(emission_values.reshape(*intervals.nodes.shape, emission_values.shape[-1]))
@@ -198,12 +216,29 @@ def integrate_rays(
     return emitted, torch.cat(optical_depth), torch.cat(depth)
 
 
+def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional[int]:
+    """The radiance channel count the scene implies (None if nothing sets one), or ValueError."""
+    counts = {}
+    if getattr(grid, "channels", None) is not None:
+        counts["emission"] = grid.channels
+    if scattering:
+        if grid.albedo.dim() > 0:
+            counts["albedo"] = grid.albedo.shape[0]
+        for i, light in enumerate(lights):
+            counts[f"lights[{i}]"] = light.channels
+    n = max(counts.values(), default=None)
+    bad = {name: c for name, c in counts.items() if c not in (1, n)}
+    if bad:
+        raise ValueError(f"channel counts must be 1 or one common C, got {counts}")
+    return n
+
+
 def render(
     grid: DenseGrid,
     rays: Rays,
     step_size: float = 0.01,
-    lights: Sequence = (),
-    phase=None,
+    lights: Sequence[Light] = (),
+    phase: Optional[PhaseFunction] = None,
     background: Union[Tensor, float, Sequence[float], None] = None,
     *,
     quadrature: str = "midpoint",
@@ -211,41 +246,55 @@ def render(
     skip_empty: bool = True,
     stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
     majorant: Optional[MajorantGrid] = None,
+    shadow: str = "auto",
+    shadow_step: Optional[float] = None,
+    light_volume_resolution: Optional[Sequence[int]] = None,
 ) -> RenderOutput:
-    """Render rays through a medium: absorption, emission and background.
+    """Render rays through a medium: absorption, emission, single scattering and background.
 
-    Solves the absorption–emission equation (seed eq. 二.9/二.10):
-    ``L = T(0, d) L_bg + ∫_0^d T(0, s) L_e(s) ds``, with the rays clipped to the
-    grid's box. Differentiable with respect to every tensor of ``grid``, the
-    background, and the ray origins and directions (the sample placement itself
-    is not differentiated).
+    Solves (seed eq. 二.9/二.10 and 二.18 with the incident light from the lights)
+    ``L = T(0, d) L_bg + ∫_0^d T(0, s) L_s(s) ds``, ``L_s = L_e + σ_s Σ p E T_light``,
+    with the rays clipped to the grid's box. Single scattering is computed only
+    when there are lights and the albedo is non-zero; otherwise none of its cost
+    is paid. Differentiable with respect to every tensor of ``grid`` (through the
+    camera and the shadow paths), the lights' power, the phase parameter, the
+    background, and the ray origins and directions (sample placement itself is
+    not differentiated).
 
     Args:
-        grid: the medium (a :class:`DenseGrid`).
+        grid: the medium (a :class:`DenseGrid`, or any object with ``bounds``,
+            ``channels``, ``emission_mode`` and ``sampler(emission)``, which is then
+            marched without skipping).
         rays: rays of batch shape `(...)`.
         step_size: interval length in world units, > 0. Homogeneous media are exact at
             any step; otherwise the error falls as step² (midpoint, trapezoid).
-        lights: light sources for single scattering (not yet supported: must be empty).
-        phase: phase function for single scattering (not yet supported: must be None).
+        lights: :class:`DirectionalLight` / :class:`PointLight` sources for single scattering.
+        phase: phase function (:class:`Isotropic` if None).
         background: radiance entering from behind: a number, `(C,)` or `(..., C)`;
             None for black.
         quadrature: ``"midpoint"`` (default), ``"trapezoid"`` or ``"left"``
             (see :mod:`torchvol.quadrature`).
         max_samples: at most this many field lookups per chunk of rays; lower it
             to save memory. Default :data:`DEFAULT_MAX_SAMPLES`.
-        skip_empty: drop the intervals in coarse cells where the field is exactly 0
-            (the answer does not change; see :class:`MajorantGrid`).
+        skip_empty: drop the intervals in coarse cells where the field is exactly 0.
+            Values do not change; gradients do not either, except that grid values
+            of 0 inside empty cells get none (see :class:`MajorantGrid`).
         stop_transmittance: stop a ray once a lower bound of its transmittance is
             below this (0 never stops); the radiance error is at most this times
             the radiance that could arrive from behind the stop. Default
-            :data:`DEFAULT_STOP_TRANSMITTANCE`.
+            :data:`DEFAULT_STOP_TRANSMITTANCE`. Applies to shadow rays too.
         majorant: a :class:`MajorantGrid` of ``grid`` to reuse (e.g. rebuilt every N
             training steps); by default one is built for each call (a pooling
             pass over the density, small next to the march).
+        shadow: how shadow transmittance is computed, one of ``"auto"``, ``"exact"``,
+            ``"volume"`` (see :mod:`torchvol.scattering`).
+        shadow_step: step of shadow rays (default ``step_size``).
+        light_volume_resolution: `(D, H, W)` of light transmittance volumes (default
+            the density grid's).
 
     Returns:
-        :class:`RenderOutput` with radiance `(..., C)` (C = emission channels, else
-        background channels, else 1), transmittance, optical_depth and depth `(...)`.
+        :class:`RenderOutput` with radiance `(..., C)` (C from emission, albedo,
+        lights or background, else 1), transmittance, optical_depth and depth `(...)`.
 
     Example:
         >>> grid = DenseGrid(torch.full((8, 8, 8), 2.0), [[-1.0, -1, -1], [1, 1, 1]])
@@ -256,20 +305,40 @@ def render(
     """
     check_grid_and_rays(grid, rays)
     step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant)
-    if len(tuple(lights)) or phase is not None:
-        raise NotImplementedError("single scattering (lights, phase) is not implemented yet")
+    lights = check_lights(lights, phase)
+    if shadow not in SHADOW_MODES:
+        raise ValueError(f"shadow must be one of {SHADOW_MODES}, got {shadow!r}")
+    shadow_step = step if shadow_step is None else check_positive_number("shadow_step", shadow_step)
 
     batch = rays.shape
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    channels = getattr(grid, "channels", None)
+    scattering = bool(lights) and isinstance(grid, DenseGrid) and grid.scatters
+    channels = _scene_channels(grid, lights, scattering)
     background = _background(background, batch, rays.origins, channels)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
+    scatter = None
+    if scattering:
+        if majorant is None and (skip_empty or stop_transmittance > 0):
+            majorant = MajorantGrid(grid)  # shared by the camera and all shadow rays
+
+        def shadow_optical_depth(points: Tensor, towards_light: Tensor, distance: Tensor) -> Tensor:
+            return integrate_rays(
+                grid, points, towards_light, shadow_step, quadrature, False, max_samples, skip_empty,
+                stop_transmittance, majorant, t_max=distance,
+            )[1]
+
+        t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+        camera_samples = int(torch.ceil((t_far - t_near) / step).sum()) * (2 if quadrature == "trapezoid" else 1)
+        scatter = InScattering(
+            grid, lights, phase, shadow_optical_depth, shadow, camera_samples, light_volume_resolution
+        )
     emitted, optical_depth, depth = integrate_rays(
-        grid, origins, directions, step, quadrature, channels is not None, max_samples, skip_empty,
-        stop_transmittance, majorant,
+        grid, origins, directions, step, quadrature, getattr(grid, "channels", None) is not None, max_samples,
+        skip_empty, stop_transmittance, majorant, scatter=scatter,
     )
     if emitted is None:
         emitted = origins.new_zeros(origins.shape[0], n_channels)
+    emitted = emitted.expand(-1, n_channels)
     transmittance = torch.exp(-optical_depth)
     radiance = emitted if background is None else emitted + transmittance[:, None] * background
     return RenderOutput(
@@ -280,11 +349,28 @@ def render(
     )
 
 
+def check_lights(lights, phase) -> list:
+    """The lights as a list, or TypeError; phase must be a PhaseFunction or None."""
+    if isinstance(lights, Light):
+        lights = [lights]
+    try:
+        lights = list(lights)
+    except TypeError:
+        raise TypeError(f"lights must be a sequence of torchvol lights, got {type(lights).__name__}") from None
+    for i, light in enumerate(lights):
+        if not isinstance(light, Light):
+            raise TypeError(f"lights[{i}] must be a DirectionalLight or PointLight, got {type(light).__name__}")
+    if phase is not None and not isinstance(phase, PhaseFunction):
+        raise TypeError(f"phase must be a torchvol phase function (Isotropic, HenyeyGreenstein, ...), got {type(phase).__name__}")
+    return lights
+
+
 class VolumeRenderer(nn.Module):
     """The ``nn.Module`` twin of :func:`render`: holds the settings, renders in ``forward``.
 
     Args:
-        step_size, quadrature, max_samples, skip_empty, stop_transmittance: see :func:`render`.
+        step_size, quadrature, max_samples, skip_empty, stop_transmittance, shadow,
+            shadow_step: see :func:`render`.
         background: default background radiance (see :func:`render`); a
             ``forward`` argument overrides it.
 
@@ -303,8 +389,14 @@ class VolumeRenderer(nn.Module):
         background: Union[Tensor, float, Sequence[float], None] = None,
         skip_empty: bool = True,
         stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
+        shadow: str = "auto",
+        shadow_step: Optional[float] = None,
     ):
         super().__init__()
+        if shadow not in SHADOW_MODES:
+            raise ValueError(f"shadow must be one of {SHADOW_MODES}, got {shadow!r}")
+        self.shadow = shadow
+        self.shadow_step = shadow_step
         self.step_size = check_march_settings(step_size, quadrature, max_samples, stop_transmittance)
         self.quadrature = quadrature
         self.max_samples = max_samples
@@ -328,10 +420,12 @@ class VolumeRenderer(nn.Module):
             skip_empty=self.skip_empty,
             stop_transmittance=self.stop_transmittance,
             majorant=majorant,
+            shadow=self.shadow,
+            shadow_step=self.shadow_step,
         )
 
     def extra_repr(self) -> str:
         return (
             f"step_size={self.step_size}, quadrature={self.quadrature!r}, max_samples={self.max_samples}, "
-            f"skip_empty={self.skip_empty}, stop_transmittance={self.stop_transmittance}"
+            f"skip_empty={self.skip_empty}, stop_transmittance={self.stop_transmittance}, shadow={self.shadow!r}"
         )
