@@ -85,7 +85,8 @@ def procedural_density(size: int) -> Tensor:
         [[1.0, 0.0, 0.0], [0.0, math.cos(tilt), -math.sin(tilt)], [0.0, math.sin(tilt), math.cos(tilt)]]
     )
     local = points @ rotate_x  # world -> torus frame (row vectors, so this applies the inverse rotation)
-    ring_distance = torch.sqrt(torch.linalg.vector_norm(local[..., :2], dim=-1).sub(0.6).square() + local[..., 2].square())
+    in_plane = torch.linalg.vector_norm(local[..., :2], dim=-1)
+    ring_distance = torch.sqrt((in_plane - 0.6).square() + local[..., 2].square())
     density += 3.0 * torch.exp(-0.5 * (ring_distance / 0.06).square())
     return density
 
@@ -109,8 +110,8 @@ def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Ten
     """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on the ring.
 
     The focal length frames a sphere of radius 0.95 about the origin, which
-    holds all of the volume's matter, whatever the resolution. ``phase`` turns the whole ring by that fraction of
-    the spacing between cameras.
+    holds all of the volume's matter, at any resolution. ``phase`` turns the
+    whole ring by that fraction of the spacing between cameras.
     """
     focal = 0.5 * resolution / math.tan(math.asin(0.95 / RING_RADIUS))
     K = torch.tensor([[focal, 0.0, 0.5 * resolution], [0.0, focal, 0.5 * resolution], [0.0, 0.0, 1.0]])
@@ -126,7 +127,7 @@ def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Ten
 @torch.no_grad()
 def render_images(grid: tv.DenseGrid, rays: tv.Rays, step_size: float, background: Tensor) -> Tensor:
     """Images `(..., H, W, 3)` of ``grid`` seen along ``rays`` `(..., H, W)`, without autograd."""
-    return tv.render(grid, rays, step_size, background=background).radiance.clamp(0.0, 1.0)
+    return tv.render(grid, rays, step_size, background=background).radiance
 
 
 # --------------------------------------------------------------------------- the fit
@@ -141,9 +142,9 @@ def total_variation_3d(volume: Tensor) -> Tensor:
     )
 
 
-def mean_psnr(images: Tensor, targets: Tensor) -> float:
-    """Mean over views `(V, H, W, C)` of the per-view PSNR (kornia pools one MSE over a whole batch)."""
-    return float(torch.stack([kornia.metrics.psnr(a, b, max_val=1.0) for a, b in zip(images, targets)]).mean())
+def psnr_per_view(images: Tensor, targets: Tensor) -> List[float]:
+    """PSNR (dB) of each view of `(V, H, W, C)`, one call per view: kornia pools one MSE over a whole batch."""
+    return [float(kornia.metrics.psnr(image, target, max_val=1.0)) for image, target in zip(images, targets)]
 
 
 class ProgressBar:
@@ -180,25 +181,23 @@ def fit(
 ) -> float:
     """Fit ``raw`` in place to the flat training rays `(N,)` and their pixels `(N, 3)`; returns the last loss."""
     optimizer = torch.optim.Adam([raw], lr=args.lr)
-    # Decay the step size tenfold over the run: large steps find the shapes fast,
+    # Decay the learning rate tenfold over the run: large steps find the shapes fast,
     # small ones then settle the fine detail that the held-out PSNR measures.
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 0.1 ** (step / max(args.steps, 1)))
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 0.1 ** (step / args.steps))
     n_rays = targets.shape[0]
     batch = min(args.batch_rays, n_rays)
     progress = ProgressBar(args.steps)
-    loss = torch.tensor(float("nan"))
     for step in range(1, args.steps + 1):
         index = torch.randint(n_rays, (batch,), device=targets.device)
         # Rebuilt every step so the graph runs from raw; the values are softplus outputs, so skip validation.
         grid = tv.DenseGrid(F.softplus(raw), bounds, validate=False)
-        pred = tv.render(grid, rays[index], args.step_size, background=background).radiance
-        mse = F.mse_loss(pred, targets[index])
-        loss = mse + args.tv_weight * total_variation_3d(grid.density)
+        pred, target = tv.render(grid, rays[index], args.step_size, background=background).radiance, targets[index]
+        loss = F.mse_loss(pred, target) + args.tv_weight * total_variation_3d(grid.density)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         schedule.step()
-        progress.update(step, loss=float(loss), psnr=float(kornia.metrics.psnr(pred.detach(), targets[index], 1.0)))
+        progress.update(step, loss=float(loss), psnr=float(kornia.metrics.psnr(pred.detach(), target, 1.0)))
     progress.close()
     return float(loss)
 
@@ -237,15 +236,19 @@ def save_outputs(
 
 
 def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1500, help="optimisation steps")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    parser.add_argument("--steps", type=int, default=1000, help="optimisation steps")
     parser.add_argument("--resolution", type=int, default=64, help="image height and width in pixels")
     parser.add_argument("--grid", type=int, default=48, help="cells per side of the fitted grid")
     parser.add_argument("--true-grid", type=int, default=64, help="cells per side of the ground-truth grid")
     parser.add_argument("--views", type=int, default=24, help="cameras on the ring (every 6th is held out)")
     parser.add_argument("--batch-rays", type=int, default=4096, help="random training rays per step")
     parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on the raw grid")
-    parser.add_argument("--tv-weight", type=float, default=1e-4, help="weight of the 3D total-variation term")
+    parser.add_argument(
+        "--tv-weight", type=float, default=1e-4, help="weight of a 3D total-variation prior on density (0 for none)"
+    )
     parser.add_argument("--step-size", type=float, default=2.0 / 64, help="render step in world units")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--out", type=Path, default=Path("outputs/fit_density"), help="output directory")
@@ -280,7 +283,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
 
     raw = nn.Parameter(torch.full((args.grid,) * 3, math.log(math.expm1(INIT_DENSITY)), device=device))
     initial = render_images(tv.DenseGrid(F.softplus(raw.detach()), bounds), test_rays, args.step_size, background)
-    initial_psnr = mean_psnr(initial, test_images)
+    initial_psnr = float(np.mean(psnr_per_view(initial, test_images)))
     print(
         f"{args.views} views at {args.resolution}x{args.resolution} ({int(heldout.sum())} held out); "
         f"fitting a {args.grid}^3 grid to a {args.true_grid}^3 one for {args.steps} steps"
@@ -290,8 +293,8 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
 
     fitted_grid = tv.DenseGrid(F.softplus(raw.detach()), bounds)
     fitted = render_images(fitted_grid, test_rays, args.step_size, background)
-    per_view = [float(kornia.metrics.psnr(a, b, max_val=1.0)) for a, b in zip(fitted, test_images)]
-    heldout_psnr = sum(per_view) / len(per_view)
+    per_view = psnr_per_view(fitted, test_images)
+    heldout_psnr = float(np.mean(per_view))
 
     # The orbit is turned half a frame against the ring, so with the default 24 views no frame is a training view.
     K_turn, pose_turn = ring_cameras(TURNTABLE_FRAMES, args.resolution, phase=0.5)
@@ -305,8 +308,8 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
     )
 
     seconds = time.perf_counter() - started
-    print(f"held-out PSNR {heldout_psnr:.2f} dB (initial grid {initial_psnr:.2f} dB); per view: "
-          + ", ".join(f"{p:.2f}" for p in per_view))
+    per_view_text = ", ".join(f"{p:.2f}" for p in per_view)
+    print(f"held-out PSNR {heldout_psnr:.2f} dB (initial grid {initial_psnr:.2f} dB); per view: {per_view_text}")
     print(f"wrote {', '.join(paths.values())}")
     print(f"wall time {seconds:.1f} s")
     return {

@@ -12,12 +12,13 @@ Shadow transmittance, per light:
     One shadow ray per camera sample, marched with the renderer's tracking
     (empty-space skipping, early termination at ``stop_transmittance``).
 ``"volume"``
-    The optical depth to the light is marched once per render from every cell
-    centre of a grid over the box (the *light transmittance volume*), then
-    interpolated trilinearly at the camera samples and exponentiated. Shared by
-    every camera sample; its error comes from interpolating τ between cell
-    centres (second order in the cell size where τ is smooth, larger at shadow
-    edges) and is measured against ``"exact"`` in tests and benchmarks.
+    The optical depth to the light is marched once per render from every node
+    of a vertex-centred grid over the box (nodes on the box faces too: the
+    *light transmittance volume*), then interpolated trilinearly at the camera
+    samples and exponentiated. Shared by every camera sample; its error comes
+    from interpolating τ between nodes (second order in the node spacing where
+    τ is smooth, larger at shadow edges) and is measured against ``"exact"`` in
+    tests and benchmarks.
 ``"auto"`` (default)
     ``"volume"`` when it needs fewer shadow rays than the camera has samples
     (a directional light and a large image), else ``"exact"``.
@@ -32,18 +33,16 @@ from .grid import DenseGrid, _trilinear
 from .lights import DirectionalLight, Light, PointLight
 from .phase import Isotropic, PhaseFunction
 
-__all__ = ["SHADOW_MODES", "InScattering", "cell_centres", "light_optical_depth_volume"]
+__all__ = ["SHADOW_MODES", "InScattering", "grid_nodes", "light_optical_depth_volume"]
 
 SHADOW_MODES = ("auto", "exact", "volume")
 
 
-def cell_centres(bounds: Tensor, resolution) -> Tensor:
-    """World positions of the cell centres of a `(D, H, W)` grid in ``bounds`` -> `(D, H, W, 3)`."""
+def grid_nodes(bounds: Tensor, resolution) -> Tensor:
+    """Vertex-centred nodes of a `(D, H, W)` grid spanning ``bounds``, faces included -> `(D, H, W, 3)`."""
     D, H, W = resolution
-    axes = [
-        bounds[0, a] + (torch.arange(n, dtype=bounds.dtype, device=bounds.device) + 0.5) * (bounds[1, a] - bounds[0, a]) / n
-        for a, n in enumerate((W, H, D))
-    ]
+    axes = [torch.linspace(float(bounds[0, a]), float(bounds[1, a]), n, dtype=bounds.dtype, device=bounds.device)
+            for a, n in enumerate((W, H, D))]
     z, y, x = torch.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     return torch.stack([x, y, z], dim=-1)
 
@@ -62,7 +61,8 @@ class InScattering:
             the renderer's march along shadow rays.
         shadow: one of ``SHADOW_MODES``.
         camera_samples: how many camera samples the render will look up (for ``"auto"``).
-        volume_resolution: `(D, H, W)` of light transmittance volumes (default: the grid's).
+        volume_resolution: `(D, H, W)` nodes of light transmittance volumes (default: the
+            grid's resolution + 1 per axis, so nodes sit on the density grid's cell corners).
     """
 
     def __init__(
@@ -80,7 +80,7 @@ class InScattering:
         self.phase = Isotropic() if phase is None else phase
         self.shadow_optical_depth = shadow_optical_depth
         self.albedo = grid.albedo_sampler()
-        resolution = tuple(volume_resolution) if volume_resolution is not None else tuple(grid.density.shape)
+        resolution = _volume_resolution(grid, volume_resolution)
         n_voxels = math.prod(resolution)
         self.volumes = []
         for light in self.lights:
@@ -98,10 +98,19 @@ class InScattering:
             if volume is None:
                 tau = self.shadow_optical_depth(points, -illumination.propagation, illumination.distance)
             else:
-                tau = _trilinear(volume[None], self.grid.bounds, points)[0]
+                tau = _trilinear(volume[None], self.grid.bounds, points, vertex_centred=True)[0]
             term = (self.phase(cos_theta) * torch.exp(-tau))[:, None] * illumination.irradiance
             total = term if total is None else total + term
         return self.albedo(points) * total
+
+
+def _volume_resolution(grid: DenseGrid, resolution) -> tuple:
+    if resolution is None:
+        return tuple(n + 1 for n in grid.density.shape)
+    resolution = tuple(int(n) for n in resolution)
+    if len(resolution) != 3 or min(resolution) < 2:
+        raise ValueError(f"light_volume_resolution must be 3 ints >= 2, got {resolution}")
+    return resolution
 
 
 def light_optical_depth_volume(
@@ -110,13 +119,13 @@ def light_optical_depth_volume(
     shadow_optical_depth: Callable[[Tensor, Tensor, Tensor], Tensor],
     resolution=None,
 ) -> Tensor:
-    """Optical depth from every cell centre of a grid over the box to the light, `(D, H, W)`.
+    """Optical depth from every node of a vertex-centred grid over the box to the light, `(D, H, W)`.
 
     Differentiable with respect to the density (the shadow rays are marched with
     torch lookups).
     """
-    resolution = tuple(resolution) if resolution is not None else tuple(grid.density.shape)
-    centres = cell_centres(grid.bounds.detach(), resolution).reshape(-1, 3)
-    illumination = light.illuminate(centres)
-    tau = shadow_optical_depth(centres, -illumination.propagation, illumination.distance)
+    resolution = _volume_resolution(grid, resolution)
+    nodes = grid_nodes(grid.bounds.detach(), resolution).reshape(-1, 3)
+    illumination = light.illuminate(nodes)
+    tau = shadow_optical_depth(nodes, -illumination.propagation, illumination.distance)
     return tau.reshape(resolution)
