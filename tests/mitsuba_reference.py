@@ -45,9 +45,10 @@ Camera / pixels
     ``ray.o = origin + near_clip / cos(angle to the optical axis) * ray.d``;
     :func:`camera_rays` returns those exact origins (nothing lies between the camera and the
     near plane unless the camera is inside the box, which is supported: the sensor then gets
-    the medium).  Image row 0 is the top of the image (rays pointing towards ``up``), column 0
-    is the left (towards ``cross(up, forward)``); the film position ``(x, y) in [0, 1]^2`` maps
-    to pixel ``(row, col) = (floor(y * H), floor(x * W))``.  Mitsuba's sampling integrator uses
+    the medium, and the render starts at the near plane too).  Image row 0 is the top of the
+    image (rays pointing towards ``up``), column 0 is the left (towards ``cross(up,
+    forward)``); the film position ``(x, y) in [0, 1]^2`` maps to pixel ``(row, col) =
+    (floor(y * H), floor(x * W))``.  Mitsuba's sampling integrator uses
     ``position_sample = (pixel + U[0,1)^2) / film_size``, and with the ``box`` reconstruction
     filter each sample lands only in its own pixel with weight 1, so a pixel value is the plain
     average of its spp samples = the box-filtered pixel integral.  Sampler: ``independent``.
@@ -65,18 +66,19 @@ Seeds
     multiplied by a stride so that different seeds always give independent renders (same seed
     -> bitwise identical image on the same machine / thread count).
 
-Timings (this machine: 2 shared CPU cores, scalar_rgb, 2 threads)
--------------------------------------------------------------------
-Measured ~0.3 - 0.4 s per megasample (= 1e6 camera samples) for a box filling the image with
-optical depth ~1-2, i.e. ~3e6 samples/s (much less for optically thick / high-majorant media:
-cost grows with ``max(density) * path length``).  Scene construction is ~10 ms.  A 16x16
-image at 256 spp (65k samples) takes ~0.03 s.
+Timings (this machine: 2 CPU cores shared with other jobs, load average ~4; scalar_rgb, 2 threads)
+------------------------------------------------------------------------------------------------
+Measured 1.3 - 2.1 s per megasample (1e6 camera samples = pixels x spp) when every camera ray
+crosses the box (optical depths 0.3 - 10; higher density costs more null collisions), ~0.8 - 1.2
+s per megasample for an image where about half the rays miss the box; i.e. roughly 0.5 - 1e6
+samples per second.  Scene construction ~1 ms; :func:`camera_rays` ~9 us per ray.  Example:
+16x16 pixels x 1024 spp = 0.26 Msamples ~ 0.4 s.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Iterable, Sequence, Tuple
+from typing import Sequence, Tuple
 
 import numpy as np
 

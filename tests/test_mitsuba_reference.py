@@ -255,6 +255,12 @@ def test_noise_estimate_and_linearity_homogeneous_box_lit_from_above():
     bright = dict(TOP_LIGHT, irradiance=3.0)
     a2 = mr.render_single_scattering(density, BOUNDS, 0.8, bright, 0.3, SIDE_CAMERA, spp=64, seed=0)
     np.testing.assert_allclose(a2, 2 * a, rtol=1e-6, atol=0)
+    # "direction" is where the light travels: lit from above, the top of the box (upper image rows)
+    # is brighter than its bottom; a light travelling upwards reverses that
+    assert mean[3:6, 3:13, 0].mean() > 2 * mean[10:13, 3:13, 0].mean()
+    upwards = dict(TOP_LIGHT, direction=(0.0, 0.0, 1.0))
+    c = mr.render_single_scattering(density, BOUNDS, 0.8, upwards, 0.3, SIDE_CAMERA, spp=64, seed=0)
+    assert c[10:13, 3:13, 0].mean() > 2 * c[3:6, 3:13, 0].mean()
     # an RGB irradiance scales the channels independently
     rgb = dict(TOP_LIGHT, irradiance=(1.5, 3.0, 0.75))
     argb = mr.render_single_scattering(density, BOUNDS, 0.8, rgb, 0.3, SIDE_CAMERA, spp=64, seed=0)
@@ -279,13 +285,16 @@ def test_matches_numpy_single_scattering(case):
         density = 1.5 * smooth_density()
         light = {"type": "point", "position": (1.6, -1.2, 2.0), "intensity": 6.0}
         albedo, g = 0.7, -0.4
-    o, d = mr.camera_rays(FRONT_CAMERA, 4)
-    reference = numpy_single_scattering(density, BOUNDS, albedo, light, g, o, d).mean(axis=2)
-    mean, se = mr.noise_estimate(density, BOUNDS, albedo, light, g, FRONT_CAMERA, spp=1024, seeds=(0, 1, 2, 3))
+    o, d = mr.camera_rays(FRONT_CAMERA, 3)
+    reference = numpy_single_scattering(density, BOUNDS, albedo, light, g, o, d, n_cam=64, n_light=32).mean(axis=2)
     assert np.all(reference > 0)
-    z = (mean - reference) / np.sqrt(se**2 + (2e-3 * reference) ** 2)  # MC noise + quadrature error
-    print(case, "mean z^2", np.mean(z**2), "max |z|", np.abs(z).max(), "rel sums", mean.sum(axis=(0, 1)) / reference.sum(axis=(0, 1)) - 1, "median se/ref", np.median(se / reference))
-    assert np.mean(z**2) < 2.0, np.mean(z**2)
-    assert np.abs(z).max() < 5.0
-    rel = np.abs(mean.sum(axis=(0, 1)) / reference.sum(axis=(0, 1)) - 1)
-    assert np.all(rel < 0.01), rel
+    mean, se = mr.noise_estimate(density, BOUNDS, albedo, light, g, FRONT_CAMERA, spp=512, seeds=range(8))
+    # The per-pixel se has only 7 degrees of freedom (heavy-tailed z); the relative noise is nearly
+    # uniform over this image, so pool it over the pixels (448 dof).  The quadrature error of the
+    # numpy reference (3x3 rays per pixel, 64 x 32 midpoint steps) is < 0.1 %.
+    rel_se = np.sqrt(np.mean((se / reference) ** 2, axis=(0, 1)))
+    z = (mean / reference - 1) / np.sqrt(rel_se**2 + 1e-3**2)
+    rel_sum = mean.sum(axis=(0, 1)) / reference.sum(axis=(0, 1)) - 1
+    assert np.mean(z**2) < 1.6, np.mean(z**2)
+    assert np.abs(z).max() < 4.5, np.abs(z).max()
+    assert np.all(np.abs(rel_sum) < 4 * rel_se / 8 + 1e-3), (rel_sum, rel_se)
