@@ -191,7 +191,7 @@ def test_emission_and_scattering_add():
 # --------------------------------------------------------------------------- light transmittance volume
 
 
-def test_light_volume_error_against_exact_shadows_falls_with_resolution():
+def test_light_volume_error_against_exact_shadows_falls_with_spacing():
     grid = smooth_grid()
     generator = torch.Generator().manual_seed(2)
     origins, directions = random_rays(400, generator, spread=2.0)
@@ -200,18 +200,18 @@ def test_light_volume_error_against_exact_shadows_falls_with_resolution():
     exact = tv.render(grid, rays, 0.02, lights=light, shadow="exact").radiance
     scale = float(exact.abs().max())
     errors = []
-    for n in (9, 17, 33):
-        volume = tv.render(grid, rays, 0.02, lights=light, shadow="volume", light_volume_resolution=(n, n, n)).radiance
+    for spacing in (0.2, 0.1, 0.05):
+        volume = tv.render(grid, rays, 0.02, lights=light, shadow="volume", light_volume_spacing=spacing).radiance
         errors.append(float((volume - exact).square().mean().sqrt()) / scale)
     assert errors[0] > errors[1] > errors[2]
-    assert errors[2] < 2e-3
-    assert math.log2(errors[1] / errors[2]) > 1.5  # about second order in the node spacing
+    assert errors[2] < 1e-3
+    assert math.log2(errors[1] / errors[2]) > 1.5  # about second order in the spacing
 
 
 def test_auto_picks_the_volume_for_large_images_only(monkeypatch):
     built = []
-    original = scattering.light_optical_depth_volume
-    monkeypatch.setattr(scattering, "light_optical_depth_volume", lambda *a, **k: built.append(1) or original(*a, **k))
+    original = scattering.LightSpaceVolume.__init__
+    monkeypatch.setattr(scattering.LightSpaceVolume, "__init__", lambda self, *a, **k: built.append(1) or original(self, *a, **k))
     grid = smooth_grid(n=8)
     light = [tv.DirectionalLight([0.0, 0.0, -1.0], 1.0)]
     generator = torch.Generator().manual_seed(3)
@@ -245,7 +245,7 @@ def test_gradcheck_through_camera_and_shadow_paths(shadow, emission_mode):
         grid = tv.DenseGrid(density, BOX, emission=emission, albedo=albedo, emission_mode=emission_mode, validate=False)
         lights = [tv.DirectionalLight([0.2, 0.1, -1.0], irradiance), tv.PointLight([0.1, 0.3, 1.7], intensity)]
         return tv.render(grid, rays, 0.3, lights=lights, phase=tv.HenyeyGreenstein(g), shadow=shadow,
-                         shadow_step=0.25, light_volume_resolution=(3, 4, 4)).radiance
+                         shadow_step=0.25, light_volume_spacing=0.7).radiance
 
     assert torch.autograd.gradcheck(radiance, (density, albedo, emission, irradiance, intensity, g))
 

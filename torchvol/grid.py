@@ -204,17 +204,14 @@ class DenseGrid(nn.Module):
         return Fields(density, emission, albedo)
 
 
-def _trilinear(volume: Tensor, bounds: Tensor, points: Tensor, vertex_centred: bool = False) -> Tensor:
-    """Trilinear lookup of `(C, D, H, W)` at points `(P, 3)` -> `(C, P)`.
+def _trilinear(volume: Tensor, bounds: Tensor, points: Tensor) -> Tensor:
+    """Cell-centred trilinear lookup of `(C, D, H, W)` at points `(P, 3)` -> `(C, P)`.
 
-    Cell-centred (the grid convention, DESIGN.md §2): points past the outer cell
-    centres take the border value (also a little outside the box, which only
-    rounding produces for clipped samples). ``vertex_centred``: the values sit on
-    the cell corners, the outer ones on the box faces (light volumes use this).
+    Points past the outer cell centres take the border value (also a little
+    outside the box, which only rounding produces for clipped samples).
     """
     coords = (points - bounds[0]) * (2.0 / (bounds[1] - bounds[0])) - 1.0  # box -> [-1, 1]
     values = F.grid_sample(
-        volume[None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-        align_corners=vertex_centred,
+        volume[None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=False
     )
     return values.reshape(volume.shape[0], -1)

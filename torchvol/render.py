@@ -248,7 +248,7 @@ def render(
     majorant: Optional[MajorantGrid] = None,
     shadow: str = "auto",
     shadow_step: Optional[float] = None,
-    light_volume_resolution: Optional[Sequence[int]] = None,
+    light_volume_spacing: Optional[float] = None,
 ) -> RenderOutput:
     """Render rays through a medium: absorption, emission, single scattering and background.
 
@@ -289,8 +289,9 @@ def render(
         shadow: how shadow transmittance is computed, one of ``"auto"``, ``"exact"``,
             ``"volume"`` (see :mod:`torchvol.scattering`).
         shadow_step: step of shadow rays (default ``step_size``).
-        light_volume_resolution: `(D, H, W)` of light transmittance volumes (default
-            the density grid's).
+        light_volume_spacing: lattice spacing of light transmittance volumes, world
+            units (default: the grid's smallest cell, or 1/64 of the box's smallest
+            side if finer).
 
     Returns:
         :class:`RenderOutput` with radiance `(..., C)` (C from emission, albedo,
@@ -329,8 +330,10 @@ def render(
 
         t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
         camera_samples = int(torch.ceil((t_far - t_near) / step).sum()) * (2 if quadrature == "trapezoid" else 1)
+        if light_volume_spacing is not None:
+            light_volume_spacing = check_positive_number("light_volume_spacing", light_volume_spacing)
         scatter = InScattering(
-            grid, lights, phase, shadow_optical_depth, shadow, camera_samples, light_volume_resolution
+            grid, lights, phase, shadow_optical_depth, shadow, camera_samples, shadow_step, light_volume_spacing
         )
     emitted, optical_depth, depth = integrate_rays(
         grid, origins, directions, step, quadrature, getattr(grid, "channels", None) is not None, max_samples,

@@ -11,17 +11,20 @@ Shadow transmittance, per light:
 ``"exact"``
     One shadow ray per camera sample, marched with the renderer's tracking
     (empty-space skipping, early termination at ``stop_transmittance``).
-``"volume"``
-    The optical depth to the light is marched once per render from every node
-    of a vertex-centred grid over the box (nodes on the box faces too: the
-    *light transmittance volume*), then interpolated trilinearly at the camera
-    samples and exponentiated. Shared by every camera sample; its error comes
-    from interpolating τ between nodes (second order in the node spacing where
-    τ is smooth, larger at shadow edges) and is measured against ``"exact"`` in
-    tests and benchmarks.
+``"volume"`` (directional lights)
+    A *light transmittance volume* in light space, computed once per render and
+    shared by every camera sample: a lattice of parallel shadow rays with
+    spacing ``light_volume_spacing`` across the beam is marched through the box
+    along the light (one ray gives the optical depth at every depth along it),
+    giving τ on a regular (u, v, depth) grid; camera samples interpolate it
+    trilinearly and exponentiate. It costs lattice rays x depth samples lookups
+    instead of one shadow ray per camera sample; its error is that of
+    interpolating τ (second order in the spacing where τ is smooth, larger at
+    shadow edges) and is measured against ``"exact"`` in tests and benchmarks.
+    Point lights always use ``"exact"``.
 ``"auto"`` (default)
-    ``"volume"`` when it needs fewer shadow rays than the camera has samples
-    (a directional light and a large image), else ``"exact"``.
+    ``"volume"`` for a directional light when it needs fewer lookups than exact
+    shadow rays would, else ``"exact"``.
 """
 import math
 from typing import Callable, Optional, Sequence
@@ -29,22 +32,83 @@ from typing import Callable, Optional, Sequence
 import torch
 from torch import Tensor
 
-from .grid import DenseGrid, _trilinear
+from .grid import DenseGrid
+from .ops import ray_box_intersect
 from .lights import DirectionalLight, Light, PointLight
 from .phase import Isotropic, PhaseFunction
 
-__all__ = ["SHADOW_MODES", "InScattering", "grid_nodes", "light_optical_depth_volume"]
+__all__ = ["SHADOW_MODES", "InScattering", "LightSpaceVolume"]
 
 SHADOW_MODES = ("auto", "exact", "volume")
 
 
-def grid_nodes(bounds: Tensor, resolution) -> Tensor:
-    """Vertex-centred nodes of a `(D, H, W)` grid spanning ``bounds``, faces included -> `(D, H, W, 3)`."""
-    D, H, W = resolution
-    axes = [torch.linspace(float(bounds[0, a]), float(bounds[1, a]), n, dtype=bounds.dtype, device=bounds.device)
-            for a, n in enumerate((W, H, D))]
-    z, y, x = torch.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    return torch.stack([x, y, z], dim=-1)
+class LightSpaceVolume:
+    """Optical depth to a directional light on a light-aligned lattice over the box.
+
+    Axes: u, v across the beam, w along it (the light's travel direction). The
+    lattice spans the box's extent in (u, v, w); lattice ray (i, j) starts on the
+    plane w = w_min and runs along w through the box; τ at depth node k is the
+    optical depth from where it entered the box to depth w_k (0 before the box),
+    integrated per depth interval (clipped to the box) with the midpoint rule.
+
+    Args:
+        grid: the medium.
+        light: a :class:`DirectionalLight`.
+        spacing: lattice spacing across the beam and along it, world units.
+        sample: the grid's density lookup ``points (P, 3) -> (density (P,), _)``.
+        max_samples: lookups per chunk of lattice rays.
+    """
+
+    def __init__(self, grid: DenseGrid, light: DirectionalLight, spacing: float, sample, max_samples: int = 1 << 22):
+        bounds = grid.bounds.detach()
+        dtype, device = bounds.dtype, bounds.device
+        w = light.direction.to(dtype)
+        helper = torch.zeros(3, dtype=dtype, device=device)
+        helper[int(torch.argmin(w.abs()))] = 1.0
+        u = torch.nn.functional.normalize(torch.linalg.cross(w, helper), dim=0)
+        v = torch.linalg.cross(w, u)
+        self.frame = torch.stack([u, v, w])  # rows: u, v, w
+        corners = torch.stack(
+            [torch.stack([bounds[i, 0], bounds[j, 1], bounds[k, 2]]) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+        )
+        light_space = corners @ self.frame.T  # (8, 3)
+        self.lo, self.hi = light_space.amin(dim=0), light_space.amax(dim=0)
+        extent = (self.hi - self.lo).tolist()
+        self.shape = tuple(max(2, int(math.ceil(e / spacing)) + 1) for e in extent)  # nodes along u, v, w
+        n_u, n_v, n_w = self.shape
+        axes = [torch.linspace(float(self.lo[a]), float(self.hi[a]), n, dtype=dtype, device=device)
+                for a, n in enumerate(self.shape)]
+        depth = axes[2] - self.lo[2]  # node depths from the start plane, (n_w,)
+        vv, uu = torch.meshgrid(axes[1], axes[0], indexing="ij")
+        origins = (uu[..., None] * u + vv[..., None] * v + self.lo[2] * w).reshape(-1, 3)  # (n_v * n_u, 3)
+        directions = w.expand_as(origins)
+        t_in, t_out = ray_box_intersect(origins, directions, bounds)
+        rays_per_chunk = max(1, max_samples // (n_w - 1))
+        tau_nodes = []
+        for start in range(0, origins.shape[0], rays_per_chunk):
+            sl = slice(start, start + rays_per_chunk)
+            lo = torch.maximum(depth[:-1], t_in[sl, None])  # depth intervals clipped to the box
+            hi = torch.minimum(depth[1:], t_out[sl, None])
+            length = (hi - lo).clamp_min(0.0)
+            rows, cols = torch.nonzero(length > 0, as_tuple=True)
+            mid = 0.5 * (lo[rows, cols] + hi[rows, cols])
+            density, _ = sample(origins[sl][rows] + mid[:, None] * w)
+            tau = torch.zeros(length.shape, dtype=torch.float64, device=device)
+            tau = tau.index_put((rows, cols), (density * length[rows, cols]).double())
+            cumulative = torch.cat([tau.new_zeros(tau.shape[0], 1), torch.cumsum(tau, dim=1)], dim=1)
+            tau_nodes.append(cumulative.to(dtype))
+        # (n_w, n_v, n_u): depth along D, v along H, u along W for grid_sample.
+        self.optical_depth_volume = torch.cat(tau_nodes).reshape(n_v, n_u, n_w).permute(2, 0, 1)
+
+    def optical_depth(self, points: Tensor) -> Tensor:
+        """τ from each point `(P, 3)` to the light, interpolated on the lattice -> `(P,)`."""
+        local = points @ self.frame.T  # (u, v, w)
+        coords = (local - self.lo) * (2.0 / (self.hi - self.lo)) - 1.0
+        values = torch.nn.functional.grid_sample(
+            self.optical_depth_volume[None, None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear",
+            padding_mode="border", align_corners=True,
+        )
+        return values.reshape(-1)
 
 
 class InScattering:
@@ -61,8 +125,9 @@ class InScattering:
             the renderer's march along shadow rays.
         shadow: one of ``SHADOW_MODES``.
         camera_samples: how many camera samples the render will look up (for ``"auto"``).
-        volume_resolution: `(D, H, W)` nodes of light transmittance volumes (default: the
-            grid's resolution + 1 per axis, so nodes sit on the density grid's cell corners).
+        shadow_step: the step of exact shadow rays (for ``"auto"``'s cost estimate).
+        volume_spacing: lattice spacing of light volumes (default: the grid's smallest
+            cell size, or 1/64 of the box's smallest side if that is finer).
     """
 
     def __init__(
@@ -73,21 +138,28 @@ class InScattering:
         shadow_optical_depth: Callable[[Tensor, Tensor, Tensor], Tensor],
         shadow: str = "auto",
         camera_samples: int = 0,
-        volume_resolution=None,
+        shadow_step: float = 0.01,
+        volume_spacing: Optional[float] = None,
     ):
         self.grid = grid
         self.lights = list(lights)
         self.phase = Isotropic() if phase is None else phase
         self.shadow_optical_depth = shadow_optical_depth
         self.albedo = grid.albedo_sampler()
-        resolution = _volume_resolution(grid, volume_resolution)
-        n_voxels = math.prod(resolution)
+        extent = (grid.bounds[1] - grid.bounds[0]).detach()
+        if volume_spacing is None:
+            cell = extent / torch.tensor(grid.density.shape[::-1], dtype=extent.dtype, device=extent.device)
+            volume_spacing = min(float(cell.min()), float(extent.min()) / 64)
+        diagonal = float(extent.norm())
+        # Exact shadows: a shadow ray per camera sample, about half the box long on average.
+        exact_cost = camera_samples * 0.5 * diagonal / shadow_step
+        volume_cost = (diagonal / volume_spacing + 1) ** 3
         self.volumes = []
         for light in self.lights:
-            use_volume = shadow == "volume" or (
-                shadow == "auto" and isinstance(light, DirectionalLight) and n_voxels < camera_samples
-            )
-            self.volumes.append(light_optical_depth_volume(grid, light, shadow_optical_depth, resolution) if use_volume else None)
+            directional = isinstance(light, DirectionalLight)
+            use_volume = directional and (shadow == "volume" or (shadow == "auto" and volume_cost < exact_cost))
+            sample = grid.sampler(emission=False)
+            self.volumes.append(LightSpaceVolume(grid, light, volume_spacing, sample) if use_volume else None)
 
     def __call__(self, points: Tensor, view_directions: Tensor) -> Tensor:
         """ρ Σ_lights p E T_light at points `(P, 3)` seen along unit ``view_directions`` `(P, 3)` -> `(P, C)`."""
@@ -98,34 +170,7 @@ class InScattering:
             if volume is None:
                 tau = self.shadow_optical_depth(points, -illumination.propagation, illumination.distance)
             else:
-                tau = _trilinear(volume[None], self.grid.bounds, points, vertex_centred=True)[0]
+                tau = volume.optical_depth(points)
             term = (self.phase(cos_theta) * torch.exp(-tau))[:, None] * illumination.irradiance
             total = term if total is None else total + term
         return self.albedo(points) * total
-
-
-def _volume_resolution(grid: DenseGrid, resolution) -> tuple:
-    if resolution is None:
-        return tuple(n + 1 for n in grid.density.shape)
-    resolution = tuple(int(n) for n in resolution)
-    if len(resolution) != 3 or min(resolution) < 2:
-        raise ValueError(f"light_volume_resolution must be 3 ints >= 2, got {resolution}")
-    return resolution
-
-
-def light_optical_depth_volume(
-    grid: DenseGrid,
-    light: Light,
-    shadow_optical_depth: Callable[[Tensor, Tensor, Tensor], Tensor],
-    resolution=None,
-) -> Tensor:
-    """Optical depth from every node of a vertex-centred grid over the box to the light, `(D, H, W)`.
-
-    Differentiable with respect to the density (the shadow rays are marched with
-    torch lookups).
-    """
-    resolution = _volume_resolution(grid, resolution)
-    nodes = grid_nodes(grid.bounds.detach(), resolution).reshape(-1, 3)
-    illumination = light.illuminate(nodes)
-    tau = shadow_optical_depth(nodes, -illumination.propagation, illumination.distance)
-    return tau.reshape(resolution)
