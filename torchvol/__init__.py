@@ -8,6 +8,7 @@ Public contract (DESIGN.md §3)::
     out.radiance, out.transmittance
 """
 from ._ext import has_extension
+from .cameras import look_at, orbit_cameras
 from .grid import DenseGrid, Fields
 from .lights import DirectionalLight, Light, PointLight
 from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
@@ -39,5 +40,7 @@ __all__ = [
     "DEFAULT_STOP_TRANSMITTANCE",
     "MajorantGrid",
     "has_extension",
+    "look_at",
+    "orbit_cameras",
 ]
 __version__ = "0.1.0"
