@@ -62,6 +62,7 @@ setup(
     extras_require={
         "examples": ["kornia", "imageio"],
         "test": ["pytest", "kornia", "imageio"],
+        "mitsuba": ["mitsuba"],  # independent reference renderer for the single-scattering tests
         "bench": ["kornia", "imageio", "matplotlib"],
     },
     ext_modules=ext_modules,
