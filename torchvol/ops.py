@@ -25,6 +25,11 @@ __all__ = [
 ]
 
 
+def accumulation_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+    """Accumulator of scans and sums over samples: float64 (for float32 inputs too), where the device has it."""
+    return dtype if device.type == "mps" else torch.float64
+
+
 def ray_box_intersect_torch(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tuple[Tensor, Tensor]:
     """Pure-torch slab test of rays against an axis-aligned box.
 
@@ -217,7 +222,7 @@ def segmented_cumsum_torch(values: Tensor, offsets: Tensor, reverse: bool = Fals
     if reverse:
         position = counts[segment] - 1 - position
     width = int(counts.max())
-    acc = torch.float64 if values.device.type != "mps" else values.dtype
+    acc = accumulation_dtype(values.dtype, values.device)
     padded = values.new_zeros(n_segments, width, dtype=acc).index_put((segment, position), values.to(acc))
     exclusive = torch.cumsum(padded, dim=1) - padded
     return exclusive[segment, position].to(values.dtype)

@@ -33,7 +33,7 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops import segmented_cumsum
+from .ops import accumulation_dtype, segmented_cumsum
 
 __all__ = ["QUADRATURES", "Intervals", "interval_geometry", "interval_means", "composite", "exprel_neg"]
 
@@ -101,11 +101,6 @@ def exprel_neg(x: Tensor) -> Tensor:
     for n in range(5, -1, -1):
         series = 1.0 / math.factorial(n + 1) - x * series
     return torch.where(small, series, direct)
-
-
-def accumulation_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
-    """Accumulator for optical depth: float64 (also for float32 inputs), where the device has it."""
-    return dtype if device.type == "mps" else torch.float64
 
 
 class Composite(NamedTuple):
