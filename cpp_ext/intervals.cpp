@@ -18,6 +18,7 @@
 #include <algorithm>
 #include <cmath>
 #include <tuple>
+#include <vector>
 
 namespace torchvol {
 namespace {
@@ -36,25 +37,36 @@ struct IntervalWalk {
   scalar_t step;
   scalar_t margin;
   double stop_optical_depth;
+  bool trivial;  // a single occupied cell and no stop: every interval is kept
 
-  int64_t cell_index(scalar_t coordinate, int axis) const {
-    const scalar_t u = std::floor((coordinate - lo[axis]) * inv_cell[axis]);
-    // Clamp in floating point first: u may be far outside int64 for huge inputs.
+  int64_t cell_index(scalar_t u, int axis) const {
+    // u is the continuous coarse-cell coordinate. Clamped to [0, dims - 1] first
+    // (u may be far outside int64 for huge inputs), truncation is floor; this is
+    // floor-then-clamp, without a libm floor call per end point.
     const scalar_t clamped = std::min(std::max(u, scalar_t(0)), scalar_t(dims[axis] - 1));
     return static_cast<int64_t>(clamped);
   }
 
-  // Calls emit(k) for each kept interval of ray r, in order; returns the count.
+  // Calls emit(k, i) for each kept interval k of ray r (i counts them), in
+  // order; returns the count.
   template <typename Emit>
   int64_t walk(int64_t r, Emit&& emit) const {
     const scalar_t length = path_length[r];
     if (!(length > scalar_t(0))) return 0;
-    scalar_t entry[3], dir[3];
-    for (int a = 0; a < 3; ++a) {
-      dir[a] = directions[3 * r + a];
-      entry[a] = origins[3 * r + a] + t_near[r] * dir[a];
-    }
     const int64_t n_intervals = static_cast<int64_t>(std::ceil(length / step));
+    if (trivial) {  // one always-occupied cell and no early termination: keep everything
+      for (int64_t k = 0; k < n_intervals; ++k) emit(k, k);
+      return n_intervals;
+    }
+    // Cell coordinate along the ray, linear in the distance s from the box entry:
+    // u(s) = (entry - lo) / cell + s * direction / cell.
+    scalar_t u0[3], du[3];
+    for (int a = 0; a < 3; ++a) {
+      const scalar_t d = directions[3 * r + a];
+      const scalar_t entry = origins[3 * r + a] + t_near[r] * d;
+      u0[a] = (entry - lo[a]) * inv_cell[a];
+      du[a] = d * inv_cell[a];
+    }
     double optical_depth = 0.0;
     int64_t count = 0;
     for (int64_t k = 0; k < n_intervals; ++k) {
@@ -65,8 +77,8 @@ struct IntervalWalk {
       const scalar_t b = start + delta + margin;
       int64_t idx[3];
       for (int axis = 0; axis < 3; ++axis) {
-        const int64_t ia = cell_index(entry[axis] + a * dir[axis], axis);
-        const int64_t ib = cell_index(entry[axis] + b * dir[axis], axis);
+        const int64_t ia = cell_index(u0[axis] + a * du[axis], axis);
+        const int64_t ib = cell_index(u0[axis] + b * du[axis], axis);
         idx[axis] = std::min(ia, ib);
       }
       const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
@@ -127,10 +139,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     walk.step = static_cast<scalar_t>(step);
     walk.margin = static_cast<scalar_t>(margin);
     walk.stop_optical_depth = stop_optical_depth;
-    // Pass 1: count kept intervals per ray; pass 2 (after a scan) writes them.
+    walk.trivial = occ.numel() == 1 && occ.const_data_ptr<bool>()[0] && std::isinf(stop_optical_depth);
+    // One walk per ray: each block of rays keeps its intervals in a local
+    // buffer; after a scan of the counts, the buffers are copied into place.
     int64_t* count_ptr = counts.mutable_data_ptr<int64_t>();
-    at::parallel_for(0, n_rays, 256, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
+    constexpr int64_t block = 1024;
+    const int64_t n_blocks = (n_rays + block - 1) / block;
+    std::vector<std::vector<int64_t>> kept(n_blocks);
+    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        auto& buffer = kept[b];
+        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
+          count_ptr[r + 1] = walk.walk(r, [&](int64_t k, int64_t) { buffer.push_back(k); });
+      }
     });
     for (int64_t r = 0; r < n_rays; ++r) count_ptr[r + 1] += count_ptr[r];
     const int64_t total = count_ptr[n_rays];
@@ -138,13 +159,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     interval_index = at::empty({total}, counts.options());
     int64_t* ray_ptr = ray_index.mutable_data_ptr<int64_t>();
     int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
-    at::parallel_for(0, n_rays, 256, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t base = count_ptr[r];
-        walk.walk(r, [&](int64_t k, int64_t i) {
-          ray_ptr[base + i] = r;
-          interval_ptr[base + i] = k;
-        });
+    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        std::copy(kept[b].begin(), kept[b].end(), interval_ptr + count_ptr[b * block]);
+        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
+          std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
       }
     });
   });

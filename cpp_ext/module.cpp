@@ -30,6 +30,8 @@ TORCH_LIBRARY(torchvol, m) {
   // of a packed array, accumulated in double; reverse=True sums from the end
   // (that is the backward of the forward scan).
   m.def("segmented_cumsum(Tensor values, Tensor offsets, bool reverse=False) -> Tensor");
+  // Sum of each segment of a packed (M, C) array -> (R, C), accumulated in double.
+  m.def("segmented_sum(Tensor values, Tensor offsets) -> Tensor");
   // Tentative collisions of a Poisson process with piecewise-constant rate
   // (the majorant, per coarse cell) along each ray, by a DDA walk over the
   // coarse grid and exponential free flights inside each cell (Woodcock /

@@ -53,8 +53,8 @@ def test_composite_piecewise_constant_is_exact():
     density = torch.tensor([1.0, 3.0], dtype=torch.float64)
     length = torch.tensor([0.5, 0.25], dtype=torch.float64)
     emission = torch.tensor([[2.0], [5.0]], dtype=torch.float64)
-    ray, offsets = torch.tensor([0, 0]), torch.tensor([0, 2, 2])
-    result = composite(density, length, ray, offsets, emission)
+    offsets = torch.tensor([0, 2, 2])
+    result = composite(density, length, offsets, emission)
     t1 = math.exp(-0.5)
     expected = 2.0 * (1 - t1) + t1 * 5.0 / 3.0 * (1 - math.exp(-0.75))
     assert result.emitted[0].item() == pytest.approx(expected, rel=1e-14)
@@ -62,7 +62,7 @@ def test_composite_piecewise_constant_is_exact():
     assert result.emitted[1].item() == 0 and result.optical_depth[1].item() == 0
     torch.testing.assert_close(result.transmittance_before, torch.tensor([1.0, t1], dtype=torch.float64))
     torch.testing.assert_close(result.weights.sum(), torch.tensor(1 - math.exp(-1.25), dtype=torch.float64))
-    color = composite(density, length, ray, offsets, emission, "color")
+    color = composite(density, length, offsets, emission, "color")
     expected_color = 2.0 * (1 - t1) + t1 * 5.0 * (1 - math.exp(-0.75))
     assert color.emitted[0].item() == pytest.approx(expected_color, rel=1e-14)
 
@@ -71,6 +71,6 @@ def test_float32_optical_depth_accumulates_in_float64():
     n = 200_000
     density = torch.full((n,), 0.1, dtype=torch.float32)
     length = torch.full((n,), 1e-3, dtype=torch.float32)
-    result = composite(density, length, torch.zeros(n, dtype=torch.long), torch.tensor([0, n]))
+    result = composite(density, length, torch.tensor([0, n]))
     exact = n * float(torch.tensor(0.1, dtype=torch.float32) * torch.tensor(1e-3, dtype=torch.float32))
     assert abs(result.optical_depth.item() - exact) / exact < 1e-6

@@ -10,6 +10,8 @@ from torchvol.ops import (
     ray_box_intersect,
     segmented_cumsum,
     segmented_cumsum_torch,
+    segmented_sum,
+    segmented_sum_torch,
 )
 
 from conftest import random_rays
@@ -249,6 +251,23 @@ def test_segmented_cumsum_cpp_matches_twin_opcheck_and_gradcheck(dtype):
     assert torch.autograd.gradcheck(lambda v: segmented_cumsum_torch(v, offsets), (v64,))
 
 
+@needs_extension
+@pytest.mark.parametrize("channels", [None, 3])
+def test_segmented_sum_cpp_matches_twin_opcheck_and_gradcheck(dtype, channels):
+    generator = torch.Generator().manual_seed(4)
+    counts = torch.randint(0, 7, (30,), generator=generator)
+    counts[0] = 0
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+    shape = (int(counts.sum()),) if channels is None else (int(counts.sum()), channels)
+    values = torch.rand(shape, generator=generator, dtype=dtype)
+    got = torch.ops.torchvol.segmented_sum(values, offsets)
+    torch.testing.assert_close(got, segmented_sum_torch(values, offsets))
+    assert got.shape == (30,) + shape[1:] and bool((got[0] == 0).all())
+    v64 = values.double().requires_grad_()
+    torch.library.opcheck(torch.ops.torchvol.segmented_sum.default, (v64, offsets))
+    assert torch.autograd.gradcheck(lambda v: segmented_sum(v, offsets), (v64,))
+
+
 def test_segmented_cumsum_is_per_segment_not_global():
     # A huge first segment must not cost the later ones their precision (float32, scanned in float64).
     values = torch.cat([torch.full((1000,), 1e6), torch.full((3,), 1e-3)]).float()
@@ -256,6 +275,8 @@ def test_segmented_cumsum_is_per_segment_not_global():
     for scan in (segmented_cumsum, segmented_cumsum_torch):
         out = scan(values, offsets)
         torch.testing.assert_close(out[-3:], torch.tensor([0.0, 1e-3, 2e-3]), rtol=1e-6, atol=0)
+    for total in (segmented_sum, segmented_sum_torch):
+        torch.testing.assert_close(total(values, offsets), torch.tensor([1e9, 3e-3]), rtol=1e-6, atol=0)
 
 
 @needs_extension

@@ -19,6 +19,8 @@ __all__ = [
     "occupied_intervals_torch",
     "segmented_cumsum",
     "segmented_cumsum_torch",
+    "segmented_sum",
+    "segmented_sum_torch",
     "Collisions",
     "sample_collisions",
     "sample_collisions_torch",
@@ -111,7 +113,8 @@ def occupied_intervals_torch(
     Each ray's path of length L inside the box is cut into intervals
     ``[k step, min((k + 1) step, L)]`` from its entry point ``origins + t_near * directions``.
     Interval k is kept when ``occupancy[i]`` is true at ``i``, the per-axis minimum of
-    the coarse-cell indices of its two end points widened by ``margin`` (the grids
+    the coarse-cell indices ``floor((entry - grid_lo) * inv_cell + s * directions * inv_cell)``
+    of its two end points s widened by ``margin`` (the grids
     are pooled so that this one cell stands for every cell the interval can touch).
     Along each ray the kept intervals' ``minorant[i] * length`` is summed; the ray
     stops after the interval where the sum reaches ``stop_optical_depth``.
@@ -144,11 +147,12 @@ def occupied_intervals_torch(
         length = path_length[sl, None]
         delta = (length - start).clamp(min=0.0, max=step)
         entry = origins[sl] + t_near[sl, None] * directions[sl]
-        direction = directions[sl, None, :]
+        # Coarse-cell coordinate along the ray, linear in s: u(s) = (entry - lo) / cell + s * direction / cell.
+        u0 = ((entry - grid_lo) * inv_cell)[:, None, :]
+        du = (directions[sl] * inv_cell)[:, None, :]
 
         def cell(s):
-            position = entry[:, None, :] + s[..., None] * direction
-            index = torch.floor((position - grid_lo) * inv_cell)
+            index = torch.floor(u0 + s[..., None] * du)
             return torch.minimum(torch.maximum(index, torch.zeros_like(index)), (dims - 1).to(index.dtype)).long()
 
         index = torch.minimum(cell(start - margin), cell(start + delta + margin))
@@ -235,7 +239,47 @@ def segmented_cumsum(values: Tensor, offsets: Tensor, reverse: bool = False) -> 
     return segmented_cumsum_torch(values, offsets, reverse)
 
 
+def segmented_sum_torch(values: Tensor, offsets: Tensor) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.segmented_sum``: per-segment sums, float64 accumulation.
+
+    Args:
+        values: packed `(M,)` or `(M, C)`.
+        offsets: int64 `(R + 1,)`, from 0 to M.
+
+    Returns:
+        `(R,)` or `(R, C)`, dtype of ``values``; differentiable.
+    """
+    counts = offsets[1:] - offsets[:-1]
+    segment = torch.repeat_interleave(torch.arange(counts.shape[0], device=values.device), counts, output_size=values.shape[0])
+    acc = accumulation_dtype(values.dtype, values.device)
+    total = values.new_zeros((counts.shape[0], *values.shape[1:]), dtype=acc)
+    return total.index_add(0, segment, values.to(acc)).to(values.dtype)
+
+
+def segmented_sum(values: Tensor, offsets: Tensor) -> Tensor:
+    """Per-segment sums of packed values (differentiable): the C++ op on CPU, its twin elsewhere."""
+    if has_extension() and values.device.type == "cpu":
+        return torch.ops.torchvol.segmented_sum(values, offsets)
+    return segmented_sum_torch(values, offsets)
+
+
 if has_extension():
+
+    @torch.library.register_fake("torchvol::segmented_sum")
+    def _segmented_sum_fake(values, offsets):
+        return values.new_empty((offsets.shape[0] - 1, *values.shape[1:]))
+
+    def _segmented_sum_setup(ctx, inputs, output):
+        ctx.save_for_backward(inputs[1])
+        ctx.n_values = inputs[0].shape[0]
+
+    def _segmented_sum_backward(ctx, grad):
+        # Every value of a segment receives that segment's gradient.
+        (offsets,) = ctx.saved_tensors
+        counts = offsets[1:] - offsets[:-1]
+        return torch.repeat_interleave(grad, counts, dim=0, output_size=ctx.n_values), None
+
+    torch.library.register_autograd("torchvol::segmented_sum", _segmented_sum_backward, setup_context=_segmented_sum_setup)
 
     @torch.library.register_fake("torchvol::occupied_intervals")
     def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,

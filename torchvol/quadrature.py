@@ -33,7 +33,7 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops import accumulation_dtype, segmented_cumsum
+from .ops import segmented_cumsum, segmented_sum
 
 __all__ = ["QUADRATURES", "Intervals", "interval_geometry", "interval_means", "composite", "exprel_neg"]
 
@@ -122,7 +122,6 @@ class Composite(NamedTuple):
 def composite(
     density: Tensor,
     length: Tensor,
-    ray_index: Tensor,
     offsets: Tensor,
     emission: Optional[Tensor] = None,
     emission_mode: str = "source",
@@ -135,18 +134,16 @@ def composite(
     Args:
         density: σ̄ per interval `(M,)`.
         length: δ per interval `(M,)`.
-        ray_index: ray of each interval `(M,)`, int64, sorted.
         offsets: `(R + 1,)` per-ray starts in the packed arrays.
         emission: L̄ per interval `(M, C)` or None.
         emission_mode: ``"source"``: emission is L_e per unit length; ``"color"``:
             the source is σ̄·c with c = emission.
     """
-    n_rays = offsets.shape[0] - 1
     tau = density * length  # optical depth of each interval
-    acc = accumulation_dtype(tau.dtype, tau.device)
-    before = segmented_cumsum(tau.to(acc), offsets)
-    transmittance_before = torch.exp(-before).to(tau.dtype)
-    optical_depth = tau.new_zeros(n_rays, dtype=acc).index_add(0, ray_index, tau.to(acc)).to(tau.dtype)
+    # Both scans accumulate in float64 inside (DESIGN.md §6) and round once.
+    before = segmented_cumsum(tau, offsets)
+    transmittance_before = torch.exp(-before)
+    optical_depth = segmented_sum(tau, offsets)
     weights = transmittance_before * -torch.expm1(-tau)
     emitted = None
     if emission is not None:
@@ -154,6 +151,5 @@ def composite(
             per_interval = weights[:, None] * emission
         else:  # T_k L̄ δ (1 - e^{-τ}) / τ, finite as τ -> 0
             per_interval = (transmittance_before * length * exprel_neg(tau))[:, None] * emission
-        emitted = per_interval.new_zeros(n_rays, emission.shape[1], dtype=acc)
-        emitted = emitted.index_add(0, ray_index, per_interval.to(acc)).to(per_interval.dtype)
+        emitted = segmented_sum(per_interval, offsets)
     return Composite(emitted, optical_depth, transmittance_before, weights)

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
 from .grid import DenseGrid
-from .ops import occupied_intervals, ray_box_intersect
+from .ops import occupied_intervals, ray_box_intersect, segmented_sum
 from .quadrature import QUADRATURES, composite, interval_geometry, interval_means
 from .rays import Rays
 from .lights import Light
@@ -204,11 +204,12 @@ def integrate_rays(
         density = interval_means(density.reshape(intervals.nodes.shape))
         if emission_values is not None:
             emission_values = interval_means(emission_values.reshape(*intervals.nodes.shape, emission_values.shape[-1]))
-        result = composite(density, intervals.length, rays, offsets[r0 : r1 + 1] - lo, emission_values, emission_mode)
+        chunk_offsets = offsets[r0 : r1 + 1] - lo
+        result = composite(density, intervals.length, chunk_offsets, emission_values, emission_mode)
         midpoints = t0[rays] + intervals.start + 0.5 * intervals.length
         emitted.append(result.emitted)
         optical_depth.append(result.optical_depth)
-        depth.append(result.optical_depth.new_zeros(r1 - r0).index_add(0, rays, result.weights * midpoints))
+        depth.append(segmented_sum(result.weights * midpoints, chunk_offsets))
         r0 = r1
         if r0 >= n_rays:
             break
