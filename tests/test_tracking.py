@@ -326,3 +326,17 @@ def test_bad_tracking_arguments():
         tv.render(grid, rays, 0.1, stop_transmittance=1.5)
     with pytest.raises(TypeError, match="majorant must be a torchvol.MajorantGrid"):
         tv.render(grid, rays, 0.1, majorant="grid")
+
+
+def test_stress_huge_batch_in_chunks():
+    # 2^20 rays, a homogeneous box: every chunk must give Beer–Lambert, and misses stay at T = 1.
+    generator = torch.Generator().manual_seed(6)
+    n = 1 << 20
+    origins = torch.rand(n, 3, generator=generator) * 4 - 2
+    directions = torch.nn.functional.normalize(torch.randn(n, 3, generator=generator), dim=-1)
+    rays = tv.Rays(origins, directions, validate=False)
+    grid = tv.DenseGrid(torch.full((4, 4, 4), 0.7), BOUNDS)
+    t = tv.transmittance(grid, rays, step_size=0.5, max_samples=1 << 18)
+    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+    torch.testing.assert_close(t, torch.exp(-0.7 * (t_far - t_near)), rtol=1e-5, atol=1e-6)
+    assert 0.2 < float((t == 1).float().mean()) < 0.9
