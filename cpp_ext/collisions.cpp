@@ -69,6 +69,10 @@ struct CollisionWalk {
     const uint32_t key = ray_key(seed, static_cast<uint32_t>(r));
     uint32_t draw = 0;
     double control_depth = 0.0;
+    // Optical distance left to the next collision, an Exp(1) sample consumed
+    // across cells (< 0: none drawn yet). Equivalent to restarting the flight at
+    // every face (memorylessness), with one random number per collision only.
+    double budget = -1.0;
     scalar_t s = 0;
     while (s < length) {
       int axis = 0;
@@ -77,17 +81,21 @@ struct CollisionWalk {
       const scalar_t s_exit = std::min(s_next[axis], length);
       const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
       const scalar_t mu = rate[flat];
-      const scalar_t sigma_c = control[flat];
-      if (s_exit > s) control_depth += static_cast<double>(sigma_c) * static_cast<double>(s_exit - s);
+      scalar_t x = s;
       if (mu > scalar_t(0)) {
-        scalar_t x = s;
         while (true) {
-          const double flight = -std::log1p(-uniform53(key, draw++)) / static_cast<double>(mu);
-          x = x + static_cast<scalar_t>(flight);
-          if (!(x < s_exit)) break;
-          emit(t0 + x, mu, sigma_c);
+          if (budget < 0.0) budget = -std::log1p(-uniform53(key, draw++));
+          const double need = static_cast<double>(mu) * static_cast<double>(s_exit - x);
+          if (!(budget < need)) {
+            budget -= need;
+            break;
+          }
+          x = x + static_cast<scalar_t>(budget / static_cast<double>(mu));
+          budget = -1.0;
+          emit(t0 + x, mu, control[flat]);
         }
       }
+      if (s_exit > s) control_depth += static_cast<double>(control[flat]) * static_cast<double>(s_exit - s);
       s = s_exit;
       // Next cell; leaving the grid ends the walk (the box is inside the grid).
       idx[axis] += step[axis];
@@ -139,12 +147,23 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     walk.seed = static_cast<uint32_t>(seed);
     int64_t* off = offsets.mutable_data_ptr<int64_t>();
     scalar_t* depth = control_depth.mutable_data_ptr<scalar_t>();
-    // Pass 1 counts (the same random numbers are drawn again in pass 2).
-    at::parallel_for(0, n_rays, 64, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        int64_t count = 0;
-        depth[r] = static_cast<scalar_t>(walk.walk(r, [&](scalar_t, scalar_t, scalar_t) { ++count; }));
-        off[r + 1] = count;
+    // One walk per ray: each block of rays keeps its collisions in local
+    // buffers, copied into place after a scan of the counts.
+    constexpr int64_t block = 256;
+    const int64_t n_blocks = (n_rays + block - 1) / block;
+    std::vector<std::vector<scalar_t>> buffers(n_blocks);  // (t, rate, control) triples
+    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        auto& buffer = buffers[b];
+        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r) {
+          const size_t before = buffer.size();
+          depth[r] = static_cast<scalar_t>(walk.walk(r, [&](scalar_t tc, scalar_t m, scalar_t ctl) {
+            buffer.push_back(tc);
+            buffer.push_back(m);
+            buffer.push_back(ctl);
+          }));
+          off[r + 1] = static_cast<int64_t>((buffer.size() - before) / 3);
+        }
       }
     });
     for (int64_t r = 0; r < n_rays; ++r) off[r + 1] += off[r];
@@ -157,16 +176,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     scalar_t* t_ptr = t.mutable_data_ptr<scalar_t>();
     scalar_t* rate_ptr = rate_at.mutable_data_ptr<scalar_t>();
     scalar_t* control_ptr = control_at.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, n_rays, 64, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        int64_t i = off[r];
-        walk.walk(r, [&](scalar_t tc, scalar_t m, scalar_t ctl) {
-          ray_ptr[i] = r;
-          t_ptr[i] = tc;
-          rate_ptr[i] = m;
-          control_ptr[i] = ctl;
-          ++i;
-        });
+    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        const auto& buffer = buffers[b];
+        const int64_t first = off[std::min(n_rays, b * block)];
+        for (size_t i = 0; i < buffer.size() / 3; ++i) {
+          t_ptr[first + i] = buffer[3 * i];
+          rate_ptr[first + i] = buffer[3 * i + 1];
+          control_ptr[first + i] = buffer[3 * i + 2];
+        }
+        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
+          std::fill(ray_ptr + off[r], ray_ptr + off[r + 1], r);
       }
     });
   });

@@ -17,6 +17,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <tuple>
 #include <vector>
 
@@ -82,7 +83,23 @@ struct IntervalWalk {
         idx[axis] = std::min(ia, ib);
       }
       const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
-      if (!occupancy[flat]) continue;
+      if (!occupancy[flat]) {
+        // Empty space: jump over the intervals that end inside the coarse cell of
+        // this interval's start (all of them are dropped: they see only this cell).
+        // The jump stops one interval short of the cell exit, so rounding cannot
+        // skip an interval that the plain walk would keep.
+        scalar_t exit = std::numeric_limits<scalar_t>::infinity();
+        for (int axis = 0; axis < 3; ++axis) {
+          const scalar_t u = u0[axis] + a * du[axis];
+          if (du[axis] > scalar_t(0)) exit = std::min(exit, (std::floor(u) + scalar_t(1) - u0[axis]) / du[axis]);
+          if (du[axis] < scalar_t(0)) exit = std::min(exit, (std::floor(u) - u0[axis]) / du[axis]);
+        }
+        const scalar_t last_inside = std::floor((exit - margin) / step) - scalar_t(2);
+        if (last_inside > static_cast<scalar_t>(k)) {
+          k = static_cast<int64_t>(std::min(last_inside, static_cast<scalar_t>(n_intervals)));
+        }
+        continue;
+      }
       emit(k, count);
       ++count;
       optical_depth += static_cast<double>(minorant[flat]) * static_cast<double>(delta);

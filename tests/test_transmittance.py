@@ -90,9 +90,10 @@ def test_reproducible_with_seed_and_generator():
                            tv.transmittance(grid, rays, estimator, generator=g2))
         if estimator != "residual_ratio_tracking":
             assert not torch.equal(a, tv.transmittance(grid, rays, estimator, seed=12))
-    # a ray's estimate does not depend on the rest of the batch beyond its index
-    assert torch.equal(tv.transmittance(grid, rays, "ratio_tracking", seed=3)[:20],
-                       tv.transmittance(grid, rays[:20], "ratio_tracking", seed=3))
+    # a ray's estimate depends on its index and the seed, not on the rest of the batch
+    for estimator in TRACKERS:
+        assert torch.equal(tv.transmittance(grid, rays, estimator, seed=3)[:20],
+                           tv.transmittance(grid, rays[:20], estimator, seed=3))
 
 
 def test_ratio_tracking_is_differentiable_in_density():

@@ -345,8 +345,9 @@ def sample_collisions_torch(
     """Pure-torch twin of ``torch.ops.torchvol.sample_collisions``: the same walk, the same random numbers.
 
     All rays advance in lockstep, one event (a collision or a cell crossing) per
-    iteration, with the Amanatides–Woo DDA over the coarse grid and exponential
-    free flights of rate ``rate[cell]`` inside each cell.
+    iteration, with the Amanatides–Woo DDA over the coarse grid. The distance to
+    the next collision is an Exp(1) optical distance consumed at rate
+    ``rate[cell]`` across cells, one random number per collision.
 
     Args:
         origins, directions: `(R, 3)`; t_near, t_far: `(R,)` the ray's span in the box.
@@ -372,9 +373,9 @@ def sample_collisions_torch(
     step = positive.long() - negative.long()
     key = ray_key(seed, torch.arange(n_rays, device=device))
     draw = torch.zeros(n_rays, dtype=torch.int64, device=device)
+    budget = torch.full((n_rays,), -1.0, dtype=torch.float64, device=device)  # Exp(1) optical distance left
     s = torch.zeros_like(length)
     x = torch.zeros_like(length)  # position of the flight within the current cell
-    in_flight = torch.zeros(n_rays, dtype=torch.bool, device=device)  # still sampling inside the cell
     control_depth = torch.zeros(n_rays, dtype=torch.float64, device=device)
     active = length > 0
     records, iteration = [], 0
@@ -385,25 +386,22 @@ def sample_collisions_torch(
         s_exit = torch.minimum(s_next[rows, axis], length)
         flat = (idx[:, 2] * dims[1] + idx[:, 1]) * dims[0] + idx[:, 0]
         mu, sigma_c = rate_flat[flat], control_flat[flat]
-        # Entering a cell: account for the control over it, start the flight at s.
-        entering = active & ~in_flight
-        seg = torch.where(entering & (s_exit > s), sigma_c.double() * (s_exit - s).double(), 0.0)
-        control_depth = control_depth + seg
-        x = torch.where(entering, s, x)
         flying = active & (mu > 0)
-        u = uniform53(key, draw)
-        flight = (-torch.log1p(-u) / mu.double()).to(dtype)
-        x_new = torch.where(flying, x + flight, x)
-        draw = draw + flying.long()
-        collide = flying & (x_new < s_exit)
+        fresh = flying & (budget < 0)
+        budget = torch.where(fresh, -torch.log1p(-uniform53(key, draw)), budget)
+        draw = draw + fresh.long()
+        need = mu.double() * (s_exit - x).double()
+        collide = flying & (budget < need)
+        x = torch.where(collide, x + (budget / mu.double()).to(dtype), x)
         if bool(collide.any()):
             r = rows[collide]
-            records.append((r, t_near[r] + x_new[r], mu[r], sigma_c[r], torch.full_like(r, iteration)))
-        x = x_new
-        in_flight = collide
+            records.append((r, t_near[r] + x[r], mu[r], sigma_c[r], torch.full_like(r, iteration)))
         leave = active & ~collide  # the flight passed the cell exit (or no flights here)
+        budget = torch.where(collide, -1.0, torch.where(leave & flying, budget - need, budget))
+        control_depth = control_depth + torch.where(leave & (s_exit > s), sigma_c.double() * (s_exit - s).double(), 0.0)
         # Leave the cell: advance along the crossing axis.
         s = torch.where(leave, s_exit, s)
+        x = torch.where(leave, s_exit, x)
         onehot = torch.nn.functional.one_hot(axis, 3).bool() & leave[:, None]
         idx = idx + onehot.long() * step
         s_next = torch.where(onehot, s_next + s_delta, s_next)

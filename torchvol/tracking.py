@@ -23,22 +23,38 @@ from torch import Tensor
 __all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
 
 
+def _footprint_pool_axis(x: Tensor, axis: int, s: int, reduce_max: bool) -> Tensor:
+    """Footprint reduction along one axis: length n -> ceil(n / s) (see :func:`_footprint_pool`)."""
+    n = x.shape[axis]
+    n_coarse = math.ceil(n / s)
+    if n_coarse * s > n:  # pad the last block with the border value (clamping)
+        edge = x.narrow(axis, n - 1, 1)
+        x = torch.cat([x, edge.expand(*x.shape[:axis], n_coarse * s - n, *x.shape[axis + 1 :])], dim=axis)
+    blocks = x.unflatten(axis, (n_coarse, s))
+    pairwise = torch.maximum if reduce_max else torch.minimum
+    inner = blocks.select(axis + 1, 0)
+    for i in range(1, s):  # elementwise over strided views: vectorised, unlike amax over a strided dim
+        inner = pairwise(inner, blocks.select(axis + 1, i))
+    first, last = blocks.select(axis + 1, 0), blocks.select(axis + 1, s - 1)
+    # The fine centre just before the block (clamped at 0) and just after it (clamped at n - 1).
+    before = torch.cat([first.narrow(axis, 0, 1), last.narrow(axis, 0, n_coarse - 1)], dim=axis)
+    after = torch.cat([first.narrow(axis, 1, n_coarse - 1), last.narrow(axis, n_coarse - 1, 1)], dim=axis)
+    return pairwise(inner, pairwise(before, after))
+
+
 def _footprint_pool(volume: Tensor, cell_size: int, reduce_max: bool) -> Tensor:
     """Max (or min) over each coarse cell's trilinear footprint: `(D, H, W)` -> `(Dc, Hc, Wc)`.
 
     1-D picture: fine centres at (i + 0.5) Δ; coarse cell c spans [c s Δ, (c + 1) s Δ],
-    where the trilinear field uses fine indices c s - 1 ... (c + 1) s (clamped):
-    a window of s + 2 with stride s over the array padded by its border values.
+    where the trilinear field uses fine indices c s - 1 ... (c + 1) s (clamped to the
+    grid): the cell's own block of s values and one neighbour on each side. A max
+    over a box is separable, so it runs along one axis at a time, as reshapes and
+    reductions (much faster than max_pool3d on CPU).
     """
-    s = cell_size
-    pads = []
-    for n in reversed(volume.shape):  # F.pad wants (W_left, W_right, H_left, H_right, D_left, D_right)
-        n_coarse = math.ceil(n / s)
-        pads += [1, n_coarse * s + 1 - n]
-    x = volume.detach()[None, None]
-    x = x if reduce_max else -x
-    pooled = F.max_pool3d(F.pad(x, pads, mode="replicate"), kernel_size=s + 2, stride=s)[0, 0]
-    return pooled if reduce_max else -pooled
+    x = volume.detach()
+    for axis in range(3):
+        x = _footprint_pool_axis(x, axis, cell_size, reduce_max)
+    return x
 
 
 def footprint_max(volume: Tensor, cell_size: int) -> Tensor:
@@ -53,15 +69,19 @@ def footprint_min(volume: Tensor, cell_size: int) -> Tensor:
 
 def _window_pool(volume: Tensor, span: int, pad_value: float, reduce_max: bool) -> Tensor:
     """out[i] = reduce(volume[i : i + span + 1]) per axis (values past the end ignored)."""
-    if span == 0:
-        return volume
-    x = volume[None, None].to(torch.float64 if volume.dtype == torch.bool else volume.dtype)
-    x = x if reduce_max else -x
-    pad = pad_value if reduce_max else -pad_value
-    x = F.pad(x, [0, span] * 3, mode="constant", value=pad)
-    pooled = F.max_pool3d(x, kernel_size=span + 1, stride=1)[0, 0]
-    pooled = pooled if reduce_max else -pooled
-    return pooled > 0 if volume.dtype == torch.bool else pooled
+    if volume.dtype == torch.bool:
+        reduce = torch.logical_or
+    else:
+        reduce = torch.maximum if reduce_max else torch.minimum
+    x = volume
+    for axis in range(3):  # separable: one axis at a time
+        n = x.shape[axis]
+        out = x
+        for shift in range(1, min(span, n - 1) + 1):
+            shifted = torch.cat([x.narrow(axis, shift, n - shift), x.narrow(axis, n - shift, shift)], dim=axis)
+            out = reduce(out, shifted)  # the tail repeats values already in its window: ignored past the end
+        x = out
+    return x
 
 
 class MajorantGrid:
@@ -112,7 +132,10 @@ class MajorantGrid:
         occupied = self.majorant > self.threshold
         if grid.emission is not None and grid.emission_mode == "source":
             emission = grid.emission.detach().abs().amax(dim=0)
-            occupied |= footprint_max(emission, self.cell_size) > 0
+            if self.threshold == 0:  # one pass: where density or emission is non-zero
+                occupied = footprint_max(torch.maximum(density, emission), self.cell_size) > 0
+            else:
+                occupied |= footprint_max(emission, self.cell_size) > 0
         self.occupancy = occupied
         bounds = grid.bounds.detach()
         fine_cell = (bounds[1] - bounds[0]) / torch.tensor(density.shape[::-1], dtype=bounds.dtype, device=bounds.device)

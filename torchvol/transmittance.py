@@ -10,7 +10,10 @@ Estimators:
     homogeneous medium Var = T² (exp(∫ σ²/μ̄) - 1).
 ``"delta_tracking"`` (Woodcock et al. 1965)
     The same collisions, each real with probability σ/μ̄; T̂ = 1 if none is real,
-    else 0. Unbiased, Var = T (1 - T); not differentiable (it is 0 or 1).
+    else 0. Unbiased, Var = T (1 - T); not differentiable (it is 0 or 1). The
+    tracker does not look densities up, so the walk does not stop at the first
+    real collision: delta tracking costs what ratio tracking costs here, and is
+    offered as the classic binary estimator, not as the cheap one.
 ``"residual_ratio_tracking"`` (Novák et al. 2014)
     A control density σ_c per coarse cell (mid-range of its bounds) is
     integrated exactly; ratio tracking handles the residual with the residual
@@ -31,7 +34,7 @@ from torch import Tensor
 
 from .grid import DenseGrid
 from .ops import ray_box_intersect, sample_collisions
-from .random import seed_from
+from .random import ray_key, seed_from, uniform53
 from .rays import Rays
 from .render import DEFAULT_MAX_SAMPLES, check_grid_and_rays, check_march_settings, integrate_rays
 from .tracking import MajorantGrid
@@ -42,6 +45,8 @@ ESTIMATORS = ("quadrature", "ratio_tracking", "delta_tracking", "residual_ratio_
 
 # Relative slack when checking densities against majorants (rounding in the lookups).
 _MAJORANT_SLACK = 1e-5
+# Seed offset of delta tracking's accept/reject stream.
+_ACCEPT_STREAM = 0x9E3779B9
 
 
 def _tracking_estimate(grid: DenseGrid, origins: Tensor, directions: Tensor, estimator: str,
@@ -66,8 +71,10 @@ def _tracking_estimate(grid: DenseGrid, origins: Tensor, directions: Tensor, est
             "call majorant.update(grid) after changing the density"
         )
     if estimator == "delta_tracking":
-        generator = torch.Generator(device=origins.device).manual_seed(seed)
-        u = torch.rand(density.shape, generator=generator, dtype=density.dtype, device=density.device)
+        # Each tentative collision is real with probability σ/μ̄, from the ray's own
+        # counter-based stream (a second stream: the tracker used the first).
+        ordinal = torch.arange(density.shape[0], device=density.device) - collisions.offsets[collisions.ray_index]
+        u = uniform53(ray_key(seed ^ _ACCEPT_STREAM, collisions.ray_index), ordinal).to(density.dtype)
         real = (u * collisions.rate < density.detach()).to(torch.int64)
         any_real = torch.zeros(n_rays, dtype=torch.int64, device=origins.device).index_add(0, collisions.ray_index, real)
         estimate = (any_real == 0).to(origins.dtype)
@@ -114,7 +121,7 @@ def transmittance(
         return_lookups: also return the number of density lookups per ray `(...)`
             (tracking estimators only).
         check_majorant: verify that a given ``majorant`` still bounds the density
-            (one pooling pass). With False only the collision points are checked,
+            (costs about what building one costs). With False only the collision points are checked,
             so density that grew in a cell the majorant calls empty (no
             collisions there) goes unnoticed.
 
@@ -148,11 +155,13 @@ def transmittance(
         raise TypeError("tracking estimators need a DenseGrid (or a MajorantGrid passed as majorant)")
     if majorant is None:
         majorant = MajorantGrid(grid)
-    elif check_majorant and majorant.violations(grid):
-        raise ValueError(
-            f"density exceeds its majorant in {majorant.violations(grid)} coarse cells: the MajorantGrid is stale; "
-            "call majorant.update(grid) after changing the density"
-        )
+    elif check_majorant:
+        stale = majorant.violations(grid)
+        if stale:
+            raise ValueError(
+                f"density exceeds its majorant in {stale} coarse cells: the MajorantGrid is stale; "
+                "call majorant.update(grid) after changing the density"
+            )
     estimate, lookups = _tracking_estimate(grid, origins, directions, estimator, majorant, seed_from(generator, seed))
     estimate = estimate.reshape(rays.shape)
     return (estimate, lookups.reshape(rays.shape)) if return_lookups else estimate
