@@ -153,6 +153,7 @@ def integrate_rays(
     majorant: Optional[MajorantGrid] = None,
     t_max: Optional[Tensor] = None,
     scatter: Optional[Callable[[Tensor, Tensor], Tensor]] = None,
+    optical_depth_only: bool = False,
 ):
     """Clip flat rays `(R, 3)` to the box, place and look up the kept intervals, integrate.
 
@@ -160,6 +161,7 @@ def integrate_rays(
         t_max: `(R,)` rays end there if sooner than the box exit (shadow rays to a point light).
         scatter: ``(points (P, 3), directions (P, 3)) -> (P, C)``, ρ Σ p E T_light at the
             quadrature nodes; the source gains σ_t times it (``"color"`` mode: the colour gains it).
+        optical_depth_only: compute only the optical depth (emitted and depth are None).
 
     Returns:
         (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)`); rays that
@@ -205,14 +207,19 @@ def integrate_rays(
         if emission_values is not None:
             emission_values = interval_means(emission_values.reshape(*intervals.nodes.shape, emission_values.shape[-1]))
         chunk_offsets = offsets[r0 : r1 + 1] - lo
-        result = composite(density, intervals.length, chunk_offsets, emission_values, emission_mode)
-        midpoints = t0[rays] + intervals.start + 0.5 * intervals.length
-        emitted.append(result.emitted)
-        optical_depth.append(result.optical_depth)
-        depth.append(segmented_sum(result.weights * midpoints, chunk_offsets))
+        if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
+            optical_depth.append(segmented_sum(density * intervals.length, chunk_offsets))
+        else:
+            result = composite(density, intervals.length, chunk_offsets, emission_values, emission_mode)
+            midpoints = t0[rays] + intervals.start + 0.5 * intervals.length
+            emitted.append(result.emitted)
+            optical_depth.append(result.optical_depth)
+            depth.append(segmented_sum(result.weights * midpoints, chunk_offsets))
         r0 = r1
         if r0 >= n_rays:
             break
+    if optical_depth_only:
+        return None, torch.cat(optical_depth), None
     emitted = None if emitted[0] is None else torch.cat(emitted)
     return emitted, torch.cat(optical_depth), torch.cat(depth)
 
@@ -292,7 +299,7 @@ def render(
         shadow_step: step of shadow rays (default ``step_size``).
         light_volume_spacing: lattice spacing of light transmittance volumes, world
             units (default: the grid's smallest cell, or 1/64 of the box's smallest
-            side if finer).
+            side if finer, but not below the shadow step).
 
     Returns:
         :class:`RenderOutput` with radiance `(..., C)` (C from emission, albedo,
@@ -326,7 +333,7 @@ def render(
         def shadow_optical_depth(points: Tensor, towards_light: Tensor, distance: Tensor) -> Tensor:
             return integrate_rays(
                 grid, points, towards_light, shadow_step, quadrature, False, max_samples, skip_empty,
-                stop_transmittance, majorant, t_max=distance,
+                stop_transmittance, majorant, t_max=distance, optical_depth_only=True,
             )[1]
 
         t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)

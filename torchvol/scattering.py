@@ -127,7 +127,8 @@ class InScattering:
         camera_samples: how many camera samples the render will look up (for ``"auto"``).
         shadow_step: the step of exact shadow rays (for ``"auto"``'s cost estimate).
         volume_spacing: lattice spacing of light volumes (default: the grid's smallest
-            cell size, or 1/64 of the box's smallest side if that is finer).
+            cell size, or 1/64 of the box's smallest side if that is finer, but not below
+            the shadow step).
     """
 
     def __init__(
@@ -148,12 +149,15 @@ class InScattering:
         self.albedo = grid.albedo_sampler()
         extent = (grid.bounds[1] - grid.bounds[0]).detach()
         if volume_spacing is None:
+            # As fine as the grid (or 1/64 of the box for coarse grids), but no finer than the
+            # shadow step: below it the lattice costs more and the camera march dominates the error.
             cell = extent / torch.tensor(grid.density.shape[::-1], dtype=extent.dtype, device=extent.device)
-            volume_spacing = min(float(cell.min()), float(extent.min()) / 64)
-        diagonal = float(extent.norm())
-        # Exact shadows: a shadow ray per camera sample, about half the box long on average.
-        exact_cost = camera_samples * 0.5 * diagonal / shadow_step
-        volume_cost = (diagonal / volume_spacing + 1) ** 3
+            volume_spacing = max(shadow_step, min(float(cell.min()), float(extent.min()) / 64))
+        # Lookups each way: exact shadows march a shadow ray per camera sample (about half the box
+        # on average) through the full tracker; the lattice looks up its nodes inside the box once.
+        mean_shadow_length = 0.5 * float(extent.mean())
+        exact_cost = camera_samples * (mean_shadow_length / shadow_step + 1)
+        volume_cost = float(extent.prod()) / volume_spacing**3
         self.volumes = []
         for light in self.lights:
             directional = isinstance(light, DirectionalLight)

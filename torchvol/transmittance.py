@@ -148,7 +148,8 @@ def transmittance(
         if return_lookups:
             raise ValueError("return_lookups is for the tracking estimators")
         _, optical_depth, _ = integrate_rays(
-            grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant
+            grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant,
+            optical_depth_only=True,
         )
         return torch.exp(-optical_depth).reshape(rays.shape)
     if not isinstance(grid, DenseGrid) and majorant is None:
