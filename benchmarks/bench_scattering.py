@@ -1,0 +1,844 @@
+"""Single scattering: run time against error of torchvol's shadow strategies, a plain march and Mitsuba 3.
+
+Scenes (``--quick`` shrinks them, see below): a 64³ heterogeneous medium — smooth
+lumps made of a few Gaussian blobs modulated by five octaves of sinusoidal
+noise (wavelengths from ~2 down to ~0.13, i.e. 4 fine cells), cut at a level so
+that about half of the cells are exactly empty, rescaled to peak σ_t = 10 —
+albedo 0.8, Henyey–Greenstein g = 0.5, in the box [-1, 1] × [-0.8, 0.8] ×
+[-0.6, 1] of ``tests/test_scattering_mitsuba.py``, seen by that test's camera
+(Mitsuba ``perspective`` sensor, horizontal fov 40°, square images), lit by
+
+* ``directional``: a directional light travelling along (0.4, 0.3, -1), E = 3;
+* ``point``: a point light at (0.6, -1.5, 1.8) (above the front of the box), I = 8.
+
+Two images per scene: **40×40 pixels × 9 rays** (3×3 stratified film
+positions per pixel, averaged) and **256×256 pixels × 1 ray** (pixel centres).
+The rays are Mitsuba's own camera rays (``tests/mitsuba_reference.camera_rays``)
+so that Mitsuba and torchvol see the same pixels (without Mitsuba: the same
+rays from a numpy pinhole that reproduces Mitsuba's sensor to 1e-7).
+
+torchvol methods, forward only (``torch.no_grad``), float32, each swept over
+the step h = 2/n (camera step = shadow step = h; 2 is the box's longest side),
+n = 8, 12, 16, 24, 32, ..., from coarse to fine until its error is at most
+``--stop-error`` (or its error stops falling, or a run takes longer than
+``--max-config-s``):
+
+* *plain march*: ``shadow="exact", skip_empty=False, stop_transmittance=0`` —
+  one marched shadow ray per camera sample, no caching, no skipping;
+* *exact*: ``shadow="exact"`` with the defaults (empty-space skipping and early
+  termination at 1e-5, for camera and shadow rays);
+* *auto*: ``shadow="auto"``, default ``light_volume_spacing`` (directional scene
+  only: point lights always use exact shadows, so auto = exact there);
+* *volume, spacing h*: ``shadow="volume", light_volume_spacing=h``;
+* *volume, spacing 2/m*: ``shadow="volume"`` at fixed spacings (``--spacings``).
+
+and, as a floor for any shadow strategy, the *camera pass alone*: the same
+camera march (skipping + early termination) with no lights, through an
+emitting copy of the medium, at the steps of *exact* and paired with exact
+shadows' error there (what a free, exact shadow method would cost).
+
+Error: relative RMSE of the image against a reference, RMS(image − ref) /
+RMS(ref) over all pixels (those that miss the box are 0 in both). torchvol's
+errors are against the **same rays** rendered in float64 with exact shadows at
+step 2/256 (``--ref-steps``), skipping on (exact: only cells where σ_t = 0 are
+skipped) and no early termination; its own error is estimated from a second
+render at twice the step as |R(2h) − R(h)| / 3 (second-order convergence).
+This renderer matches Mitsuba within Mitsuba's noise in
+``tests/test_scattering_mitsuba.py``.
+
+Time to 1 % RMSE per method: log-log interpolation of time against error
+between the two consecutive steps whose errors bracket 1 % (the fastest
+measured configuration under 1 % is given too); the speed-up is the plain
+march's time to 1 % over the method's, both from the same run.
+
+Mitsuba 3 (``volpath``, ``max_depth=2``: single scattering; ``scalar_rgb``,
+drjit threads = torch threads) renders each scene at spp = 4, 16, 64, 256,
+1024 (40×40; 1, 4, 16 at 256×256), two seeds each. Mitsuba's pixel is a box
+filter, the average over the pixel's area, so at 40×40 its error is against a
+**pixel-integral reference**: torchvol float64, exact shadows, 6×6 stratified
+rays per pixel at step 2/128 (its pixel-quadrature error estimated from the
+difference with the 3×3 image at the same step, its step error from the 3×3
+images at 2/128 and 2/256). Mitsuba is unbiased, so its error against the true
+pixel integral is its noise, which the two seeds give without any reference:
+RMS(image_a − image_b) / √2 / RMS(ref). The noise is fitted as c / √spp (the
+law of a mean of independent samples) and the time as t0 + a·spp; the time to
+1 % is t0 + a·(c / 0.01)², labelled *extrapolated* where that spp is beyond
+the largest rendered. At 256×256 only the noise is used (the 1-ray reference
+is not a pixel integral; the RMSE against it is shown, labelled, for
+completeness). Mitsuba times include building its scene (~ms).
+
+Timing as in ``bench_quadrature.py``: the first (untimed) run of each
+configuration gives its error and lookup count and warms up; then
+``--repeats`` timed rounds over all configurations of an image, the order
+alternating, so that a slow spell of a shared machine spreads over all;
+times are medians (min in brackets).
+
+Writes ``benchmarks/results/scattering.md`` and ``scattering.png`` (error
+against time, log-log, all methods); ``--quick`` writes to a temporary
+directory unless ``--out-dir`` is given, so that a smoke run leaves the
+results alone.
+
+Usage::
+
+    python benchmarks/bench_scattering.py                 # full (about 9 minutes on 2 busy cores, --threads 1)
+    python benchmarks/bench_scattering.py --quick         # 32³ grid, 20×20 × 2×2 and 64×64 images (< 2 minutes)
+    python benchmarks/bench_scattering.py --skip-mitsuba  # torchvol only
+    python benchmarks/bench_scattering.py --device cuda   # torchvol on the GPU (Mitsuba stays on the CPU)
+"""
+import argparse
+import math
+import os
+import platform
+import resource
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import torchvol as tv
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+sys.path.insert(0, str(HERE.parent / "tests"))
+try:
+    import mitsuba_reference
+except ImportError:  # the tests folder is not there (an installed torchvol without its sources)
+    mitsuba_reference = None
+
+BOUNDS = [[-1.0, -0.8, -0.6], [1.0, 0.8, 1.0]]
+BOX = 2.0  # the box's longest side: steps and spacings are BOX / n
+CAMERA = {"origin": (0.5, -4.0, 1.6), "target": (0.0, 0.0, 0.2), "up": (0.0, 0.0, 1.0), "fov": 40.0}
+ALBEDO = 0.8
+G = 0.5
+PEAK_DENSITY = 10.0
+SCENES = {
+    "directional": {"type": "directional", "direction": (0.4, 0.3, -1.0), "irradiance": 3.0},
+    "point": {"type": "point", "position": (0.6, -1.5, 1.8), "intensity": 8.0},
+}
+TARGET = 0.01  # the error at which methods are compared
+
+PLAIN = dict(shadow="exact", skip_empty=False, stop_transmittance=0.0)
+
+
+# --------------------------------------------------------------------------- scene
+
+
+def density_field(n: int) -> np.ndarray:
+    """`(n, n, n)` σ_t (float32 values, as float64) on the cell centres of BOUNDS: lumps with empty space, peak 10.
+
+    Gaussian blobs times (1 + 0.6 × noise), noise = five octaves (wavenumber 3 × 2^o, amplitude
+    0.6^o) of four plane waves each with random directions and phases, minus 0.35 and clipped at 0:
+    about half of the cells are exactly 0. Rounded once to float32, so that every renderer (float32,
+    float64, Mitsuba's float32 grid) sees the same values.
+    """
+    lo, hi = np.array(BOUNDS[0]), np.array(BOUNDS[1])
+    c = [lo[a] + (np.arange(n) + 0.5) / n * (hi[a] - lo[a]) for a in range(3)]
+    z, y, x = np.meshgrid(c[2], c[1], c[0], indexing="ij")  # density[k, j, i] is at (x_i, y_j, z_k)
+    rng = np.random.default_rng(3)
+    noise = np.zeros_like(x)
+    for octave in range(5):
+        k = 3.0 * 2**octave
+        for _ in range(4):
+            v = rng.normal(size=3)
+            v /= np.linalg.norm(v)
+            noise += 0.6**octave * np.sin(k * (v[0] * x + v[1] * y + v[2] * z) + rng.uniform(0, 2 * np.pi))
+    noise /= 2.0
+    rng = np.random.default_rng(103)
+    blobs = np.zeros_like(x)
+    for _ in range(5):
+        cx, cy, cz = rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.7)
+        s = rng.uniform(0.25, 0.45)
+        blobs += np.exp(-((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / (2 * s * s))
+    density = np.clip(blobs * (1.0 + 0.6 * noise) - 0.35, 0.0, None)
+    density *= PEAK_DENSITY / density.max()
+    return density.astype(np.float32).astype(np.float64)
+
+
+def camera(width: int) -> dict:
+    return dict(CAMERA, width=width, height=width)
+
+
+def pinhole_rays(cam: dict, samples_per_axis: int):
+    """Mitsuba's perspective-sensor rays (fov along x, origins on the near plane) in numpy: the fallback
+    of ``mitsuba_reference.camera_rays`` without Mitsuba (they agree to 1e-7), same layout (H, W, S, 3)."""
+    origin, target, up = (np.asarray(cam[k], dtype=np.float64) for k in ("origin", "target", "up"))
+    width, height, n = int(cam["width"]), int(cam["height"]), int(samples_per_axis)
+    forward = (target - origin) / np.linalg.norm(target - origin)
+    left = np.cross(up, forward)
+    left /= np.linalg.norm(left)
+    up = np.cross(forward, left)
+    tan_x = math.tan(math.radians(cam["fov"]) / 2)
+    tan_y = tan_x * height / width
+    offsets = (np.arange(n) + 0.5) / n
+    fx = (np.arange(width)[:, None] + offsets[None, :]) / width  # (W, n)
+    fy = (np.arange(height)[:, None] + offsets[None, :]) / height  # (H, n)
+    fx = np.broadcast_to(fx[None, :, None, :], (height, width, n, n)).reshape(height, width, n * n)
+    fy = np.broadcast_to(fy[:, None, :, None], (height, width, n, n)).reshape(height, width, n * n)
+    d = ((1 - 2 * fx) * tan_x)[..., None] * left + ((1 - 2 * fy) * tan_y)[..., None] * up + forward
+    origins = origin + cam.get("near_clip", 0.01) * d  # camera-space z of d is 1
+    return origins, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def make_rays(width: int, samples_per_axis: int, use_mitsuba: bool):
+    """(origins, directions) `(H, W, S, 3)` float64 numpy: Mitsuba's sensor rays, or the numpy twin."""
+    cam = camera(width)
+    if use_mitsuba:
+        return mitsuba_reference.camera_rays(cam, samples_per_axis)
+    return pinhole_rays(cam, samples_per_axis)
+
+
+def tv_light(spec: dict, dtype, device):
+    as_t = lambda v: torch.as_tensor(v, dtype=dtype, device=device)  # noqa: E731
+    if spec["type"] == "directional":
+        return tv.DirectionalLight(as_t(spec["direction"]), as_t(spec["irradiance"]))
+    return tv.PointLight(as_t(spec["position"]), as_t(spec["intensity"]))
+
+
+class CountingGrid(tv.DenseGrid):
+    """A DenseGrid that counts the points its samplers are asked for (camera, shadow and light-volume lookups)."""
+
+    def sampler(self, emission: bool = True):
+        inner = super().sampler(emission)
+
+        def sample(points):
+            self.lookups += points.shape[0]
+            return inner(points)
+
+        return sample
+
+
+class VolumeSpy:
+    """Counts the light-space volumes a render builds, their lattice shape (what ``auto`` chose) and build time.
+
+    Wraps ``torchvol.scattering.LightSpaceVolume`` for the duration of a ``with`` block; if torchvol's
+    internals have moved, it records nothing (``built`` stays None).
+    """
+
+    def __enter__(self):
+        self.built, self.shapes, self.seconds = None, [], 0.0
+        try:
+            import torchvol.scattering as scattering
+
+            original = scattering.LightSpaceVolume
+        except (ImportError, AttributeError):
+            return self
+        spy = self
+        self._module, self._original, self.built = scattering, original, 0
+
+        class Spied(original):
+            def __init__(self, *args, **kwargs):
+                t0 = time.perf_counter()
+                super().__init__(*args, **kwargs)
+                spy.seconds += time.perf_counter() - t0
+                spy.built += 1
+                spy.shapes.append(tuple(getattr(self, "shape", ())))
+
+        scattering.LightSpaceVolume = Spied
+        return self
+
+    def __exit__(self, *exc):
+        if self.built is not None:
+            self._module.LightSpaceVolume = self._original
+        return False
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def step_label(step: float) -> str:
+    n = BOX / step
+    return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
+
+
+def rel_rmse(image, ref) -> float:
+    """RMS(image − ref) / RMS(ref) over all pixels, both `(H, W)` float64 numpy."""
+    return float(np.sqrt(np.mean((image - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
+
+
+def fmt_s(t) -> str:
+    if t is None or not math.isfinite(t):
+        return "—"
+    return f"{t:.3g}"
+
+
+def fmt_ms(t) -> str:
+    return "—" if t is None or not math.isfinite(t) else (f"{t * 1e3:.0f}" if t >= 0.0995 else f"{t * 1e3:.1f}")
+
+
+def fmt_x(x) -> str:
+    return "—" if x is None or not math.isfinite(x) else (f"{x:.0f}×" if x >= 99.5 else f"{x:.2g}×")
+
+
+def time_rounds(jobs: dict, device, repeats: int, label: str) -> dict:
+    """{key: (median, min, all times)} of the callables in ``jobs`` (already warmed up).
+
+    ``repeats`` timed rounds over all jobs, the order alternating (as bench_quadrature.py and
+    bench_tracking.py do), so that a slow spell of a shared machine spreads over every job.
+    """
+    keys = list(jobs)
+    times = {k: [] for k in keys}
+    t0 = time.perf_counter()
+    for rnd in range(repeats):
+        for k in (keys if rnd % 2 == 0 else keys[::-1]):
+            sync(device)
+            t1 = time.perf_counter()
+            jobs[k]()
+            sync(device)
+            times[k].append(time.perf_counter() - t1)
+        print(f"  {label}: timing round {rnd + 1}/{repeats} done at {time.perf_counter() - t0:.0f} s", flush=True)
+    return {k: (statistics.median(v), min(v), v) for k, v in times.items()}
+
+
+def time_to_target(rows: list, target: float = TARGET) -> tuple:
+    """(time, how) to reach ``target`` along one method's sweep (rows coarse → fine, with t and err).
+
+    Log-log interpolation between the first pair of consecutive steps whose errors bracket the
+    target; "≤" if the coarsest step is already below it; (nan, "not reached") otherwise.
+    """
+    if not rows:
+        return math.nan, "not run"
+    for a, b in zip(rows, rows[1:]):
+        if a["err"] > target >= b["err"]:
+            f = (math.log(target) - math.log(a["err"])) / (math.log(b["err"]) - math.log(a["err"]))
+            return math.exp(math.log(a["t"]) + f * (math.log(b["t"]) - math.log(a["t"]))), (
+                f"interp. {step_label(a['step'])}–{step_label(b['step'])}")
+    if rows[0]["err"] <= target:
+        return rows[0]["t"], f"≤ (coarsest step {step_label(rows[0]['step'])} already below)"
+    return math.nan, "not reached"
+
+
+def fastest_below(rows: list, target: float = TARGET):
+    below = [r for r in rows if r["err"] <= target]
+    return min(below, key=lambda r: r["t"]) if below else None
+
+
+# --------------------------------------------------------------------------- torchvol
+
+
+def render_image(grid, rays, step, light, phase, max_samples=tv.DEFAULT_MAX_SAMPLES, **kw) -> torch.Tensor:
+    """Per-pixel mean radiance `(H, W)` of rays `(H, W, S)` (one channel)."""
+    with torch.no_grad():
+        out = tv.render(grid, rays, step, lights=[light], phase=phase, max_samples=max_samples, **kw)
+    return out.radiance[..., 0].mean(dim=2)
+
+
+def to_numpy(image: torch.Tensor) -> np.ndarray:
+    return image.detach().double().cpu().numpy()
+
+
+def methods_for(scene: str, spacings: list) -> list:
+    """[(key, label, kwargs(step) -> dict)] of the swept methods."""
+    methods = [
+        ("plain", "plain march (exact, no skipping, no early termination)", lambda h: dict(PLAIN)),
+        ("exact", "exact shadows, skipping + early termination", lambda h: dict(shadow="exact")),
+    ]
+    if scene == "directional":
+        methods.append(("auto", "auto (default light_volume_spacing)", lambda h: dict(shadow="auto")))
+        methods.append(("vol=h", "light volume, spacing = step",
+                        lambda h: dict(shadow="volume", light_volume_spacing=h)))
+        for m in spacings:
+            methods.append((f"vol 2/{m}", f"light volume, spacing 2/{m}",
+                            lambda h, s=BOX / m: dict(shadow="volume", light_volume_spacing=s)))
+    return methods
+
+
+def reference(grid64, rays64, step, light64, phase, max_samples, device, what: str):
+    """Float64, exact shadows, no early termination (skipping on: exact) at ``step``: (image, seconds)."""
+    sync(device)
+    t0 = time.perf_counter()
+    image = to_numpy(render_image(grid64, rays64, step, light64, phase, max_samples, shadow="exact",
+                                  stop_transmittance=0.0))
+    sync(device)
+    seconds = time.perf_counter() - t0
+    print(f"  reference {what} step {step_label(step)}: {seconds:.1f} s", flush=True)
+    return image, seconds
+
+
+def bench_torchvol(scene, density, light_spec, rays_np, args, device, steps):
+    """One image: reference, then the sweep of every method. Returns a dict of results."""
+    origins, directions = rays_np
+    n_rays = origins.shape[0] * origins.shape[1] * origins.shape[2]
+    phase = tv.HenyeyGreenstein(G)
+    bounds64 = torch.tensor(BOUNDS, dtype=torch.float64, device=device)
+    rays64 = tv.Rays(torch.from_numpy(origins).to(device), torch.from_numpy(directions).to(device))
+    rays32 = tv.Rays(rays64.origins.float(), rays64.directions.float())
+    density64 = torch.from_numpy(density).to(device)
+    grid64 = tv.DenseGrid(density64, bounds64, albedo=torch.tensor(ALBEDO, dtype=torch.float64, device=device))
+    density32 = density64.float()
+    bounds32 = bounds64.float()
+    albedo32 = torch.tensor(ALBEDO, dtype=torch.float32, device=device)
+    grid32 = tv.DenseGrid(density32, bounds32, albedo=albedo32)
+    light64, light32 = tv_light(light_spec, torch.float64, device), tv_light(light_spec, torch.float32, device)
+
+    ref_step = BOX / args.ref_steps
+    ref, t_ref = reference(grid64, rays64, ref_step, light64, phase, args.ref_max_samples, device, "")
+    ref_coarse, t_ref2 = reference(grid64, rays64, 2 * ref_step, light64, phase, args.ref_max_samples, device,
+                                   "check")
+    ref_diff = rel_rmse(ref_coarse, ref)
+    result = dict(ref=ref, ref_coarse=ref_coarse, ref_step=ref_step, ref_diff=ref_diff, ref_err=ref_diff / 3,
+                  t_ref=t_ref + t_ref2, n_rays=n_rays, rows=[], methods=[])
+    print(f"  reference error estimate |R(2h) − R(h)| / 3 = {ref_diff / 3:.1e}", flush=True)
+
+    # ---- errors, lookups and what auto chose: one counted (untimed, warm-up) run per config
+    jobs = {}
+    for key, label, make_kwargs in methods_for(scene, args.spacings):
+        result["methods"].append((key, label))
+        previous = None
+        for n in steps:
+            h = BOX / n
+            kwargs = make_kwargs(h)
+            counting = CountingGrid(density32, bounds32, albedo=albedo32, validate=False)
+            counting.lookups = 0
+            with VolumeSpy() as spy:
+                sync(device)
+                t0 = time.perf_counter()
+                image = to_numpy(render_image(counting, rays32, h, light32, phase, **kwargs))
+                sync(device)
+                t_first = time.perf_counter() - t0
+            err = rel_rmse(image, ref)
+            if spy.built is None:
+                shadow = kwargs["shadow"]
+            else:
+                shadow = ("volume " + "×".join(map(str, spy.shapes[0]))) if spy.built else "exact"
+            row = dict(method=key, step=h, err=err, lookups=counting.lookups / n_rays, shadow=shadow,
+                       t_first=t_first, t_volume=spy.seconds if spy.built else math.nan, kwargs=kwargs)
+            result["rows"].append(row)
+            jobs[(key, n)] = (lambda h=h, kwargs=kwargs: render_image(grid32, rays32, h, light32, phase, **kwargs))
+            print(f"  {key:10s} {step_label(h):>6s}  shadow {shadow:20s} lookups/ray {row['lookups']:8.0f}  "
+                  f"first run {t_first:7.3f} s  rel RMSE {err:.2e}", flush=True)
+            if err <= args.stop_error:
+                break
+            if previous is not None and err < 0.03 and err > 0.85 * previous:
+                print(f"  {key}: error stopped falling ({previous:.2e} -> {err:.2e}): sweep ends here", flush=True)
+                break
+            if t_first > args.max_config_s:
+                print(f"  {key}: a run took {t_first:.0f} s > --max-config-s {args.max_config_s:g}: sweep ends here",
+                      flush=True)
+                break
+            previous = err
+    # ---- the camera pass alone, a floor for any shadow strategy: the same march (skipping + early
+    # termination) with no lights, through an emitting copy of the medium (emission = σ_t: one more channel),
+    # at the steps of the exact-shadow sweep; it is paired with exact shadows' error at each step.
+    emitting = CountingGrid(density32, bounds32, emission=density32[None], validate=False)
+    for row in [r for r in result["rows"] if r["method"] == "exact"]:
+        h = row["step"]
+        emitting.lookups = 0
+        camera_only(emitting, rays32, h)  # warm-up, and its lookups
+        result["rows"].append(dict(method="camera only", step=h, err=row["err"], lookups=emitting.lookups / n_rays,
+                                   shadow="none (no lights)", t_volume=math.nan, kwargs={}))
+        jobs[("camera only", round(BOX / h))] = lambda h=h: camera_only(emitting, rays32, h)
+    timings = time_rounds(jobs, device, args.repeats, f"{scene} {rays_np[0].shape[1]}×{rays_np[0].shape[0]}")
+    for row in result["rows"]:
+        t, t_min, _ = timings[(row["method"], round(BOX / row["step"]))]
+        row["t"], row["t_min"] = t, t_min
+    for key in [k for k, _ in result["methods"]] + ["camera only"]:
+        rows = [r for r in result["rows"] if r["method"] == key]
+        t1, how = time_to_target(rows)
+        best = fastest_below(rows)
+        result.setdefault("to_target", {})[key] = dict(t=t1, how=how, best=best)
+    return result
+
+
+def camera_only(grid, rays, step):
+    with torch.no_grad():
+        return tv.render(grid, rays, step).radiance
+
+
+def pixel_reference(density, light_spec, width, samples_per_axis, step, use_mitsuba, args, device):
+    """Pixel-integral reference: float64 exact shadows, ``samples_per_axis``² stratified rays per pixel."""
+    origins, directions = make_rays(width, samples_per_axis, use_mitsuba)
+    rays64 = tv.Rays(torch.from_numpy(origins).to(device), torch.from_numpy(directions).to(device))
+    bounds64 = torch.tensor(BOUNDS, dtype=torch.float64, device=device)
+    grid64 = tv.DenseGrid(torch.from_numpy(density).to(device), bounds64,
+                          albedo=torch.tensor(ALBEDO, dtype=torch.float64, device=device))
+    return reference(grid64, rays64, step, tv_light(light_spec, torch.float64, device), tv.HenyeyGreenstein(G),
+                     args.ref_max_samples, device, f"pixel integral ({samples_per_axis}×{samples_per_axis} rays/pixel)")
+
+
+# --------------------------------------------------------------------------- Mitsuba
+
+
+def bench_mitsuba(density, light_spec, width, spps, ref, ref_label):
+    """Mitsuba at each spp, two seeds: time, RMSE against ``ref`` (or None), two-seed noise; fits."""
+    cam = camera(width)
+    ref_rms = float(np.sqrt(np.mean(ref**2)))
+    rows = []
+    for spp in spps:
+        images, times = [], []
+        for seed in (0, 1):
+            t0 = time.perf_counter()
+            image = mitsuba_reference.render_single_scattering(density, BOUNDS, ALBEDO, light_spec, G, cam, spp,
+                                                               seed=seed)
+            times.append(time.perf_counter() - t0)
+            images.append(image.mean(axis=2))  # grey scene: the three channels are equal
+        noise = float(np.sqrt(np.mean((images[0] - images[1]) ** 2) / 2) / ref_rms)
+        err = float(np.sqrt(np.mean([rel_rmse(im, ref) ** 2 for im in images])))
+        rows.append(dict(spp=spp, t=statistics.median(times), times=times, noise=noise, err=err))
+        print(f"  mitsuba {width}×{width} spp {spp:6d}: {statistics.median(times):7.2f} s  "
+              f"noise {noise:.2e}  RMSE vs {ref_label} {err:.2e}", flush=True)
+    spp = np.array([r["spp"] for r in rows], dtype=np.float64)
+    noise = np.array([r["noise"] for r in rows])
+    err = np.array([r["err"] for r in rows])
+    t = np.array([r["t"] for r in rows])
+    c_noise = float(np.sqrt(np.mean(noise**2 * spp)))  # noise = c / sqrt(spp)
+    c_err = float(np.sqrt(np.mean(err**2 * spp)))
+    if len(rows) >= 2:
+        slope, intercept = np.polyfit(spp, t, 1, w=1.0 / np.maximum(t, 1e-9))  # relative residuals
+    else:
+        slope, intercept = t[0] / spp[0], 0.0
+    slope = max(float(slope), 1e-12)
+    intercept = max(float(intercept), 0.0)
+    spp_target = (c_noise / TARGET) ** 2
+    # Beyond noise: what of the RMSE against the reference the noise does not explain, at the largest spp.
+    beyond = math.sqrt(max(0.0, err[-1] ** 2 - noise[-1] ** 2))
+    return dict(rows=rows, c_noise=c_noise, c_err=c_err, slope=slope, intercept=intercept, spp_target=spp_target,
+                t_target=intercept + slope * spp_target, extrapolated=spp_target > spp.max(),
+                beyond_noise=beyond, ref_label=ref_label)
+
+
+# --------------------------------------------------------------------------- output
+
+
+def torchvol_source() -> str:
+    """Where torchvol was imported from, with its git commit and whether its files differ from it."""
+    where = Path(tv.__file__).resolve().parent
+    try:
+        git = ["git", "-C", str(where)]
+        commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
+        dirty = subprocess.run(git + ["status", "--porcelain", "--", "."], capture_output=True, text=True, check=True)
+        return f"{where}, git {commit.stdout.strip()}{' + uncommitted changes' if dirty.stdout.strip() else ''}"
+    except (OSError, subprocess.CalledProcessError):
+        return str(where)
+
+
+def machine_info(device, threads, mitsuba_line):
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return [
+        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
+        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
+                              else f" ({cpu}, {os.cpu_count()} cores)"),
+        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
+        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
+        mitsuba_line,
+    ]
+
+
+def image_section(title, res, mit, pix, n_spp_axis):
+    """Markdown lines of one image: summary, sweep table, time-to-1 % table, Mitsuba table."""
+    to = res["to_target"]
+    plain_t = to["plain"]["t"]
+    tv_keys = [k for k, _ in res["methods"] if k != "plain"]
+    finite = [k for k in tv_keys if math.isfinite(to[k]["t"])]
+    best = min(finite, key=lambda k: to[k]["t"]) if finite else None
+    lines = [f"### {title}", ""]
+    summary = f"**time to 1 % RMSE: plain {fmt_s(plain_t)} s"
+    if best is not None:
+        summary += f", torchvol {fmt_s(to[best]['t'])} s ({best}: speed-up {fmt_x(plain_t / to[best]['t'])})"
+    else:
+        summary += ", torchvol: not reached"
+    floor_t = to["camera only"]["t"]
+    summary += f"; camera pass alone {fmt_s(floor_t)} s (speed-up ceiling {fmt_x(plain_t / floor_t)})"
+    if mit is not None:
+        summary += (f", Mitsuba {fmt_s(mit['t_target'])} s"
+                    f"{' (extrapolated)' if mit['extrapolated'] else ''}"
+                    f" ({fmt_x(mit['t_target'] / plain_t)} the plain march's)")
+    lines += [summary + "**", ""]
+    lines += [
+        f"Reference: the same {res['n_rays']} rays, float64 exact shadows at step {step_label(res['ref_step'])}, no "
+        f"early termination ({res['t_ref']:.0f} s with its check at {step_label(2 * res['ref_step'])}); "
+        f"|R(2h) − R(h)| = {res['ref_diff']:.1e}, estimated own error {res['ref_err']:.1e}.",
+        "",
+        "| method | step | shadows | lookups/ray | fwd ms median (min) | light volume build ms (1st run) | rel RMSE |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for key in [k for k, _ in res["methods"]] + ["camera only"]:
+        for r in (r for r in res["rows"] if r["method"] == key):
+            err = "(n/a)" if key == "camera only" else f"{r['err']:.2e}"
+            lines.append(f"| {key} | {step_label(r['step'])} | {r['shadow']} | {r['lookups']:.0f} | "
+                         f"{fmt_ms(r['t'])} ({fmt_ms(r['t_min'])}) | {fmt_ms(r['t_volume'])} | {err} |")
+    lines += ["", "| method | time to 1 % (s) | how | fastest config ≤ 1 % | speed-up vs plain at 1 % |",
+              "|---|---:|---|---|---:|"]
+    for key in [k for k, _ in res["methods"]] + ["camera only"]:
+        b = to[key]["best"]
+        fastest = "—" if b is None else f"{step_label(b['step'])}: {fmt_ms(b['t'])} ms, {b['err']:.1e}"
+        speedup = plain_t / to[key]["t"] if math.isfinite(to[key]["t"]) and math.isfinite(plain_t) else math.nan
+        label = "camera pass alone (floor)" if key == "camera only" else key
+        lines.append(f"| {label} | {fmt_s(to[key]['t'])} | {to[key]['how']} | {fastest} | "
+                     f"{'1×' if key == 'plain' else fmt_x(speedup)} |")
+    lines += ["", "*camera pass alone*: the same camera march (skipping + early termination) with no lights through "
+              "an emitting copy of the medium, timed at the steps of *exact* and paired with exact shadows' error "
+              "there: the time any shadow strategy would need at the camera step where exact shadows reach 1 % if "
+              "its shadows were free and exact (its speed-up is the most any shadow method can gain at this "
+              "camera cost)."]
+    if mit is not None:
+        lines += [""]
+        if pix is not None:
+            lines += [
+                f"Mitsuba against the pixel-integral reference (torchvol float64, exact shadows, {n_spp_axis}×"
+                f"{n_spp_axis} stratified rays per pixel at step {step_label(pix['step'])}, {pix['t']:.0f} s; "
+                f"estimated pixel-quadrature error {pix['quad_err']:.1e}; step error ≈ {pix['step_err']:.1e}, the change of "
+                f"the {pix['base']}-ray image from step {step_label(pix['step'])} to {step_label(pix['step'] / 2)}). "
+                f"torchvol's {pix['base']}-ray converged image differs from it by {pix['tv_vs_pixel']:.1e} "
+                "(the pixel quadrature of its rays: a floor for its error against Mitsuba's pixel values, not "
+                "counted above).",
+                "",
+            ]
+        lines += [
+            f"| Mitsuba spp | time s (median of 2 seeds) | rel RMSE vs {mit['ref_label']} | noise (2 seeds) |",
+            "|---:|---:|---:|---:|",
+        ]
+        for r in mit["rows"]:
+            lines.append(f"| {r['spp']} | {r['t']:.3g} | {r['err']:.2e} | {r['noise']:.2e} |")
+        lines += [
+            "",
+            f"Fits: noise = {mit['c_noise']:.3f} / √spp (RMSE vs reference: {mit['c_err']:.3f} / √spp); time = "
+            f"{mit['intercept']:.3f} s + {mit['slope'] * 1e3:.3f} ms × spp. 1 % noise at spp ≈ "
+            f"{mit['spp_target']:.0f} → {fmt_s(mit['t_target'])} s"
+            f"{' (extrapolated beyond spp ' + str(mit['rows'][-1]['spp']) + ')' if mit['extrapolated'] else ''}. "
+            f"RMSE against the reference not explained by the noise at spp {mit['rows'][-1]['spp']}: "
+            f"{mit['beyond_noise']:.1e}.",
+        ]
+    lines.append("")
+    return lines
+
+
+def plot(path, panels, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_cols = 2 if len(panels) > 1 else 1
+    n_rows = -(-len(panels) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(6.2 * n_cols, 4.8 * n_rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (name, res, mit) in zip(axes.flat, panels):
+        for i, (key, _) in enumerate(res["methods"]):
+            rows = [r for r in res["rows"] if r["method"] == key]
+            style = dict(color="k", lw=2) if key == "plain" else dict(color=f"C{i}")
+            ax.loglog([r["t"] for r in rows], [r["err"] for r in rows], "o-", ms=4, label=key, **style)
+            for r in rows:
+                ax.annotate(f"{round(BOX / r['step'])}", (r["t"], r["err"]), textcoords="offset points",
+                            xytext=(3, 3), fontsize=6, color=style["color"])
+        floor = [r for r in res["rows"] if r["method"] == "camera only"]
+        ax.loglog([r["t"] for r in floor], [r["err"] for r in floor], "^:", color="k", ms=3, lw=1,
+                  label="camera pass alone (at exact's error)")
+        if mit is not None:
+            t = [r["t"] for r in mit["rows"]]
+            ax.loglog(t, [r["noise"] for r in mit["rows"]], "s--", color="gray", ms=4, label="Mitsuba (noise)")
+            ax.loglog(t, [r["err"] for r in mit["rows"]], "x", color="gray", label=f"Mitsuba vs {mit['ref_label']}")
+            spp = np.geomspace(mit["rows"][0]["spp"], max(mit["spp_target"], mit["rows"][-1]["spp"]), 50)
+            ax.loglog(mit["intercept"] + mit["slope"] * spp, mit["c_noise"] / np.sqrt(spp), ":", color="gray",
+                      lw=1, label="Mitsuba fit c/√spp")
+        ax.axhline(TARGET, color="r", lw=0.8, ls="--", label="1 %")
+        ax.axhline(res["ref_err"], color="gray", lw=0.8, ls=":", label="reference error (est.)")
+        ax.set_xlabel("time [s] (torchvol: forward; Mitsuba: render)")
+        ax.set_ylabel("relative RMSE")
+        ax.set_title(name, fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=6, loc="upper right")
+    fig.suptitle(title + "  (labels: step = 2/n)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="32³ grid, 20×20 × 2×2 and 64×64 × 1 images, coarse reference: a smoke run (< 2 minutes)")
+    parser.add_argument("--device", default="cpu", help="torch device of the torchvol renders (Mitsuba: CPU)")
+    parser.add_argument("--skip-mitsuba", action="store_true", help="leave Mitsuba out")
+    parser.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    parser.add_argument("--sizes", nargs="+", choices=["small", "large"], default=["small", "large"],
+                        help="small: 40×40 × 3×3 rays (quick 20×20 × 2×2); large: 256×256 × 1 ray (quick 64×64)")
+    parser.add_argument("--grid", type=int, help="density grid resolution (default 64, quick 32)")
+    parser.add_argument("--steps", type=int, nargs="+",
+                        help="steps swept, as divisions of the box side 2 (default 8 12 16 24 32 48 64 96 128 192 256; "
+                             "quick 8 12 16 24 32 48 64)")
+    parser.add_argument("--spacings", type=int, nargs="+", default=[32, 128],
+                        help="fixed light-volume spacings 2/m (default 32 128)")
+    parser.add_argument("--ref-steps", type=int, help="reference step 2/n (default 256, quick 128)")
+    parser.add_argument("--stop-error", type=float, help="a method's sweep ends at the first step with an error at "
+                                                         "most this (default 0.004, quick 0.005)")
+    parser.add_argument("--max-config-s", type=float, default=30.0,
+                        help="a method's sweep ends after a step whose first run takes longer (default 30)")
+    parser.add_argument("--spp", type=int, nargs="+", help="Mitsuba spp, small image (default 4 16 64 256 1024; "
+                                                           "quick 4 16 64)")
+    parser.add_argument("--spp-large", type=int, nargs="+", help="Mitsuba spp, large image (default 1 4 16; quick 1 4)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch.set_num_threads, also drjit's thread count for Mitsuba (default: torch's choice)")
+    parser.add_argument("--repeats", type=int, help="timed rounds after the untimed first run (default 3, quick 2)")
+    parser.add_argument("--ref-max-samples", type=int, default=1 << 20, help="max_samples of the float64 references")
+    parser.add_argument("--out-dir", default=None,
+                        help="where to write scattering.md / .png (default benchmarks/results; quick: a temp dir)")
+    args = parser.parse_args()
+
+    t_start = time.perf_counter()
+    quick = args.quick
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    threads = torch.get_num_threads()
+    device = torch.device(args.device)
+    n_grid = args.grid or (32 if quick else 64)
+    steps = args.steps or ([8, 12, 16, 24, 32, 48, 64] if quick else [8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256])
+    steps = sorted(set(steps))
+    args.ref_steps = args.ref_steps or (128 if quick else 256)
+    args.stop_error = args.stop_error or (0.005 if quick else 0.004)
+    args.repeats = args.repeats or (2 if quick else 3)
+    spps = args.spp or ([4, 16, 64] if quick else [4, 16, 64, 256, 1024])
+    spps_large = args.spp_large or ([1, 4] if quick else [1, 4, 16])
+    sizes = {"small": (20, 2) if quick else (40, 3), "large": (64, 1) if quick else (256, 1)}
+    pixel_axis = 4 if quick else 6  # rays per pixel axis of the pixel-integral reference (small image)
+    out_dir = Path(args.out_dir) if args.out_dir else (
+        Path(tempfile.gettempdir()) / "torchvol_bench_scattering_quick" if quick else RESULTS)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    use_mitsuba = (not args.skip_mitsuba) and mitsuba_reference is not None and mitsuba_reference.available()
+    if use_mitsuba:
+        import drjit
+        import mitsuba
+
+        mitsuba_reference._mitsuba()
+        drjit.set_thread_count(threads)
+        mitsuba_line = (f"mitsuba {mitsuba.__version__} (drjit {drjit.__version__}), variant "
+                        f"{mitsuba.variant()}, drjit threads {drjit.thread_count()}")
+    else:
+        why = "--skip-mitsuba" if args.skip_mitsuba else "not installed"
+        mitsuba_line = f"mitsuba: not used ({why}); camera rays from the numpy twin of Mitsuba's sensor"
+    info = machine_info(device, threads, mitsuba_line)
+    load = os.getloadavg()[0]
+    if device.type == "cpu" and threads > 1 and load > (os.cpu_count() or 1) - 0.5:
+        warning = (f"WARNING: load average {load:.1f} with {os.cpu_count()} cores and {threads} torch threads: "
+                   "multi-threaded timings on a busy machine stall at every parallel region; use --threads 1 or a "
+                   "quiet machine")
+        print(warning, file=sys.stderr)
+        info.append(warning)
+    command = "python benchmarks/bench_scattering.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
+    print("\n".join(info), flush=True)
+
+    density = density_field(n_grid)
+    empty = float((density == 0).mean())
+    print(f"density {n_grid}³: max {density.max():.2f}, mean {density.mean():.3f}, {100 * empty:.0f} % of cells "
+          "exactly 0", flush=True)
+
+    results = {}  # (scene, size) -> (res, mit, pix)
+    for scene in args.scenes:
+        light_spec = SCENES[scene]
+        for size in args.sizes:
+            width, per_axis = sizes[size]
+            print(f"\n== {scene}: {width}×{width} pixels × {per_axis}×{per_axis} rays", flush=True)
+            t0 = time.perf_counter()
+            rays_np = make_rays(width, per_axis, use_mitsuba)
+            res = bench_torchvol(scene, density, light_spec, rays_np, args, device, steps)
+            mit = pix = None
+            if use_mitsuba:
+                if size == "small":
+                    pix_step = 2 * res["ref_step"]
+                    pixel_ref, t_pix = pixel_reference(density, light_spec, width, pixel_axis, pix_step, use_mitsuba,
+                                                       args, device)
+                    # The 3×3 (2×2) image at the same step: pixel quadrature O(1/n²) -> error of the finer one.
+                    base, fine = per_axis**2, pixel_axis**2
+                    quad_err = rel_rmse(res["ref_coarse"], pixel_ref) * base / (fine - base)
+                    pix = dict(step=pix_step, t=t_pix, quad_err=quad_err, step_err=res["ref_diff"], base=base,
+                               tv_vs_pixel=rel_rmse(res["ref"], pixel_ref))
+                    mit = bench_mitsuba(density, light_spec, width, spps, pixel_ref, "pixel-integral ref")
+                else:
+                    mit = bench_mitsuba(density, light_spec, width, spps_large, res["ref"],
+                                        "1-ray ref (not a pixel integral)")
+            results[(scene, size)] = (res, mit, pix)
+            print(f"  ({scene} {size}: {time.perf_counter() - t0:.0f} s)", flush=True)
+
+    total = time.perf_counter() - t_start
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    md = ["# Single scattering: time against error", ""]
+    md += [f"- {line}" for line in info]
+    md += [
+        f"- reproduce: `{command}` (from the repository root); total wall time {total:.0f} s, peak RSS "
+        f"{peak_mb:.0f} MB",
+        f"- scene: {n_grid}³ lumpy σ_t (peak {PEAK_DENSITY:g}, mean {density.mean():.2f}, {100 * empty:.0f} % of "
+        f"cells exactly 0) in the box {BOUNDS}, albedo {ALBEDO}, Henyey–Greenstein g = {G}; camera "
+        f"{CAMERA['origin']} → {CAMERA['target']}, horizontal fov {CAMERA['fov']:g}°; lights: "
+        + "; ".join(f"{k} {v}" for k, v in SCENES.items() if k in args.scenes),
+        "- camera rays: " + ("Mitsuba's sensor (`mitsuba_reference.camera_rays`)" if use_mitsuba else
+                             "numpy twin of Mitsuba's sensor (Mitsuba not used)")
+        + "; a pixel's value is the mean of its rays (stratified film positions)",
+        "- torchvol: float32, forward under torch.no_grad, default max_samples; step h = camera step = shadow "
+        "step, 2/n of the box's longest side; methods: plain = `shadow='exact', skip_empty=False, "
+        "stop_transmittance=0`; exact = `shadow='exact'` (skipping + early termination 1e-5); auto = "
+        "`shadow='auto'` (default spacing); vol=h = `shadow='volume', light_volume_spacing=h`; vol 2/m = fixed "
+        "spacing. 'shadows' is what the render used (for volumes: the lattice, nodes along u × v × depth); "
+        "lookups/ray = density lookups (camera + shadow + light volume) per camera ray",
+        f"- a method's sweep runs from coarse to fine and ends at the first step with rel RMSE ≤ {args.stop_error:g}, "
+        f"when its error stops falling (< 15 % drop below 3 %), or after a first run > {args.max_config_s:g} s",
+        f"- times: median (min) of {args.repeats} timed rounds over all configs of an image, after an untimed "
+        "first run of each (which gives its error and lookups); speed-ups are ratios within one run",
+        "- rel RMSE = RMS(image − ref) / RMS(ref) over all pixels; torchvol is measured against its own converged "
+        "render of the same rays (see each image), Mitsuba against a pixel-integral reference (small image) or "
+        "its two-seed noise (Mitsuba is unbiased: its error against the exact pixel values is its noise)",
+        "- time to 1 %: log-log interpolation between the two steps that bracket 1 % (torchvol), "
+        "t0 + a·(c/0.01)² from the fits noise = c/√spp and time = t0 + a·spp (Mitsuba)",
+        "",
+    ]
+    md += ["## Summary", ""]
+    for (scene, size), (res, mit, pix) in results.items():
+        width, per_axis = sizes[size]
+        to = res["to_target"]
+        plain_t = to["plain"]["t"]
+        finite = [k for k, _ in res["methods"] if k != "plain" and math.isfinite(to[k]["t"])]
+        best = min(finite, key=lambda k: to[k]["t"]) if finite else None
+        rpp = per_axis * per_axis
+        line = (f"- {scene}, {width}×{width} × {rpp} ray{'s' if rpp > 1 else ''}/pixel: time to 1 % RMSE: plain "
+                f"{fmt_s(plain_t)} s")
+        if best:
+            line += f", torchvol {fmt_s(to[best]['t'])} s ({best}: speed-up {fmt_x(plain_t / to[best]['t'])})"
+        floor_t = to["camera only"]["t"]
+        line += f" [camera pass alone: {fmt_s(floor_t)} s, speed-up ceiling {fmt_x(plain_t / floor_t)}]"
+        if mit is not None:
+            line += (f", Mitsuba {fmt_s(mit['t_target'])} s{' (extrapolated)' if mit['extrapolated'] else ''}")
+        md.append(line)
+    md.append("")
+    md += ["## Results", ""]
+    for (scene, size), (res, mit, pix) in results.items():
+        width, per_axis = sizes[size]
+        md += image_section(f"{scene} light, {width}×{width} pixels × {per_axis}×{per_axis} rays", res, mit, pix,
+                            pixel_axis)
+    text = "\n".join(md) + "\n"
+    print()
+    print(text)
+    md_path = out_dir / "scattering.md"
+    md_path.write_text(text)
+    try:
+        panels = [(f"{scene}, {sizes[size][0]}² × {sizes[size][1] ** 2} rays", res, mit)
+                  for (scene, size), (res, mit, _) in results.items()]
+        plot(out_dir / "scattering.png", panels,
+             f"torchvol single scattering vs Mitsuba 3: {n_grid}³ grid, float32, {device}, "
+             f"{threads} thread{'s' if threads > 1 else ''}")
+        print(f"wrote {md_path} and {out_dir / 'scattering.png'}")
+    except ImportError:
+        print(f"wrote {md_path} (matplotlib not installed: no plot)")
+    print(f"total wall time {time.perf_counter() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

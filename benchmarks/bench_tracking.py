@@ -1,0 +1,812 @@
+"""Empty-space skipping, early termination and transmittance estimators: time against work and error.
+
+Three parts:
+
+1. **Skipping at the same step, the same answer.** On a sparse scene (a few
+   compact blobs: a few % of the coarse cells occupied) and a dense one (the
+   smooth medium of ``bench_quadrature.py``, density > 0 everywhere), both
+   128³ with 3-channel emission, seen by one 256×256 pinhole camera at
+   distance 3, step 2/256: forward (``torch.no_grad``) and forward+backward
+   (density and emission leaves, loss = radiance.sum()) times of
+
+   * the full march (``skip_empty=False, stop_transmittance=0``: every step looked up),
+   * skipping only (``skip_empty=True, stop_transmittance=0``),
+   * skipping + early termination (the defaults; a MajorantGrid built in each call),
+   * the same with a prebuilt MajorantGrid passed as ``majorant`` (a training
+     loop that rebuilds it every N steps),
+
+   with the speed-up over the full march, field lookups per ray, and the max
+   abs difference of radiance / transmittance / gradients against the full
+   march (skipping only must give the same numbers; early termination is
+   checked against its bound ``stop * (background + ∫ L_e ds)`` per ray).
+   The interval walk (``occupied_intervals``) and the MajorantGrid build are
+   also timed alone.
+2. **Occupancy sweep.** A textured ball of growing radius (1 % ... 100 % of the
+   coarse cells occupied): forward time of skipping and of the full march,
+   lookups per ray, interval-walk time.
+3. **Transmittance estimators.** A heterogeneous 64³ medium with empty regions,
+   a few thousand random rays through it; reference T by float64 quadrature at
+   a very fine step. Quadrature at steps 2/16 ... 2/256, and ratio / residual
+   ratio / delta tracking averaged over n = 1, 4, 16, 64 independent estimates
+   per ray (the rays repeated n times in one call): time, RMSE, mean error,
+   density lookups per ray.
+
+Timing follows ``bench_quadrature.py``: median (and min) of several repeats,
+taken in rounds over all configs of a part after a warm-up round, all ratios
+taken within one run. Writes
+``benchmarks/results/tracking.md``, ``tracking_estimators.png`` and
+``tracking_occupancy.png`` (``--quick`` writes to a temporary directory
+unless ``--out-dir`` is given, so a smoke run leaves the results alone).
+
+Usage::
+
+    python benchmarks/bench_tracking.py            # full: 128³ grids, 256×256 rays (several minutes on 2 cores)
+    python benchmarks/bench_tracking.py --quick    # 32³ grids, 64×64 rays (< 1 minute)
+    python benchmarks/bench_tracking.py --device cuda
+"""
+import argparse
+import math
+import os
+import platform
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+import torchvol as tv
+from torchvol.ops import occupied_intervals, ray_box_intersect
+
+RESULTS = Path(__file__).resolve().parent / "results"
+BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+BACKGROUND = 1.0
+
+FULL = dict(skip_empty=False, stop_transmittance=0.0)
+SKIP = dict(skip_empty=True, stop_transmittance=0.0)
+SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE)
+
+
+# --------------------------------------------------------------------------- scenes
+# make_fields and make_rays are copies of those of bench_quadrature.py (commit c85163c), so that the
+# dense scene and the camera are the same there and here; copied rather than imported, as that script
+# is edited on its own schedule.
+
+
+def make_fields(n: int, device) -> tuple:
+    """Smooth heterogeneous density `(n, n, n)` (max ~10) and nonnegative emission `(3, n, n, n)`, float32."""
+    dt = torch.float64
+    c = (torch.arange(n, dtype=dt, device=device) + 0.5) * (2.0 / n) - 1.0  # cell centres in [-1, 1]
+    z, y, x = torch.meshgrid(c, c, c, indexing="ij")  # density[k, j, i] is at (x_i, y_j, z_k)
+    gen = torch.Generator().manual_seed(1234)
+
+    def uniform(lo, hi, *shape):
+        return (lo + (hi - lo) * torch.rand(*shape, generator=gen, dtype=dt)).tolist()
+
+    # Low-frequency sinusoidal texture in [0.2, 1.8].
+    density = 1.0 + 0.8 * torch.sin(1.5 * math.pi * x + 0.4) * torch.cos(1.2 * math.pi * y + 0.3) * torch.sin(
+        1.3 * math.pi * z + 0.7
+    )
+    # Gaussian blobs.
+    centres = torch.tensor(uniform(-0.6, 0.6, 8, 3), dtype=dt)
+    for (cx, cy, cz), s, a in zip(centres.tolist(), uniform(0.12, 0.3, 8), uniform(2.0, 6.0, 8)):
+        density = density + a * torch.exp(-((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / (2 * s * s))
+    density = density * (10.0 / float(density.max()))  # peak density 10 per unit length
+
+    emission = []
+    for ch in range(3):
+        fx, fy, fz, ph = uniform(0.5, 1.5, 4)
+        wave = 0.5 * (1 + torch.sin(math.pi * (fx * x + ph)) * torch.cos(math.pi * (fy * y - ph)) * torch.cos(math.pi * fz * z))
+        (ex, ey, ez), = uniform(-0.5, 0.5, 1, 3)
+        blob = torch.exp(-((x - ex) ** 2 + (y - ey) ** 2 + (z - ez) ** 2) / (2 * 0.3**2))
+        emission.append(1.5 * wave + 4.0 * blob)
+    emission = torch.stack(emission)
+    return density.float().contiguous(), emission.float().contiguous()
+
+
+def make_rays(width: int, device, dtype=torch.float32) -> tv.Rays:
+    """One pinhole camera at distance 3 from the centre, off-axis, whose view covers the box (~35 % of rays hit it)."""
+    dt = torch.float64
+    eye = torch.tensor([1.4, -1.1, -2.4], dtype=dt)
+    eye = eye * (3.0 / eye.norm())
+    forward = -eye / eye.norm()
+    up = torch.tensor([0.0, 1.0, 0.0], dtype=dt)
+    down = -(up - (up @ forward) * forward)
+    down = down / down.norm()  # camera y (OpenCV: down)
+    right = torch.linalg.cross(down, forward)  # camera x, so that x × y = z
+    cam_to_world = torch.eye(4, dtype=dt)
+    cam_to_world[:3, 0], cam_to_world[:3, 1], cam_to_world[:3, 2], cam_to_world[:3, 3] = right, down, forward, eye
+    f = (width / 2) / 0.70  # tan(half fov) = 0.70 frames the whole box with a small margin
+    K = torch.tensor([[f, 0, width / 2], [0, f, width / 2], [0, 0, 1]], dtype=dt)
+    return tv.rays_from_pinhole(K.to(device, dtype), cam_to_world.to(device, dtype), width, width)
+
+
+def _centres(n: int, device):
+    c = (torch.arange(n, dtype=torch.float64, device=device) + 0.5) * (2.0 / n) - 1.0
+    z, y, x = torch.meshgrid(c, c, c, indexing="ij")  # field[k, j, i] is at (x_i, y_j, z_k)
+    return x, y, z
+
+
+def sparse_fields(n: int, device, n_blobs: int = 10, seed: int = 7) -> tuple:
+    """A few compact blobs (exactly 0 outside radius R in [0.08, 0.2]) of peak density 50–400 (some opaque), emission on the same support."""
+    x, y, z = _centres(n, device)
+    gen = torch.Generator().manual_seed(seed)
+
+    def uniform(lo, hi, *shape):
+        return (lo + (hi - lo) * torch.rand(*shape, generator=gen, dtype=torch.float64)).tolist()
+
+    density = torch.zeros_like(x)
+    emission = torch.zeros(3, *x.shape, dtype=torch.float64, device=device)
+    for (cx, cy, cz), radius, peak, colour in zip(
+        uniform(-0.7, 0.7, n_blobs, 3), uniform(0.08, 0.2, n_blobs), uniform(50.0, 400.0, n_blobs),
+        uniform(0.5, 5.0, n_blobs, 3),
+    ):
+        r2 = ((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / radius**2
+        bump = (1.0 - r2).clamp_min(0.0) ** 2  # C¹, compact support
+        density = density + peak * bump
+        for ch in range(3):
+            emission[ch] += colour[ch] * bump
+    return density.float().contiguous(), emission.float().contiguous()
+
+
+def ball_fields(n: int, radius: float, device) -> tuple:
+    """A textured ball of the given radius (density ~1, exactly 0 outside), emission on the same support."""
+    x, y, z = _centres(n, device)
+    r = torch.sqrt(x**2 + y**2 + z**2)
+    ramp = ((radius - r) / 0.05).clamp(0.0, 1.0)
+    texture = 1.0 + 0.3 * torch.sin(3 * x + 0.2) * torch.cos(2 * y - 0.4) * torch.sin(2.5 * z + 0.9)
+    density = ramp * texture
+    emission = torch.stack([ramp * (0.5 + 0.5 * torch.sin(2 * x + k)) for k in range(3)])
+    return density.float().contiguous(), emission.float().contiguous()
+
+
+def estimator_density(n: int, device) -> torch.Tensor:
+    """The smooth medium of ``make_fields`` at peak 3, zeroed smoothly in a ball and in a slab (float32)."""
+    density, _ = make_fields(n, device)
+    x, y, z = _centres(n, device)
+
+    def smoothstep(t):
+        t = t.clamp(0.0, 1.0)
+        return t * t * (3 - 2 * t)
+
+    hole = smoothstep((torch.sqrt((x - 0.35) ** 2 + (y - 0.3) ** 2 + (z + 0.25) ** 2) - 0.35) / 0.15)
+    slab = smoothstep((x + 0.55) / 0.2)
+    return (density.double() * 0.3 * hole * slab).float().contiguous()
+
+
+def random_rays(n: int, device, dtype=torch.float32, seed: int = 11) -> tv.Rays:
+    """Rays from random points at distance 3 towards random points of [-0.8, 0.8]³ (all hit the box)."""
+    gen = torch.Generator().manual_seed(seed)
+    origins = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    origins = 3.0 * origins / origins.norm(dim=1, keepdim=True)
+    targets = (torch.rand(n, 3, generator=gen, dtype=torch.float64) * 2 - 1) * 0.8
+    return tv.Rays(origins.to(device, dtype), (targets - origins).to(device, dtype))
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class CountingGrid(tv.DenseGrid):
+    """A DenseGrid that counts the points its sampler is asked for (= field lookups)."""
+
+    def sampler(self, emission: bool = True):
+        inner = super().sampler(emission)
+
+        def sample(points):
+            self.lookups += points.shape[0]
+            return inner(points)
+
+        self.lookups = 0
+        return sample
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_rounds(jobs: dict, device, repeats: int, label: str) -> dict:
+    """{key: (median, min)} wall times (s) of the callables in ``jobs``.
+
+    As in bench_quadrature.py: one warm-up round over all jobs, then ``repeats``
+    timed rounds, the order alternating, so that a slow spell of a shared
+    machine spreads over every job instead of skewing a few.
+    """
+    keys = list(jobs)
+    times = {k: [] for k in keys}
+    t0 = time.perf_counter()
+    for rnd in range(repeats + 1):
+        for k in (keys if rnd % 2 == 0 else keys[::-1]):
+            sync(device)
+            t1 = time.perf_counter()
+            jobs[k]()
+            sync(device)
+            if rnd:
+                times[k].append(time.perf_counter() - t1)
+        print(f"  {label}: timing round {rnd}{' (warm-up)' if rnd == 0 else ''} done at "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return {k: (statistics.median(v), min(v)) for k, v in times.items()}
+
+
+def step_label(step: float, box: float = 2.0) -> str:
+    n = box / step
+    return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
+
+
+def torchvol_source() -> str:
+    """Where torchvol was imported from, with its git commit and whether its files differ from it."""
+    where = Path(tv.__file__).resolve().parent
+    try:
+        git = ["git", "-C", str(where)]
+        commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
+        dirty = subprocess.run(git + ["status", "--porcelain", "--", "."], capture_output=True, text=True, check=True)
+        return f"{where}, git {commit.stdout.strip()}{' + uncommitted changes' if dirty.stdout.strip() else ''}"
+    except (OSError, subprocess.CalledProcessError):
+        return str(where)
+
+
+def fwd(grid, rays, step, **kw):
+    with torch.no_grad():
+        return tv.render(grid, rays, step, background=BACKGROUND, **kw)
+
+
+def fwd_bwd(density, emission, rays, step, **kw):
+    density.grad = emission.grad = None
+    grid = tv.DenseGrid(density, BOUNDS, emission=emission, validate=False)
+    out = tv.render(grid, rays, step, background=BACKGROUND, **kw)
+    out.radiance.sum().backward()
+    return out
+
+
+def lookups_per_hit_ray(grid, rays, step, hit_count, **kw):
+    """(forward output, field lookups per ray that hits the box), counted at the sampler."""
+    counting = CountingGrid(grid.density, BOUNDS, emission=grid.emission)
+    out = fwd(counting, rays, step, **kw)
+    return out, counting.lookups / max(hit_count, 1)
+
+
+def interval_walk(grid, rays, step, settings, majorant):
+    """A function running only the placement of the kept intervals (clip + occupied_intervals), or None.
+
+    Uses torchvol.render._tracking_grids (private) to get the same pooled grids as render;
+    with a prebuilt majorant, so the MajorantGrid build is not included.
+    """
+    try:
+        from torchvol.render import _tracking_grids
+    except ImportError:
+        return None
+    origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+
+    def run():
+        t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+        path = (t_far - t_near).clamp_min(0.0)
+        occ, mn, lo, inv_cell, margin, stop = _tracking_grids(
+            grid, step, settings["skip_empty"], settings["stop_transmittance"], majorant
+        )
+        return occupied_intervals(origins, directions, t_near, path, occ, mn, lo, inv_cell, step, margin, stop)
+
+    try:
+        run()
+    except Exception as error:  # private API changed: leave the column empty
+        print(f"  (interval walk not timed: {type(error).__name__}: {error})", file=sys.stderr)
+        return None
+    return run
+
+
+def hit_mask(rays, bounds):
+    t_near, t_far = ray_box_intersect(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), bounds)
+    return t_far > t_near, (t_far - t_near).clamp_min(0.0)
+
+
+def fmt_ms(t):
+    return "—" if t is None or not math.isfinite(t) else (f"{t * 1e3:.0f}" if t >= 0.0995 else f"{t * 1e3:.1f}")
+
+
+def fmt_ms_min(t, t_min):
+    return f"{fmt_ms(t)} ({fmt_ms(t_min)})"
+
+
+def fmt_e(x):
+    return "—" if x is None or not math.isfinite(x) else f"{x:.1e}"
+
+
+# --------------------------------------------------------------------------- part 1
+
+
+CONFIGS = [
+    ("full march", FULL, False),
+    ("skipping", SKIP, False),
+    ("skipping + early termination", SKIP_ET, False),
+    ("skipping + early termination, majorant reused", SKIP_ET, True),
+]
+
+
+def bench_scenes(scenes, rays, step, device, repeats):
+    """Part 1 for each (name, density, emission): checks first (one counted forward and one backward per
+    config), then all timings of all scenes in rounds. Returns [(info, rows)] per scene."""
+    jobs, results = {}, []
+    for name, density, emission in scenes:
+        grid = tv.DenseGrid(density, BOUNDS, emission=emission)
+        hit, path = hit_mask(rays, grid.bounds)
+        n_hit = int(hit.sum())
+        majorant = tv.MajorantGrid(grid)
+        info = dict(name=name, occupied=majorant.occupied_fraction, n_hit=n_hit, n_rays=hit.numel(),
+                    path=float(path[hit].double().mean()))
+        # Radiance that could arrive from behind any point, unattenuated: background + ∫ L_e ds (a render
+        # with zero density, full march, same step): the early-termination bound is stop times it.
+        unattenuated = fwd(tv.DenseGrid(torch.zeros_like(density), BOUNDS, emission=emission), rays, step,
+                           **FULL).radiance.double()
+        # Cells whose value is non-zero: their gradients must not change with skipping (empty cells' may).
+        nonzero = (density > 0) | (emission.abs().amax(dim=0) > 0)
+        d_leaf = density.clone().requires_grad_(True)
+        e_leaf = emission.clone().requires_grad_(True)
+        rows, ref = [], None
+        for label, settings, reuse in CONFIGS:
+            kw = dict(settings, majorant=majorant if reuse else None)
+            out, lookups = lookups_per_hit_ray(grid, rays, step, n_hit, **kw)
+            fwd_bwd(d_leaf, e_leaf, rays, step, **kw)
+            grads = (d_leaf.grad.detach().clone(), e_leaf.grad.detach().clone())
+            row = dict(label=label, lookups=lookups, stop=settings["stop_transmittance"])
+            if ref is None:
+                ref = dict(radiance=out.radiance.double(), T=out.transmittance.double(), grads=grads)
+                info["T_min"] = float(out.transmittance.min())
+                info["n_opaque"] = int((out.transmittance < tv.DEFAULT_STOP_TRANSMITTANCE).sum())
+            d_rad = (out.radiance.double() - ref["radiance"]).abs()
+            row["d_rad"] = float(d_rad.max())
+            row["d_T"] = float((out.transmittance.double() - ref["T"]).abs().max())
+            row["d_grad"] = max(float((grads[0] - ref["grads"][0]).abs()[nonzero].max()),
+                                float((grads[1] - ref["grads"][1]).abs()[:, nonzero].max()))
+            row["grad_scale"] = max(float(ref["grads"][0].abs().max()), float(ref["grads"][1].abs().max()))
+            row["bound_ratio"] = float((d_rad / (row["stop"] * unattenuated)).max()) if row["stop"] > 0 else float("nan")
+            rows.append(row)
+            i = len(rows) - 1
+            jobs[(name, i, "fwd")] = lambda grid=grid, kw=kw: fwd(grid, rays, step, **kw)
+            jobs[(name, i, "bwd")] = lambda d=d_leaf, e=e_leaf, kw=kw: fwd_bwd(d, e, rays, step, **kw)
+            walk = interval_walk(grid, rays, step, settings, None if settings is FULL else majorant)
+            if walk is not None:
+                jobs[(name, i, "walk")] = walk
+        jobs[(name, "build")] = lambda grid=grid: tv.MajorantGrid(grid)
+        d_leaf.grad = e_leaf.grad = None
+        del ref, out, grads
+        print(f"[{name}] occupied fraction {info['occupied']:.4f} (coarse grid {tuple(majorant.occupancy.shape)}), "
+              f"{n_hit} of {hit.numel()} rays hit the box, mean path {info['path']:.3f}; full-march T min "
+              f"{info['T_min']:.1e}, {info['n_opaque']} rays with T < {tv.DEFAULT_STOP_TRANSMITTANCE:g}", flush=True)
+        for r in rows:
+            print(f"  {r['label']:47s} lookups/ray {r['lookups']:6.1f}  max|Δrad| {r['d_rad']:.1e}  max|ΔT| "
+                  f"{r['d_T']:.1e}  max|Δgrad| (non-zero cells) {r['d_grad']:.1e}  Δrad/bound {fmt_e(r['bound_ratio'])}",
+                  flush=True)
+        results.append((info, rows))
+    times = time_rounds(jobs, device, repeats, "part 1")
+    nan = (float("nan"), float("nan"))
+    for info, rows in results:
+        info["t_build"] = times[(info["name"], "build")]
+        for i, r in enumerate(rows):
+            r["t_fwd"], r["t_bwd"] = times[(info["name"], i, "fwd")], times[(info["name"], i, "bwd")]
+            r["t_walk"] = times.get((info["name"], i, "walk"), nan)
+        print(f"[{info['name']}] MajorantGrid build {fmt_ms_min(*info['t_build'])} ms")
+        for r in rows:
+            print(f"  {r['label']:47s} fwd {fmt_ms_min(*r['t_fwd'])} ms  fwd+bwd {fmt_ms_min(*r['t_bwd'])} ms  "
+                  f"walk {fmt_ms_min(*r['t_walk'])} ms", flush=True)
+    return results
+
+
+# --------------------------------------------------------------------------- part 2
+
+
+def bench_sweep(n_grid, radii, rays, step, device, repeats):
+    rows, jobs = [], {}
+    for radius in radii:
+        density, emission = ball_fields(n_grid, radius, device)
+        grid = tv.DenseGrid(density, BOUNDS, emission=emission)
+        hit, _ = hit_mask(rays, grid.bounds)
+        n_hit = int(hit.sum())
+        majorant = tv.MajorantGrid(grid)
+        row = dict(radius=radius, occupied=majorant.occupied_fraction)
+        outs = {}
+        for key, settings in (("full", FULL), ("skip", SKIP)):
+            outs[key], row[f"lookups_{key}"] = lookups_per_hit_ray(grid, rays, step, n_hit, **settings)
+            jobs[(radius, key, "fwd")] = lambda grid=grid, settings=settings: fwd(grid, rays, step, **settings)
+            walk = interval_walk(grid, rays, step, settings, majorant if key == "skip" else None)
+            if walk is not None:
+                jobs[(radius, key, "walk")] = walk
+        row["d_rad"] = float((outs["skip"].radiance - outs["full"].radiance).abs().max())
+        rows.append(row)
+        print(f"[ball r={radius:.2f}] occupied {row['occupied']:.4f}  lookups/ray full {row['lookups_full']:6.1f} "
+              f"skip {row['lookups_skip']:6.1f}  max|Δrad| {row['d_rad']:.1e}", flush=True)
+    times = time_rounds(jobs, device, repeats, "part 2")
+    nan = (float("nan"), float("nan"))
+    for row in rows:
+        for key in ("full", "skip"):
+            row[f"t_{key}"] = times[(row["radius"], key, "fwd")]
+            row[f"walk_{key}"] = times.get((row["radius"], key, "walk"), nan)
+        print(f"[ball r={row['radius']:.2f}] fwd full {fmt_ms_min(*row['t_full'])} ms, skip "
+              f"{fmt_ms_min(*row['t_skip'])} ms  (walk {fmt_ms(row['walk_full'][0])} / {fmt_ms(row['walk_skip'][0])} ms)",
+              flush=True)
+    return rows
+
+
+# --------------------------------------------------------------------------- part 3
+
+
+def bench_estimators(n_grid, n_rays, ref_div, quad_divs, counts, device, repeats):
+    density = estimator_density(n_grid, device)
+    grid = tv.DenseGrid(density, BOUNDS)
+    rays = random_rays(n_rays, device)
+    majorant = tv.MajorantGrid(grid)
+
+    # Reference: float64 midpoint at a very fine step, its error estimated from the step twice as large.
+    grid64 = tv.DenseGrid(density.double(), torch.tensor(BOUNDS, dtype=torch.float64, device=device))
+    rays64 = random_rays(n_rays, device, torch.float64)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        refs = {s: tv.transmittance(grid64, rays64, "quadrature", s, max_samples=1 << 21).double()
+                for s in (4.0 / ref_div, 2.0 / ref_div)}
+    sync(device)
+    t_ref = time.perf_counter() - t0
+    T_ref = refs[2.0 / ref_div]
+    ref_err = float((refs[4.0 / ref_div] - T_ref).pow(2).mean().sqrt()) / 3  # second order: (R(2h) - R(h)) / 3
+    tau = -torch.log(T_ref)
+    info = dict(n_grid=n_grid, n_rays=n_rays, occupied=majorant.occupied_fraction, ref_step=2.0 / ref_div,
+                ref_err=ref_err, t_ref=t_ref, T_min=float(T_ref.min()), T_mean=float(T_ref.mean()),
+                tau_mean=float(tau.mean()), tau_max=float(tau.max()))
+    print(f"[estimators] {n_grid}³ grid, occupied fraction {info['occupied']:.3f}, {n_rays} rays; T_ref mean "
+          f"{info['T_mean']:.3f}, min {info['T_min']:.2e} (τ mean {info['tau_mean']:.2f}, max {info['tau_max']:.2f}); "
+          f"reference step {step_label(info['ref_step'])} float64 in {t_ref:.1f} s, est. RMS error {ref_err:.1e}",
+          flush=True)
+    del refs, grid64, rays64
+
+    rows = []
+    jobs = {"build": lambda: tv.MajorantGrid(grid), "check": lambda: majorant.violations(grid)}
+    for div in quad_divs:
+        step = 2.0 / div
+        counting = CountingGrid(density, BOUNDS)
+        with torch.no_grad():
+            T = tv.transmittance(counting, rays, "quadrature", step, majorant=majorant)
+
+        def run(step=step):
+            with torch.no_grad():
+                return tv.transmittance(grid, rays, "quadrature", step, majorant=majorant)
+
+        rows.append(_estimator_row("quadrature", f"step {step_label(step)}", T.double(), T_ref, counting.lookups / n_rays))
+        jobs[len(rows) - 1] = run
+    for e_index, estimator in enumerate(("ratio_tracking", "residual_ratio_tracking", "delta_tracking")):
+        for n in counts:
+            repeated = tv.Rays(rays.origins.repeat(n, 1), rays.directions.repeat(n, 1), validate=False)
+            seed = 1000 * e_index + n  # a different seed per estimator and n
+
+            def run(repeated=repeated, seed=seed, estimator=estimator):
+                with torch.no_grad():
+                    return tv.transmittance(grid, repeated, estimator, majorant=majorant, seed=seed,
+                                            return_lookups=True, check_majorant=False)
+
+            estimate, lookups = run()
+            T = estimate.double().reshape(n, n_rays).mean(dim=0)
+            lookups = float(lookups.reshape(n, n_rays).sum(dim=0).double().mean())
+            rows.append(_estimator_row(estimator, f"n = {n}", T, T_ref, lookups, n=n))
+            jobs[len(rows) - 1] = run
+    times = time_rounds(jobs, device, repeats, "part 3")
+    info["t_build"], info["t_check"] = times["build"], times["check"]
+    print(f"[estimators] MajorantGrid build {fmt_ms_min(*info['t_build'])} ms, violations check "
+          f"{fmt_ms_min(*info['t_check'])} ms")
+    for i, r in enumerate(rows):
+        r["t"] = times[i]
+        print(f"  {r['estimator']:24s} {r['setting']:12s} time {fmt_ms_min(*r['t'])} ms", flush=True)
+    return info, rows
+
+
+def _estimator_row(estimator, setting, T, T_ref, lookups, n=None):
+    err = T - T_ref
+    row = dict(estimator=estimator, setting=setting, n=n, lookups=lookups,
+               rmse=float(err.pow(2).mean().sqrt()), bias=float(err.mean()),
+               se=float(err.std() / math.sqrt(err.numel())), max_err=float(err.abs().max()))
+    print(f"  {estimator:24s} {setting:12s} lookups/ray {lookups:7.1f}  RMSE {row['rmse']:.2e}  "
+          f"mean err {row['bias']:+.1e} ± {2 * row['se']:.1e}", flush=True)
+    return row
+
+
+# --------------------------------------------------------------------------- output
+
+
+def machine_info(device, threads):
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return [
+        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
+        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
+                              else f" ({cpu}, {os.cpu_count()} cores)"),
+        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
+        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
+    ]
+
+
+def plot_occupancy(path, sweep, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    frac = [r["occupied"] for r in sweep]
+    for key, label, marker in (("full", "full march", "o-"), ("skip", "skipping (stop_transmittance=0)", "s-")):
+        axes[0].plot(frac, [r[f"t_{key}"][0] * 1e3 for r in sweep], marker, label=label)
+        # The full march does the same lookups at every radius: markers only on the right.
+        axes[1].plot([r[f"lookups_{key}"] for r in sweep], [r[f"t_{key}"][0] * 1e3 for r in sweep],
+                     marker if key == "skip" else marker[0], label=label)
+    axes[0].plot(frac, [r["walk_skip"][0] * 1e3 for r in sweep], "^:", color="gray", label="of which interval walk (skipping)")
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("occupied fraction of coarse cells")
+    axes[0].set_ylabel("forward time [ms] (median)")
+    axes[0].set_title("time against occupancy")
+    axes[1].set_xlabel("field lookups per ray (rays that hit the box)")
+    axes[1].set_ylabel("forward time [ms] (median)")
+    axes[1].set_title("time against work")
+    for r in sweep:
+        axes[1].annotate(f"{100 * r['occupied']:.0f}%", (r["lookups_skip"], r["t_skip"][0] * 1e3),
+                         textcoords="offset points", xytext=(4, -10), fontsize=7)
+    for ax in axes:
+        ax.set_ylim(bottom=0)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_estimators(path, rows, ref_err, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    for estimator in ("quadrature", "ratio_tracking", "residual_ratio_tracking", "delta_tracking"):
+        rr = [r for r in rows if r["estimator"] == estimator]
+        for ax, xs in ((axes[0], [r["t"][0] * 1e3 for r in rr]), (axes[1], [r["lookups"] for r in rr])):
+            ax.loglog(xs, [r["rmse"] for r in rr], "o-", label=estimator.replace("_", " "))
+            for x, r in zip(xs, rr):
+                text = r["setting"].replace("step ", "") if r["n"] is None else f"n={r['n']}"
+                ax.annotate(text, (x, r["rmse"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    for ax in axes:
+        ax.axhline(ref_err, color="gray", ls=":", lw=1, label="reference error (est.)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_xlabel("time per call [ms] (median)")
+    axes[1].set_xlabel("density lookups per ray")
+    axes[0].set_ylabel("RMSE of T against the reference")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="32³ grids, 64×64 rays: a smoke run in under a minute")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--grid", type=int, help="grid resolution of parts 1 and 2 (default 128, quick 32)")
+    parser.add_argument("--rays", type=int, help="image width = height of parts 1 and 2 (default 256, quick 64)")
+    parser.add_argument("--step", type=int, default=256, help="step = 2/n for parts 1 and 2 (default 256)")
+    parser.add_argument("--est-grid", type=int, help="grid resolution of part 3 (default 64, quick 32)")
+    parser.add_argument("--est-rays", type=int, help="random rays of part 3 (default 4096, quick 512)")
+    parser.add_argument("--ref-steps", type=int, help="part 3 reference step = 2/n (default 8192, quick 2048)")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    parser.add_argument("--repeats", type=int,
+                        help="timed rounds over all configs of a part, after one warm-up round (default 3, quick 5)")
+    parser.add_argument("--skip", nargs="+", choices=["scenes", "sweep", "estimators"], default=[],
+                        help="parts to leave out")
+    parser.add_argument("--out-dir", default=None,
+                        help="where to write tracking.md and the plots (default benchmarks/results; quick: a temp dir)")
+    args = parser.parse_args()
+
+    t_start = time.perf_counter()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    quick = args.quick
+    n_grid = args.grid or (32 if quick else 128)
+    n_rays = args.rays or (64 if quick else 256)
+    step = 2.0 / args.step
+    n_est = args.est_grid or (32 if quick else 64)
+    n_est_rays = args.est_rays or (512 if quick else 4096)
+    ref_div = args.ref_steps or (2048 if quick else 8192)
+    repeats = args.repeats or (5 if quick else 3)
+    radii = [0.25, 0.6, 1.0, 1.8] if quick else [0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8]
+    quad_divs = [16, 32, 64, 128, 256]
+    counts = [1, 4, 16, 64]
+    threads = torch.get_num_threads()
+    out_dir = Path(args.out_dir) if args.out_dir else (
+        Path(tempfile.gettempdir()) / "torchvol_bench_tracking_quick" if quick else RESULTS)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    info = machine_info(device, threads)
+    load = os.getloadavg()[0]
+    if device.type == "cpu" and threads > 1 and load > (os.cpu_count() or 1) - 0.5:
+        warning = (f"WARNING: load average {load:.1f} with {os.cpu_count()} cores and {threads} torch threads: "
+                   "multi-threaded timings on a busy machine stall at every parallel region; use --threads 1 or a "
+                   "quiet machine")
+        print(warning, file=sys.stderr)
+        info.append(warning)
+    command = "python benchmarks/bench_tracking.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
+    print("\n".join(info), flush=True)
+
+    md = ["# Empty-space skipping, early termination, transmittance estimators", ""]
+    md += [f"- {line}" for line in info]
+    md += [
+        f"- reproduce: `{command}` (from the repository root)",
+        f"- times: median (min) in ms of {repeats} repeats, taken in rounds over all configs of a part after a "
+        "warm-up round (the order alternating, so a slow spell of a shared machine spreads over all); speed-ups are "
+        "ratios of medians of the same run; fwd under torch.no_grad, fwd+bwd = "
+        "DenseGrid(density, emission leaves) + render + radiance.sum().backward()",
+        "- lookups/ray: points passed to the grid sampler, per ray that hits the box",
+        "",
+    ]
+
+    # ---------------------------------------------------------------- part 1
+    scene_results = []
+    if "scenes" not in args.skip:
+        rays = make_rays(n_rays, device)
+        scenes = [("sparse", *sparse_fields(n_grid, device)), ("dense", *make_fields(n_grid, device))]
+        scene_results = bench_scenes(scenes, rays, step, device, repeats)
+        del scenes
+        md += [
+            "## 1. Skipping and early termination at the same step",
+            "",
+            f"{n_grid}³ float32 grids in [-1, 1]³ with 3-channel emission ('source' mode), {n_rays}×{n_rays} pinhole "
+            f"rays from distance 3 (the camera of bench_quadrature.py), background {BACKGROUND}, midpoint rule, step "
+            f"{step_label(step)}, default max_samples. **sparse**: 10 compact blobs (radius 0.08–0.2, density exactly "
+            "0 outside, peak 50–400: the densest are opaque), emission on the same support; **dense**: the smooth medium of "
+            "bench_quadrature.py (density 0.8–10, > 0 everywhere, emission everywhere).",
+            "",
+            "Configurations: *full march* `skip_empty=False, stop_transmittance=0` (every step looked up); "
+            "*skipping* `skip_empty=True, stop_transmittance=0`; *skipping + early termination* the defaults "
+            f"(`stop_transmittance={tv.DEFAULT_STOP_TRANSMITTANCE:g}`, a MajorantGrid built inside each call); "
+            "*…, majorant reused* the same with a prebuilt `tv.MajorantGrid(grid)` passed as `majorant`.",
+            "",
+            "Differences are against the full march of the same run: radiance and transmittance over all rays; "
+            "gradients (density and emission) over the grid cells whose density or emission is non-zero (cells "
+            "holding 0 inside empty coarse cells lose their gradient by design, see `render(skip_empty=...)`), "
+            "relative to the largest gradient of the full march in brackets; Δrad/bound is the largest ratio of the "
+            "radiance difference to the early-termination bound stop × (background + ∫ L_e ds along the whole ray, "
+            "unattenuated) per ray and channel (must be ≤ 1). *walk* is the interval placement alone (ray-box clip "
+            "+ `occupied_intervals` with the pooled grids of a prebuilt MajorantGrid), part of every fwd time.",
+            "",
+        ]
+        for info_s, rows in scene_results:
+            full = rows[0]
+            md += [
+                f"### {info_s['name']}: occupied fraction {info_s['occupied']:.4f} "
+                f"({100 * info_s['occupied']:.1f} % of coarse cells)",
+                "",
+                f"{info_s['n_hit']} of {info_s['n_rays']} rays hit the box, mean path in the box {info_s['path']:.2f}; "
+                f"full-march T: min {info_s['T_min']:.1e}, {info_s['n_opaque']} rays below the default "
+                f"stop_transmittance {tv.DEFAULT_STOP_TRANSMITTANCE:g} (only those can terminate early); "
+                f"`tv.MajorantGrid(grid)` build: {fmt_ms_min(*info_s['t_build'])} ms.",
+                "",
+                "| configuration | lookups/ray | fwd ms | fwd speed-up | fwd+bwd ms | fwd+bwd speed-up | walk ms | "
+                "max abs Δ radiance | max abs Δ T | max abs Δ grad (rel.) | Δrad/bound |",
+                "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            ]
+            for r in rows:
+                rel = r["d_grad"] / r["grad_scale"] if r["grad_scale"] > 0 else float("nan")
+                md.append(
+                    f"| {r['label']} | {r['lookups']:.1f} | {fmt_ms_min(*r['t_fwd'])} | "
+                    f"{full['t_fwd'][0] / r['t_fwd'][0]:.2f}× | {fmt_ms_min(*r['t_bwd'])} | "
+                    f"{full['t_bwd'][0] / r['t_bwd'][0]:.2f}× | {fmt_ms(r['t_walk'][0])} | {r['d_rad']:.1e} | "
+                    f"{r['d_T']:.1e} | {r['d_grad']:.1e} ({fmt_e(rel)}) | {fmt_e(r['bound_ratio'])} |"
+                )
+            md.append("")
+        by_name = {i["name"]: rows for i, rows in scene_results}
+        goal = ["**Goals** (default settings, i.e. skipping + early termination with the MajorantGrid built per call, "
+                "against the full march):", ""]
+        def ratios(full, r, key):
+            return full[key][0] / r[key][0], full[key][1] / r[key][1]  # of medians, of mins
+
+        if "sparse" in by_name:
+            r, full = by_name["sparse"][2], by_name["sparse"][0]
+            for key, what in (("t_fwd", "fwd"), ("t_bwd", "fwd+bwd")):
+                med, best = ratios(full, r, key)
+                goal.append(f"- sparse, {what}: {med:.2f}× faster (of min times {best:.2f}×; goal ≥ 4×): "
+                            f"{'met' if med >= 4 else 'NOT met'}")
+        if "dense" in by_name:
+            for idx in (1, 2, 3):
+                r, full = by_name["dense"][idx], by_name["dense"][0]
+                for key, what in (("t_fwd", "fwd"), ("t_bwd", "fwd+bwd")):
+                    med, best = ratios(full, r, key)
+                    goal.append(f"- dense, {r['label']}, {what}: {med:.2f}× (of min times {best:.2f}×; goal ≥ 1×, "
+                                f"never slower): {'met' if med >= 1 else 'NOT met'}")
+        md += goal + [""]
+
+    # ---------------------------------------------------------------- part 2
+    sweep = []
+    if "sweep" not in args.skip:
+        rays = make_rays(n_rays, device)
+        sweep = bench_sweep(n_grid, radii, rays, step, device, repeats)
+        md += [
+            "## 2. Time against the occupied fraction",
+            "",
+            f"A textured ball (density 0.7–1.3, exactly 0 outside radius r, emission on the same support) in the "
+            f"{n_grid}³ grid, same camera and step {step_label(step)}; forward times of the full march and of "
+            "skipping only (`stop_transmittance=0`: the medium is thin, nothing would terminate); *walk* as in "
+            "part 1. Plot: `tracking_occupancy.png`.",
+            "",
+            "| ball radius | occupied fraction | lookups/ray full | lookups/ray skipping | fwd ms full | "
+            "fwd ms skipping | speed-up | walk ms full | walk ms skipping | ns/lookup full | ns/lookup skipping | "
+            "max abs Δ radiance |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        n_hit = int(hit_mask(rays, torch.tensor(BOUNDS, device=device))[0].sum())
+        for r in sweep:
+            per = {k: r[f"t_{k}"][0] / max(r[f"lookups_{k}"] * n_hit, 1e-9) * 1e9 for k in ("full", "skip")}
+            md.append(
+                f"| {r['radius']:.2f} | {r['occupied']:.4f} | {r['lookups_full']:.1f} | {r['lookups_skip']:.1f} | "
+                f"{fmt_ms_min(*r['t_full'])} | {fmt_ms_min(*r['t_skip'])} | {r['t_full'][0] / r['t_skip'][0]:.2f}× | "
+                f"{fmt_ms(r['walk_full'][0])} | {fmt_ms(r['walk_skip'][0])} | {per['full']:.0f} | {per['skip']:.0f} | "
+                f"{r['d_rad']:.1e} |"
+            )
+        md.append("")
+        plot_occupancy(out_dir / "tracking_occupancy.png", sweep,
+                       f"torchvol skipping: {n_grid}³ ball of growing radius, {n_rays}×{n_rays} rays, step "
+                       f"{step_label(step)}, float32, {device}, torch threads {threads}")
+
+    # ---------------------------------------------------------------- part 3
+    if "estimators" not in args.skip:
+        est_info, est_rows = bench_estimators(n_est, n_est_rays, ref_div, quad_divs, counts, device, repeats)
+        md += [
+            "## 3. Transmittance estimators: time against error",
+            "",
+            f"{est_info['n_grid']}³ float32 grid: the smooth medium of bench_quadrature.py at peak density 3, "
+            "smoothly zeroed inside a ball and a slab (occupied fraction "
+            f"{est_info['occupied']:.3f}); {est_info['n_rays']} random rays from distance 3 towards points of "
+            f"[-0.8, 0.8]³ (all hit the box; T mean {est_info['T_mean']:.3f}, min {est_info['T_min']:.1e}; "
+            f"τ mean {est_info['tau_mean']:.2f}, max {est_info['tau_max']:.2f}). Reference: "
+            f"`transmittance(..., 'quadrature')` in float64 at step {step_label(est_info['ref_step'])} "
+            f"({est_info['t_ref']:.1f} s with the check at twice the step), estimated RMS error "
+            f"{est_info['ref_err']:.1e}.",
+            "",
+            "All calls get a prebuilt `tv.MajorantGrid(grid)` (build "
+            f"{fmt_ms_min(*est_info['t_build'])} ms, not in the times below); tracking estimators run with "
+            f"`check_majorant=False` (the check, `majorant.violations(grid)`, costs {fmt_ms_min(*est_info['t_check'])} "
+            "ms per call otherwise). Quadrature: midpoint, skip_empty, no early termination (the defaults of "
+            "`transmittance`). Tracking, n samples: the rays repeated n times in one call (independent random "
+            "streams per ray index) and the n estimates averaged; time is that one call; lookups/ray are the "
+            "density lookups of all n estimates of a ray. Mean err is the mean of (estimate − reference) over the "
+            "rays ± 2 standard errors (≈ 0 for the unbiased tracking estimators; the quadrature's own bias). "
+            "Plot: `tracking_estimators.png`.",
+            "",
+            "| estimator | setting | lookups/ray | time ms | RMSE | max abs err | mean err ± 2 s.e. |",
+            "|---|---|---:|---:|---:|---:|---:|",
+        ]
+        for r in est_rows:
+            se = "" if r["n"] is None else f" ± {2 * r['se']:.1e}"
+            md.append(f"| {r['estimator']} | {r['setting']} | {r['lookups']:.1f} | {fmt_ms_min(*r['t'])} | "
+                      f"{r['rmse']:.2e} | {r['max_err']:.1e} | {r['bias']:+.1e}{se} |")
+        md.append("")
+        plot_estimators(out_dir / "tracking_estimators.png", est_rows, est_info["ref_err"],
+                        f"torchvol transmittance estimators: {n_est}³ grid, {n_est_rays} rays, float32, {device}, "
+                        f"torch threads {threads}")
+
+    total = time.perf_counter() - t_start
+    md += [f"Total benchmark wall time {total:.0f} s; load average at end "
+           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}.", ""]
+    text = "\n".join(md)
+    (out_dir / "tracking.md").write_text(text)
+    print()
+    print(text)
+    print(f"wrote {out_dir / 'tracking.md'}" + ("" if "sweep" in args.skip else f", {out_dir / 'tracking_occupancy.png'}")
+          + ("" if "estimators" in args.skip else f", {out_dir / 'tracking_estimators.png'}"))
+    print(f"total wall time {total:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
