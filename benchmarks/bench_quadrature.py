@@ -5,7 +5,8 @@ emitting medium seen by one 256×256 pinhole camera, measures
 
 * forward time (``torch.no_grad``) and forward+backward time (density and
   emission as leaf tensors requiring grad, loss = radiance.sum()), each the
-  median of several repeats after a warm-up;
+  median (and min) of several repeats after a warm-up, taken in rounds over
+  all configs so that a slow spell of a shared machine spreads over all;
 * peak memory of the forward and of the forward+backward: on CPU the increase
   of peak RSS (VmHWM; ``ru_maxrss`` off Linux) over the RSS after building the
   scene, each config in a fresh subprocess; on CUDA ``torch.cuda.max_memory_allocated``;
@@ -18,17 +19,25 @@ emitting medium seen by one 256×256 pinhole camera, measures
 * the observed convergence order between consecutive (halved) steps.
 
 Writes the tables to ``benchmarks/results/quadrature.md`` and a plot of error
-against time to ``benchmarks/results/quadrature.png``.
+against time to ``benchmarks/results/quadrature.png`` (``--quick``:
+``quadrature_quick.md`` / ``.png``, so a smoke run does not overwrite the full
+results). Where ``render`` has early termination it is off (``--stop-transmittance
+0``), so the error is the quadrature's alone.
 
 Usage::
 
-    python benchmarks/bench_quadrature.py            # full: 128³ grid, 256×256 rays (several minutes on 2 cores)
-    python benchmarks/bench_quadrature.py --quick    # 32³ grid, 64×64 rays (< 1 minute)
+    python benchmarks/bench_quadrature.py            # full: 128³ grid, 256×256 rays
+    python benchmarks/bench_quadrature.py --quick    # 32³ grid, 64×64 rays
     python benchmarks/bench_quadrature.py --device cuda
+
+On 2 CPU cores shared with other jobs (load average 3-5) the full run took
+7.5-12 min (the float64 reference 1-2.5 min, the timings 4-6.5 min, the
+peak-memory subprocesses 2-5 min) and ``--quick`` 2-2.7 min; less on an idle machine.
 """
 import argparse
 import ctypes
 import gc
+import inspect
 import json
 import math
 import os
@@ -130,19 +139,6 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
-def timed(fn, device, min_repeats: int, min_total_s: float, max_repeats: int = 10) -> tuple:
-    """(median, min) wall time (s) of ``fn()`` after one warm-up; at least ``min_repeats`` runs and ~min_total_s."""
-    fn()
-    sync(device)
-    times = []
-    while len(times) < min_repeats or (sum(times) < min_total_s and len(times) < max_repeats):
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), min(times)
-
-
 def _proc_status_kb(key: str):
     try:
         with open("/proc/self/status") as f:
@@ -191,15 +187,27 @@ def malloc_trim():
         pass
 
 
-def fwd(grid, rays, step, rule, max_samples):
+#: Extra keywords for tv.render, only those the installed torchvol has (see render_keywords).
+RENDER_KW = {}
+
+
+def render_keywords(stop_transmittance: float) -> dict:
+    """``stop_transmittance`` for torchvol versions whose render has early termination, else nothing."""
+    if "stop_transmittance" in inspect.signature(tv.render).parameters:
+        return {"stop_transmittance": stop_transmittance}
+    return {}
+
+
+def fwd(grid, rays, step, rule, max_samples, **extra):
     with torch.no_grad():
-        return tv.render(grid, rays, step, background=BACKGROUND, quadrature=rule, max_samples=max_samples)
+        return tv.render(grid, rays, step, background=BACKGROUND, quadrature=rule, max_samples=max_samples,
+                         **{**RENDER_KW, **extra})
 
 
 def fwd_bwd(density, emission, rays, step, rule, max_samples):
     density.grad = emission.grad = None
     grid = tv.DenseGrid(density, BOUNDS, emission=emission, validate=False)
-    out = tv.render(grid, rays, step, background=BACKGROUND, quadrature=rule, max_samples=max_samples)
+    out = tv.render(grid, rays, step, background=BACKGROUND, quadrature=rule, max_samples=max_samples, **RENDER_KW)
     out.radiance.sum().backward()
     return out
 
@@ -216,6 +224,7 @@ def memory_worker(cfg: dict) -> dict:
     """In a fresh process: build the scene, then measure peak memory of one forward and one forward+backward."""
     device = torch.device(cfg["device"])
     torch.set_num_threads(cfg["threads"])
+    RENDER_KW.update(cfg["render_kw"])
     density, emission = make_fields(cfg["grid"], device)
     rays = make_rays(cfg["rays"], device)
     density.requires_grad_(True)
@@ -292,7 +301,7 @@ def rel_rms(x, ref, mask):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="32³ grid, 64×64 rays: a smoke run in under a minute")
+    parser.add_argument("--quick", action="store_true", help="32³ grid, 64×64 rays: a smoke run (about a minute on an idle 2-core machine)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--grid", type=int, help="grid resolution (default 128, quick 32)")
     parser.add_argument("--rays", type=int, help="image width = height (default 256, quick 64)")
@@ -300,9 +309,13 @@ def main():
                         help="step sizes as divisions of the box width 2: step = 2/n (default 32 64 128 256)")
     parser.add_argument("--ref-steps", type=int, default=4096, help="reference step = 2/n (default 4096)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
-    parser.add_argument("--repeats", type=int, default=3, help="minimum timed repeats per measurement (default 3)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="timed rounds over all configs, after one warm-up round (default 3, quick 5)")
     parser.add_argument("--max-samples", type=int, default=tv.DEFAULT_MAX_SAMPLES, help="max_samples for the benchmarked renders")
     parser.add_argument("--ref-max-samples", type=int, default=1 << 21, help="max_samples for the float64 reference")
+    parser.add_argument("--stop-transmittance", type=float, default=0.0,
+                        help="render's early termination, where torchvol has it (default 0: march every step, so "
+                             "the error is the quadrature's alone; the reference always uses 0)")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
     parser.add_argument("--memory-jobs", type=int, default=2,
                         help="CPU: memory-measuring subprocesses run at once, after the timings (default 2)")
@@ -322,7 +335,8 @@ def main():
     n_rays = args.rays or (64 if args.quick else 256)
     steps = [2.0 / n for n in args.steps]
     threads = torch.get_num_threads()
-    min_total = 0.25 if args.quick else 1.0  # keep repeating (up to 10) until this many seconds
+    args.repeats = args.repeats or (5 if args.quick else 3)
+    RENDER_KW.update(render_keywords(args.stop_transmittance))
     out_stem = Path(args.out) if args.out else RESULTS / ("quadrature_quick" if args.quick else "quadrature")
     out_stem.parent.mkdir(parents=True, exist_ok=True)
 
@@ -340,7 +354,7 @@ def main():
         f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
         f"scene: {n_grid}³ density (max 10/unit) + 3-channel emission ('source') in [-1, 1]³, "
         f"{n_rays}×{n_rays} pinhole rays from distance 3, background {BACKGROUND}; benchmarked in float32, "
-        f"max_samples {args.max_samples}",
+        f"max_samples {args.max_samples}, other render keywords {RENDER_KW or 'none'} (else torchvol's defaults)",
     ]
     print("\n".join(info), flush=True)
 
@@ -362,7 +376,7 @@ def main():
     t0 = time.perf_counter()
     for s in (2 * ref_step, ref_step):
         t1 = time.perf_counter()
-        refs[s] = fwd(grid64, rays64, s, "trapezoid", args.ref_max_samples)
+        refs[s] = fwd(grid64, rays64, s, "trapezoid", args.ref_max_samples, **render_keywords(0.0))
         sync(device)
         print(f"reference trapezoid float64 step {step_label(s)}: {time.perf_counter() - t1:.1f} s", flush=True)
     t_ref = time.perf_counter() - t0
@@ -376,37 +390,54 @@ def main():
           f"transmittance max abs {ref_err_T:.2e}", flush=True)
     del refs, grid64
 
-    # ---- benchmarked configs
-    density_leaf = density.clone().requires_grad_(True)
-    emission_leaf = emission.clone().requires_grad_(True)
+    # ---- benchmarked configs: errors and lookups first (one counted forward each) ...
     rows = []
     for rule in tv.QUADRATURES:
         for step in steps:
             counting = CountingGrid(density, BOUNDS, emission=emission)
             out = fwd(counting, rays, step, rule, args.max_samples)
-            lookups = counting.lookups / n_hit
-            needed = float(torch.ceil(path / step).clamp(min=1).mean()) + (1 if rule == "trapezoid" else 0)
-            err_rad = rel_rms(out.radiance, ref_rad, hit)
-            err_T = float((out.transmittance.double() - ref_T).abs().max())
-            (t_fwd, t_fwd_min) = timed(lambda: fwd(grid, rays, step, rule, args.max_samples), device, args.repeats,
-                          min_total)
-            (t_bwd, t_bwd_min) = timed(lambda: fwd_bwd(density_leaf, emission_leaf, rays, step, rule, args.max_samples), device,
-                          args.repeats, min_total)
-            density_leaf.grad = emission_leaf.grad = None
-            row = dict(rule=rule, step=step, lookups=lookups, needed=needed, t_fwd=t_fwd, t_bwd=t_bwd,
-                       t_fwd_min=t_fwd_min, t_bwd_min=t_bwd_min,
-                       err_rad=err_rad, err_T=err_T, fwd_mb=float("nan"), fwd_bwd_mb=float("nan"))
-            rows.append(row)
-            print(f"{rule:9s} {step_label(step):>6s}  lookups/ray {lookups:7.1f} (needed {needed:6.1f})  "
-                  f"fwd {t_fwd * 1e3:7.0f} ({t_fwd_min * 1e3:5.0f}) ms  fwd+bwd {t_bwd * 1e3:7.0f} ({t_bwd_min * 1e3:5.0f}) ms  "
-                  f"rad err {err_rad:.2e}  T err {err_T:.2e}", flush=True)
-    del out, density_leaf, emission_leaf
+            rows.append(dict(
+                rule=rule, step=step, lookups=counting.lookups / n_hit,
+                needed=float(torch.ceil(path / step).clamp(min=1).mean()) + (1 if rule == "trapezoid" else 0),
+                err_rad=rel_rms(out.radiance, ref_rad, hit),
+                err_T=float((out.transmittance.double() - ref_T).abs().max()),
+                fwd_mb=float("nan"), fwd_bwd_mb=float("nan"), times_fwd=[], times_bwd=[],
+            ))
+            del out, counting
+
+    # ... then the timings, in rounds over all configs (round 0 is the warm-up, the order alternates), so
+    # that a slow spell of a shared machine spreads over every config instead of skewing a few.
+    density_leaf = density.clone().requires_grad_(True)
+    emission_leaf = emission.clone().requires_grad_(True)
+    t0 = time.perf_counter()
+    for rnd in range(args.repeats + 1):
+        for r in (rows if rnd % 2 == 0 else rows[::-1]):
+            for key, run in (
+                ("times_fwd", lambda: fwd(grid, rays, r["step"], r["rule"], args.max_samples)),
+                ("times_bwd", lambda: fwd_bwd(density_leaf, emission_leaf, rays, r["step"], r["rule"], args.max_samples)),
+            ):
+                sync(device)
+                t1 = time.perf_counter()
+                run()
+                sync(device)
+                if rnd:
+                    r[key].append(time.perf_counter() - t1)
+        print(f"timing round {rnd}{' (warm-up)' if rnd == 0 else ''} done at {time.perf_counter() - t0:.0f} s",
+              flush=True)
+    del density_leaf, emission_leaf
+    for r in rows:
+        r["t_fwd"], r["t_fwd_min"] = statistics.median(r["times_fwd"]), min(r["times_fwd"])
+        r["t_bwd"], r["t_bwd_min"] = statistics.median(r["times_bwd"]), min(r["times_bwd"])
+        print(f"{r['rule']:9s} {step_label(r['step']):>6s}  lookups/ray {r['lookups']:7.1f} (needed {r['needed']:6.1f})  "
+              f"fwd {r['t_fwd'] * 1e3:7.0f} ({r['t_fwd_min'] * 1e3:5.0f}) ms  "
+              f"fwd+bwd {r['t_bwd'] * 1e3:7.0f} ({r['t_bwd_min'] * 1e3:5.0f}) ms  "
+              f"rad err {r['err_rad']:.2e}  T err {r['err_T']:.2e}", flush=True)
 
     # ---- peak memory, after all timings: fresh subprocesses on CPU (run `--memory-jobs` at a time)
     if not args.no_memory:
         t0 = time.perf_counter()
         cfgs = [{"device": str(device), "threads": threads, "grid": n_grid, "rays": n_rays, "step": r["step"],
-                 "rule": r["rule"], "max_samples": args.max_samples} for r in rows]
+                 "rule": r["rule"], "max_samples": args.max_samples, "render_kw": RENDER_KW} for r in rows]
         jobs = 1 if device.type == "cuda" else max(1, args.memory_jobs)
         with ThreadPoolExecutor(max_workers=jobs) as pool:
             mems = list(pool.map(lambda cfg: measure_memory(cfg, density, emission, rays), cfgs))
@@ -443,8 +474,8 @@ def main():
         f"({finest / ref_err_rad:.0f}× below the smallest benchmarked radiance error)",
         f"- {n_hit} of {hit.numel()} rays hit the box (path in box: mean {float(path.mean()):.2f}, max "
         f"{float(path.max()):.2f}); errors and lookups/ray are over those rays",
-        f"- times: median (and min) of ≥{args.repeats} repeats (more, up to 10, until ≥{min_total:g} s) after a "
-        f"warm-up; fwd under torch.no_grad, fwd+bwd = "
+        f"- times: median (and min) of {args.repeats} repeats, taken in rounds over all configs after a warm-up "
+        f"round; fwd under torch.no_grad, fwd+bwd = "
         f"DenseGrid(density, emission leaves) + render + radiance.sum().backward()",
         f"- peak memory: {mem_kind}",
         f"- lookups/ray: points passed to the grid sampler (padding included); needed: ceil(path/step) "
@@ -481,9 +512,12 @@ def main():
 
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
         for ax, key, title in ((axes[0], "t_fwd", "forward (no grad)"), (axes[1], "t_bwd", "forward + backward")):
-            for rule in tv.QUADRATURES:
+            for i, rule in enumerate(tv.QUADRATURES):
                 rr = [r for r in rows if r["rule"] == rule]
-                ax.loglog([r[key] * 1e3 for r in rr], [r["err_rad"] for r in rr], "o-", label=rule)
+                ax.loglog([r[key] * 1e3 for r in rr], [r["err_rad"] for r in rr], "o-", color=f"C{i}",
+                          label=f"{rule} (median)")
+                ax.loglog([r[key + "_min"] * 1e3 for r in rr], [r["err_rad"] for r in rr], "x--", color=f"C{i}",
+                          lw=0.8, alpha=0.6, label=f"{rule} (min)")
                 for r in rr:
                     ax.annotate(step_label(r["step"]), (r[key] * 1e3, r["err_rad"]), textcoords="offset points",
                                 xytext=(4, 4), fontsize=7)
@@ -493,7 +527,7 @@ def main():
             ax.set_title(title)
             ax.grid(True, which="both", alpha=0.3)
         axes[0].set_ylabel("radiance relative RMS error")
-        axes[0].legend()
+        axes[0].legend(fontsize=8)
         fig.suptitle(f"torchvol quadrature: {n_grid}³ grid, {n_rays}×{n_rays} rays, float32, {device}, {threads} threads",
                      fontsize=10)
         fig.tight_layout()

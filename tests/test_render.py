@@ -306,3 +306,12 @@ def test_bad_render_arguments_raise(kwargs, error, message):
     args.update(kwargs)
     with pytest.raises(error, match=message):
         tv.render(**args)
+
+
+def test_a_batch_that_misses_the_box_still_backpropagates():
+    # A training loop drawing random rays may get a batch that misses: backward must still work.
+    density = torch.nn.Parameter(torch.ones(4, 4, 4))
+    grid = tv.DenseGrid(density, BOUNDS, emission=torch.ones(1, 4, 4, 4))
+    out = tv.render(grid, tv.Rays(torch.tensor([[5.0, 5, 5]]), torch.tensor([[1.0, 0, 0]])), 0.1, background=1.0)
+    out.radiance.sum().backward()
+    assert density.grad is not None and float(density.grad.abs().sum()) == 0
