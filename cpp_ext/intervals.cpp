@@ -83,27 +83,42 @@ struct IntervalWalk {
         idx[axis] = std::min(ia, ib);
       }
       const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
-      if (!occupancy[flat]) {
-        // Empty space: jump over the intervals that end inside the coarse cell of
-        // this interval's start (all of them are dropped: they see only this cell).
-        // The jump stops one interval short of the cell exit, so rounding cannot
-        // skip an interval that the plain walk would keep.
+      const bool occupied = occupancy[flat];
+      const double bound = static_cast<double>(minorant[flat]);
+      // The following intervals that end well inside the coarse cell of this
+      // interval's start see only that cell: the same decision and bound, so no
+      // cell lookups (a run). The run stops one interval short of the cell exit
+      // (rounding cannot put an interval in it that the plain walk would not) and
+      // before the ray's last, shorter interval, so every interval in it is full.
+      int64_t last_in_run = k;
+      {
         scalar_t exit = std::numeric_limits<scalar_t>::infinity();
         for (int axis = 0; axis < 3; ++axis) {
           const scalar_t u = u0[axis] + a * du[axis];
           if (du[axis] > scalar_t(0)) exit = std::min(exit, (std::floor(u) + scalar_t(1) - u0[axis]) / du[axis]);
           if (du[axis] < scalar_t(0)) exit = std::min(exit, (std::floor(u) - u0[axis]) / du[axis]);
         }
-        const scalar_t last_inside = std::floor((exit - margin) / step) - scalar_t(2);
-        if (last_inside > static_cast<scalar_t>(k)) {
-          k = static_cast<int64_t>(std::min(last_inside, static_cast<scalar_t>(n_intervals)));
-        }
+        const scalar_t last_inside = std::min(std::floor((exit - margin) / step) - scalar_t(2),
+                                              static_cast<scalar_t>(n_intervals - 2));
+        if (last_inside > static_cast<scalar_t>(k)) last_in_run = static_cast<int64_t>(last_inside);
+      }
+      if (!occupied) {  // empty space: drop the whole run
+        k = last_in_run;
         continue;
       }
-      emit(k, count);
-      ++count;
-      optical_depth += static_cast<double>(minorant[flat]) * static_cast<double>(delta);
-      if (optical_depth >= stop_optical_depth) break;
+      bool stopped = false;
+      for (int64_t j = k; j <= last_in_run; ++j) {
+        const scalar_t length_j = j == k ? delta : step;
+        emit(j, count);
+        ++count;
+        optical_depth += bound * static_cast<double>(length_j);
+        if (optical_depth >= stop_optical_depth) {
+          stopped = true;
+          break;
+        }
+      }
+      if (stopped) break;
+      k = last_in_run;
     }
     return count;
   }

@@ -137,6 +137,8 @@ def _tracking_grids(grid, step: float, skip_empty: bool, stop_transmittance: flo
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
     occupancy, minorant = majorant.interval_lookup(step, margin, skip_empty)
+    if stop_optical_depth == math.inf and bool(occupancy.all()):  # nothing to skip: the full march's fast path
+        return _tracking_grids(grid, step, False, 0.0, None)
     return occupancy, minorant, majorant.lo, 1.0 / majorant.cell, margin, stop_optical_depth
 
 
