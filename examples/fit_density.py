@@ -12,10 +12,11 @@ Every sixth view is held out of training; at the end the fitted grid renders
 those views and the script reports their mean PSNR next to that of the grid it
 started from.
 
-Run it from the repository root (about two minutes on two CPU cores)::
+Run it from the repository root (about a minute and a half on one CPU core)::
 
     python examples/fit_density.py
     python examples/fit_density.py --steps 3000 --grid 64 --out /tmp/fit   # longer, finer
+    python examples/fit_density.py --device cuda --threads 0               # on a GPU
 
 It writes to ``--out`` (default ``outputs/fit_density``):
 
@@ -197,9 +198,10 @@ def fit(
         loss.backward()
         optimizer.step()
         schedule.step()
-        progress.update(step, loss=float(loss), psnr=float(kornia.metrics.psnr(pred.detach(), target, 1.0)))
+        loss_value = loss.detach().item()
+        progress.update(step, loss=loss_value, psnr=kornia.metrics.psnr(pred.detach(), target, 1.0).item())
     progress.close()
-    return float(loss)
+    return loss_value
 
 
 # --------------------------------------------------------------------------- output
@@ -245,7 +247,7 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser.add_argument("--true-grid", type=int, default=64, help="cells per side of the ground-truth grid")
     parser.add_argument("--views", type=int, default=24, help="cameras on the ring (every 6th is held out)")
     parser.add_argument("--batch-rays", type=int, default=4096, help="random training rays per step")
-    parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on the raw grid")
+    parser.add_argument("--lr", type=float, default=0.3, help="initial Adam learning rate on the raw grid")
     parser.add_argument(
         "--tv-weight", type=float, default=1e-4, help="weight of a 3D total-variation prior on density (0 for none)"
     )
@@ -253,18 +255,34 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--out", type=Path, default=Path("outputs/fit_density"), help="output directory")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    # One thread by default: each step is small, so a second thread gains at most about a third on an idle
+    # machine, while on a busy one (other jobs on the cores) torch's worker threads made steps ten times slower.
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads for torch; 0 for torch's default")
     args = parser.parse_args(argv)
     if args.views < 2:
         parser.error("--views must be at least 2: one to hold out and one to train on")
     for name in ("steps", "resolution", "grid", "true_grid", "batch_rays"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.threads < 0:
+        parser.error("--threads must be >= 0")
     return args
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
     """Run the example; returns the held-out and initial PSNR (dB), per-view PSNRs, seconds and output paths."""
     args = parse_args(argv)
+    threads = torch.get_num_threads()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        return run(args)
+    finally:  # the thread count is process-wide: leave it as found for a caller that imports main
+        torch.set_num_threads(threads)
+
+
+def run(args: argparse.Namespace) -> Dict[str, object]:
+    """The example proper, for parsed arguments (see :func:`main`)."""
     started = time.perf_counter()
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
