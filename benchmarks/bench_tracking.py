@@ -71,57 +71,8 @@ SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE
 
 
 # --------------------------------------------------------------------------- scenes
-# make_fields and make_rays are copies of those of bench_quadrature.py (commit c85163c), so that the
-# dense scene and the camera are the same there and here; copied rather than imported, as that script
-# is edited on its own schedule.
-
-
-def make_fields(n: int, device) -> tuple:
-    """Smooth heterogeneous density `(n, n, n)` (max ~10) and nonnegative emission `(3, n, n, n)`, float32."""
-    dt = torch.float64
-    c = (torch.arange(n, dtype=dt, device=device) + 0.5) * (2.0 / n) - 1.0  # cell centres in [-1, 1]
-    z, y, x = torch.meshgrid(c, c, c, indexing="ij")  # density[k, j, i] is at (x_i, y_j, z_k)
-    gen = torch.Generator().manual_seed(1234)
-
-    def uniform(lo, hi, *shape):
-        return (lo + (hi - lo) * torch.rand(*shape, generator=gen, dtype=dt)).tolist()
-
-    # Low-frequency sinusoidal texture in [0.2, 1.8].
-    density = 1.0 + 0.8 * torch.sin(1.5 * math.pi * x + 0.4) * torch.cos(1.2 * math.pi * y + 0.3) * torch.sin(
-        1.3 * math.pi * z + 0.7
-    )
-    # Gaussian blobs.
-    centres = torch.tensor(uniform(-0.6, 0.6, 8, 3), dtype=dt)
-    for (cx, cy, cz), s, a in zip(centres.tolist(), uniform(0.12, 0.3, 8), uniform(2.0, 6.0, 8)):
-        density = density + a * torch.exp(-((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / (2 * s * s))
-    density = density * (10.0 / float(density.max()))  # peak density 10 per unit length
-
-    emission = []
-    for ch in range(3):
-        fx, fy, fz, ph = uniform(0.5, 1.5, 4)
-        wave = 0.5 * (1 + torch.sin(math.pi * (fx * x + ph)) * torch.cos(math.pi * (fy * y - ph)) * torch.cos(math.pi * fz * z))
-        (ex, ey, ez), = uniform(-0.5, 0.5, 1, 3)
-        blob = torch.exp(-((x - ex) ** 2 + (y - ey) ** 2 + (z - ez) ** 2) / (2 * 0.3**2))
-        emission.append(1.5 * wave + 4.0 * blob)
-    emission = torch.stack(emission)
-    return density.float().contiguous(), emission.float().contiguous()
-
-
-def make_rays(width: int, device, dtype=torch.float32) -> tv.Rays:
-    """One pinhole camera at distance 3 from the centre, off-axis, whose view covers the box (~35 % of rays hit it)."""
-    dt = torch.float64
-    eye = torch.tensor([1.4, -1.1, -2.4], dtype=dt)
-    eye = eye * (3.0 / eye.norm())
-    forward = -eye / eye.norm()
-    up = torch.tensor([0.0, 1.0, 0.0], dtype=dt)
-    down = -(up - (up @ forward) * forward)
-    down = down / down.norm()  # camera y (OpenCV: down)
-    right = torch.linalg.cross(down, forward)  # camera x, so that x × y = z
-    cam_to_world = torch.eye(4, dtype=dt)
-    cam_to_world[:3, 0], cam_to_world[:3, 1], cam_to_world[:3, 2], cam_to_world[:3, 3] = right, down, forward, eye
-    f = (width / 2) / 0.70  # tan(half fov) = 0.70 frames the whole box with a small margin
-    K = torch.tensor([[f, 0, width / 2], [0, f, width / 2], [0, 0, 1]], dtype=dt)
-    return tv.rays_from_pinhole(K.to(device, dtype), cam_to_world.to(device, dtype), width, width)
+# The dense scene and the camera are those of bench_quadrature.py (imported, so both stay the same).
+from bench_quadrature import make_fields, make_rays  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def _centres(n: int, device):
