@@ -103,6 +103,8 @@ import torch
 
 import torchvol as tv
 
+from bench_quadrature import torchvol_source  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 sys.path.insert(0, str(HERE.parent / "tests"))
@@ -508,18 +510,6 @@ def bench_mitsuba(density, light_spec, width, spps, ref, ref_label):
 
 
 # --------------------------------------------------------------------------- output
-
-
-def torchvol_source() -> str:
-    """Where torchvol was imported from, with its git commit and whether its files differ from it."""
-    where = Path(tv.__file__).resolve().parent
-    try:
-        git = ["git", "-C", str(where)]
-        commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(git + ["status", "--porcelain", "--", "."], capture_output=True, text=True, check=True)
-        return f"{where}, git {commit.stdout.strip()}{' + uncommitted changes' if dirty.stdout.strip() else ''}"
-    except (OSError, subprocess.CalledProcessError):
-        return str(where)
 
 
 def machine_info(device, threads, mitsuba_line):

@@ -72,7 +72,7 @@ SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE
 
 # --------------------------------------------------------------------------- scenes
 # The dense scene and the camera are those of bench_quadrature.py (imported, so both stay the same).
-from bench_quadrature import make_fields, make_rays  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from bench_quadrature import CountingGrid, make_fields, make_rays, sync, torchvol_source  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def _centres(n: int, device):
@@ -140,25 +140,6 @@ def random_rays(n: int, device, dtype=torch.float32, seed: int = 11) -> tv.Rays:
 # --------------------------------------------------------------------------- helpers
 
 
-class CountingGrid(tv.DenseGrid):
-    """A DenseGrid that counts the points its sampler is asked for (= field lookups)."""
-
-    def sampler(self, emission: bool = True):
-        inner = super().sampler(emission)
-
-        def sample(points):
-            self.lookups += points.shape[0]
-            return inner(points)
-
-        self.lookups = 0
-        return sample
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def time_rounds(jobs: dict, device, repeats: int, label: str) -> dict:
     """{key: (median, min)} wall times (s) of the callables in ``jobs``.
 
@@ -185,18 +166,6 @@ def time_rounds(jobs: dict, device, repeats: int, label: str) -> dict:
 def step_label(step: float, box: float = 2.0) -> str:
     n = box / step
     return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
-
-
-def torchvol_source() -> str:
-    """Where torchvol was imported from, with its git commit and whether its files differ from it."""
-    where = Path(tv.__file__).resolve().parent
-    try:
-        git = ["git", "-C", str(where)]
-        commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(git + ["status", "--porcelain", "--", "."], capture_output=True, text=True, check=True)
-        return f"{where}, git {commit.stdout.strip()}{' + uncommitted changes' if dirty.stdout.strip() else ''}"
-    except (OSError, subprocess.CalledProcessError):
-        return str(where)
 
 
 def fwd(grid, rays, step, **kw):
