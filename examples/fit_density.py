@@ -29,9 +29,8 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
-import imageio.v2 as imageio
 import kornia
 import numpy as np
 import torch
@@ -39,6 +38,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchvol as tv
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
+from _common import ProgressBar, psnr_per_view, save_outputs, total_variation_3d  # noqa: E402
 
 #: The box holding both the true and the fitted volume, `[[xmin, ymin, zmin], [xmax, ymax, zmax]]`.
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -92,21 +94,6 @@ def procedural_density(size: int) -> Tensor:
     return density
 
 
-def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
-    """Camera-to-world `(4, 4)` of an OpenCV camera at ``eye`` looking at ``target``.
-
-    OpenCV axes: x right, y down, z forward, so the camera's z column is the
-    viewing direction and its y column points away from ``up``.
-    """
-    forward = F.normalize(target - eye, dim=0)
-    right = F.normalize(torch.linalg.cross(forward, up), dim=0)
-    down = torch.linalg.cross(forward, right)
-    cam_to_world = torch.eye(4)
-    cam_to_world[:3, :3] = torch.stack([right, down, forward], dim=1)
-    cam_to_world[:3, 3] = eye
-    return cam_to_world
-
-
 def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
     """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on the ring.
 
@@ -114,15 +101,7 @@ def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Ten
     holds all of the volume's matter, at any resolution. ``phase`` turns the
     whole ring by that fraction of the spacing between cameras.
     """
-    focal = 0.5 * resolution / math.tan(math.asin(0.95 / RING_RADIUS))
-    K = torch.tensor([[focal, 0.0, 0.5 * resolution], [0.0, focal, 0.5 * resolution], [0.0, 0.0, 1.0]])
-    up, target = torch.tensor([0.0, 0.0, 1.0]), torch.zeros(3)
-    poses = []
-    for view in range(n_views):
-        angle = 2.0 * math.pi * (view + phase) / n_views
-        eye = torch.tensor([RING_RADIUS * math.cos(angle), RING_RADIUS * math.sin(angle), RING_HEIGHT])
-        poses.append(look_at(eye, target, up))
-    return K.expand(n_views, 3, 3), torch.stack(poses)
+    return tv.orbit_cameras(n_views, resolution, RING_RADIUS, RING_HEIGHT, framed_radius=0.95, phase=phase)
 
 
 @torch.no_grad()
@@ -132,44 +111,6 @@ def render_images(grid: tv.DenseGrid, rays: tv.Rays, step_size: float, backgroun
 
 
 # --------------------------------------------------------------------------- the fit
-
-
-def total_variation_3d(volume: Tensor) -> Tensor:
-    """Mean absolute difference between neighbouring cells along the three axes (kornia's TV is 2D only)."""
-    return (
-        (volume[1:] - volume[:-1]).abs().mean()
-        + (volume[:, 1:] - volume[:, :-1]).abs().mean()
-        + (volume[:, :, 1:] - volume[:, :, :-1]).abs().mean()
-    )
-
-
-def psnr_per_view(images: Tensor, targets: Tensor) -> List[float]:
-    """PSNR (dB) of each view of `(V, H, W, C)`, one call per view: kornia pools one MSE over a whole batch."""
-    return [float(kornia.metrics.psnr(image, target, max_val=1.0)) for image, target in zip(images, targets)]
-
-
-class ProgressBar:
-    """One self-overwriting line on stderr: a bar, step/total, loss, PSNR and iterations per second."""
-
-    def __init__(self, total: int, width: int = 24, min_interval: float = 0.1):
-        self.total, self.width, self.min_interval = total, width, min_interval
-        self.start = self.last = time.perf_counter()
-
-    def update(self, step: int, **metrics: float) -> None:
-        now = time.perf_counter()
-        if step < self.total and now - self.last < self.min_interval:  # redrawing is not free: throttle it
-            return
-        self.last = now
-        filled = int(self.width * step / self.total)
-        bar = "#" * filled + "-" * (self.width - filled)
-        fields = "  ".join(f"{name} {value:.4g}" for name, value in metrics.items())
-        rate = step / max(now - self.start, 1e-9)
-        sys.stderr.write(f"\r[{bar}] {step}/{self.total}  {fields}  {rate:.1f} it/s ")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 def fit(
@@ -205,33 +146,6 @@ def fit(
 
 
 # --------------------------------------------------------------------------- output
-
-
-def to_uint8(images: Tensor, scale: int) -> np.ndarray:
-    """Float images `(..., H, W, 3)` in [0, 1] to uint8, each pixel repeated ``scale`` times along both axes."""
-    images = images.repeat_interleave(scale, dim=-3).repeat_interleave(scale, dim=-2)
-    return (images.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
-
-
-def save_outputs(
-    out: Path, targets: Tensor, fitted: Tensor, turntable_true: Tensor, turntable_fit: Tensor
-) -> Dict[str, str]:
-    """Write the held-out strip and the turntable GIFs; returns their paths by name."""
-    out.mkdir(parents=True, exist_ok=True)
-    scale = max(1, 192 // targets.shape[-2])  # nearest-upscale small renders so they are comfortable to look at
-    paths = {
-        "heldout": out / "heldout.png",
-        "turntable": out / "turntable.gif",
-        "turntable_compare": out / "turntable_compare.gif",
-    }
-    # (V, H, W, 3) per row -> one (2H, V*W, 3) image: targets above, fits below.
-    strip = torch.cat([torch.cat(list(targets), dim=1), torch.cat(list(fitted), dim=1)], dim=0)
-    imageio.imwrite(paths["heldout"], to_uint8(strip, scale))
-    duration = 1000.0 / 12.0  # ms per frame: 12 frames per second
-    imageio.mimsave(paths["turntable"], list(to_uint8(turntable_fit, scale)), duration=duration, loop=0)
-    compare = torch.cat([turntable_true, turntable_fit], dim=-2)  # side by side along the width
-    imageio.mimsave(paths["turntable_compare"], list(to_uint8(compare, scale)), duration=duration, loop=0)
-    return {name: str(path) for name, path in paths.items()}
 
 
 # --------------------------------------------------------------------------- main

@@ -50,7 +50,6 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
-import imageio.v2 as imageio
 import kornia
 import numpy as np
 import torch
@@ -58,6 +57,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchvol as tv
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
+from _common import ProgressBar, psnr_per_view, save_outputs, total_variation_3d  # noqa: E402
 
 #: The box holding both the true and the fitted medium, `[[xmin, ymin, zmin], [xmax, ymax, zmax]]`.
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -259,45 +261,6 @@ def render_images(grid, rays, lights, phase, step_size, spacing) -> Tensor:
 # --------------------------------------------------------------------------- the fit
 
 
-def total_variation_3d(volume: Tensor) -> Tensor:
-    """Mean absolute difference between neighbouring cells along the three axes (kornia's TV is 2D only)."""
-    return (
-        (volume[1:] - volume[:-1]).abs().mean()
-        + (volume[:, 1:] - volume[:, :-1]).abs().mean()
-        + (volume[:, :, 1:] - volume[:, :, :-1]).abs().mean()
-    )
-
-
-def psnr_per_view(images: Tensor, targets: Tensor) -> List[float]:
-    """PSNR (dB) of each view of `(V, H, W, C)`, normalised images (peak 1), one call per view."""
-    return [float(kornia.metrics.psnr(image, target, max_val=1.0)) for image, target in zip(images, targets)]
-
-
-class ProgressBar:
-    """One self-overwriting line on stderr: a bar, step/total, metrics and iterations per second."""
-
-    def __init__(self, total: int, width: int = 24, min_interval: float = 0.1, label: str = ""):
-        self.total, self.width, self.min_interval = total, width, min_interval
-        self.label = f"{label} " if label else ""
-        self.start = self.last = time.perf_counter()
-
-    def update(self, step: int, **metrics: float) -> None:
-        now = time.perf_counter()
-        if step < self.total and now - self.last < self.min_interval:  # redrawing is not free: throttle it
-            return
-        self.last = now
-        filled = int(self.width * step / self.total)
-        bar = "#" * filled + "-" * (self.width - filled)
-        fields = "".join(f"  {name} {value:.4g}" for name, value in metrics.items())
-        rate = step / max(now - self.start, 1e-9)
-        sys.stderr.write(f"\r{self.label}[{bar}] {step}/{self.total}{fields}  {rate:.2f} it/s ")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
 def fit(
     rays: tv.Rays,
     targets: Tensor,
@@ -334,34 +297,6 @@ def fit(
 
 
 # --------------------------------------------------------------------------- output
-
-
-def to_uint8(images: Tensor, scale: int) -> np.ndarray:
-    """Normalised linear images `(..., H, W, 3)` to uint8 with a gamma of 1/2.2 (so faint light
-    shows), each pixel repeated ``scale`` times along both axes."""
-    images = images.repeat_interleave(scale, dim=-3).repeat_interleave(scale, dim=-2)
-    return (images.clamp(0.0, 1.0).pow(1.0 / 2.2) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
-
-
-def save_outputs(
-    out: Path, targets: Tensor, fitted: Tensor, turntable_true: Tensor, turntable_fit: Tensor
-) -> Dict[str, str]:
-    """Write the held-out strip and the turntable GIFs (all normalised alike); returns their paths by name."""
-    out.mkdir(parents=True, exist_ok=True)
-    scale = max(1, 192 // targets.shape[-2])  # nearest-upscale small renders so they are comfortable to look at
-    paths = {
-        "heldout": out / "heldout.png",
-        "turntable": out / "turntable.gif",
-        "turntable_compare": out / "turntable_compare.gif",
-    }
-    # (V, H, W, 3) per row -> one (2H, V*W, 3) image: targets above, fits below.
-    strip = torch.cat([torch.cat(list(targets), dim=1), torch.cat(list(fitted), dim=1)], dim=0)
-    imageio.imwrite(paths["heldout"], to_uint8(strip, scale))
-    duration = 1000.0 / 12.0  # ms per frame: 12 frames per second
-    imageio.mimsave(paths["turntable"], list(to_uint8(turntable_fit, scale)), duration=duration, loop=0)
-    compare = torch.cat([turntable_true, turntable_fit], dim=-2)  # side by side along the width
-    imageio.mimsave(paths["turntable_compare"], list(to_uint8(compare, scale)), duration=duration, loop=0)
-    return {name: str(path) for name, path in paths.items()}
 
 
 # --------------------------------------------------------------------------- main
@@ -504,6 +439,7 @@ def run(args: argparse.Namespace) -> Dict[str, object]:
         fitted,
         render_images(true_grid, turn_rays, lights, phase, args.step_size, spacing) * scale,
         render_images(fitted_grid, turn_rays, lights, phase, args.step_size, spacing) * scale,
+        gamma=1.0 / 2.2,  # display gamma, so faint scattered light shows
     )
 
     seconds = time.perf_counter() - started
