@@ -56,7 +56,7 @@ class DenseGrid(nn.Module):
         emission_mode: ``"source"`` (default): ``emission`` is L_e, radiance emitted per
             unit length (seed eq. 二.7); ``"color"``: the source is σ_t·c with
             c = ``emission`` (NeRF / PyTorch3D).
-        validate: check values (finite, non-negative), which reads the data; pass
+        validate: check values (finite, non-negative, bounds min < max), which reads the data; pass
             ``False`` when building a grid from known-good tensors every training step.
 
     Example:
@@ -80,9 +80,6 @@ class DenseGrid(nn.Module):
         bounds = as_floating_tensor("bounds", bounds, like=density)
         check_shape("bounds", bounds, "(2, 3)", bounds.shape == (2, 3))
         check_same_float_dtype(("density", "bounds"), (density, bounds))
-        check_finite("bounds", bounds)
-        if not bool((bounds[0] < bounds[1]).all()):
-            raise ValueError(f"bounds must have min < max on every axis, got min {bounds[0].tolist()} max {bounds[1].tolist()}")
         if emission_mode not in EMISSION_MODES:
             raise ValueError(f"emission_mode must be one of {EMISSION_MODES}, got {emission_mode!r}")
         spatial = tuple(density.shape)
@@ -100,7 +97,12 @@ class DenseGrid(nn.Module):
                 albedo.dim() in (0, 1) or (albedo.dim() == 4 and tuple(albedo.shape[1:]) == spatial),
             )
             check_same_float_dtype(("density", "albedo"), (density, albedo))
-        if validate:
+        if validate:  # value checks read the data (host syncs): skipped with validate=False
+            check_finite("bounds", bounds)
+            if not bool((bounds[0] < bounds[1]).all()):
+                raise ValueError(
+                    f"bounds must have min < max on every axis, got min {bounds[0].tolist()} max {bounds[1].tolist()}"
+                )
             check_nonnegative("density", density)
             check_finite("density", density)
             if emission is not None:
