@@ -17,6 +17,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 try:
+    import torch
     from torch.utils.cpp_extension import BuildExtension, CppExtension
 except ImportError:  # torch missing from the build environment
     sys.exit(
@@ -41,6 +42,10 @@ class OptionalBuildExtension(BuildExtension):
             warnings.warn(f"torchvol: C++ extension not built ({error}); using the torch paths")
 
 
+# at::parallel_for is a header template: without OpenMP flags in the extension's own
+# build it silently runs serially (torch's thread count would not apply to our ops).
+OPENMP = ["-fopenmp"] if sys.platform.startswith("linux") and torch.backends.openmp.is_available() else []
+
 build_extension = os.environ.get("TORCHVOL_BUILD_EXTENSION", "1") != "0"
 ext_modules = []
 if build_extension:
@@ -48,7 +53,8 @@ if build_extension:
         CppExtension(
             "torchvol._C",
             sorted(glob("cpp_ext/*.cpp")),
-            extra_compile_args=["-O3", "-std=c++17"],
+            extra_compile_args=["-O3", "-std=c++17"] + OPENMP,
+            extra_link_args=OPENMP,
         )
     )
 

@@ -10,6 +10,8 @@
 // same box times the interval length, summed over kept intervals) is carried
 // along; the ray stops after the interval where it passes stop_optical_depth,
 // so everything dropped is weighted by T <= exp(-stop_optical_depth).
+// Fast paths: with every cell occupied the kept intervals are a prefix of the
+// march (counted first, then written in place); without a stop, all of it.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -18,6 +20,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <numeric>
 #include <tuple>
 #include <vector>
 
@@ -39,6 +42,8 @@ struct IntervalWalk {
   scalar_t margin;
   double stop_optical_depth;
   bool trivial;  // a single occupied cell and no stop: every interval is kept
+  bool dense;    // every cell occupied: the kept intervals are a prefix 0 .. K - 1 of the march
+  double max_minorant;  // over the grid: a ray whose length times it is below the stop never stops
 
   int64_t cell_index(scalar_t u, int axis) const {
     // u is the continuous coarse-cell coordinate. Clamped to [0, dims - 1] first
@@ -50,75 +55,60 @@ struct IntervalWalk {
 
   // Calls emit(k, i) for each kept interval k of ray r (i counts them), in
   // order; returns the count.
+  int64_t n_intervals(int64_t r) const {  // of the full march: ceil(L / step), 0 for a miss
+    const scalar_t length = path_length[r];
+    return length > scalar_t(0) ? static_cast<int64_t>(std::ceil(length / step)) : 0;
+  }
+
   template <typename Emit>
   int64_t walk(int64_t r, Emit&& emit) const {
     const scalar_t length = path_length[r];
     if (!(length > scalar_t(0))) return 0;
-    const int64_t n_intervals = static_cast<int64_t>(std::ceil(length / step));
-    if (trivial) {  // one always-occupied cell and no early termination: keep everything
+    const int64_t n_intervals = this->n_intervals(r);
+    if (dense && static_cast<double>(length) * max_minorant < stop_optical_depth) {
       for (int64_t k = 0; k < n_intervals; ++k) emit(k, k);
       return n_intervals;
     }
     // Cell coordinate along the ray, linear in the distance s from the box entry:
-    // u(s) = (entry - lo) / cell + s * direction / cell.
-    scalar_t u0[3], du[3];
+    // u(s) = (entry - lo) / cell + s * direction / cell. Per axis, the smaller of the
+    // two end points' cell indices is that of the end the ray comes from (rounding is
+    // monotone), so one index per axis and interval: no floor, no division, no
+    // branch on the cell geometry. This per-interval loop is cheaper than walking
+    // runs of intervals per coarse cell, whose exit computations cost more than they
+    // save when a cell holds only a few steps (the default: 2 fine cells).
+    // Locals, not members, in the loop: emit's stores could alias the members.
+    scalar_t u0[3], du[3], top[3];
     for (int a = 0; a < 3; ++a) {
       const scalar_t d = directions[3 * r + a];
       const scalar_t entry = origins[3 * r + a] + t_near[r] * d;
       u0[a] = (entry - lo[a]) * inv_cell[a];
       du[a] = d * inv_cell[a];
+      top[a] = static_cast<scalar_t>(dims[a] - 1);
     }
+    const auto index = [](scalar_t u, scalar_t top_a) {  // clamp, then truncate = floor (see cell_index)
+      return static_cast<int64_t>(std::min(std::max(u, scalar_t(0)), top_a));
+    };
+    const bool back_x = du[0] < 0, back_y = du[1] < 0, back_z = du[2] < 0;
+    const int64_t stride_y = dims[0], stride_z = dims[0] * dims[1];
+    const bool* const occ = occupancy;
+    const scalar_t* const lower = minorant;
+    const scalar_t h = step, m = margin;
+    const double stop = stop_optical_depth;
     double optical_depth = 0.0;
     int64_t count = 0;
     for (int64_t k = 0; k < n_intervals; ++k) {
-      const scalar_t start = static_cast<scalar_t>(k) * step;
-      scalar_t delta = length - start;
-      delta = std::min(std::max(delta, scalar_t(0)), step);
-      const scalar_t a = start - margin;
-      const scalar_t b = start + delta + margin;
-      int64_t idx[3];
-      for (int axis = 0; axis < 3; ++axis) {
-        const int64_t ia = cell_index(u0[axis] + a * du[axis], axis);
-        const int64_t ib = cell_index(u0[axis] + b * du[axis], axis);
-        idx[axis] = std::min(ia, ib);
-      }
-      const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
-      const bool occupied = occupancy[flat];
-      const double bound = static_cast<double>(minorant[flat]);
-      // The following intervals that end well inside the coarse cell of this
-      // interval's start see only that cell: the same decision and bound, so no
-      // cell lookups (a run). The run stops one interval short of the cell exit
-      // (rounding cannot put an interval in it that the plain walk would not) and
-      // before the ray's last, shorter interval, so every interval in it is full.
-      int64_t last_in_run = k;
-      {
-        scalar_t exit = std::numeric_limits<scalar_t>::infinity();
-        for (int axis = 0; axis < 3; ++axis) {
-          const scalar_t u = u0[axis] + a * du[axis];
-          if (du[axis] > scalar_t(0)) exit = std::min(exit, (std::floor(u) + scalar_t(1) - u0[axis]) / du[axis]);
-          if (du[axis] < scalar_t(0)) exit = std::min(exit, (std::floor(u) - u0[axis]) / du[axis]);
-        }
-        const scalar_t last_inside = std::min(std::floor((exit - margin) / step) - scalar_t(2),
-                                              static_cast<scalar_t>(n_intervals - 2));
-        if (last_inside > static_cast<scalar_t>(k)) last_in_run = static_cast<int64_t>(last_inside);
-      }
-      if (!occupied) {  // empty space: drop the whole run
-        k = last_in_run;
-        continue;
-      }
-      bool stopped = false;
-      for (int64_t j = k; j <= last_in_run; ++j) {
-        const scalar_t length_j = j == k ? delta : step;
-        emit(j, count);
-        ++count;
-        optical_depth += bound * static_cast<double>(length_j);
-        if (optical_depth >= stop_optical_depth) {
-          stopped = true;
-          break;
-        }
-      }
-      if (stopped) break;
-      k = last_in_run;
+      const scalar_t start = static_cast<scalar_t>(k) * h;
+      const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
+      const scalar_t a = start - m;
+      const scalar_t b = start + delta + m;
+      const int64_t flat = index(u0[0] + (back_x ? b : a) * du[0], top[0]) +
+                           index(u0[1] + (back_y ? b : a) * du[1], top[1]) * stride_y +
+                           index(u0[2] + (back_z ? b : a) * du[2], top[2]) * stride_z;
+      if (!occ[flat]) continue;
+      emit(k, count);
+      ++count;
+      optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
+      if (optical_depth >= stop) break;
     }
     return count;
   }
@@ -171,17 +161,29 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     walk.step = static_cast<scalar_t>(step);
     walk.margin = static_cast<scalar_t>(margin);
     walk.stop_optical_depth = stop_optical_depth;
-    walk.trivial = occ.numel() == 1 && occ.const_data_ptr<bool>()[0] && std::isinf(stop_optical_depth);
+    const bool* occ_ptr = occ.const_data_ptr<bool>();
+    const scalar_t* mn_ptr = mn.const_data_ptr<scalar_t>();
+    walk.dense = std::all_of(occ_ptr, occ_ptr + occ.numel(), [](bool o) { return o; });
+    walk.trivial = walk.dense && std::isinf(stop_optical_depth);
+    walk.max_minorant = mn.numel() ? static_cast<double>(*std::max_element(mn_ptr, mn_ptr + mn.numel())) : 0.0;
     // One walk per ray: each block of rays keeps its intervals in a local
     // buffer; after a scan of the counts, the buffers are copied into place.
+    // Dense walks keep a prefix of each ray's intervals: counts first (the trivial
+    // walk keeps them all), then written in place, without buffers.
     int64_t* count_ptr = counts.mutable_data_ptr<int64_t>();
     constexpr int64_t block = 1024;
     const int64_t n_blocks = (n_rays + block - 1) / block;
-    std::vector<std::vector<int64_t>> kept(n_blocks);
+    std::vector<std::vector<int64_t>> kept(walk.dense ? 0 : n_blocks);
     at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
+        const int64_t r_end = std::min(n_rays, (b + 1) * block);
+        if (walk.dense) {
+          for (int64_t r = b * block; r < r_end; ++r)
+            count_ptr[r + 1] = walk.trivial ? walk.n_intervals(r) : walk.walk(r, [](int64_t, int64_t) {});
+          continue;
+        }
         auto& buffer = kept[b];
-        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
+        for (int64_t r = b * block; r < r_end; ++r)
           count_ptr[r + 1] = walk.walk(r, [&](int64_t k, int64_t) { buffer.push_back(k); });
       }
     });
@@ -193,9 +195,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
     at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
-        std::copy(kept[b].begin(), kept[b].end(), interval_ptr + count_ptr[b * block]);
-        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
+        const int64_t r_end = std::min(n_rays, (b + 1) * block);
+        if (!walk.dense) std::copy(kept[b].begin(), kept[b].end(), interval_ptr + count_ptr[b * block]);
+        for (int64_t r = b * block; r < r_end; ++r) {
           std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
+          if (walk.dense) std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));
+        }
       }
     });
   });

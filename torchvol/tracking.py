@@ -130,7 +130,8 @@ class MajorantGrid:
         self.majorant = footprint_max(density, self.cell_size)
         self.minorant = footprint_min(density, self.cell_size)
         occupied = self.majorant > self.threshold
-        if grid.emission is not None and grid.emission_mode == "source":
+        # Emission can only add cells where the density leaves some empty (none in dense media).
+        if grid.emission is not None and grid.emission_mode == "source" and not bool(occupied.all()):
             emission = grid.emission.detach().abs().amax(dim=0)
             if self.threshold == 0:  # one pass: where density or emission is non-zero
                 occupied = footprint_max(torch.maximum(density, emission), self.cell_size) > 0
