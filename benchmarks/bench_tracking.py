@@ -50,7 +50,6 @@ import os
 import platform
 import shlex
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -59,7 +58,7 @@ from pathlib import Path
 import torch
 
 import torchvol as tv
-from torchvol.ops import occupied_intervals, ray_box_intersect
+from torchvol.ops import ray_box_intersect
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
@@ -191,11 +190,11 @@ def lookups_per_hit_ray(grid, rays, step, hit_count, **kw):
 def interval_walk(grid, rays, step, settings, majorant):
     """A function running only the placement of the kept intervals (clip + occupied_intervals), or None.
 
-    Uses torchvol.render._tracking_grids (private) to get the same pooled grids as render;
-    with a prebuilt majorant, so the MajorantGrid build is not included.
+    Uses torchvol.render.place_intervals (the walk render uses); with a prebuilt
+    majorant, so the MajorantGrid build is not included.
     """
     try:
-        from torchvol.render import _tracking_grids
+        from torchvol.render import place_intervals
     except ImportError:
         return None
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
@@ -203,10 +202,10 @@ def interval_walk(grid, rays, step, settings, majorant):
     def run():
         t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
         path = (t_far - t_near).clamp_min(0.0)
-        occ, mn, lo, inv_cell, margin, stop = _tracking_grids(
-            grid, step, settings["skip_empty"], settings["stop_transmittance"], majorant
+        return place_intervals(
+            grid, origins, directions, t_near, path, step, settings["skip_empty"], settings["stop_transmittance"],
+            majorant,
         )
-        return occupied_intervals(origins, directions, t_near, path, occ, mn, lo, inv_cell, step, margin, stop)
 
     try:
         run()

@@ -2,7 +2,6 @@
 import re
 from pathlib import Path
 
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()

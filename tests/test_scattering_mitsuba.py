@@ -6,7 +6,6 @@ pixel taken from Mitsuba's own sensor, Mitsuba averages random film positions
 in the pixel (box filter). The Monte Carlo noise of Mitsuba's image is
 estimated from several seeds, and torchvol's image must lie within it.
 """
-import math
 
 import numpy as np
 import pytest

@@ -28,7 +28,7 @@ Rules (``QUADRATURES``):
         classic ray-marching rule, kept as a baseline.
 """
 import math
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor

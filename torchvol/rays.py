@@ -1,5 +1,5 @@
 """Rays and cameras: ``Rays``, ``rays_from_pinhole`` (OpenCV pinhole, or a kornia ``PinholeCamera``)."""
-from typing import Optional, Union
+from typing import Optional
 
 import torch
 from torch import Tensor

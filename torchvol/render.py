@@ -120,16 +120,41 @@ def check_march_settings(
     return step
 
 
-def _tracking_grids(grid, step: float, skip_empty: bool, stop_transmittance: float, majorant: Optional[MajorantGrid]):
-    """(occupancy, minorant, grid_lo, inv_cell, margin, stop_optical_depth) for ``occupied_intervals``."""
+def place_intervals(
+    grid,
+    origins: Tensor,
+    directions: Tensor,
+    t_near: Tensor,
+    path_length: Tensor,
+    step: float,
+    skip_empty: bool,
+    stop_transmittance: float,
+    majorant: Optional[MajorantGrid],
+):
+    """The kept intervals of flat rays, packed: ``(ray_index, interval_index, offsets)``.
+
+    Chooses the walk: a full march when nothing can be skipped or stopped (or the
+    field is a function no majorant grid bounds); the per-interval walk of
+    :func:`~torchvol.ops.occupied_intervals` over the pooled occupancy and minorant;
+    and, where every coarse cell is occupied and only early termination can act,
+    a walk in blocks of about one coarse cell that finds where each ray stops
+    (the minorant pooled over a block bounds each of its intervals, so the stop
+    comes at or after the per-interval walk's, within the same error bound),
+    then a full march up to there.
+    """
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
-    # A full march (one cell, always occupied) when nothing is to be skipped, or when the
-    # field is a function that no majorant grid bounds.
+    bounds = grid.bounds.detach()
+
+    def full_march(length: Tensor):
+        occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
+        return occupied_intervals(
+            origins, directions, t_near, length, occupancy, bounds.new_zeros(1, 1, 1), bounds[0],
+            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf,
+        )
+
     no_bounds = majorant is None and not isinstance(grid, DenseGrid)
     if no_bounds or (not skip_empty and stop_optical_depth == math.inf):
-        bounds = grid.bounds.detach()
-        occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
-        return occupancy, bounds.new_zeros(1, 1, 1), bounds[0], 1.0 / (bounds[1] - bounds[0]), 0.0, math.inf
+        return full_march(path_length)
     if majorant is None:
         majorant = MajorantGrid(grid)
     else:
@@ -137,9 +162,22 @@ def _tracking_grids(grid, step: float, skip_empty: bool, stop_transmittance: flo
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
     occupancy, minorant = majorant.interval_lookup(step, margin, skip_empty)
-    if stop_optical_depth == math.inf and bool(occupancy.all()):  # nothing to skip: the full march's fast path
-        return _tracking_grids(grid, step, False, 0.0, None)
-    return occupancy, minorant, majorant.lo, 1.0 / majorant.cell, margin, stop_optical_depth
+    if bool(occupancy.all()):  # nothing to skip
+        if stop_optical_depth == math.inf:
+            return full_march(path_length)
+        per_block = max(1, int(float(majorant.cell.min()) // step))
+        block = per_block * step
+        occupancy, minorant = majorant.interval_lookup(block, margin, False)
+        _, _, block_offsets = occupied_intervals(
+            origins, directions, t_near, path_length, occupancy, minorant, majorant.lo, 1.0 / majorant.cell,
+            block, margin, stop_optical_depth,
+        )
+        kept_blocks = (block_offsets[1:] - block_offsets[:-1]).to(path_length.dtype)
+        return full_march(torch.minimum(path_length, kept_blocks * block))
+    return occupied_intervals(
+        origins, directions, t_near, path_length, occupancy, minorant, majorant.lo, 1.0 / majorant.cell, step,
+        margin, stop_optical_depth,
+    )
 
 
 def integrate_rays(
@@ -173,11 +211,8 @@ def integrate_rays(
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     path_length = (t_far - t_near).clamp_min(0.0)
-    occupancy, minorant, grid_lo, inv_cell, margin, stop = _tracking_grids(
-        grid, step, skip_empty, stop_transmittance, majorant
-    )
-    ray_index, interval_index, offsets = occupied_intervals(
-        origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin, stop
+    ray_index, interval_index, offsets = place_intervals(
+        grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance, majorant
     )
     sample = grid.sampler(emission=emission)
     emission_mode = getattr(grid, "emission_mode", "source")

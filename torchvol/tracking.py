@@ -14,10 +14,9 @@ The grids are derived state: :meth:`MajorantGrid.update` rebuilds them in place
 :meth:`MajorantGrid.maybe_update` every step and have it rebuild every N steps.
 """
 import math
-from typing import Optional, Tuple
+from typing import Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
