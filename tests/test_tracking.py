@@ -200,6 +200,31 @@ def test_early_termination_does_less_work():
     assert int(counts.max()) <= 25
 
 
+def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
+    # Every coarse cell occupied: render finds the stop in blocks of one coarse cell
+    # (here 16³ fine -> 8³ coarse cells of 0.25, 25 steps of 0.01), at or after the
+    # per-interval walk's stop and at most one block later.
+    from torchvol.render import place_intervals
+
+    dtype = torch.float32
+    grid = tv.DenseGrid(torch.full((16, 16, 16), 50.0), BOUNDS)
+    rays = hard_rays(dtype, n=200)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    tracker = tv.MajorantGrid(grid)
+    occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near)
+    per_interval = occupied_intervals(*args, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4,
+                                      -math.log(1e-5))[2].diff()
+    ray_index, interval_index, offsets = place_intervals(grid, *args, 0.01, True, 1e-5, tracker)
+    by_blocks = offsets.diff()
+    full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
+    assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + 25, full))
+    assert int(by_blocks.sum()) < 0.5 * int(full.sum())
+    # A prefix of each ray's march, in order.
+    first = offsets[:-1][ray_index]
+    assert torch.equal(interval_index, torch.arange(len(ray_index)) - first)
+
+
 # --------------------------------------------------------------------------- C++ against torch twin
 
 
