@@ -192,15 +192,17 @@ def integrate_rays(
     stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
     majorant: Optional[MajorantGrid] = None,
     t_max: Optional[Tensor] = None,
-    scatter: Optional[Callable[[Tensor, Tensor], Tensor]] = None,
+    scatter: Optional[Callable[[Tensor, Tensor, Tensor], Tensor]] = None,
     optical_depth_only: bool = False,
 ):
     """Clip flat rays `(R, 3)` to the box, place and look up the kept intervals, integrate.
 
     Args:
         t_max: `(R,)` rays end there if sooner than the box exit (shadow rays to a point light).
-        scatter: ``(points (P, 3), directions (P, 3)) -> (P, C)``, ρ Σ p E T_light at the
-            quadrature nodes; the source gains σ_t times it (``"color"`` mode: the colour gains it).
+        scatter: ``(points (P, 3), ray directions (R', 3), ray of each point (P,)) -> (P, C)``,
+            ρ Σ p E T_light at the quadrature nodes of a chunk of R' rays (the rays travel
+            along the directions; the view direction is its opposite); the source gains σ_t
+            times it (``"color"`` mode: the colour gains it).
         optical_depth_only: compute only the optical depth (emitted and depth are None).
 
     Returns:
@@ -229,15 +231,17 @@ def integrate_rays(
         rays = ray_index[lo:hi] - r0
         ray_slice = slice(r0, r1)
         o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
-        intervals = interval_geometry(interval_index[lo:hi], length[rays], step, quadrature)
+        # index_select, not advanced indexing: several times faster per gathered row on CPU.
+        gather = lambda per_ray: per_ray.index_select(0, rays)  # noqa: E731
+        intervals = interval_geometry(interval_index[lo:hi], gather(length), step, quadrature)
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
-        entry = (o + t0[:, None] * d)[rays]
-        points = entry[:, None, :] + intervals.nodes[..., None] * d[rays, None, :]
+        d_rays = gather(d)
+        points = gather(o + t0[:, None] * d)[:, None, :] + intervals.nodes[..., None] * d_rays[:, None, :]
         points = points.reshape(-1, 3)
         density, emission_values = sample(points)
         if scatter is not None:
-            view = d[rays, None, :].expand(-1, intervals.nodes.shape[1], -1).reshape(-1, 3)
-            scattered = scatter(points, view)
+            nodes = intervals.nodes.shape[1]
+            scattered = scatter(points, d, rays if nodes == 1 else rays.repeat_interleave(nodes))
             scattered = scattered if emission_mode == "color" else density[:, None] * scattered
             emission_values = scattered if emission_values is None else emission_values + scattered
         density = interval_means(density.reshape(intervals.nodes.shape))
@@ -248,7 +252,7 @@ def integrate_rays(
             optical_depth.append(segmented_sum(density * intervals.length, chunk_offsets))
         else:
             result = composite(density, intervals.length, chunk_offsets, emission_values, emission_mode)
-            midpoints = t0[rays] + intervals.start + 0.5 * intervals.length
+            midpoints = gather(t0) + intervals.start + 0.5 * intervals.length
             emitted.append(result.emitted)
             optical_depth.append(result.optical_depth)
             depth.append(segmented_sum(result.weights * midpoints, chunk_offsets))

@@ -102,8 +102,12 @@ class LightSpaceVolume:
 
     def optical_depth(self, points: Tensor) -> Tensor:
         """τ from each point `(P, 3)` to the light, interpolated on the lattice -> `(P,)`."""
-        local = points @ self.frame.T  # (u, v, w)
-        coords = (local - self.lo) * (2.0 / (self.hi - self.lo)) - 1.0
+        # (u, v, w) of the points mapped to [-1, 1] per axis: one matrix-vector product per
+        # axis (a (P, 3) x (3, 3) matmul is several times slower on CPU).
+        scale = 2.0 / (self.hi - self.lo)
+        coords = torch.stack(
+            [torch.addmv(-1.0 - self.lo[a] * scale[a], points, self.frame[a] * scale[a]) for a in range(3)], dim=-1
+        )
         values = torch.nn.functional.grid_sample(
             self.optical_depth_volume[None, None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear",
             padding_mode="border", align_corners=True,
@@ -165,16 +169,35 @@ class InScattering:
             sample = grid.sampler(emission=False)
             self.volumes.append(LightSpaceVolume(grid, light, volume_spacing, sample) if use_volume else None)
 
-    def __call__(self, points: Tensor, view_directions: Tensor) -> Tensor:
-        """ρ Σ_lights p E T_light at points `(P, 3)` seen along unit ``view_directions`` `(P, 3)` -> `(P, C)`."""
+    def __call__(self, points: Tensor, ray_directions: Tensor, ray_of_point: Tensor) -> Tensor:
+        """ρ Σ_lights p E T_light at points `(P, 3)` on rays travelling along unit
+        ``ray_directions`` `(R, 3)`, point i on ray ``ray_of_point[i]`` -> `(P, C)`.
+
+        The radiance scattered towards the camera travels against the ray, so
+        cos θ = -dot(propagation, ray direction) (1: forward scattering). For a
+        directional light it is one per ray: the phase function is evaluated per ray
+        and gathered.
+        """
         total = None
         for light, volume in zip(self.lights, self.volumes):
-            illumination = light.illuminate(points)
-            cos_theta = -(illumination.propagation * view_directions).sum(dim=-1)
+            if isinstance(light, DirectionalLight):
+                cos_theta = -(ray_directions @ light.direction.to(ray_directions))  # (R,)
+                phase = self.phase(cos_theta).index_select(0, ray_of_point)
+                irradiance = light.irradiance.to(points.dtype)[None]  # (1, C)
+                distance = None
+                towards_light = -light.direction.to(points).expand_as(points)
+            else:
+                illumination = light.illuminate(points)
+                view = ray_directions.index_select(0, ray_of_point)
+                phase = self.phase(-torch.linalg.vecdot(illumination.propagation, view))
+                irradiance, distance = illumination.irradiance, illumination.distance
+                towards_light = -illumination.propagation
             if volume is None:
-                tau = self.shadow_optical_depth(points, -illumination.propagation, illumination.distance)
+                if distance is None:
+                    distance = torch.full_like(phase, math.inf)
+                tau = self.shadow_optical_depth(points, towards_light, distance)
             else:
                 tau = volume.optical_depth(points)
-            term = (self.phase(cos_theta) * torch.exp(-tau))[:, None] * illumination.irradiance
+            term = (phase * torch.exp(-tau))[:, None] * irradiance
             total = term if total is None else total + term
         return self.albedo(points) * total
