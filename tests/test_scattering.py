@@ -210,8 +210,8 @@ def test_light_volume_error_against_exact_shadows_falls_with_spacing():
 
 def test_auto_picks_the_volume_for_large_images_only(monkeypatch):
     built = []
-    original = scattering.LightSpaceVolume.__init__
-    monkeypatch.setattr(scattering.LightSpaceVolume, "__init__", lambda self, *a, **k: built.append(1) or original(self, *a, **k))
+    original = scattering.LightSpaceVolume.build
+    monkeypatch.setattr(scattering.LightSpaceVolume, "build", lambda self, *a, **k: built.append(1) or original(self, *a, **k))
     grid = smooth_grid(n=8)
     light = [tv.DirectionalLight([0.0, 0.0, -1.0], 1.0)]
     generator = torch.Generator().manual_seed(3)
@@ -221,8 +221,44 @@ def test_auto_picks_the_volume_for_large_images_only(monkeypatch):
     many = tv.Rays(*random_rays(3000, generator, spread=1.0))
     tv.render(grid, many, 0.05, lights=light)
     assert built == [1]
-    tv.render(grid, many, 0.05, lights=[tv.PointLight([0.0, 0, 3], 1.0)])  # point lights: exact
-    assert built == [1]
+    tv.render(grid, many, 0.05, lights=[tv.PointLight([0.0, 0, 3], 1.0)])  # outside: a perspective lattice
+    assert built == [1, 1]
+    tv.render(grid, many, 0.05, lights=[tv.PointLight([0.0, 0, 0.5], 1.0)])  # inside the box: exact
+    tv.render(grid, many, 0.05, lights=[tv.PointLight([0.0, 0, 1.05], 1.0)])  # next to a face: exact
+    assert built == [1, 1]
+
+
+def test_point_light_volume_support_and_errors():
+    grid = smooth_grid(n=8)
+    assert scattering.LightSpaceVolume.supports(grid, tv.DirectionalLight([1.0, 0, 0], 1.0))
+    assert scattering.LightSpaceVolume.supports(grid, tv.PointLight([0.0, 0, 3], 1.0))
+    assert not scattering.LightSpaceVolume.supports(grid, tv.PointLight([0.0, 0, 0], 1.0))
+    with pytest.raises(ValueError, match="point light must lie outside the box"):
+        scattering.LightSpaceVolume(grid, tv.PointLight([0.0, 0, 0], 1.0), 0.1)
+    # shadow="volume" with a light the lattice cannot cover falls back to exact shadows.
+    rays = tv.Rays(*random_rays(50, torch.Generator().manual_seed(5), spread=1.0))
+    inside = [tv.PointLight([0.1, 0.2, 0.0], 2.0)]
+    torch.testing.assert_close(
+        tv.render(grid, rays, 0.05, lights=inside, shadow="volume").radiance,
+        tv.render(grid, rays, 0.05, lights=inside, shadow="exact").radiance,
+    )
+
+
+@pytest.mark.parametrize("position", [(0.3, -0.2, 2.5), (-2.2, 0.4, 0.3), (1.6, 1.5, 1.7)])
+def test_point_light_volume_error_against_exact_shadows_falls_with_spacing(position):
+    grid = smooth_grid()
+    generator = torch.Generator().manual_seed(6)
+    rays = tv.Rays(*random_rays(400, generator, spread=2.0))
+    light = [tv.PointLight(list(position), 6.0)]
+    exact = tv.render(grid, rays, 0.02, lights=light, shadow="exact").radiance
+    scale = float(exact.abs().max())
+    errors = []
+    for spacing in (0.2, 0.1, 0.05):
+        volume = tv.render(grid, rays, 0.02, lights=light, shadow="volume", light_volume_spacing=spacing).radiance
+        errors.append(float((volume - exact).square().mean().sqrt()) / scale)
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 1e-3
+    assert math.log2(errors[1] / errors[2]) > 1.5  # about second order in the spacing
 
 
 # --------------------------------------------------------------------------- gradients

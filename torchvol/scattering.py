@@ -11,20 +11,22 @@ Shadow transmittance, per light:
 ``"exact"``
     One shadow ray per camera sample, marched with the renderer's tracking
     (empty-space skipping, early termination at ``stop_transmittance``).
-``"volume"`` (directional lights)
-    A *light transmittance volume* in light space, computed once per render and
-    shared by every camera sample: a lattice of parallel shadow rays with
-    spacing ``light_volume_spacing`` across the beam is marched through the box
-    along the light (one ray gives the optical depth at every depth along it),
-    giving τ on a regular (u, v, depth) grid; camera samples interpolate it
-    trilinearly and exponentiate. It costs lattice rays x depth samples lookups
-    instead of one shadow ray per camera sample; its error is that of
-    interpolating τ (second order in the spacing where τ is smooth, larger at
-    shadow edges) and is measured against ``"exact"`` in tests and benchmarks.
-    Point lights always use ``"exact"``.
+``"volume"``
+    A *light transmittance volume* in light space (:class:`LightSpaceVolume`),
+    computed once per render and shared by every camera sample: a lattice of
+    shadow rays ``light_volume_spacing`` apart — parallel for a directional
+    light, from the light through a perspective grid for a point light outside
+    the box — is marched through the box (one ray gives the optical depth at
+    every depth along it), giving τ on a regular (across, across, depth) grid;
+    camera samples interpolate it trilinearly and exponentiate. It costs lattice
+    rays x depth samples lookups instead of one shadow ray per camera sample;
+    its error is that of interpolating τ (second order in the spacing where τ
+    is smooth, larger at shadow edges) and is measured against ``"exact"`` in
+    tests and benchmarks. Point lights inside or next to the box (see
+    :meth:`LightSpaceVolume.supports`) use ``"exact"``.
 ``"auto"`` (default)
-    ``"volume"`` for a directional light when it needs fewer lookups than exact
-    shadow rays would, else ``"exact"``.
+    ``"volume"`` for a light when its lattice has fewer nodes than exact shadow
+    rays would take lookups, else ``"exact"``.
 """
 import math
 from typing import Callable, Optional, Sequence
@@ -42,46 +44,124 @@ __all__ = ["SHADOW_MODES", "InScattering", "LightSpaceVolume"]
 SHADOW_MODES = ("auto", "exact", "volume")
 
 
-class LightSpaceVolume:
-    """Optical depth to a directional light on a light-aligned lattice over the box.
+def _orthonormal_frame(axis: Tensor) -> Tensor:
+    """`(3, 3)` rows u, v, axis: a right-handed orthonormal frame around a unit ``axis``."""
+    helper = torch.zeros_like(axis)
+    helper[int(torch.argmin(axis.abs()))] = 1.0
+    u = torch.nn.functional.normalize(torch.linalg.cross(axis, helper), dim=0)
+    return torch.stack([u, torch.linalg.cross(axis, u), axis])
 
-    Axes: u, v across the beam, w along it (the light's travel direction). The
-    lattice spans the box's extent in (u, v, w); lattice ray (i, j) starts on the
-    plane w = w_min and runs along w through the box; τ at depth node k is the
-    optical depth from where it entered the box to depth w_k (0 before the box),
-    integrated per depth interval (clipped to the box) with the midpoint rule.
+
+#: A point light's lattice covers the box from outside within a cone of this half-angle
+#: (degrees) around the direction to the box centre; closer or inside lights use exact shadows.
+MAX_CONE_HALF_ANGLE = 75.0
+
+
+class LightSpaceVolume:
+    """Optical depth to a light on a lattice of shadow rays over the box, built once per render.
+
+    Lattice ray (i, j) runs from the light's side through the box; τ at depth node
+    k is the optical depth from where the ray entered the box to depth t_k (0
+    before the box), integrated per depth interval (clipped to the box) with the
+    midpoint rule; a point interpolates τ trilinearly in the lattice coordinates.
+
+    * :class:`DirectionalLight`: parallel rays; coordinates (u, v) across the beam
+      and w along it, nodes ``spacing`` apart on every axis.
+    * :class:`PointLight` outside the box: rays from the light through a regular grid
+      (X, Y) = (u / w, v / w) on the plane one unit in front of it (the light's
+      frame, w towards the box centre: a perspective lattice), and depth = distance
+      r to the light. The angular step makes neighbouring rays ``spacing`` apart
+      at the far side of the box (closer nearer the light); depth nodes are
+      ``spacing`` apart. The box must lie within ``MAX_CONE_HALF_ANGLE`` of the
+      axis (see :meth:`supports`).
 
     Args:
         grid: the medium.
-        light: a :class:`DirectionalLight`.
+        light: a :class:`DirectionalLight` or a :class:`PointLight` it ``supports``.
         spacing: lattice spacing across the beam and along it, world units.
-        sample: the grid's density lookup ``points (P, 3) -> (density (P,), _)``.
+        sample: the grid's density lookup ``points (P, 3) -> (density (P,), _)``;
+            None defers the march to :meth:`build` (``nodes`` is known before).
         max_samples: lookups per chunk of lattice rays.
     """
 
-    def __init__(self, grid: DenseGrid, light: DirectionalLight, spacing: float, sample, max_samples: int = 1 << 22):
-        bounds = grid.bounds.detach()
-        dtype, device = bounds.dtype, bounds.device
-        w = light.direction.to(dtype)
-        helper = torch.zeros(3, dtype=dtype, device=device)
-        helper[int(torch.argmin(w.abs()))] = 1.0
-        u = torch.nn.functional.normalize(torch.linalg.cross(w, helper), dim=0)
-        v = torch.linalg.cross(w, u)
-        self.frame = torch.stack([u, v, w])  # rows: u, v, w
-        corners = torch.stack(
-            [torch.stack([bounds[i, 0], bounds[j, 1], bounds[k, 2]]) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
-        )
-        light_space = corners @ self.frame.T  # (8, 3)
-        self.lo, self.hi = light_space.amin(dim=0), light_space.amax(dim=0)
+    def __init__(self, grid: DenseGrid, light: Light, spacing: float, sample=None, max_samples: int = 1 << 22):
+        if not self.supports(grid, light):
+            raise ValueError(
+                f"LightSpaceVolume: a point light must lie outside the box, which must fit a cone of half-angle "
+                f"{MAX_CONE_HALF_ANGLE} degrees from it; got the light at {light.position.tolist()}"
+            )
+        self.bounds = bounds = grid.bounds.detach()
+        dtype = bounds.dtype
+        corners = _corners(bounds)
+        self.directional = isinstance(light, DirectionalLight)
+        if self.directional:
+            self.frame = _orthonormal_frame(light.direction.to(dtype))
+            self.origin = None
+            coordinates = corners @ self.frame.T  # (u, v, w)
+        else:
+            self.origin = light.position.to(dtype)
+            self.frame = _orthonormal_frame(torch.nn.functional.normalize(bounds.mean(dim=0) - self.origin, dim=0))
+            coordinates = self.light_coordinates(corners)  # (X, Y, r); r's range fixed below
+        self.lo, self.hi = coordinates.amin(dim=0), coordinates.amax(dim=0)
+        if self.directional:
+            steps = [spacing] * 3
+        else:
+            nearest = torch.minimum(torch.maximum(self.origin, bounds[0]), bounds[1])
+            self.lo[2] = torch.linalg.vector_norm(nearest - self.origin)  # the box's nearest point
+            angular = spacing / float(self.hi[2])  # rays `spacing` apart at the farthest corner
+            steps = [angular, angular, spacing]
         extent = (self.hi - self.lo).tolist()
-        self.shape = tuple(max(2, int(math.ceil(e / spacing)) + 1) for e in extent)  # nodes along u, v, w
-        n_u, n_v, n_w = self.shape
+        self.shape = tuple(max(2, int(math.ceil(e / h)) + 1) for e, h in zip(extent, steps))  # nodes per axis
+        self.spacing = spacing
+        self.optical_depth_volume = None
+        if sample is not None:
+            self.build(sample, max_samples)
+
+    @staticmethod
+    def supports(grid, light: Light) -> bool:
+        """Whether a lattice can cover the box for this light (directional: always)."""
+        if isinstance(light, DirectionalLight):
+            return True
+        if not isinstance(light, PointLight):
+            return False
+        bounds = grid.bounds.detach()
+        position = light.position.to(bounds.dtype)
+        offsets = _corners(bounds) - position
+        axis = torch.nn.functional.normalize(bounds.mean(dim=0) - position, dim=0)
+        cosines = (offsets @ axis) / torch.linalg.vector_norm(offsets, dim=-1).clamp_min(1e-30)
+        return bool(cosines.min() > math.cos(math.radians(MAX_CONE_HALF_ANGLE)))
+
+    @property
+    def nodes(self) -> int:
+        """Lattice nodes: an upper bound of the density lookups of :meth:`build`."""
+        return math.prod(self.shape)
+
+    def light_coordinates(self, points: Tensor) -> Tensor:
+        """Lattice coordinates `(P, 3)` of points `(P, 3)`: (u, v, w) or (X, Y, r)."""
+        # One matrix-vector product per axis: a (P, 3) x (3, 3) matmul is several times slower on CPU.
+        if self.directional:
+            return torch.stack([points @ self.frame[a] for a in range(3)], dim=-1)
+        offset = points - self.origin
+        u, v, w = (offset @ self.frame[a] for a in range(3))
+        w = w.clamp_min(torch.finfo(points.dtype).tiny)  # > 0 in the box (the cone); guards rounding
+        return torch.stack([u / w, v / w, torch.linalg.vector_norm(offset, dim=-1)], dim=-1)
+
+    def build(self, sample, max_samples: int = 1 << 22) -> "LightSpaceVolume":
+        """March the lattice rays with ``sample`` (see the class); returns self."""
+        bounds, dtype, device = self.bounds, self.bounds.dtype, self.bounds.device
         axes = [torch.linspace(float(self.lo[a]), float(self.hi[a]), n, dtype=dtype, device=device)
                 for a, n in enumerate(self.shape)]
-        depth = axes[2] - self.lo[2]  # node depths from the start plane, (n_w,)
+        n_u, n_v, n_w = self.shape
         vv, uu = torch.meshgrid(axes[1], axes[0], indexing="ij")
-        origins = (uu[..., None] * u + vv[..., None] * v + self.lo[2] * w).reshape(-1, 3)  # (n_v * n_u, 3)
-        directions = w.expand_as(origins)
+        u, v, w = self.frame
+        if self.directional:
+            depth = axes[2] - self.lo[2]  # node depths from the start plane w = lo, (n_w,)
+            origins = (uu[..., None] * u + vv[..., None] * v + self.lo[2] * w).reshape(-1, 3)  # (n_v * n_u, 3)
+            directions = w.expand_as(origins)
+        else:
+            depth = axes[2]  # distances from the light
+            directions = torch.nn.functional.normalize(uu[..., None] * u + vv[..., None] * v + w, dim=-1).reshape(-1, 3)
+            origins = self.origin.expand_as(directions)
         t_in, t_out = ray_box_intersect(origins, directions, bounds)
         rays_per_chunk = max(1, max_samples // (n_w - 1))
         tau_nodes = []
@@ -92,27 +172,32 @@ class LightSpaceVolume:
             length = (hi - lo).clamp_min(0.0)
             rows, cols = torch.nonzero(length > 0, as_tuple=True)
             mid = 0.5 * (lo[rows, cols] + hi[rows, cols])
-            density, _ = sample(origins[sl][rows] + mid[:, None] * w)
+            density, _ = sample(origins[sl].index_select(0, rows) + mid[:, None] * directions[sl].index_select(0, rows))
             tau = torch.zeros(length.shape, dtype=torch.float64, device=device)
             tau = tau.index_put((rows, cols), (density * length[rows, cols]).double())
             cumulative = torch.cat([tau.new_zeros(tau.shape[0], 1), torch.cumsum(tau, dim=1)], dim=1)
             tau_nodes.append(cumulative.to(dtype))
         # (n_w, n_v, n_u): depth along D, v along H, u along W for grid_sample.
         self.optical_depth_volume = torch.cat(tau_nodes).reshape(n_v, n_u, n_w).permute(2, 0, 1)
+        return self
 
     def optical_depth(self, points: Tensor) -> Tensor:
-        """τ from each point `(P, 3)` to the light, interpolated on the lattice -> `(P,)`."""
-        # (u, v, w) of the points mapped to [-1, 1] per axis: one matrix-vector product per
-        # axis (a (P, 3) x (3, 3) matmul is several times slower on CPU).
-        scale = 2.0 / (self.hi - self.lo)
-        coords = torch.stack(
-            [torch.addmv(-1.0 - self.lo[a] * scale[a], points, self.frame[a] * scale[a]) for a in range(3)], dim=-1
-        )
+        """τ from each point `(P, 3)` in the box to the light, interpolated on the lattice -> `(P,)`."""
+        if self.optical_depth_volume is None:
+            raise RuntimeError("LightSpaceVolume.optical_depth before build(sample)")
+        coords = (self.light_coordinates(points) - self.lo) * (2.0 / (self.hi - self.lo)) - 1.0
         values = torch.nn.functional.grid_sample(
             self.optical_depth_volume[None, None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear",
             padding_mode="border", align_corners=True,
         )
         return values.reshape(-1)
+
+
+def _corners(bounds: Tensor) -> Tensor:
+    """The 8 corners `(8, 3)` of a box `(2, 3)`."""
+    return torch.stack(
+        [torch.stack([bounds[i, 0], bounds[j, 1], bounds[k, 2]]) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    )
 
 
 class InScattering:
@@ -158,16 +243,20 @@ class InScattering:
             cell = extent / torch.tensor(grid.density.shape[::-1], dtype=extent.dtype, device=extent.device)
             volume_spacing = max(shadow_step, min(float(cell.min()), float(extent.min()) / 64))
         # Lookups each way: exact shadows march a shadow ray per camera sample (about half the box
-        # on average) through the full tracker; the lattice looks up its nodes inside the box once.
+        # on average) through the full tracker; a lattice looks up at most its nodes, once.
         mean_shadow_length = 0.5 * float(extent.mean())
         exact_cost = camera_samples * (mean_shadow_length / shadow_step + 1)
-        volume_cost = float(extent.prod()) / volume_spacing**3
+        sample = grid.sampler(emission=False)
         self.volumes = []
         for light in self.lights:
-            directional = isinstance(light, DirectionalLight)
-            use_volume = directional and (shadow == "volume" or (shadow == "auto" and volume_cost < exact_cost))
-            sample = grid.sampler(emission=False)
-            self.volumes.append(LightSpaceVolume(grid, light, volume_spacing, sample) if use_volume else None)
+            volume = None
+            if shadow != "exact" and LightSpaceVolume.supports(grid, light):
+                volume = LightSpaceVolume(grid, light, volume_spacing)
+                if shadow == "volume" or volume.nodes < exact_cost:
+                    volume.build(sample)
+                else:
+                    volume = None
+            self.volumes.append(volume)
 
     def __call__(self, points: Tensor, ray_directions: Tensor, ray_of_point: Tensor) -> Tensor:
         """ρ Σ_lights p E T_light at points `(P, 3)` on rays travelling along unit
