@@ -27,8 +27,8 @@ n = 8, 12, 16, 24, 32, ..., from coarse to fine until its error is at most
   one marched shadow ray per camera sample, no caching, no skipping;
 * *exact*: ``shadow="exact"`` with the defaults (empty-space skipping and early
   termination at 1e-5, for camera and shadow rays);
-* *auto*: ``shadow="auto"``, default ``light_volume_spacing`` (directional scene
-  only: point lights always use exact shadows, so auto = exact there);
+* *auto*: ``shadow="auto"``, default ``light_volume_spacing`` (a parallel lattice
+  for the directional light, a perspective one for the point light);
 * *volume, spacing h*: ``shadow="volume", light_volume_spacing=h``;
 * *volume, spacing 2/m*: ``shadow="volume"`` at fixed spacings (``--spacings``).
 
@@ -233,12 +233,13 @@ class VolumeSpy:
         self._module, self._original, self.built = scattering, original, 0
 
         class Spied(original):
-            def __init__(self, *args, **kwargs):
+            def build(self, *args, **kwargs):  # the march (construction only plans the lattice)
                 t0 = time.perf_counter()
-                super().__init__(*args, **kwargs)
+                out = super().build(*args, **kwargs)
                 spy.seconds += time.perf_counter() - t0
                 spy.built += 1
                 spy.shapes.append(tuple(getattr(self, "shape", ())))
+                return out
 
         scattering.LightSpaceVolume = Spied
         return self
@@ -344,13 +345,11 @@ def methods_for(scene: str, spacings: list) -> list:
         ("plain", "plain march (exact, no skipping, no early termination)", lambda h: dict(PLAIN)),
         ("exact", "exact shadows, skipping + early termination", lambda h: dict(shadow="exact")),
     ]
-    if scene == "directional":
-        methods.append(("auto", "auto (default light_volume_spacing)", lambda h: dict(shadow="auto")))
-        methods.append(("vol=h", "light volume, spacing = step",
-                        lambda h: dict(shadow="volume", light_volume_spacing=h)))
-        for m in spacings:
-            methods.append((f"vol 2/{m}", f"light volume, spacing 2/{m}",
-                            lambda h, s=BOX / m: dict(shadow="volume", light_volume_spacing=s)))
+    methods.append(("auto", "auto (default light_volume_spacing)", lambda h: dict(shadow="auto")))
+    methods.append(("vol=h", "light volume, spacing = step", lambda h: dict(shadow="volume", light_volume_spacing=h)))
+    for m in spacings:
+        methods.append((f"vol 2/{m}", f"light volume, spacing 2/{m}",
+                        lambda h, s=BOX / m: dict(shadow="volume", light_volume_spacing=s)))
     return methods
 
 
@@ -665,8 +664,8 @@ def main():
     parser.add_argument("--steps", type=int, nargs="+",
                         help="steps swept, as divisions of the box side 2 (default 8 12 16 24 32 48 64 96 128 192 256; "
                              "quick 8 12 16 24 32 48 64)")
-    parser.add_argument("--spacings", type=int, nargs="+", default=[32, 128],
-                        help="fixed light-volume spacings 2/m (default 32 128)")
+    parser.add_argument("--spacings", type=int, nargs="+", default=[32, 64],
+                        help="fixed light-volume spacings 2/m (default 32 64)")
     parser.add_argument("--ref-steps", type=int, help="reference step 2/n (default 256, quick 128)")
     parser.add_argument("--stop-error", type=float, help="a method's sweep ends at the first step with an error at "
                                                          "most this (default 0.004, quick 0.005)")

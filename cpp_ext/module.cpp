@@ -40,6 +40,10 @@ TORCH_LIBRARY(torchvol, m) {
   // a piecewise-constant control density along each ray (residual ratio
   // tracking). Returns (ray_index, t, rate_at, control_at, offsets,
   // control_optical_depth).
+  // Max and min of a cell-centred trilinear (D, H, W) field over each coarse
+  // cell of cell_size^3 fine cells (its footprint: the cell's fine values and
+  // one neighbour on each side, clamped) -> (majorant, minorant), ceil(n / s) per axis.
+  m.def("footprint_bounds(Tensor volume, int cell_size) -> (Tensor, Tensor)");
   m.def(
       "sample_collisions(Tensor origins, Tensor directions, Tensor t_near, Tensor t_far, Tensor rate, "
       "Tensor control, Tensor grid_lo, Tensor cell, int seed) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");

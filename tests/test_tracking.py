@@ -5,6 +5,7 @@ import torch
 
 import torchvol as tv
 from torchvol.ops import (
+    footprint_bounds_torch,
     occupied_intervals,
     occupied_intervals_torch,
     ray_box_intersect,
@@ -256,6 +257,22 @@ def test_occupied_intervals_opcheck():
     args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell,
             0.05, 1e-4, 3.0)
     torch.library.opcheck(torch.ops.torchvol.occupied_intervals.default, args,
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+@needs_extension
+@pytest.mark.parametrize("shape", [(1, 1, 1), (7, 5, 3), (16, 9, 12), (2, 33, 4)])
+@pytest.mark.parametrize("cell_size", [1, 2, 3, 4])
+def test_footprint_bounds_cpp_matches_torch_twin(dtype, shape, cell_size):
+    volume = torch.rand(shape, generator=torch.Generator().manual_seed(sum(shape) + cell_size), dtype=dtype)
+    volume[volume < 0.3] = 0.0  # ties and zeros, as in sparse media
+    ours = torch.ops.torchvol.footprint_bounds(volume, cell_size)
+    twin = footprint_bounds_torch(volume, cell_size)
+    assert torch.equal(ours[0], twin[0]) and torch.equal(ours[1], twin[1])
+    # A non-contiguous input gives the same answer.
+    flipped = volume.transpose(0, 2).contiguous().transpose(0, 2)
+    assert torch.equal(torch.ops.torchvol.footprint_bounds(flipped, cell_size)[0], ours[0])
+    torch.library.opcheck(torch.ops.torchvol.footprint_bounds.default, (volume, cell_size),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 

@@ -5,6 +5,7 @@ carry gradients are computed by torch ops on what these return. Every op has a
 pure-torch reference with the same semantics, used where the extension is not
 loaded or the tensors live on a device the C++ kernels do not cover.
 """
+import math
 from typing import NamedTuple, Tuple
 
 import torch
@@ -21,6 +22,8 @@ __all__ = [
     "segmented_cumsum_torch",
     "segmented_sum",
     "segmented_sum_torch",
+    "footprint_bounds",
+    "footprint_bounds_torch",
     "Collisions",
     "sample_collisions",
     "sample_collisions_torch",
@@ -198,6 +201,64 @@ def occupied_intervals(
 
 
 # --------------------------------------------------------------------------
+# Coarse bounds of a trilinear field
+# --------------------------------------------------------------------------
+
+
+def _footprint_pool_axis(x: Tensor, axis: int, s: int, reduce_max: bool) -> Tensor:
+    """Footprint reduction along one axis: length n -> ceil(n / s) (see :func:`footprint_bounds_torch`)."""
+    n = x.shape[axis]
+    n_coarse = math.ceil(n / s)
+    if n_coarse * s > n:  # pad the last block with the border value (clamping)
+        edge = x.narrow(axis, n - 1, 1)
+        x = torch.cat([x, edge.expand(*x.shape[:axis], n_coarse * s - n, *x.shape[axis + 1 :])], dim=axis)
+    blocks = x.unflatten(axis, (n_coarse, s))
+    pairwise = torch.maximum if reduce_max else torch.minimum
+    inner = blocks.select(axis + 1, 0)
+    for i in range(1, s):  # elementwise over strided views: vectorised, unlike amax over a strided dim
+        inner = pairwise(inner, blocks.select(axis + 1, i))
+    first, last = blocks.select(axis + 1, 0), blocks.select(axis + 1, s - 1)
+    # The fine centre just before the block (clamped at 0) and just after it (clamped at n - 1).
+    before = torch.cat([first.narrow(axis, 0, 1), last.narrow(axis, 0, n_coarse - 1)], dim=axis)
+    after = torch.cat([first.narrow(axis, 1, n_coarse - 1), last.narrow(axis, n_coarse - 1, 1)], dim=axis)
+    return pairwise(inner, pairwise(before, after))
+
+
+def footprint_bounds_torch(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tensor]:
+    """Pure-torch twin of ``torch.ops.torchvol.footprint_bounds``.
+
+    1-D picture: fine centres at (i + 0.5) Δ; coarse cell c spans [c s Δ, (c + 1) s Δ],
+    where the trilinear field uses fine indices c s - 1 ... (c + 1) s (clamped to the
+    grid): the cell's own block of s values and one neighbour on each side. A max
+    over a box is separable, so it runs along one axis at a time, as reshapes and
+    elementwise reductions.
+
+    Args:
+        volume: `(D, H, W)` cell-centred values.
+        cell_size: fine cells per coarse cell along each axis, >= 1.
+
+    Returns:
+        (max, min), each `(ceil(D / s), ceil(H / s), ceil(W / s))`.
+    """
+    bounds = []
+    for reduce_max in (True, False):
+        x = volume
+        for axis in range(3):
+            x = _footprint_pool_axis(x, axis, cell_size, reduce_max)
+        bounds.append(x)
+    return bounds[0], bounds[1]
+
+
+def footprint_bounds(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tensor]:
+    """Majorant and minorant of a trilinear `(D, H, W)` field per coarse cell (no gradient):
+    the C++ op on CPU (one pass per axis for both), its torch twin elsewhere."""
+    volume = volume.detach()
+    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64):
+        return torch.ops.torchvol.footprint_bounds(volume, int(cell_size))
+    return footprint_bounds_torch(volume, cell_size)
+
+
+# --------------------------------------------------------------------------
 # Segmented scans over packed samples
 # --------------------------------------------------------------------------
 
@@ -287,6 +348,11 @@ if has_extension():
         n_kept = torch.library.get_ctx().new_dynamic_size()
         index = origins.new_empty(n_kept, dtype=torch.int64)
         return index, origins.new_empty(n_kept, dtype=torch.int64), origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)
+
+    @torch.library.register_fake("torchvol::footprint_bounds")
+    def _footprint_bounds_fake(volume, cell_size):
+        shape = [-(-n // cell_size) for n in volume.shape]
+        return volume.new_empty(shape), volume.new_empty(shape)
 
     @torch.library.register_fake("torchvol::segmented_cumsum")
     def _segmented_cumsum_fake(values, offsets, reverse=False):

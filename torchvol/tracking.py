@@ -19,51 +19,19 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
+from .ops import footprint_bounds
+
 __all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
-
-
-def _footprint_pool_axis(x: Tensor, axis: int, s: int, reduce_max: bool) -> Tensor:
-    """Footprint reduction along one axis: length n -> ceil(n / s) (see :func:`_footprint_pool`)."""
-    n = x.shape[axis]
-    n_coarse = math.ceil(n / s)
-    if n_coarse * s > n:  # pad the last block with the border value (clamping)
-        edge = x.narrow(axis, n - 1, 1)
-        x = torch.cat([x, edge.expand(*x.shape[:axis], n_coarse * s - n, *x.shape[axis + 1 :])], dim=axis)
-    blocks = x.unflatten(axis, (n_coarse, s))
-    pairwise = torch.maximum if reduce_max else torch.minimum
-    inner = blocks.select(axis + 1, 0)
-    for i in range(1, s):  # elementwise over strided views: vectorised, unlike amax over a strided dim
-        inner = pairwise(inner, blocks.select(axis + 1, i))
-    first, last = blocks.select(axis + 1, 0), blocks.select(axis + 1, s - 1)
-    # The fine centre just before the block (clamped at 0) and just after it (clamped at n - 1).
-    before = torch.cat([first.narrow(axis, 0, 1), last.narrow(axis, 0, n_coarse - 1)], dim=axis)
-    after = torch.cat([first.narrow(axis, 1, n_coarse - 1), last.narrow(axis, n_coarse - 1, 1)], dim=axis)
-    return pairwise(inner, pairwise(before, after))
-
-
-def _footprint_pool(volume: Tensor, cell_size: int, reduce_max: bool) -> Tensor:
-    """Max (or min) over each coarse cell's trilinear footprint: `(D, H, W)` -> `(Dc, Hc, Wc)`.
-
-    1-D picture: fine centres at (i + 0.5) Δ; coarse cell c spans [c s Δ, (c + 1) s Δ],
-    where the trilinear field uses fine indices c s - 1 ... (c + 1) s (clamped to the
-    grid): the cell's own block of s values and one neighbour on each side. A max
-    over a box is separable, so it runs along one axis at a time, as reshapes and
-    reductions (much faster than max_pool3d on CPU).
-    """
-    x = volume.detach()
-    for axis in range(3):
-        x = _footprint_pool_axis(x, axis, cell_size, reduce_max)
-    return x
 
 
 def footprint_max(volume: Tensor, cell_size: int) -> Tensor:
     """Majorant per coarse cell of a cell-centred trilinear `(D, H, W)` field (no gradient)."""
-    return _footprint_pool(volume, cell_size, True)
+    return footprint_bounds(volume.detach(), cell_size)[0]
 
 
 def footprint_min(volume: Tensor, cell_size: int) -> Tensor:
     """Minorant per coarse cell of a cell-centred trilinear `(D, H, W)` field (no gradient)."""
-    return _footprint_pool(volume, cell_size, False)
+    return footprint_bounds(volume.detach(), cell_size)[1]
 
 
 def _window_pool(volume: Tensor, span: int, pad_value: float, reduce_max: bool) -> Tensor:
@@ -126,8 +94,7 @@ class MajorantGrid:
     def update(self, grid) -> "MajorantGrid":
         """Rebuild every bound from the grid's current values (call after changing the density)."""
         density = grid.density.detach()
-        self.majorant = footprint_max(density, self.cell_size)
-        self.minorant = footprint_min(density, self.cell_size)
+        self.majorant, self.minorant = footprint_bounds(density, self.cell_size)
         occupied = self.majorant > self.threshold
         # Emission can only add cells where the density leaves some empty (none in dense media).
         if grid.emission is not None and grid.emission_mode == "source" and not bool(occupied.all()):
@@ -160,8 +127,8 @@ class MajorantGrid:
         """
         self.check_compatible(grid)
         density = grid.density.detach()
-        above = footprint_max(density, self.cell_size) > self.majorant
-        below = footprint_min(density, self.cell_size) < self.minorant
+        majorant, minorant = footprint_bounds(density, self.cell_size)
+        above, below = majorant > self.majorant, minorant < self.minorant
         return int((above | below).sum())
 
     @property

@@ -1,0 +1,91 @@
+// Majorant / minorant of a cell-centred trilinear field per coarse cell.
+//
+// Coarse cell c (cell_size s fine cells per axis) is reached by the trilinear
+// field through fine indices c s - 1 ... (c + 1) s, clamped to the grid: the
+// cell's own s values and one neighbour on each side (torchvol/tracking.py).
+// Max and min over that box are separable, so three passes (D, H, then W), each
+// reading a (outer, n, inner) block and writing (outer, n_coarse, inner), both
+// bounds at once, in parallel over the outer x coarse rows.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <tuple>
+
+namespace torchvol {
+namespace {
+
+template <typename scalar_t>
+void pool_axis(const scalar_t* in_max, const scalar_t* in_min, scalar_t* out_max, scalar_t* out_min,
+               int64_t outer, int64_t n, int64_t inner, int64_t n_coarse, int64_t s) {
+  if (inner == 1) {  // the contiguous axis: one pass along each row
+    at::parallel_for(0, outer, 64, [&](int64_t begin, int64_t end) {
+      for (int64_t o = begin; o < end; ++o) {
+        const scalar_t* a = in_max + o * n;
+        const scalar_t* b = in_min + o * n;
+        for (int64_t c = 0; c < n_coarse; ++c) {
+          const int64_t first = std::max<int64_t>(c * s - 1, 0), last = std::min<int64_t>((c + 1) * s, n - 1);
+          scalar_t mx = a[first], mn = b[first];
+          for (int64_t j = first + 1; j <= last; ++j) {
+            mx = a[j] > mx ? a[j] : mx;
+            mn = b[j] < mn ? b[j] : mn;
+          }
+          out_max[o * n_coarse + c] = mx;
+          out_min[o * n_coarse + c] = mn;
+        }
+      }
+    });
+    return;
+  }
+  at::parallel_for(0, outer * n_coarse, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t o = row / n_coarse, c = row % n_coarse;
+      const int64_t first = std::max<int64_t>(c * s - 1, 0), last = std::min<int64_t>((c + 1) * s, n - 1);
+      scalar_t* __restrict__ mx = out_max + row * inner;
+      scalar_t* __restrict__ mn = out_min + row * inner;
+      std::copy(in_max + (o * n + first) * inner, in_max + (o * n + first + 1) * inner, mx);
+      std::copy(in_min + (o * n + first) * inner, in_min + (o * n + first + 1) * inner, mn);
+      for (int64_t j = first + 1; j <= last; ++j) {
+        const scalar_t* __restrict__ a = in_max + (o * n + j) * inner;
+        const scalar_t* __restrict__ b = in_min + (o * n + j) * inner;
+        for (int64_t i = 0; i < inner; ++i) mx[i] = a[i] > mx[i] ? a[i] : mx[i];  // vectorises (no aliasing)
+        for (int64_t i = 0; i < inner; ++i) mn[i] = b[i] < mn[i] ? b[i] : mn[i];
+      }
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor> footprint_bounds_cpu(const at::Tensor& volume, int64_t cell_size) {
+  TORCH_CHECK(volume.dim() == 3, "footprint_bounds: volume must have shape (D, H, W), got ", volume.sizes());
+  TORCH_CHECK(cell_size >= 1, "footprint_bounds: cell_size must be >= 1, got ", cell_size);
+  TORCH_CHECK(volume.numel() > 0, "footprint_bounds: volume must not be empty, got ", volume.sizes());
+  const auto v = volume.contiguous();
+  const int64_t s = cell_size;
+  int64_t dims[3] = {v.size(0), v.size(1), v.size(2)};
+  at::Tensor cur_max = v, cur_min = v;
+  for (int axis = 0; axis < 3; ++axis) {
+    const int64_t n = dims[axis], n_coarse = (n + s - 1) / s;
+    int64_t outer = 1, inner = 1;
+    for (int a = 0; a < axis; ++a) outer *= dims[a];
+    for (int a = axis + 1; a < 3; ++a) inner *= dims[a];
+    dims[axis] = n_coarse;
+    auto next_max = at::empty({dims[0], dims[1], dims[2]}, v.options());
+    auto next_min = at::empty({dims[0], dims[1], dims[2]}, v.options());
+    AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "footprint_bounds", [&] {
+      pool_axis<scalar_t>(cur_max.const_data_ptr<scalar_t>(), cur_min.const_data_ptr<scalar_t>(),
+                          next_max.mutable_data_ptr<scalar_t>(), next_min.mutable_data_ptr<scalar_t>(), outer, n,
+                          inner, n_coarse, s);
+    });
+    cur_max = next_max;
+    cur_min = next_min;
+  }
+  return {cur_max, cur_min};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("footprint_bounds", &footprint_bounds_cpu); }
+
+}  // namespace torchvol
