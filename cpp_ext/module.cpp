@@ -44,6 +44,14 @@ TORCH_LIBRARY(torchvol, m) {
   // cell of cell_size^3 fine cells (its footprint: the cell's fine values and
   // one neighbour on each side, clamped) -> (majorant, minorant), ceil(n / s) per axis.
   m.def("footprint_bounds(Tensor volume, int cell_size) -> (Tensor, Tensor)");
+  // Trilinear lookup of a channels-last (D, H, W, C) grid at points (P, 3):
+  // continuous index (p - origin) * scale per axis (x -> W, y -> H, z -> D),
+  // clamped to the grid (border) -> (P, C). The backward returns the gradients
+  // of the volume and of the points that are asked for (the others empty).
+  m.def("trilinear(Tensor volume, Tensor points, Tensor origin, Tensor scale) -> Tensor");
+  m.def(
+      "trilinear_backward(Tensor grad, Tensor volume, Tensor points, Tensor origin, Tensor scale, "
+      "bool volume_grad, bool points_grad) -> (Tensor, Tensor)");
   m.def(
       "sample_collisions(Tensor origins, Tensor directions, Tensor t_near, Tensor t_far, Tensor rate, "
       "Tensor control, Tensor grid_lo, Tensor cell, int seed) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");

@@ -5,6 +5,7 @@ import torch
 
 import torchvol as tv
 from torchvol.ops import (
+    trilinear_torch,
     footprint_bounds_torch,
     occupied_intervals,
     occupied_intervals_torch,
@@ -257,6 +258,42 @@ def test_occupied_intervals_opcheck():
     args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell,
             0.05, 1e-4, 3.0)
     torch.library.opcheck(torch.ops.torchvol.occupied_intervals.default, args,
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+@needs_extension
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (5, 4, 3, 1), (6, 7, 5, 3)])
+def test_trilinear_cpp_matches_grid_sample_twin_values_and_gradients(dtype, shape):
+    generator = torch.Generator().manual_seed(sum(shape))
+    volume = torch.rand(shape, generator=generator, dtype=dtype).requires_grad_()
+    # Points inside, on and beyond the border (clamped), as the renderer's rounding can give.
+    points = (torch.rand(500, 3, generator=generator, dtype=dtype) * 1.4 - 0.2).requires_grad_()
+    origin = torch.tensor([0.05, -0.1, 0.02], dtype=dtype)
+    scale = torch.tensor([shape[2] - 1, shape[1] - 1, shape[0] - 1], dtype=dtype).clamp_min(1) * 1.1
+    ours = torch.ops.torchvol.trilinear(volume, points, origin, scale)
+    twin = trilinear_torch(volume, points, origin, scale)
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(ours, twin, **tol)
+    weights = torch.rand(ours.shape, generator=generator, dtype=dtype)
+    grads = torch.autograd.grad((ours * weights).sum(), (volume, points))
+    twin_grads = torch.autograd.grad((twin * weights).sum(), (volume, points))
+    torch.testing.assert_close(grads[0], twin_grads[0], **tol)
+    torch.testing.assert_close(grads[1], twin_grads[1], **tol)
+    # A non-contiguous volume gives the same values.
+    strided = volume.detach().permute(3, 0, 1, 2).contiguous().permute(1, 2, 3, 0)
+    torch.testing.assert_close(torch.ops.torchvol.trilinear(strided, points.detach(), origin, scale), ours.detach())
+
+
+@needs_extension
+def test_trilinear_gradcheck_and_opcheck():
+    generator = torch.Generator().manual_seed(9)
+    volume = torch.rand(4, 3, 5, 2, generator=generator, dtype=torch.float64, requires_grad=True)
+    # Away from cell faces (the field has kinks there) and inside the grid (the border clamps).
+    points = (torch.rand(40, 3, generator=generator, dtype=torch.float64) * 0.8 + 0.1).requires_grad_()
+    origin = torch.zeros(3, dtype=torch.float64)
+    scale = torch.tensor([4.0, 2.0, 3.0], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda v, p: torch.ops.torchvol.trilinear(v, p, origin, scale), (volume, points))
+    torch.library.opcheck(torch.ops.torchvol.trilinear.default, (volume, points, origin, scale),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 

@@ -9,7 +9,6 @@ the border cell's value; outside the box every field is 0. This is
 from typing import Callable, NamedTuple, Optional, Tuple, Union
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ._checks import (
@@ -20,6 +19,7 @@ from ._checks import (
     check_same_float_dtype,
     check_shape,
 )
+from .ops import trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
 
@@ -143,8 +143,8 @@ class DenseGrid(nn.Module):
     def sampler(self, emission: bool = True) -> Sampler:
         """A function ``points -> (density, emission)`` for points known to lie in the box.
 
-        The renderer calls this once per render: the fields are stacked into one
-        volume here so each lookup is a single ``grid_sample``. Points past the
+        The renderer calls this once per render: the fields are stacked channels-last
+        into one volume here so each lookup is a single :func:`torchvol.ops.trilinear`. Points past the
         box faces (rounding) take the border value; callers clip to the box first.
 
         Args:
@@ -154,13 +154,16 @@ class DenseGrid(nn.Module):
             ``sample(points (P, 3)) -> (density (P,), emission (P, C) or None)``.
         """
         with_emission = emission and self.emission is not None
-        fields = [self.density[None]] + ([self.emission] if with_emission else [])
-        volume = torch.cat(fields, dim=0) if with_emission else fields[0]  # (1 + C, D, H, W)
-        bounds = self.bounds
+        # Channels last, so that one lookup reads each corner's channels together.
+        if with_emission:
+            volume = torch.cat([self.density[..., None], self.emission.permute(1, 2, 3, 0)], dim=-1)  # (D, H, W, 1 + C)
+        else:
+            volume = self.density[..., None]  # a view
+        origin, scale = _index_map(self.bounds, self.density.shape)
 
         def sample(points: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
-            values = _trilinear(volume, bounds, points)  # (1 + C, P)
-            return values[0], (values[1:].transpose(0, 1) if with_emission else None)
+            values = trilinear(volume, points, origin, scale)  # (P, 1 + C)
+            return values[:, 0], (values[:, 1:] if with_emission else None)
 
         return sample
 
@@ -171,7 +174,9 @@ class DenseGrid(nn.Module):
         if albedo is None:
             return None
         if albedo.dim() == 4:
-            return lambda points: _trilinear(albedo, bounds, points).transpose(0, 1)
+            volume = albedo.permute(1, 2, 3, 0).contiguous()  # (D, H, W, C)
+            origin, scale = _index_map(bounds, albedo.shape[1:])
+            return lambda points: trilinear(volume, points, origin, scale)
         per_channel = albedo.reshape(1, -1)
         return lambda points: per_channel.expand(points.shape[0], -1)
 
@@ -206,14 +211,10 @@ class DenseGrid(nn.Module):
         return Fields(density, emission, albedo)
 
 
-def _trilinear(volume: Tensor, bounds: Tensor, points: Tensor) -> Tensor:
-    """Cell-centred trilinear lookup of `(C, D, H, W)` at points `(P, 3)` -> `(C, P)`.
-
-    Points past the outer cell centres take the border value (also a little
-    outside the box, which only rounding produces for clipped samples).
-    """
-    coords = (points - bounds[0]) * (2.0 / (bounds[1] - bounds[0])) - 1.0  # box -> [-1, 1]
-    values = F.grid_sample(
-        volume[None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=False
-    )
-    return values.reshape(volume.shape[0], -1)
+def _index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:
+    """(origin, scale) `(3,)` with cell-centre index ``(p - origin) * scale`` per axis (x, y, z)
+    for a `(D, H, W)` grid over ``bounds``: index i at the centre of cell i (see the module)."""
+    bounds = bounds.detach()
+    n = torch.tensor(tuple(shape)[::-1], dtype=bounds.dtype, device=bounds.device)  # (W, H, D)
+    scale = n / (bounds[1] - bounds[0])
+    return bounds[0] + 0.5 / scale, scale

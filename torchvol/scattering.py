@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from .grid import DenseGrid
-from .ops import ray_box_intersect
+from .ops import ray_box_intersect, trilinear
 from .lights import DirectionalLight, Light, PointLight
 from .phase import Isotropic, PhaseFunction
 
@@ -177,19 +177,18 @@ class LightSpaceVolume:
             tau = tau.index_put((rows, cols), (density * length[rows, cols]).double())
             cumulative = torch.cat([tau.new_zeros(tau.shape[0], 1), torch.cumsum(tau, dim=1)], dim=1)
             tau_nodes.append(cumulative.to(dtype))
-        # (n_w, n_v, n_u): depth along D, v along H, u along W for grid_sample.
-        self.optical_depth_volume = torch.cat(tau_nodes).reshape(n_v, n_u, n_w).permute(2, 0, 1)
+        # (n_w, n_v, n_u): depth along D, v along H, u along W (contiguous, for trilinear).
+        self.optical_depth_volume = torch.cat(tau_nodes).reshape(n_v, n_u, n_w).permute(2, 0, 1).contiguous()
         return self
 
     def optical_depth(self, points: Tensor) -> Tensor:
         """τ from each point `(P, 3)` in the box to the light, interpolated on the lattice -> `(P,)`."""
         if self.optical_depth_volume is None:
             raise RuntimeError("LightSpaceVolume.optical_depth before build(sample)")
-        coords = (self.light_coordinates(points) - self.lo) * (2.0 / (self.hi - self.lo)) - 1.0
-        values = torch.nn.functional.grid_sample(
-            self.optical_depth_volume[None, None], coords.reshape(1, 1, 1, -1, 3), mode="bilinear",
-            padding_mode="border", align_corners=True,
-        )
+        # Node (i, j, k) sits at lo + index * (hi - lo) / (n - 1): the lattice's index map.
+        n = torch.tensor(self.shape, dtype=points.dtype, device=points.device)
+        values = trilinear(self.optical_depth_volume[..., None], self.light_coordinates(points), self.lo,
+                           (n - 1) / (self.hi - self.lo))
         return values.reshape(-1)
 
 

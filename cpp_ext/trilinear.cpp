@@ -1,0 +1,206 @@
+// Trilinear lookup of a channels-last grid at many points, and its backward.
+//
+// volume (D, H, W, C) holds values at integer positions i = 0 .. n - 1 per axis;
+// a point p has continuous index i = (p - origin) * scale per axis (x -> W,
+// y -> H, z -> D), clamped to [0, n - 1] (border padding), and takes the
+// trilinear blend of its 8 neighbours. torch.nn.functional.grid_sample with
+// padding_mode="border" is the same map (torchvol/ops.py, trilinear_torch).
+// Forward and backward are parallel over points; the volume gradient is
+// accumulated in one buffer per thread chunk where memory allows, then summed.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cstring>
+#include <tuple>
+#include <vector>
+
+namespace torchvol {
+namespace {
+
+template <typename scalar_t>
+struct Corner {  // one axis: lower index, upper index, weight of the upper one, d(index)/d(point)
+  int64_t i0, i1;
+  scalar_t t, didp;
+};
+
+template <typename scalar_t>
+inline Corner<scalar_t> corner(scalar_t p, scalar_t origin, scalar_t scale, int64_t n) {
+  scalar_t i = (p - origin) * scale;
+  scalar_t didp = scale;
+  const scalar_t top = static_cast<scalar_t>(n - 1);
+  if (!(i > scalar_t(0))) {  // also NaN: the first cell
+    i = scalar_t(0);
+    didp = scalar_t(0);
+  } else if (i >= top) {
+    i = top;
+    didp = scalar_t(0);
+  }
+  const int64_t i0 = static_cast<int64_t>(i);
+  return {i0, std::min(i0 + 1, n - 1), i - static_cast<scalar_t>(i0), didp};
+}
+
+template <typename scalar_t>
+struct Lookup {
+  int64_t index[8];
+  scalar_t weight[8];
+  Corner<scalar_t> x, y, z;
+};
+
+template <typename scalar_t>
+inline Lookup<scalar_t> locate(const scalar_t* p, const scalar_t* origin, const scalar_t* scale, int64_t D,
+                               int64_t H, int64_t W, int64_t C) {
+  Lookup<scalar_t> l;
+  l.x = corner(p[0], origin[0], scale[0], W);
+  l.y = corner(p[1], origin[1], scale[1], H);
+  l.z = corner(p[2], origin[2], scale[2], D);
+  const int64_t zs[2] = {l.z.i0, l.z.i1}, ys[2] = {l.y.i0, l.y.i1}, xs[2] = {l.x.i0, l.x.i1};
+  const scalar_t wz[2] = {1 - l.z.t, l.z.t}, wy[2] = {1 - l.y.t, l.y.t}, wx[2] = {1 - l.x.t, l.x.t};
+  int k = 0;
+  for (int a = 0; a < 2; ++a)
+    for (int b = 0; b < 2; ++b)
+      for (int c = 0; c < 2; ++c, ++k) {
+        l.index[k] = ((zs[a] * H + ys[b]) * W + xs[c]) * C;
+        l.weight[k] = wz[a] * wy[b] * wx[c];
+      }
+  return l;
+}
+
+void check_inputs(const at::Tensor& volume, const at::Tensor& points, const at::Tensor& origin,
+                  const at::Tensor& scale) {
+  TORCH_CHECK(volume.dim() == 4, "trilinear: volume must have shape (D, H, W, C), got ", volume.sizes());
+  TORCH_CHECK(volume.size(0) > 0 && volume.size(1) > 0 && volume.size(2) > 0,
+              "trilinear: volume must not be empty, got ", volume.sizes());
+  TORCH_CHECK(points.dim() == 2 && points.size(1) == 3, "trilinear: points must have shape (P, 3), got ",
+              points.sizes());
+  TORCH_CHECK(origin.numel() == 3 && scale.numel() == 3, "trilinear: origin and scale must have 3 entries");
+  for (const auto* t : {&points, &origin, &scale}) {
+    TORCH_CHECK(t->scalar_type() == volume.scalar_type(), "trilinear: all inputs must have dtype ",
+                volume.scalar_type(), ", got ", t->scalar_type());
+  }
+}
+
+at::Tensor trilinear_cpu(const at::Tensor& volume, const at::Tensor& points, const at::Tensor& origin,
+                         const at::Tensor& scale) {
+  check_inputs(volume, points, origin, scale);
+  const auto v = volume.contiguous(), p = points.contiguous(), o = origin.contiguous(), s = scale.contiguous();
+  const int64_t D = v.size(0), H = v.size(1), W = v.size(2), C = v.size(3), P = p.size(0);
+  auto out = at::empty({P, C}, v.options());
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "trilinear", [&] {
+    const scalar_t* vp = v.const_data_ptr<scalar_t>();
+    const scalar_t* pp = p.const_data_ptr<scalar_t>();
+    const scalar_t* op = o.const_data_ptr<scalar_t>();
+    const scalar_t* sp = s.const_data_ptr<scalar_t>();
+    scalar_t* outp = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, P, 2048, [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i) {
+        const auto l = locate(pp + 3 * i, op, sp, D, H, W, C);
+        for (int64_t c = 0; c < C; ++c) {
+          scalar_t acc = 0;
+          for (int k = 0; k < 8; ++k) acc += l.weight[k] * vp[l.index[k] + c];
+          outp[i * C + c] = acc;
+        }
+      }
+    });
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad, const at::Tensor& volume,
+                                                          const at::Tensor& points, const at::Tensor& origin,
+                                                          const at::Tensor& scale, bool volume_grad,
+                                                          bool points_grad) {
+  check_inputs(volume, points, origin, scale);
+  const auto g = grad.contiguous(), v = volume.contiguous(), p = points.contiguous(), o = origin.contiguous(),
+             s = scale.contiguous();
+  const int64_t D = v.size(0), H = v.size(1), W = v.size(2), C = v.size(3), P = p.size(0);
+  TORCH_CHECK(g.dim() == 2 && g.size(0) == P && g.size(1) == C, "trilinear_backward: grad must have shape (", P,
+              ", ", C, "), got ", g.sizes());
+  // Gradients not asked for come back empty (numel 0).
+  auto grad_volume = volume_grad ? at::zeros_like(v) : at::empty({0}, v.options());
+  auto grad_points = points_grad ? at::zeros_like(p) : at::empty({0}, p.options());
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "trilinear_backward", [&] {
+    const scalar_t* gp = g.const_data_ptr<scalar_t>();
+    const scalar_t* vp = v.const_data_ptr<scalar_t>();
+    const scalar_t* pp = p.const_data_ptr<scalar_t>();
+    const scalar_t* op = o.const_data_ptr<scalar_t>();
+    const scalar_t* sp = s.const_data_ptr<scalar_t>();
+    const int64_t size = v.numel();
+    // Chunks of points, each scattering into its own buffer (chunk 0 into grad_volume),
+    // as many as memory allows (the buffers are summed in order: deterministic for a
+    // given thread count).
+    int64_t n_chunks = points_grad && !volume_grad ? at::get_num_threads() : 1;
+    if (volume_grad) {
+      const int64_t budget = int64_t(1) << 27;  // bytes of extra buffers
+      n_chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(),
+                                                        budget / std::max<int64_t>(1, size * sizeof(scalar_t)) + 1));
+    }
+    n_chunks = std::max<int64_t>(1, std::min<int64_t>(n_chunks, (P + 2047) / 2048));
+    std::vector<std::vector<scalar_t>> extra(volume_grad ? n_chunks - 1 : 0);
+    const int64_t per_chunk = (P + n_chunks - 1) / n_chunks;
+    at::parallel_for(0, n_chunks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t chunk = begin; chunk < end; ++chunk) {
+        scalar_t* gv = nullptr;
+        if (volume_grad) {
+          if (chunk == 0) {
+            gv = grad_volume.mutable_data_ptr<scalar_t>();
+          } else {
+            extra[chunk - 1].assign(size, scalar_t(0));
+            gv = extra[chunk - 1].data();
+          }
+        }
+        scalar_t* gpt = points_grad ? grad_points.mutable_data_ptr<scalar_t>() : nullptr;
+        for (int64_t i = chunk * per_chunk; i < std::min(P, (chunk + 1) * per_chunk); ++i) {
+          const auto l = locate(pp + 3 * i, op, sp, D, H, W, C);
+          const scalar_t* gi = gp + i * C;
+          if (gv) {
+            for (int k = 0; k < 8; ++k)
+              for (int64_t c = 0; c < C; ++c) gv[l.index[k] + c] += l.weight[k] * gi[c];
+          }
+          if (gpt) {
+            // d value / d t per axis: differences of the corner values along that axis,
+            // blended over the other two; times d t / d p (0 where clamped).
+            const scalar_t tx = l.x.t, ty = l.y.t, tz = l.z.t;
+            scalar_t dx = 0, dy = 0, dz = 0;
+            for (int64_t c = 0; c < C; ++c) {
+              const scalar_t* q = vp + c;
+              const scalar_t v000 = q[l.index[0]], v001 = q[l.index[1]], v010 = q[l.index[2]], v011 = q[l.index[3]];
+              const scalar_t v100 = q[l.index[4]], v101 = q[l.index[5]], v110 = q[l.index[6]], v111 = q[l.index[7]];
+              const scalar_t gx = ((1 - tz) * ((1 - ty) * (v001 - v000) + ty * (v011 - v010)) +
+                                   tz * ((1 - ty) * (v101 - v100) + ty * (v111 - v110)));
+              const scalar_t gy = ((1 - tz) * ((1 - tx) * (v010 - v000) + tx * (v011 - v001)) +
+                                   tz * ((1 - tx) * (v110 - v100) + tx * (v111 - v101)));
+              const scalar_t gz = ((1 - ty) * ((1 - tx) * (v100 - v000) + tx * (v101 - v001)) +
+                                   ty * ((1 - tx) * (v110 - v010) + tx * (v111 - v011)));
+              dx += gi[c] * gx;
+              dy += gi[c] * gy;
+              dz += gi[c] * gz;
+            }
+            gpt[3 * i] = dx * l.x.didp;
+            gpt[3 * i + 1] = dy * l.y.didp;
+            gpt[3 * i + 2] = dz * l.z.didp;
+          }
+        }
+      }
+    });
+    if (volume_grad && !extra.empty()) {
+      scalar_t* gv = grad_volume.mutable_data_ptr<scalar_t>();
+      at::parallel_for(0, size, 1 << 14, [&](int64_t begin, int64_t end) {
+        for (const auto& buffer : extra)
+          for (int64_t j = begin; j < end; ++j) gv[j] += buffer[j];
+      });
+    }
+  });
+  return {grad_volume, grad_points};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
+  m.impl("trilinear", &trilinear_cpu);
+  m.impl("trilinear_backward", &trilinear_backward_cpu);
+}
+
+}  // namespace torchvol
