@@ -227,6 +227,21 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     assert torch.equal(interval_index, torch.arange(len(ray_index)) - first)
 
 
+def test_pooled_grids_are_cached_until_the_grids_change():
+    grid = tv.DenseGrid(torch.rand(8, 8, 8) * (torch.rand(8, 8, 8) > 0.5), BOUNDS)
+    tracker = tv.MajorantGrid(grid)
+    first = tracker.pooled("minorant", 0.05, 1e-4)
+    assert tracker.pooled("minorant", 0.05, 1e-4) is first  # cached
+    tracker.minorant = tracker.minorant + 1.0  # replaced
+    assert torch.equal(tracker.pooled("minorant", 0.05, 1e-4), first + 1.0)
+    tracker.minorant.mul_(0.0)  # modified in place
+    assert float(tracker.pooled("minorant", 0.05, 1e-4).abs().max()) == 0.0
+    tracker.update(grid)
+    assert torch.equal(tracker.pooled("minorant", 0.05, 1e-4), first)
+    with pytest.raises(ValueError, match="what must be"):
+        tracker.pooled("majorant", 0.05, 1e-4)
+
+
 # --------------------------------------------------------------------------- C++ against torch twin
 
 

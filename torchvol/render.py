@@ -161,22 +161,27 @@ def place_intervals(
         majorant.check_compatible(grid)
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
-    occupancy, minorant = majorant.interval_lookup(step, margin, skip_empty)
-    if bool(occupancy.all()):  # nothing to skip
+    grid_lo, inv_cell = majorant.lo, 1.0 / majorant.cell
+    occupancy = None
+    if skip_empty and not majorant.all_occupied:
+        occupancy = majorant.pooled("occupancy", step, margin)
+    if occupancy is None or bool(occupancy.all()):  # nothing to skip
         if stop_optical_depth == math.inf:
             return full_march(path_length)
         per_block = max(1, int(float(majorant.cell.min()) // step))
         block = per_block * step
-        occupancy, minorant = majorant.interval_lookup(block, margin, False)
+        everywhere = torch.ones_like(majorant.occupancy)
         _, _, block_offsets = occupied_intervals(
-            origins, directions, t_near, path_length, occupancy, minorant, majorant.lo, 1.0 / majorant.cell,
-            block, margin, stop_optical_depth,
+            origins, directions, t_near, path_length, everywhere, majorant.pooled("minorant", block, margin), grid_lo,
+            inv_cell, block, margin, stop_optical_depth,
         )
         kept_blocks = (block_offsets[1:] - block_offsets[:-1]).to(path_length.dtype)
         return full_march(torch.minimum(path_length, kept_blocks * block))
+    # Without a stop the minorant is not read: the unpooled one has the right shape.
+    minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
     return occupied_intervals(
-        origins, directions, t_near, path_length, occupancy, minorant, majorant.lo, 1.0 / majorant.cell, step,
-        margin, stop_optical_depth,
+        origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin,
+        stop_optical_depth,
     )
 
 

@@ -104,6 +104,8 @@ class MajorantGrid:
             else:
                 occupied |= footprint_max(emission, self.cell_size) > 0
         self.occupancy = occupied
+        self.all_occupied = bool(occupied.all())  # nothing to skip anywhere
+        self._pooled = {}  # interval-window poolings of these grids, by (what, span)
         bounds = grid.bounds.detach()
         fine_cell = (bounds[1] - bounds[0]) / torch.tensor(density.shape[::-1], dtype=bounds.dtype, device=bounds.device)
         self.lo = bounds[0].clone()
@@ -149,8 +151,29 @@ class MajorantGrid:
 
         An interval shorter than a coarse cell spans at most 2 cells per axis, so
         the windows are 2 wide; longer steps widen them. With ``skip_empty`` False
-        every cell counts as occupied (only early termination acts).
+        every cell counts as occupied (only early termination acts). The pooled
+        grids are cached (see :meth:`pooled`).
         """
+        if skip_empty:
+            occupancy = self.pooled("occupancy", step, margin)
+        else:
+            occupancy = torch.ones_like(self.occupancy)
+        return occupancy, self.pooled("minorant", step, margin)
+
+    def pooled(self, what: str, step: float, margin: float) -> Tensor:
+        """``"occupancy"`` (any) or ``"minorant"`` (min) over each interval window (see
+        :meth:`interval_lookup`), cached while that grid is unchanged."""
         span = int(math.ceil((step + 2 * margin) / float(self.cell.min())))
-        occupancy = self.occupancy if skip_empty else torch.ones_like(self.occupancy)
-        return _window_pool(occupancy, span, 0.0, True), _window_pool(self.minorant, span, math.inf, False)
+        if what not in ("occupancy", "minorant"):
+            raise ValueError(f"what must be 'occupancy' or 'minorant', got {what!r}")
+        source = getattr(self, what)
+        cached = self._pooled.get((what, span))
+        # Valid while the attribute is the same tensor, unmodified in place.
+        if cached is None or cached[0] is not source or cached[1] != source._version:
+            if what == "occupancy":
+                pooled = _window_pool(source, span, 0.0, True)
+            else:
+                pooled = _window_pool(source, span, math.inf, False)
+            cached = (source, source._version, pooled)
+            self._pooled[(what, span)] = cached
+        return cached[2]
