@@ -166,14 +166,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     walk.dense = std::all_of(occ_ptr, occ_ptr + occ.numel(), [](bool o) { return o; });
     walk.trivial = walk.dense && std::isinf(stop_optical_depth);
     walk.max_minorant = mn.numel() ? static_cast<double>(*std::max_element(mn_ptr, mn_ptr + mn.numel())) : 0.0;
-    // One walk per ray: each block of rays keeps its intervals in a local
-    // buffer; after a scan of the counts, the buffers are copied into place.
-    // Dense walks keep a prefix of each ray's intervals: counts first (the trivial
-    // walk keeps them all), then written in place, without buffers.
+    // One walk per ray. Kept intervals come in runs of consecutive indices, so each
+    // block of rays keeps its runs [first, last) in a small local buffer (dense walks
+    // keep one prefix run per ray, known from the count); after a scan of the
+    // counts, the runs are written into place. Memory traffic is that of the output.
     int64_t* count_ptr = counts.mutable_data_ptr<int64_t>();
     constexpr int64_t block = 1024;
     const int64_t n_blocks = (n_rays + block - 1) / block;
-    std::vector<std::vector<int64_t>> kept(walk.dense ? 0 : n_blocks);
+    struct Run {
+      int64_t first, last;
+    };
+    std::vector<std::vector<Run>> runs(walk.dense ? 0 : n_blocks);
     at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
         const int64_t r_end = std::min(n_rays, (b + 1) * block);
@@ -182,9 +185,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
             count_ptr[r + 1] = walk.trivial ? walk.n_intervals(r) : walk.walk(r, [](int64_t, int64_t) {});
           continue;
         }
-        auto& buffer = kept[b];
-        for (int64_t r = b * block; r < r_end; ++r)
-          count_ptr[r + 1] = walk.walk(r, [&](int64_t k, int64_t) { buffer.push_back(k); });
+        auto& buffer = runs[b];
+        for (int64_t r = b * block; r < r_end; ++r) {
+          const size_t ray_start = buffer.size();
+          count_ptr[r + 1] = walk.walk(r, [&](int64_t k, int64_t) {
+            if (buffer.size() > ray_start && buffer.back().last == k) {
+              ++buffer.back().last;
+            } else {
+              buffer.push_back({k, k + 1});
+            }
+          });
+        }
       }
     });
     for (int64_t r = 0; r < n_rays; ++r) count_ptr[r + 1] += count_ptr[r];
@@ -196,10 +207,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
         const int64_t r_end = std::min(n_rays, (b + 1) * block);
-        if (!walk.dense) std::copy(kept[b].begin(), kept[b].end(), interval_ptr + count_ptr[b * block]);
-        for (int64_t r = b * block; r < r_end; ++r) {
-          std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
-          if (walk.dense) std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));
+        for (int64_t r = b * block; r < r_end; ++r) std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
+        if (walk.dense) {
+          for (int64_t r = b * block; r < r_end; ++r)
+            std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));
+          continue;
+        }
+        int64_t* out = interval_ptr + count_ptr[b * block];  // the block's intervals are contiguous
+        for (const Run& run : runs[b]) {
+          std::iota(out, out + (run.last - run.first), run.first);
+          out += run.last - run.first;
         }
       }
     });

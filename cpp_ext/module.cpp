@@ -13,7 +13,16 @@ PyObject* PyInit__C(void) {
 }
 }
 
+#ifdef _OPENMP
+constexpr bool kCompiledWithOpenMP = true;
+#else
+constexpr bool kCompiledWithOpenMP = false;
+#endif
+
 TORCH_LIBRARY(torchvol, m) {
+  // Whether the extension was compiled with OpenMP: at::parallel_for is a header
+  // template, so without it every op here runs on one thread (setup.py's flags).
+  m.def("compiled_with_openmp() -> bool", []() { return kCompiledWithOpenMP; });
   // Slab test of rays against one axis-aligned box. Returns the parametric
   // interval [t_near, t_far] of each ray inside the box, t_near clamped to 0
   // (rays starting inside), both 0 for rays that miss.

@@ -126,3 +126,11 @@ def test_package_works_without_extension_and_says_so_once():
     result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "1"
+
+
+@needs_extension
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and torch.backends.openmp.is_available()),
+                    reason="setup.py passes OpenMP flags on Linux builds of an OpenMP torch only")
+def test_extension_is_compiled_with_openmp():
+    # Without the flags at::parallel_for silently runs every C++ op on one thread.
+    assert torch.ops.torchvol.compiled_with_openmp()

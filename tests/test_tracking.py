@@ -203,8 +203,8 @@ def test_early_termination_does_less_work():
 
 
 def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
-    # Every coarse cell occupied: render finds the stop in blocks of one coarse cell
-    # (here 16³ fine -> 8³ coarse cells of 0.25, 25 steps of 0.01), at or after the
+    # Every coarse cell occupied: render finds the stop in blocks of two coarse cells
+    # (here 16³ fine -> 8³ coarse cells of 0.25: 50 steps of 0.01), at or after the
     # per-interval walk's stop and at most one block later.
     from torchvol.render import place_intervals
 
@@ -220,11 +220,37 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     ray_index, interval_index, offsets = place_intervals(grid, *args, 0.01, True, 1e-5, tracker)
     by_blocks = offsets.diff()
     full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
-    assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + 25, full))
+    assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + 50, full))
     assert int(by_blocks.sum()) < 0.5 * int(full.sum())
     # A prefix of each ray's march, in order.
     first = offsets[:-1][ray_index]
     assert torch.equal(interval_index, torch.arange(len(ray_index)) - first)
+
+
+def test_render_skips_only_where_enough_cells_are_empty():
+    from torchvol.render import SKIP_MIN_EMPTY_FRACTION, place_intervals
+
+    rays = hard_rays(torch.float64, n=300)
+    for empty_fraction in (0.03, 0.5):
+        density = torch.ones(32, 32, 32, dtype=torch.float64)
+        n_empty = int(round(32 * empty_fraction))
+        density[:, :, :n_empty] = 0.0  # an empty slab of that width
+        grid = tv.DenseGrid(density, BOUNDS)
+        tracker = tv.MajorantGrid(grid)
+        t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+        args = (rays.origins, rays.directions, t_near, t_far - t_near)
+        kept = place_intervals(grid, *args, 0.01, True, 0.0, tracker)[0].numel()
+        full = place_intervals(grid, *args, 0.01, False, 0.0, tracker)[0].numel()
+        pooled_empty = 1.0 - float(tracker.pooled("occupancy", 0.01, 1e-3 * float(tracker.cell.min())).float().mean())
+        if pooled_empty < SKIP_MIN_EMPTY_FRACTION:
+            assert kept == full  # too little to skip: the full march
+        else:
+            assert kept < full
+        assert (pooled_empty < SKIP_MIN_EMPTY_FRACTION) == (empty_fraction < SKIP_MIN_EMPTY_FRACTION)
+        # Either way the same values.
+        torch.testing.assert_close(tv.render(grid, rays, 0.01, background=1.0).radiance,
+                                   tv.render(grid, rays, 0.01, background=1.0, skip_empty=False).radiance,
+                                   rtol=1e-12, atol=1e-14)
 
 
 def test_pooled_grids_are_cached_until_the_grids_change():

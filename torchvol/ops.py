@@ -1,9 +1,13 @@
 """Python wrappers of the C++ ops (``torch.ops.torchvol.*``) and their torch twins.
 
-Each op here is discrete and non-differentiable (tracking decisions); values that
-carry gradients are computed by torch ops on what these return. Every op has a
-pure-torch reference with the same semantics, used where the extension is not
-loaded or the tensors live on a device the C++ kernels do not cover.
+Most ops here are discrete and non-differentiable (tracking decisions), and values
+that carry gradients are computed by torch ops on what they return. Two are fused
+and carry gradients through formulas registered here: ``segmented_cumsum`` /
+``segmented_sum`` (scans of packed samples) and ``trilinear`` (the grid lookup,
+with its own backward op: ``grid_sample`` on CPU runs on one thread for a single
+volume). Every op has a pure-torch reference with the same semantics, used where
+the extension is not loaded or the tensors live on a device the C++ kernels do
+not cover, and tested against it.
 """
 import math
 from typing import NamedTuple, Tuple

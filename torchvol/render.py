@@ -120,6 +120,13 @@ def check_march_settings(
     return step
 
 
+#: Empty-space skipping runs only where at least this fraction of the (pooled) coarse
+#: cells is empty. The per-interval walk costs about a tenth of what a kept interval
+#: costs downstream (bench_tracking.py: ~6 vs ~85 ns per interval on 2 CPU cores),
+#: so with fewer empty cells the full march is faster, and gives the same values.
+SKIP_MIN_EMPTY_FRACTION = 0.1
+
+
 def place_intervals(
     grid,
     origins: Tensor,
@@ -134,10 +141,11 @@ def place_intervals(
     """The kept intervals of flat rays, packed: ``(ray_index, interval_index, offsets)``.
 
     Chooses the walk: a full march when nothing can be skipped or stopped (or the
-    field is a function no majorant grid bounds); the per-interval walk of
+    field is a function no majorant grid bounds, or fewer than
+    ``SKIP_MIN_EMPTY_FRACTION`` of the coarse cells are empty); the per-interval walk of
     :func:`~torchvol.ops.occupied_intervals` over the pooled occupancy and minorant;
     and, where every coarse cell is occupied and only early termination can act,
-    a walk in blocks of about one coarse cell that finds where each ray stops
+    a walk in blocks of about two coarse cells that finds where each ray stops
     (the minorant pooled over a block bounds each of its intervals, so the stop
     comes at or after the per-interval walk's, within the same error bound),
     then a full march up to there.
@@ -165,10 +173,12 @@ def place_intervals(
     occupancy = None
     if skip_empty and not majorant.all_occupied:
         occupancy = majorant.pooled("occupancy", step, margin)
-    if occupancy is None or bool(occupancy.all()):  # nothing to skip
+        if float(occupancy.float().mean()) > 1.0 - SKIP_MIN_EMPTY_FRACTION:
+            occupancy = None  # too little to skip: the walk would cost more than it saves
+    if occupancy is None:  # nothing (worth) skipping
         if stop_optical_depth == math.inf:
             return full_march(path_length)
-        per_block = max(1, int(float(majorant.cell.min()) // step))
+        per_block = max(1, int(2 * float(majorant.cell.min()) // step))  # about two coarse cells
         block = per_block * step
         everywhere = torch.ones_like(majorant.occupancy)
         _, _, block_offsets = occupied_intervals(
@@ -330,7 +340,9 @@ def render(
             (see :mod:`torchvol.quadrature`).
         max_samples: at most this many field lookups per chunk of rays; lower it
             to save memory. Default :data:`DEFAULT_MAX_SAMPLES`.
-        skip_empty: drop the intervals in coarse cells where the field is exactly 0.
+        skip_empty: drop the intervals in coarse cells where the field is exactly 0
+            (when at least ``SKIP_MIN_EMPTY_FRACTION`` = 10 % of the cells are empty;
+            with fewer, skipping costs more than it saves and every step is marched).
             Values do not change; gradients do not either, except that grid values
             of 0 inside empty cells get none (see :class:`MajorantGrid`).
         stop_transmittance: stop a ray once a lower bound of its transmittance is
