@@ -84,8 +84,38 @@ std::tuple<at::Tensor, at::Tensor> footprint_bounds_cpu(const at::Tensor& volume
   return {cur_max, cur_min};
 }
 
+at::Tensor abs_channel_max_cpu(const at::Tensor& floor, const at::Tensor& volume) {
+  TORCH_CHECK(volume.dim() == 4 && floor.dim() == 3 && volume.sizes().slice(1) == floor.sizes(),
+              "abs_channel_max: volume must have shape (C, D, H, W) and floor (D, H, W), got ", volume.sizes(),
+              " and ", floor.sizes());
+  TORCH_CHECK(volume.scalar_type() == floor.scalar_type(), "abs_channel_max: dtypes differ: ",
+              volume.scalar_type(), " and ", floor.scalar_type());
+  const auto v = volume.contiguous(), f = floor.contiguous();
+  auto out = at::empty_like(f);
+  const int64_t C = v.size(0), n = f.numel();
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "abs_channel_max", [&] {
+    const scalar_t* vp = v.const_data_ptr<scalar_t>();
+    const scalar_t* fp = f.const_data_ptr<scalar_t>();
+    scalar_t* __restrict__ op = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, n, 1 << 15, [&](int64_t begin, int64_t end) {
+      std::copy(fp + begin, fp + end, op + begin);
+      for (int64_t c = 0; c < C; ++c) {
+        const scalar_t* __restrict__ src = vp + c * n;
+        for (int64_t i = begin; i < end; ++i) {
+          const scalar_t a = src[i] < scalar_t(0) ? -src[i] : src[i];
+          op[i] = a > op[i] ? a : op[i];
+        }
+      }
+    });
+  });
+  return out;
+}
+
 }  // namespace
 
-TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("footprint_bounds", &footprint_bounds_cpu); }
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
+  m.impl("footprint_bounds", &footprint_bounds_cpu);
+  m.impl("abs_channel_max", &abs_channel_max_cpu);
+}
 
 }  // namespace torchvol

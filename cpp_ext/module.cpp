@@ -53,6 +53,9 @@ TORCH_LIBRARY(torchvol, m) {
   // cell of cell_size^3 fine cells (its footprint: the cell's fine values and
   // one neighbour on each side, clamped) -> (majorant, minorant), ceil(n / s) per axis.
   m.def("footprint_bounds(Tensor volume, int cell_size) -> (Tensor, Tensor)");
+  // max(floor, max_c |volume[c]|) of a (C, D, H, W) volume and a (D, H, W) floor, in
+  // one pass (where a density or any emission channel is non-zero).
+  m.def("abs_channel_max(Tensor floor, Tensor volume) -> Tensor");
   // Trilinear lookup of a channels-last (D, H, W, C) grid at points (P, 3):
   // continuous index (p - origin) * scale per axis (x -> W, y -> H, z -> D),
   // clamped to the grid (border) -> (P, C). The backward returns the gradients

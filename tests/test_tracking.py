@@ -5,6 +5,7 @@ import torch
 
 import torchvol as tv
 from torchvol.ops import (
+    abs_channel_max_torch,
     trilinear_torch,
     footprint_bounds_torch,
     occupied_intervals,
@@ -299,6 +300,17 @@ def test_occupied_intervals_opcheck():
     args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell,
             0.05, 1e-4, 3.0)
     torch.library.opcheck(torch.ops.torchvol.occupied_intervals.default, args,
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+@needs_extension
+def test_abs_channel_max_cpp_matches_twin(dtype):
+    generator = torch.Generator().manual_seed(4)
+    floor = torch.rand(5, 6, 7, generator=generator, dtype=dtype)
+    volume = torch.randn(3, 5, 6, 7, generator=generator, dtype=dtype)
+    volume[:, :2] = 0.0
+    assert torch.equal(torch.ops.torchvol.abs_channel_max(floor, volume), abs_channel_max_torch(floor, volume))
+    torch.library.opcheck(torch.ops.torchvol.abs_channel_max.default, (floor, volume),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 

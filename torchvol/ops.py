@@ -30,6 +30,8 @@ __all__ = [
     "trilinear_torch",
     "footprint_bounds",
     "footprint_bounds_torch",
+    "abs_channel_max",
+    "abs_channel_max_torch",
     "Collisions",
     "sample_collisions",
     "sample_collisions_torch",
@@ -298,6 +300,20 @@ def footprint_bounds(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tensor]:
     return footprint_bounds_torch(volume, cell_size)
 
 
+def abs_channel_max_torch(floor: Tensor, volume: Tensor) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.abs_channel_max``: max(floor, max_c |volume[c]|),
+    `(D, H, W)` and `(C, D, H, W)` -> `(D, H, W)`."""
+    return torch.maximum(floor, volume.abs().amax(dim=0))
+
+
+def abs_channel_max(floor: Tensor, volume: Tensor) -> Tensor:
+    """max(floor, max_c |volume[c]|) (no gradient): the C++ op on CPU, its twin elsewhere."""
+    floor, volume = floor.detach(), volume.detach()
+    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64):
+        return torch.ops.torchvol.abs_channel_max(floor, volume)
+    return abs_channel_max_torch(floor, volume)
+
+
 # --------------------------------------------------------------------------
 # Segmented scans over packed samples
 # --------------------------------------------------------------------------
@@ -412,6 +428,10 @@ if has_extension():
         return grad_volume if want_volume else None, grad_points if want_points else None, None, None
 
     torch.library.register_autograd("torchvol::trilinear", _trilinear_backward, setup_context=_trilinear_setup)
+
+    @torch.library.register_fake("torchvol::abs_channel_max")
+    def _abs_channel_max_fake(floor, volume):
+        return torch.empty_like(floor)
 
     @torch.library.register_fake("torchvol::footprint_bounds")
     def _footprint_bounds_fake(volume, cell_size):

@@ -19,7 +19,7 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-from .ops import footprint_bounds
+from .ops import abs_channel_max, footprint_bounds
 
 __all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
 
@@ -98,11 +98,11 @@ class MajorantGrid:
         occupied = self.majorant > self.threshold
         # Emission can only add cells where the density leaves some empty (none in dense media).
         if grid.emission is not None and grid.emission_mode == "source" and not bool(occupied.all()):
-            emission = grid.emission.detach().abs().amax(dim=0)
+            emission = grid.emission.detach()
             if self.threshold == 0:  # one pass: where density or emission is non-zero
-                occupied = footprint_max(torch.maximum(density, emission), self.cell_size) > 0
+                occupied = footprint_max(abs_channel_max(density, emission), self.cell_size) > 0
             else:
-                occupied |= footprint_max(emission, self.cell_size) > 0
+                occupied |= footprint_max(abs_channel_max(torch.zeros_like(density), emission), self.cell_size) > 0
         self.occupancy = occupied
         self.all_occupied = bool(occupied.all())  # nothing to skip anywhere
         self._pooled = {}  # interval-window poolings of these grids, by (what, span)
