@@ -191,21 +191,24 @@ def test_emission_and_scattering_add():
 # --------------------------------------------------------------------------- light transmittance volume
 
 
-def test_light_volume_error_against_exact_shadows_falls_with_spacing():
+def assert_light_volume_error_falls_with_spacing(light, seed):
+    """Light volumes at spacings 0.2, 0.1, 0.05 against exact shadows: falling at about
+    second order, below 1e-3 of the peak radiance at the finest."""
     grid = smooth_grid()
-    generator = torch.Generator().manual_seed(2)
-    origins, directions = random_rays(400, generator, spread=2.0)
-    rays = tv.Rays(origins, directions)
-    light = [tv.DirectionalLight([0.3, -0.2, -1.0], 2.0)]
-    exact = tv.render(grid, rays, 0.02, lights=light, shadow="exact").radiance
+    rays = tv.Rays(*random_rays(400, torch.Generator().manual_seed(seed), spread=2.0))
+    exact = tv.render(grid, rays, 0.02, lights=[light], shadow="exact").radiance
     scale = float(exact.abs().max())
     errors = []
     for spacing in (0.2, 0.1, 0.05):
-        volume = tv.render(grid, rays, 0.02, lights=light, shadow="volume", light_volume_spacing=spacing).radiance
+        volume = tv.render(grid, rays, 0.02, lights=[light], shadow="volume", light_volume_spacing=spacing).radiance
         errors.append(float((volume - exact).square().mean().sqrt()) / scale)
     assert errors[0] > errors[1] > errors[2]
     assert errors[2] < 1e-3
     assert math.log2(errors[1] / errors[2]) > 1.5  # about second order in the spacing
+
+
+def test_light_volume_error_against_exact_shadows_falls_with_spacing():
+    assert_light_volume_error_falls_with_spacing(tv.DirectionalLight([0.3, -0.2, -1.0], 2.0), seed=2)
 
 
 def test_auto_picks_the_volume_for_large_images_only(monkeypatch):
@@ -246,19 +249,7 @@ def test_point_light_volume_support_and_errors():
 
 @pytest.mark.parametrize("position", [(0.3, -0.2, 2.5), (-2.2, 0.4, 0.3), (1.6, 1.5, 1.7)])
 def test_point_light_volume_error_against_exact_shadows_falls_with_spacing(position):
-    grid = smooth_grid()
-    generator = torch.Generator().manual_seed(6)
-    rays = tv.Rays(*random_rays(400, generator, spread=2.0))
-    light = [tv.PointLight(list(position), 6.0)]
-    exact = tv.render(grid, rays, 0.02, lights=light, shadow="exact").radiance
-    scale = float(exact.abs().max())
-    errors = []
-    for spacing in (0.2, 0.1, 0.05):
-        volume = tv.render(grid, rays, 0.02, lights=light, shadow="volume", light_volume_spacing=spacing).radiance
-        errors.append(float((volume - exact).square().mean().sqrt()) / scale)
-    assert errors[0] > errors[1] > errors[2]
-    assert errors[2] < 1e-3
-    assert math.log2(errors[1] / errors[2]) > 1.5  # about second order in the spacing
+    assert_light_volume_error_falls_with_spacing(tv.PointLight(list(position), 6.0), seed=6)
 
 
 # --------------------------------------------------------------------------- gradients

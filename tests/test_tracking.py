@@ -187,19 +187,24 @@ def test_early_termination_error_is_within_its_bound():
         assert float((stopped.radiance - full.radiance).abs().max()) > 0  # it did stop some rays
 
 
-def test_early_termination_does_less_work():
-    dtype = torch.float32
-    grid = tv.DenseGrid(torch.full((16, 16, 16), 50.0), BOUNDS)
+def opaque_cube_walk_args(dtype=torch.float32):
+    """A fully occupied σ = 50 cube, 200 hard rays: (grid, tracker, ray args, walk args at step 0.01)."""
+    grid = tv.DenseGrid(torch.full((16, 16, 16), 50.0, dtype=dtype), BOUNDS)
     rays = hard_rays(dtype, n=200)
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
     tracker = tv.MajorantGrid(grid)
     occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
-    args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4)
+    ray_args = (rays.origins, rays.directions, t_near, t_far - t_near)
+    return grid, tracker, ray_args, (*ray_args, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4)
+
+
+def test_early_termination_does_less_work():
+    _, _, ray_args, args = opaque_cube_walk_args()
     never = occupied_intervals(*args, math.inf)[0].numel()
     stopped = occupied_intervals(*args, -math.log(1e-5))[0].numel()
     assert stopped < 0.5 * never
     # T = exp(-50 s) reaches 1e-5 after s = 0.23: at most 24 intervals of 0.01 (+1) per ray.
-    counts = torch.bincount(occupied_intervals(*args, -math.log(1e-5))[0], minlength=len(t_near))
+    counts = torch.bincount(occupied_intervals(*args, -math.log(1e-5))[0], minlength=len(ray_args[2]))
     assert int(counts.max()) <= 25
 
 
@@ -209,17 +214,11 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     # per-interval walk's stop and at most one block later.
     from torchvol.render import place_intervals
 
-    dtype = torch.float32
-    grid = tv.DenseGrid(torch.full((16, 16, 16), 50.0), BOUNDS)
-    rays = hard_rays(dtype, n=200)
-    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
-    tracker = tv.MajorantGrid(grid)
-    occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
-    args = (rays.origins, rays.directions, t_near, t_far - t_near)
-    per_interval = occupied_intervals(*args, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4,
-                                      -math.log(1e-5))[2].diff()
-    ray_index, interval_index, offsets = place_intervals(grid, *args, 0.01, True, 1e-5, tracker)
+    grid, tracker, ray_args, args = opaque_cube_walk_args()
+    per_interval = occupied_intervals(*args, -math.log(1e-5))[2].diff()
+    ray_index, interval_index, offsets = place_intervals(grid, *ray_args, 0.01, True, 1e-5, tracker)
     by_blocks = offsets.diff()
+    t_near, t_far = ray_args[2], ray_args[2] + ray_args[3]
     full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
     assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + 50, full))
     assert int(by_blocks.sum()) < 0.5 * int(full.sum())
