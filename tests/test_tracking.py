@@ -227,6 +227,22 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     assert torch.equal(interval_index, torch.arange(len(ray_index)) - first)
 
 
+def test_render_under_inference_mode():
+    # Inference tensors have no version counter: the pooled-grid cache must not need one.
+    density = torch.rand(16, 16, 16) * (torch.rand(16, 16, 16) > 0.6)
+    grid = tv.DenseGrid(density, BOUNDS, albedo=0.5)
+    rays = hard_rays(torch.float32, n=100)
+    light = [tv.DirectionalLight([0.2, 0.1, -1.0], 1.0)]
+    with torch.no_grad():
+        expected = tv.render(grid, rays, 0.05, lights=light).radiance
+    with torch.inference_mode():
+        got = tv.render(grid, rays, 0.05, lights=light).radiance
+        tracker = tv.MajorantGrid(grid)
+        tracker.pooled("occupancy", 0.05, 1e-4)
+        tracker.pooled("occupancy", 0.05, 1e-4)
+    torch.testing.assert_close(got, expected)
+
+
 def test_render_skips_only_where_enough_cells_are_empty():
     from torchvol.render import SKIP_MIN_EMPTY_FRACTION, place_intervals
 

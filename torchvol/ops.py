@@ -411,8 +411,8 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::trilinear_backward")
     def _trilinear_backward_fake(grad, volume, points, origin, scale, volume_grad, points_grad):
-        return (torch.empty_like(volume) if volume_grad else volume.new_empty(0),
-                torch.empty_like(points) if points_grad else points.new_empty(0))
+        return (volume.new_empty(volume.shape) if volume_grad else volume.new_empty(0),  # contiguous, as the op's
+                points.new_empty(points.shape) if points_grad else points.new_empty(0))
 
     def _trilinear_setup(ctx, inputs, output):
         volume, points, origin, scale = inputs

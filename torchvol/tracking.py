@@ -167,13 +167,15 @@ class MajorantGrid:
         if what not in ("occupancy", "minorant"):
             raise ValueError(f"what must be 'occupancy' or 'minorant', got {what!r}")
         source = getattr(self, what)
+        # Valid while the attribute is the same tensor, unmodified in place. Inference-mode
+        # tensors have no version counter: their poolings are not cached.
+        version = None if source.is_inference() else source._version
         cached = self._pooled.get((what, span))
-        # Valid while the attribute is the same tensor, unmodified in place.
-        if cached is None or cached[0] is not source or cached[1] != source._version:
+        if cached is None or cached[0] is not source or version is None or cached[1] != version:
             if what == "occupancy":
                 pooled = _window_pool(source, span, 0.0, True)
             else:
                 pooled = _window_pool(source, span, math.inf, False)
-            cached = (source, source._version, pooled)
+            cached = (source, version, pooled)
             self._pooled[(what, span)] = cached
         return cached[2]
