@@ -41,6 +41,9 @@ TORCH_LIBRARY(torchvol, m) {
   m.def("segmented_cumsum(Tensor values, Tensor offsets, bool reverse=False) -> Tensor");
   // Sum of each segment of a packed (M, C) array -> (R, C), accumulated in double.
   m.def("segmented_sum(Tensor values, Tensor offsets) -> Tensor");
+  // Each segment's value repeated over the segment: (R, C) -> (M, C) with M = offsets[R]
+  // (the transpose of segmented_sum, and its backward).
+  m.def("segment_broadcast(Tensor values, Tensor offsets) -> Tensor");
   // Tentative collisions of a Poisson process with piecewise-constant rate
   // (the majorant, per coarse cell) along each ray, by a DDA walk over the
   // coarse grid and exponential free flights inside each cell (Woodcock /

@@ -79,11 +79,37 @@ at::Tensor segmented_sum_cpu(const at::Tensor& values, const at::Tensor& offsets
   return values.dim() == 1 ? out.reshape({n_segments}) : out;
 }
 
+at::Tensor segment_broadcast_cpu(const at::Tensor& values, const at::Tensor& offsets) {
+  TORCH_CHECK(values.dim() == 1 || values.dim() == 2,
+              "segment_broadcast: values must have shape (R,) or (R, C), got ", values.sizes());
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) == values.size(0) + 1 && offsets.scalar_type() == at::kLong,
+              "segment_broadcast: offsets must be an int64 tensor (R + 1,) = (", values.size(0) + 1, ",), got ",
+              offsets.scalar_type(), " ", offsets.sizes());
+  const auto v = values.dim() == 1 ? values.reshape({-1, 1}).contiguous() : values.contiguous();
+  const auto off = offsets.contiguous();
+  const int64_t n_segments = v.size(0), channels = v.size(1);
+  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  TORCH_CHECK(off_ptr[0] == 0, "segment_broadcast: offsets must start at 0, got ", off_ptr[0]);
+  const int64_t total = off_ptr[n_segments];
+  auto out = at::empty({total, channels}, v.options());
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "segment_broadcast", [&] {
+    const scalar_t* in = v.const_data_ptr<scalar_t>();
+    scalar_t* o = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, n_segments, 1024, [&](int64_t begin, int64_t end) {
+      for (int64_t s = begin; s < end; ++s)
+        for (int64_t i = off_ptr[s]; i < off_ptr[s + 1]; ++i)
+          for (int64_t c = 0; c < channels; ++c) o[i * channels + c] = in[s * channels + c];
+    });
+  });
+  return values.dim() == 1 ? out.reshape({total}) : out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
   m.impl("segmented_cumsum", &segmented_cumsum_cpu);
   m.impl("segmented_sum", &segmented_sum_cpu);
+  m.impl("segment_broadcast", &segment_broadcast_cpu);
 }
 
 }  // namespace torchvol

@@ -5,6 +5,8 @@ import torch
 
 import torchvol as tv
 from torchvol.ops import (
+    segment_broadcast,
+    segment_broadcast_torch,
     abs_channel_max_torch,
     trilinear_torch,
     footprint_bounds_torch,
@@ -398,13 +400,18 @@ def test_segmented_cumsum_cpp_matches_twin_opcheck_and_gradcheck(dtype):
     assert torch.autograd.gradcheck(lambda v: segmented_cumsum_torch(v, offsets), (v64,))
 
 
+def random_segments(seed: int, n: int = 30):
+    """(generator, counts (n,), offsets (n + 1,)) of packed segments of 0..6 values, the first empty."""
+    generator = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, 7, (n,), generator=generator)
+    counts[0] = 0
+    return generator, counts, torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+
+
 @needs_extension
 @pytest.mark.parametrize("channels", [None, 3])
 def test_segmented_sum_cpp_matches_twin_opcheck_and_gradcheck(dtype, channels):
-    generator = torch.Generator().manual_seed(4)
-    counts = torch.randint(0, 7, (30,), generator=generator)
-    counts[0] = 0
-    offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+    generator, counts, offsets = random_segments(4)
     shape = (int(counts.sum()),) if channels is None else (int(counts.sum()), channels)
     values = torch.rand(shape, generator=generator, dtype=dtype)
     got = torch.ops.torchvol.segmented_sum(values, offsets)
@@ -413,6 +420,24 @@ def test_segmented_sum_cpp_matches_twin_opcheck_and_gradcheck(dtype, channels):
     v64 = values.double().requires_grad_()
     torch.library.opcheck(torch.ops.torchvol.segmented_sum.default, (v64, offsets))
     assert torch.autograd.gradcheck(lambda v: segmented_sum(v, offsets), (v64,))
+
+
+@needs_extension
+@pytest.mark.parametrize("channels", [None, 3])
+def test_segment_broadcast_cpp_matches_twin_opcheck_and_gradcheck(dtype, channels):
+    generator, counts, offsets = random_segments(5)
+    shape = (30,) if channels is None else (30, channels)
+    values = torch.rand(shape, generator=generator, dtype=dtype)
+    got = torch.ops.torchvol.segment_broadcast(values, offsets)
+    assert torch.equal(got, segment_broadcast_torch(values, offsets))
+    assert got.shape == (int(counts.sum()),) + shape[1:]
+    v64 = values.double().requires_grad_()
+    torch.library.opcheck(torch.ops.torchvol.segment_broadcast.default, (v64, offsets))
+    assert torch.autograd.gradcheck(lambda v: segment_broadcast(v, offsets), (v64,))
+    # Its backward is segmented_sum and the other way round: second derivatives too.
+    assert torch.autograd.gradgradcheck(lambda v: segment_broadcast(v, offsets), (v64,))
+    m64 = torch.rand(int(counts.sum()), dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradgradcheck(lambda v: segmented_sum(v, offsets), (m64,))
 
 
 def test_segmented_cumsum_is_per_segment_not_global():

@@ -163,7 +163,10 @@ class DenseGrid(nn.Module):
 
         def sample(points: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
             values = trilinear(volume, points, origin, scale)  # (P, 1 + C)
-            return values[:, 0], (values[:, 1:] if with_emission else None)
+            if not with_emission:
+                return values.reshape(-1), None
+            density, emitted = values.split([1, values.shape[1] - 1], dim=1)  # one backward (a cat)
+            return density.reshape(-1), emitted
 
         return sample
 

@@ -25,6 +25,8 @@ __all__ = [
     "segmented_cumsum",
     "segmented_cumsum_torch",
     "segmented_sum",
+    "segment_broadcast",
+    "segment_broadcast_torch",
     "segmented_sum_torch",
     "trilinear",
     "trilinear_torch",
@@ -380,7 +382,39 @@ def segmented_sum(values: Tensor, offsets: Tensor) -> Tensor:
     return segmented_sum_torch(values, offsets)
 
 
+def segment_broadcast_torch(values: Tensor, offsets: Tensor) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.segment_broadcast``: segment r's value repeated
+    over ``[offsets[r], offsets[r + 1])``, `(R, ...)` -> `(M, ...)` (differentiable)."""
+    counts = offsets[1:] - offsets[:-1]
+    return torch.repeat_interleave(values, counts, dim=0, output_size=int(offsets[-1]))
+
+
+def segment_broadcast(values: Tensor, offsets: Tensor) -> Tensor:
+    """Per-segment values `(R,)` or `(R, C)` repeated over their segments -> `(M,)` / `(M, C)`
+    (differentiable; the backward is :func:`segmented_sum`): the C++ op on CPU, its twin elsewhere.
+    The renderer gathers per-ray quantities to its packed samples with it."""
+    if has_extension() and values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
+        return torch.ops.torchvol.segment_broadcast(values, offsets)
+    return segment_broadcast_torch(values, offsets)
+
+
 if has_extension():
+
+    @torch.library.register_fake("torchvol::segment_broadcast")
+    def _segment_broadcast_fake(values, offsets):
+        n = torch.library.get_ctx().new_dynamic_size()
+        return values.new_empty((n, *values.shape[1:]))
+
+    def _segment_broadcast_setup(ctx, inputs, output):
+        ctx.save_for_backward(inputs[1])
+
+    def _segment_broadcast_backward(ctx, grad):
+        (offsets,) = ctx.saved_tensors
+        return torch.ops.torchvol.segmented_sum(grad.contiguous(), offsets), None
+
+    torch.library.register_autograd(
+        "torchvol::segment_broadcast", _segment_broadcast_backward, setup_context=_segment_broadcast_setup
+    )
 
     @torch.library.register_fake("torchvol::segmented_sum")
     def _segmented_sum_fake(values, offsets):
@@ -393,8 +427,7 @@ if has_extension():
     def _segmented_sum_backward(ctx, grad):
         # Every value of a segment receives that segment's gradient.
         (offsets,) = ctx.saved_tensors
-        counts = offsets[1:] - offsets[:-1]
-        return torch.repeat_interleave(grad, counts, dim=0, output_size=ctx.n_values), None
+        return torch.ops.torchvol.segment_broadcast(grad.contiguous(), offsets), None
 
     torch.library.register_autograd("torchvol::segmented_sum", _segmented_sum_backward, setup_context=_segmented_sum_setup)
 

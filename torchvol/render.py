@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
 from .grid import DenseGrid
-from .ops import occupied_intervals, ray_box_intersect, segmented_sum
+from .ops import occupied_intervals, ray_box_intersect, segment_broadcast, segmented_sum
 from .quadrature import QUADRATURES, composite, interval_geometry, interval_means
 from .rays import Rays
 from .lights import Light
@@ -247,8 +247,10 @@ def integrate_rays(
         rays = ray_index[lo:hi] - r0
         ray_slice = slice(r0, r1)
         o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
-        # index_select, not advanced indexing: several times faster per gathered row on CPU.
-        gather = lambda per_ray: per_ray.index_select(0, rays)  # noqa: E731
+        chunk_offsets = offsets[r0 : r1 + 1] - lo
+        # Per-ray values to the chunk's packed intervals (sorted by ray): a segment broadcast,
+        # whose backward is a segmented sum (not index_select / index_add).
+        gather = lambda per_ray: segment_broadcast(per_ray, chunk_offsets)  # noqa: E731
         intervals = interval_geometry(interval_index[lo:hi], gather(length), step, quadrature)
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
         d_rays = gather(d)
@@ -263,7 +265,6 @@ def integrate_rays(
         density = interval_means(density.reshape(intervals.nodes.shape))
         if emission_values is not None:
             emission_values = interval_means(emission_values.reshape(*intervals.nodes.shape, emission_values.shape[-1]))
-        chunk_offsets = offsets[r0 : r1 + 1] - lo
         if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
             optical_depth.append(segmented_sum(density * intervals.length, chunk_offsets))
         else:
