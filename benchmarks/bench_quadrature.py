@@ -30,9 +30,9 @@ Usage::
     python benchmarks/bench_quadrature.py --quick    # 32³ grid, 64×64 rays
     python benchmarks/bench_quadrature.py --device cuda
 
-On 2 CPU cores shared with other jobs (load average 3-5) the full run took
-7.5-12 min (the float64 reference 1-2.5 min, the timings 4-6.5 min, the
-peak-memory subprocesses 2-5 min) and ``--quick`` 2-2.7 min; less on an idle machine.
+On this project's 2 idle CPU cores the full run takes about 2 minutes (114 s at
+b604db9, the float64 reference about 30 s of it); on cores shared with other jobs
+it took 7.5-12 min before the extension ran in parallel.
 """
 import argparse
 import ctypes

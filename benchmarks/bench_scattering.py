@@ -80,7 +80,7 @@ results alone.
 
 Usage::
 
-    python benchmarks/bench_scattering.py                 # full (about 9 minutes on 2 busy cores, --threads 1)
+    python benchmarks/bench_scattering.py                 # full (about 2 minutes on 2 idle cores)
     python benchmarks/bench_scattering.py --quick         # 32³ grid, 20×20 × 2×2 and 64×64 images (< 2 minutes)
     python benchmarks/bench_scattering.py --skip-mitsuba  # torchvol only
     python benchmarks/bench_scattering.py --device cuda   # torchvol on the GPU (Mitsuba stays on the CPU)

@@ -40,7 +40,7 @@ unless ``--out-dir`` is given, so a smoke run leaves the results alone).
 
 Usage::
 
-    python benchmarks/bench_tracking.py            # full: 128³ grids, 256×256 rays (several minutes on 2 cores)
+    python benchmarks/bench_tracking.py            # full: 128³ grids, 256×256 rays (about 1.5 minutes on 2 idle cores)
     python benchmarks/bench_tracking.py --quick    # 32³ grids, 64×64 rays (< 1 minute)
     python benchmarks/bench_tracking.py --device cuda
 """
