@@ -434,6 +434,9 @@ def test_segment_broadcast_cpp_matches_twin_opcheck_and_gradcheck(dtype, channel
     v64 = values.double().requires_grad_()
     torch.library.opcheck(torch.ops.torchvol.segment_broadcast.default, (v64, offsets))
     assert torch.autograd.gradcheck(lambda v: segment_broadcast(v, offsets), (v64,))
+    # With segment ids the twin path gathers (no output-size sync on GPUs): the same values.
+    ids = torch.repeat_interleave(torch.arange(30), counts)
+    assert torch.equal(segment_broadcast_torch(values, offsets), values.index_select(0, ids))
     # Its backward is segmented_sum and the other way round: second derivatives too.
     assert torch.autograd.gradgradcheck(lambda v: segment_broadcast(v, offsets), (v64,))
     m64 = torch.rand(int(counts.sum()), dtype=torch.float64, requires_grad=True)

@@ -10,7 +10,7 @@ the extension is not loaded or the tensors live on a device the C++ kernels do
 not cover, and tested against it.
 """
 import math
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -389,12 +389,19 @@ def segment_broadcast_torch(values: Tensor, offsets: Tensor) -> Tensor:
     return torch.repeat_interleave(values, counts, dim=0, output_size=int(offsets[-1]))
 
 
-def segment_broadcast(values: Tensor, offsets: Tensor) -> Tensor:
+def segment_broadcast(values: Tensor, offsets: Tensor, segment_ids: Optional[Tensor] = None) -> Tensor:
     """Per-segment values `(R,)` or `(R, C)` repeated over their segments -> `(M,)` / `(M, C)`
     (differentiable; the backward is :func:`segmented_sum`): the C++ op on CPU, its twin elsewhere.
-    The renderer gathers per-ray quantities to its packed samples with it."""
+    The renderer gathers per-ray quantities to its packed samples with it.
+
+    Args:
+        segment_ids: optional `(M,)` segment of each output row; where given, the twin
+            gathers with it (``index_select``: no host sync for the output size on GPUs).
+    """
     if has_extension() and values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
         return torch.ops.torchvol.segment_broadcast(values, offsets)
+    if segment_ids is not None:
+        return values.index_select(0, segment_ids)
     return segment_broadcast_torch(values, offsets)
 
 

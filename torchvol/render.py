@@ -250,7 +250,7 @@ def integrate_rays(
         chunk_offsets = offsets[r0 : r1 + 1] - lo
         # Per-ray values to the chunk's packed intervals (sorted by ray): a segment broadcast,
         # whose backward is a segmented sum (not index_select / index_add).
-        gather = lambda per_ray: segment_broadcast(per_ray, chunk_offsets)  # noqa: E731
+        gather = lambda per_ray: segment_broadcast(per_ray, chunk_offsets, rays)  # noqa: E731
         intervals = interval_geometry(interval_index[lo:hi], gather(length), step, quadrature)
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
         d_rays = gather(d)
