@@ -17,7 +17,7 @@ Samples are processed in chunks of at most ``max_samples`` field lookups, so
 batches larger than memory allows at once work.
 """
 import math
-from typing import Callable, NamedTuple, Optional, Sequence, Union
+from typing import Callable, NamedTuple, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -210,6 +210,7 @@ def integrate_rays(
     t_max: Optional[Tensor] = None,
     scatter: Optional[Callable[[Tensor, Tensor, Tensor], Tensor]] = None,
     optical_depth_only: bool = False,
+    clipped: Optional[Tuple[Tensor, Tensor]] = None,
 ):
     """Clip flat rays `(R, 3)` to the box, place and look up the kept intervals, integrate.
 
@@ -220,12 +221,13 @@ def integrate_rays(
             along the directions; the view direction is its opposite); the source gains σ_t
             times it (``"color"`` mode: the colour gains it).
         optical_depth_only: compute only the optical depth (emitted and depth are None).
+        clipped: ``ray_box_intersect(origins, directions, grid.bounds)`` if the caller has it.
 
     Returns:
         (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)`); rays that
         miss the box get zeros without any sample.
     """
-    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds) if clipped is None else clipped
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     path_length = (t_far - t_near).clamp_min(0.0)
@@ -385,7 +387,7 @@ def render(
     channels = _scene_channels(grid, lights, scattering)
     background = _background(background, batch, rays.origins, channels)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
-    scatter = None
+    scatter, clipped = None, None
     if scattering:
         if majorant is None and (skip_empty or stop_transmittance > 0):
             majorant = MajorantGrid(grid)  # shared by the camera and all shadow rays
@@ -396,7 +398,7 @@ def render(
                 stop_transmittance, majorant, t_max=distance, optical_depth_only=True,
             )[1]
 
-        t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+        clipped = t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
         camera_samples = int(torch.ceil((t_far - t_near) / step).sum()) * (2 if quadrature == "trapezoid" else 1)
         if light_volume_spacing is not None:
             light_volume_spacing = check_positive_number("light_volume_spacing", light_volume_spacing)
@@ -405,7 +407,7 @@ def render(
         )
     emitted, optical_depth, depth = integrate_rays(
         grid, origins, directions, step, quadrature, getattr(grid, "channels", None) is not None, max_samples,
-        skip_empty, stop_transmittance, majorant, scatter=scatter,
+        skip_empty, stop_transmittance, majorant, scatter=scatter, clipped=clipped,
     )
     if emitted is None:
         emitted = origins.new_zeros(origins.shape[0], n_channels)
