@@ -134,3 +134,43 @@ def test_package_works_without_extension_and_says_so_once():
 def test_extension_is_compiled_with_openmp():
     # Without the flags at::parallel_for silently runs every C++ op on one thread.
     assert torch.ops.torchvol.compiled_with_openmp()
+
+
+SCENE_FOR_BOTH_PATHS = """
+import torch, torchvol as tv
+g = torch.Generator().manual_seed(0)
+density = torch.rand(12, 10, 14, generator=g, dtype=torch.float64) * 4
+density[..., :6] = 0.0  # empty space to skip (a slab of coarse cells)
+density[density < 0.5] = 0.0
+emission = torch.rand(2, 12, 10, 14, generator=g, dtype=torch.float64)
+emission[..., :6] = 0.0
+density.requires_grad_(); emission.requires_grad_()
+grid = tv.DenseGrid(density, [[-1.0, -1, -1], [1, 1, 1]], emission=emission, albedo=0.7)
+origins = torch.tensor([[0.1, -0.2, -3.0]], dtype=torch.float64).expand(64, 3).contiguous()
+directions = torch.stack([torch.linspace(-0.3, 0.3, 64, dtype=torch.float64),
+                          torch.linspace(0.2, -0.2, 64, dtype=torch.float64),
+                          torch.ones(64, dtype=torch.float64)], dim=-1)
+lights = [tv.DirectionalLight([0.3, 0.2, -1.0], 2.0), tv.PointLight([0.2, 0.1, 2.5], 5.0)]
+out = tv.render(grid, tv.Rays(origins, directions), 0.05, lights=lights, phase=tv.HenyeyGreenstein(0.3),
+                background=0.5, shadow="volume", light_volume_spacing=0.2, stop_transmittance=1e-2)
+out.radiance.sum().backward()
+result = (tv.has_extension(), out.radiance.detach(), out.transmittance.detach(), density.grad, emission.grad)
+"""
+
+
+@needs_extension
+def test_render_with_and_without_the_extension_agree(tmp_path):
+    # Every C++ op against its torch twin end to end: skipping, early termination (at 1e-2), light volumes for
+    # both light types, lookups and their gradients, in float64.
+    path = tmp_path / "twin.pt"
+    code = SCENE_FOR_BOTH_PATHS + f"torch.save(result, {str(path)!r})\n"
+    env = dict(os.environ, TORCHVOL_DISABLE_EXTENSION="1")
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, timeout=300)
+    twin = torch.load(path)
+    namespace = {}
+    exec(SCENE_FOR_BOTH_PATHS, namespace)
+    ours = namespace["result"]
+    assert ours[0] and not twin[0]
+    assert tv.MajorantGrid(namespace["grid"]).occupied_fraction < 0.9  # so skipping runs
+    for a, b in zip(ours[1:], twin[1:]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
