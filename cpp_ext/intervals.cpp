@@ -118,7 +118,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near,
     const at::Tensor& path_length, const at::Tensor& occupancy, const at::Tensor& minorant,
     const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin,
-    double stop_optical_depth) {
+    double stop_optical_depth, int64_t lookup_every) {
   TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
               "occupied_intervals: origins must have shape (R, 3), got ", origins.sizes());
   TORCH_CHECK(directions.sizes() == origins.sizes(),
@@ -142,6 +142,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
                 dtype, ", got ", t->scalar_type());
   }
   TORCH_CHECK(step > 0, "occupied_intervals: step must be > 0, got ", step);
+  TORCH_CHECK(lookup_every >= 1, "occupied_intervals: lookup_every must be >= 1, got ", lookup_every);
   const auto o = origins.contiguous(), d = directions.contiguous(), tn = t_near.contiguous(),
              len = path_length.contiguous(), occ = occupancy.contiguous(), mn = minorant.contiguous(),
              glo = grid_lo.contiguous(), ic = inv_cell.contiguous();
@@ -166,6 +167,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     walk.dense = std::all_of(occ_ptr, occ_ptr + occ.numel(), [](bool o) { return o; });
     walk.trivial = walk.dense && std::isinf(stop_optical_depth);
     walk.max_minorant = mn.numel() ? static_cast<double>(*std::max_element(mn_ptr, mn_ptr + mn.numel())) : 0.0;
+    // lookup_every = G > 1 (every cell occupied): the bound is taken per group of G
+    // intervals, by the walk at step G * step (the minorant must be pooled for it);
+    // a ray keeps its intervals up to the end of the group where the bound passes the stop.
+    TORCH_CHECK(lookup_every == 1 || walk.dense,
+                "occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere");
+    IntervalWalk<scalar_t> groups = walk;
+    groups.step = static_cast<scalar_t>(step * static_cast<double>(lookup_every));
     // One walk per ray. Kept intervals come in runs of consecutive indices, so each
     // block of rays keeps its runs [first, last) in a small local buffer (dense walks
     // keep one prefix run per ray, known from the count); after a scan of the
@@ -181,8 +189,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
       for (int64_t b = begin; b < end; ++b) {
         const int64_t r_end = std::min(n_rays, (b + 1) * block);
         if (walk.dense) {
-          for (int64_t r = b * block; r < r_end; ++r)
-            count_ptr[r + 1] = walk.trivial ? walk.n_intervals(r) : walk.walk(r, [](int64_t, int64_t) {});
+          for (int64_t r = b * block; r < r_end; ++r) {
+            if (walk.trivial) {
+              count_ptr[r + 1] = walk.n_intervals(r);
+            } else if (lookup_every > 1) {
+              count_ptr[r + 1] =
+                  std::min(walk.n_intervals(r), groups.walk(r, [](int64_t, int64_t) {}) * lookup_every);
+            } else {
+              count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
+            }
+          }
           continue;
         }
         auto& buffer = runs[b];

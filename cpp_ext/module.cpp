@@ -29,12 +29,13 @@ TORCH_LIBRARY(torchvol, m) {
   m.def("ray_box_intersect(Tensor origins, Tensor directions, Tensor bounds) -> (Tensor, Tensor)");
   // Empty-space skipping and early termination: which of each ray's fixed-step
   // intervals touch an occupied coarse cell, up to where a lower bound of the
-  // optical depth passes stop_optical_depth. Packed result: (ray_index,
+  // optical depth passes stop_optical_depth (with lookup_every = G > 1 and every cell
+  // occupied: a bound per group of G intervals). Packed result: (ray_index,
   // interval_index, offsets) with offsets (R + 1,) per-ray starts.
   m.def(
       "occupied_intervals(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, "
       "Tensor occupancy, Tensor minorant, Tensor grid_lo, Tensor inv_cell, float step, float margin, "
-      "float stop_optical_depth) -> (Tensor, Tensor, Tensor)");
+      "float stop_optical_depth, int lookup_every=1) -> (Tensor, Tensor, Tensor)");
   // Exclusive cumulative sum within each segment [offsets[r], offsets[r + 1])
   // of a packed array, accumulated in double; reverse=True sums from the end
   // (that is the backward of the forward scan).

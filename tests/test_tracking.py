@@ -305,6 +305,22 @@ def test_occupied_intervals_cpp_matches_torch_twin(dtype, step, stop):
         want = occupied_intervals_torch(*args, step, margin, stop, max_elements=5000)
         for g, w in zip(got, want):
             assert torch.equal(g, w)
+    # Bounds per group of 3 intervals (every cell occupied, minorant pooled for the group).
+    grid = dense_grid(dtype)
+    rays = hard_rays(dtype, n=700)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    tracker = tv.MajorantGrid(grid, cell_size=5)
+    margin = 1e-3 * float(tracker.cell.min())
+    args = (rays.origins, rays.directions, t_near, t_far - t_near, torch.ones_like(tracker.occupancy),
+            tracker.pooled("minorant", 3 * step, margin), tracker.lo, 1 / tracker.cell)
+    got = torch.ops.torchvol.occupied_intervals(*args, step, margin, stop, 3)
+    want = occupied_intervals_torch(*args, step, margin, stop, 3, max_elements=5000)
+    for g, w in zip(got, want):
+        assert torch.equal(g, w)
+    if stop < math.inf:  # the group bound stops no sooner than the per-interval walk
+        fine = (*args[:5], tracker.pooled("minorant", step, margin), *args[6:])
+        per_interval = occupied_intervals_torch(*fine, step, margin, stop)[2].diff()
+        assert torch.all(got[2].diff() >= per_interval)
 
 
 @needs_extension

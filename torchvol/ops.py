@@ -119,6 +119,7 @@ def occupied_intervals_torch(
     step: float,
     margin: float,
     stop_optical_depth: float,
+    lookup_every: int = 1,
     max_elements: int = 1 << 22,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Pure-torch twin of ``torch.ops.torchvol.occupied_intervals`` (same semantics, same numbers).
@@ -141,6 +142,9 @@ def occupied_intervals_torch(
         inv_cell: `(3,)` inverse coarse cell size per axis.
         step: interval length; margin: widening of the end points (world units);
         stop_optical_depth: early termination threshold (``inf`` never stops).
+        lookup_every: G > 1 needs ``occupancy`` true everywhere: the bound is then summed
+            per group of G intervals (the walk at step ``G * step``, with ``minorant`` pooled
+            for it), and a ray keeps its first ``min(ceil(L / step), G * groups kept)`` intervals.
         max_elements: rays are processed in chunks of about this many intervals.
 
     Returns:
@@ -148,6 +152,18 @@ def occupied_intervals_torch(
         intervals are ``offsets[r]:offsets[r + 1]``, in order along the ray.
     """
     n_rays = origins.shape[0]
+    if lookup_every > 1:
+        if not bool(occupancy.all()):
+            raise ValueError("occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere")
+        _, _, group_offsets = occupied_intervals_torch(
+            origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step * lookup_every,
+            margin, stop_optical_depth, 1, max_elements,
+        )
+        n_per_ray = torch.ceil(path_length / step).to(torch.int64).clamp_min(0)
+        counts = torch.minimum(n_per_ray, group_offsets.diff() * lookup_every)
+        offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, dim=0)])
+        ray_index = torch.repeat_interleave(torch.arange(n_rays, device=origins.device), counts)
+        return ray_index, torch.arange(ray_index.shape[0], device=origins.device) - offsets[:-1][ray_index], offsets
     dims = torch.tensor(occupancy.shape[::-1], device=origins.device)  # (W, H, D): x, y, z
     n_per_ray = torch.ceil(path_length / step).to(torch.int64).clamp_min(0)
     n_max = int(n_per_ray.max()) if n_rays else 0
@@ -198,6 +214,7 @@ def occupied_intervals(
     step: float,
     margin: float,
     stop_optical_depth: float,
+    lookup_every: int = 1,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Kept intervals of each ray, packed: the C++ op on CPU, its torch twin elsewhere.
 
@@ -206,8 +223,10 @@ def occupied_intervals(
     """
     args = [t.detach() for t in (origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell)]
     if has_extension() and origins.device.type == "cpu":
-        return torch.ops.torchvol.occupied_intervals(*args, float(step), float(margin), float(stop_optical_depth))
-    return occupied_intervals_torch(*args, step, margin, stop_optical_depth)
+        return torch.ops.torchvol.occupied_intervals(
+            *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every)
+        )
+    return occupied_intervals_torch(*args, step, margin, stop_optical_depth, lookup_every)
 
 
 # --------------------------------------------------------------------------
@@ -440,7 +459,7 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::occupied_intervals")
     def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,
-                                 step, margin, stop_optical_depth):
+                                 step, margin, stop_optical_depth, lookup_every=1):
         n_kept = torch.library.get_ctx().new_dynamic_size()
         index = origins.new_empty(n_kept, dtype=torch.int64)
         return index, origins.new_empty(n_kept, dtype=torch.int64), origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)

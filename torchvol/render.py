@@ -182,12 +182,10 @@ def place_intervals(
         per_block = max(1, int(2 * float(majorant.cell.min()) // step))  # about two coarse cells
         block = per_block * step
         everywhere = torch.ones_like(majorant.occupancy)
-        _, _, block_offsets = occupied_intervals(
+        return occupied_intervals(
             origins, directions, t_near, path_length, everywhere, majorant.pooled("minorant", block, margin), grid_lo,
-            inv_cell, block, margin, stop_optical_depth,
+            inv_cell, step, margin, stop_optical_depth, lookup_every=per_block,
         )
-        kept_blocks = (block_offsets[1:] - block_offsets[:-1]).to(path_length.dtype)
-        return full_march(torch.minimum(path_length, kept_blocks * block))
     # Without a stop the minorant is not read: the unpooled one has the right shape.
     minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
     return occupied_intervals(
