@@ -1,14 +1,46 @@
-"""Pieces both examples use: a progress bar, a 3-D TV prior, per-view PSNR, and writing images / GIFs."""
+"""Pieces both examples use: the camera ring, the initial grid, the thread setting, a progress bar, a 3-D
+TV prior, per-view PSNR, and writing images / GIFs."""
+import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Callable, Dict, List, Tuple
 
 import imageio.v2 as imageio
 import kornia
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+
+import torchvol as tv
+
+#: Frames in the turntable GIFs.
+TURNTABLE_FRAMES = 24
+#: Density the fitted grids start from: thin, so the first images are faint.
+INIT_DENSITY = 0.05
+
+
+def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
+    """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on a ring of
+    radius 3 at height 0.6, framing a sphere of radius 0.95 (see :func:`torchvol.orbit_cameras`)."""
+    return tv.orbit_cameras(n_views, resolution, radius=3.0, height=0.6, framed_radius=0.95, phase=phase)
+
+
+def initial_raw_density(size: int, device) -> nn.Parameter:
+    """A `(size, size, size)` raw grid whose softplus is ``INIT_DENSITY`` everywhere."""
+    return nn.Parameter(torch.full((size,) * 3, math.log(math.expm1(INIT_DENSITY)), device=device))
+
+
+def run_with_threads(run: Callable, args):
+    """``run(args)`` with ``torch.set_num_threads(args.threads)`` (0: torch's setting), restored after:
+    the thread count is process-wide, and a caller (a test) imports ``main``."""
+    threads = torch.get_num_threads()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        return run(args)
+    finally:
+        torch.set_num_threads(threads)
 
 
 class ProgressBar:

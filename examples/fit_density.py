@@ -29,7 +29,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence
 
 import kornia
 import numpy as np
@@ -40,7 +40,16 @@ from torch import Tensor, nn
 import torchvol as tv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
-from _common import ProgressBar, psnr_per_view, save_outputs, total_variation_3d  # noqa: E402
+from _common import (  # noqa: E402
+    TURNTABLE_FRAMES,
+    ProgressBar,
+    initial_raw_density,
+    psnr_per_view,
+    ring_cameras,
+    run_with_threads,
+    save_outputs,
+    total_variation_3d,
+)
 
 #: The box holding both the true and the fitted volume, `[[xmin, ymin, zmin], [xmax, ymax, zmax]]`.
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -48,13 +57,6 @@ BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 BACKGROUND = (1.0, 0.9, 0.8)
 #: Every HOLDOUT_EVERY-th camera of the ring is kept for evaluation only.
 HOLDOUT_EVERY = 6
-#: Frames in the turntable GIFs.
-TURNTABLE_FRAMES = 24
-#: Cameras sit on a ring of this radius, this high above the equator, looking at the origin.
-RING_RADIUS = 3.0
-RING_HEIGHT = 0.6
-#: Density the fitted grid starts from: thin enough that the first images are nearly background.
-INIT_DENSITY = 0.05
 
 
 # --------------------------------------------------------------------------- the scene
@@ -92,16 +94,6 @@ def procedural_density(size: int) -> Tensor:
     ring_distance = torch.sqrt((in_plane - 0.6).square() + local[..., 2].square())
     density += 3.0 * torch.exp(-0.5 * (ring_distance / 0.06).square())
     return density
-
-
-def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
-    """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on the ring.
-
-    The focal length frames a sphere of radius 0.95 about the origin, which
-    holds all of the volume's matter, at any resolution. ``phase`` turns the
-    whole ring by that fraction of the spacing between cameras.
-    """
-    return tv.orbit_cameras(n_views, resolution, RING_RADIUS, RING_HEIGHT, framed_radius=0.95, phase=phase)
 
 
 @torch.no_grad()
@@ -185,14 +177,7 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
     """Run the example; returns the held-out and initial PSNR (dB), per-view PSNRs, seconds and output paths."""
-    args = parse_args(argv)
-    threads = torch.get_num_threads()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        return run(args)
-    finally:  # the thread count is process-wide: leave it as found for a caller that imports main
-        torch.set_num_threads(threads)
+    return run_with_threads(run, parse_args(argv))
 
 
 def run(args: argparse.Namespace) -> Dict[str, object]:
@@ -213,7 +198,7 @@ def run(args: argparse.Namespace) -> Dict[str, object]:
     train_rays, train_pixels = rays[~heldout].reshape(-1), images[~heldout].reshape(-1, 3)
     test_rays, test_images = rays[heldout], images[heldout]
 
-    raw = nn.Parameter(torch.full((args.grid,) * 3, math.log(math.expm1(INIT_DENSITY)), device=device))
+    raw = initial_raw_density(args.grid, device)
     initial = render_images(tv.DenseGrid(F.softplus(raw.detach()), bounds), test_rays, args.step_size, background)
     initial_psnr = float(np.mean(psnr_per_view(initial, test_images)))
     print(

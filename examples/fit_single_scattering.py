@@ -59,7 +59,16 @@ from torch import Tensor, nn
 import torchvol as tv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
-from _common import ProgressBar, psnr_per_view, save_outputs, total_variation_3d  # noqa: E402
+from _common import (  # noqa: E402
+    TURNTABLE_FRAMES,
+    ProgressBar,
+    initial_raw_density,
+    psnr_per_view,
+    ring_cameras,
+    run_with_threads,
+    save_outputs,
+    total_variation_3d,
+)
 
 #: The box holding both the true and the fitted medium, `[[xmin, ymin, zmin], [xmax, ymax, zmax]]`.
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -75,13 +84,6 @@ POINT_POSITION = (1.2, -1.1, 0.9)
 POINT_INTENSITY = (5.0, 6.0, 8.0)
 #: Every HOLDOUT_EVERY-th camera of the ring is kept for evaluation only.
 HOLDOUT_EVERY = 4
-#: Frames in the turntable GIFs.
-TURNTABLE_FRAMES = 24
-#: Cameras sit on a ring of this radius, this high above the equator, looking at the origin.
-RING_RADIUS = 3.0
-RING_HEIGHT = 0.6
-#: Density the fitted grid starts from: thin, so the first images are a faint uniform glow.
-INIT_DENSITY = 0.05
 #: Mitsuba's seeds: view v (< SEED_BASE) of light l (0 or 1) renders with seed SEED_BASE * (2 * --seed + l) + v,
 #: so all renders are independent.
 SEED_BASE = 1000
@@ -141,11 +143,6 @@ def mitsuba_lights(point_light: bool) -> List[dict]:
     if point_light:
         lights.append({"type": "point", "position": POINT_POSITION, "intensity": POINT_INTENSITY})
     return lights
-
-
-def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
-    """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` on the ring (see :func:`tv.orbit_cameras`)."""
-    return tv.orbit_cameras(n_views, resolution, radius=RING_RADIUS, height=RING_HEIGHT, phase=phase)
 
 
 def pixel_rays(K: Tensor, cam_to_world: Tensor, resolution: int, samples: int) -> tv.Rays:
@@ -234,12 +231,12 @@ def render_pixels(
 ) -> Tensor:
     """Pixel values `(..., 3)` of ``grid`` along ``rays`` `(..., S)`: the mean radiance over a pixel's S rays.
 
-    ``shadow="volume"``: the directional light's shadows come from a light
-    transmittance volume marched once per call with lattice spacing
-    ``spacing`` (None: torchvol's default) and shared by every camera sample;
-    a point light always gets exact shadow rays, one per camera sample, here
-    at twice the camera step (the shadows are smooth: that costs no visible
-    accuracy and halves the dearest part of the render). Both are differentiable.
+    ``shadow="volume"``: each light's shadows come from a light transmittance
+    volume marched once per call with lattice spacing ``spacing`` (None:
+    torchvol's default) and shared by every camera sample — parallel for the
+    directional light, perspective for the point light (it lies outside the
+    box); a light the lattice cannot cover would get exact shadow rays, here at
+    twice the camera step. Both are differentiable.
     """
     out = tv.render(
         grid, rays, step_size, lights=lights, phase=phase, shadow="volume", shadow_step=2.0 * step_size,
@@ -321,8 +318,7 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     )
     parser.add_argument(
         "--point-light", action="store_true",
-        help="add a point light (the fit is then roughly ten times slower: its shadows are exact shadow rays, "
-        "one per camera sample)",
+        help="add a point light (its shadows come from a second, perspective light volume)",
     )
     parser.add_argument("--batch-rays", type=int, default=4096, help="random training rays (one per pixel) per step")
     parser.add_argument("--lr", type=float, default=0.5, help="Adam learning rate on the raw grid")
@@ -355,14 +351,7 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
     """Run the example; returns the held-out and initial PSNR (dB), per-view PSNRs, timings, the fitted
     density `(G, G, G)` and the output paths."""
-    args = parse_args(argv)
-    threads = torch.get_num_threads()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        return run(args)
-    finally:
-        torch.set_num_threads(threads)
+    return run_with_threads(run, parse_args(argv))
 
 
 def run(args: argparse.Namespace) -> Dict[str, object]:
@@ -411,7 +400,7 @@ def run(args: argparse.Namespace) -> Dict[str, object]:
     spacing = min(hi - lo for lo, hi in zip(*BOUNDS)) / args.grid
     scene = {"bounds": bounds, "lights": lights, "phase": phase, "spacing": spacing, "scale": scale}
 
-    raw = nn.Parameter(torch.full((args.grid,) * 3, math.log(math.expm1(INIT_DENSITY)), device=device))
+    raw = initial_raw_density(args.grid, device)
     initial_grid = tv.DenseGrid(F.softplus(raw.detach()), bounds, albedo=ALBEDO)
     initial = render_images(initial_grid, test_rays, lights, phase, args.step_size, spacing) * scale
     initial_psnr = float(np.mean(psnr_per_view(initial, test_images)))
