@@ -121,7 +121,12 @@ def make_rays(width: int, device, dtype=torch.float32) -> tv.Rays:
 
 
 class CountingGrid(tv.DenseGrid):
-    """A DenseGrid that counts the points its sampler is asked for (= field lookups)."""
+    """A DenseGrid that counts the points all its samplers are asked for (= field lookups: camera,
+    shadow and light-volume ones), from 0 at construction."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lookups = 0
 
     def sampler(self, emission: bool = True):
         inner = super().sampler(emission)
@@ -130,8 +135,33 @@ class CountingGrid(tv.DenseGrid):
             self.lookups += points.shape[0]
             return inner(points)
 
-        self.lookups = 0
         return sample
+
+
+def machine_info(device, threads) -> list:
+    """Header lines: versions, device, threads, extension, load average, and a warning when the
+    machine is too busy for multi-threaded timings (printed to stderr too); shared by the benchmarks."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    info = [
+        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
+        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
+                              else f" ({cpu}, {os.cpu_count()} cores)"),
+        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
+        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
+    ]
+    load = os.getloadavg()[0]
+    if device.type == "cpu" and threads > 1 and load > (os.cpu_count() or 1) - 0.5:
+        warning = (f"WARNING: load average {load:.1f} with {os.cpu_count()} cores and {threads} torch threads: "
+                   "multi-threaded timings on a busy machine stall at every parallel region; use --threads 1 or a "
+                   "quiet machine")
+        print(warning, file=sys.stderr)
+        info.append(warning)
+    return info
 
 
 def sync(device):
@@ -340,18 +370,7 @@ def main():
     out_stem = Path(args.out) if args.out else RESULTS / ("quadrature_quick" if args.quick else "quadrature")
     out_stem.parent.mkdir(parents=True, exist_ok=True)
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    info = [
-        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
-        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
-                              else f" ({cpu}, {os.cpu_count()} cores)"),
-        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
-        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
+    info = machine_info(device, threads) + [
         f"scene: {n_grid}³ density (max 10/unit) + 3-channel emission ('source') in [-1, 1]³, "
         f"{n_rays}×{n_rays} pinhole rays from distance 3, background {BACKGROUND}; benchmarked in float32, "
         f"max_samples {args.max_samples}, other render keywords {RENDER_KW or 'none'} (else torchvol's defaults)",

@@ -87,8 +87,6 @@ Usage::
 """
 import argparse
 import math
-import os
-import platform
 import resource
 import shlex
 import statistics
@@ -102,7 +100,7 @@ import torch
 
 import torchvol as tv
 
-from bench_quadrature import torchvol_source  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from bench_quadrature import CountingGrid, machine_info as _machine_info  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -201,19 +199,6 @@ def tv_light(spec: dict, dtype, device):
     return tv.PointLight(as_t(spec["position"]), as_t(spec["intensity"]))
 
 
-class CountingGrid(tv.DenseGrid):
-    """A DenseGrid that counts the points its samplers are asked for (camera, shadow and light-volume lookups)."""
-
-    def sampler(self, emission: bool = True):
-        inner = super().sampler(emission)
-
-        def sample(points):
-            self.lookups += points.shape[0]
-            return inner(points)
-
-        return sample
-
-
 class VolumeSpy:
     """Counts the light-space volumes a render builds, their lattice shape (what ``auto`` chose) and build time.
 
@@ -248,6 +233,10 @@ class VolumeSpy:
         if self.built is not None:
             self._module.LightSpaceVolume = self._original
         return False
+
+
+def machine_info(device, threads, mitsuba_line):
+    return _machine_info(device, threads) + [mitsuba_line]
 
 
 # --------------------------------------------------------------------------- helpers
@@ -510,23 +499,6 @@ def bench_mitsuba(density, light_spec, width, spps, ref, ref_label):
 # --------------------------------------------------------------------------- output
 
 
-def machine_info(device, threads, mitsuba_line):
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return [
-        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
-        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
-                              else f" ({cpu}, {os.cpu_count()} cores)"),
-        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
-        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
-        mitsuba_line,
-    ]
-
-
 def image_section(title, res, mit, pix, n_spp_axis):
     """Markdown lines of one image: summary, sweep table, time-to-1 % table, Mitsuba table."""
     to = res["to_target"]
@@ -715,13 +687,6 @@ def main():
         why = "--skip-mitsuba" if args.skip_mitsuba else "not installed"
         mitsuba_line = f"mitsuba: not used ({why}); camera rays from the numpy twin of Mitsuba's sensor"
     info = machine_info(device, threads, mitsuba_line)
-    load = os.getloadavg()[0]
-    if device.type == "cpu" and threads > 1 and load > (os.cpu_count() or 1) - 0.5:
-        warning = (f"WARNING: load average {load:.1f} with {os.cpu_count()} cores and {threads} torch threads: "
-                   "multi-threaded timings on a busy machine stall at every parallel region; use --threads 1 or a "
-                   "quiet machine")
-        print(warning, file=sys.stderr)
-        info.append(warning)
     command = "python benchmarks/bench_scattering.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
     print("\n".join(info), flush=True)
 

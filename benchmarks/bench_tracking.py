@@ -47,7 +47,6 @@ Usage::
 import argparse
 import math
 import os
-import platform
 import shlex
 import statistics
 import sys
@@ -71,7 +70,7 @@ SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE
 
 # --------------------------------------------------------------------------- scenes
 # The dense scene and the camera are those of bench_quadrature.py (imported, so both stay the same).
-from bench_quadrature import CountingGrid, make_fields, make_rays, sync, torchvol_source  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from bench_quadrature import CountingGrid, machine_info, make_fields, make_rays, sync  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def _centres(n: int, device):
@@ -429,22 +428,6 @@ def _estimator_row(estimator, setting, T, T_ref, lookups, n=None):
 # --------------------------------------------------------------------------- output
 
 
-def machine_info(device, threads):
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return [
-        f"torch {torch.__version__}, torchvol {tv.__version__} ({torchvol_source()}), python {platform.python_version()}",
-        f"device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda"
-                              else f" ({cpu}, {os.cpu_count()} cores)"),
-        f"torch threads {threads}, torchvol.has_extension() = {tv.has_extension()}, "
-        f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
-    ]
-
-
 def plot_occupancy(path, sweep, title):
     import matplotlib
 
@@ -549,13 +532,6 @@ def main():
     out_dir.mkdir(parents=True, exist_ok=True)
 
     info = machine_info(device, threads)
-    load = os.getloadavg()[0]
-    if device.type == "cpu" and threads > 1 and load > (os.cpu_count() or 1) - 0.5:
-        warning = (f"WARNING: load average {load:.1f} with {os.cpu_count()} cores and {threads} torch threads: "
-                   "multi-threaded timings on a busy machine stall at every parallel region; use --threads 1 or a "
-                   "quiet machine")
-        print(warning, file=sys.stderr)
-        info.append(warning)
     command = "python benchmarks/bench_tracking.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
     print("\n".join(info), flush=True)
 

@@ -113,6 +113,9 @@ class LightSpaceVolume:
         extent = (self.hi - self.lo).tolist()
         self.shape = tuple(max(2, int(math.ceil(e / h)) + 1) for e, h in zip(extent, steps))  # nodes per axis
         self.spacing = spacing
+        # Node (i, j, k) sits at lo + index * (hi - lo) / (n - 1): the lattice's index map.
+        nodes = torch.tensor(self.shape, dtype=dtype, device=bounds.device)
+        self.index_scale = (nodes - 1) / (self.hi - self.lo)
         self.optical_depth_volume = None
         if sample is not None:
             self.build(sample, max_samples)
@@ -185,10 +188,8 @@ class LightSpaceVolume:
         """τ from each point `(P, 3)` in the box to the light, interpolated on the lattice -> `(P,)`."""
         if self.optical_depth_volume is None:
             raise RuntimeError("LightSpaceVolume.optical_depth before build(sample)")
-        # Node (i, j, k) sits at lo + index * (hi - lo) / (n - 1): the lattice's index map.
-        n = torch.tensor(self.shape, dtype=points.dtype, device=points.device)
         values = trilinear(self.optical_depth_volume[..., None], self.light_coordinates(points), self.lo,
-                           (n - 1) / (self.hi - self.lo))
+                           self.index_scale)
         return values.reshape(-1)
 
 
