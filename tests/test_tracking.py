@@ -282,6 +282,10 @@ def test_pooled_grids_are_cached_until_the_grids_change():
     assert float(tracker.pooled("minorant", 0.05, 1e-4).abs().max()) == 0.0
     tracker.update(grid)
     assert torch.equal(tracker.pooled("minorant", 0.05, 1e-4), first)
+    fraction = tracker.pooled_occupied_fraction(0.05, 1e-4)
+    assert fraction == float(tracker.pooled("occupancy", 0.05, 1e-4).float().mean())
+    tracker.occupancy = torch.zeros_like(tracker.occupancy)  # the cached fraction follows the grid
+    assert tracker.pooled_occupied_fraction(0.05, 1e-4) == 0.0
     with pytest.raises(ValueError, match="what must be"):
         tracker.pooled("majorant", 0.05, 1e-4)
 

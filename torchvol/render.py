@@ -174,7 +174,7 @@ def place_intervals(
     if skip_empty and not majorant.all_occupied:
         occupancy = majorant.pooled("occupancy", step, margin)
         # (With a threshold > 0 skipping changes values, so it is not switched off.)
-        if majorant.threshold == 0 and float(occupancy.float().mean()) > 1.0 - SKIP_MIN_EMPTY_FRACTION:
+        if majorant.threshold == 0 and majorant.pooled_occupied_fraction(step, margin) > 1.0 - SKIP_MIN_EMPTY_FRACTION:
             occupancy = None  # too little to skip: the walk would cost more than it saves
     if occupancy is None:  # nothing (worth) skipping
         if stop_optical_depth == math.inf:

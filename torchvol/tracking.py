@@ -163,7 +163,7 @@ class MajorantGrid:
     def pooled(self, what: str, step: float, margin: float) -> Tensor:
         """``"occupancy"`` (any) or ``"minorant"`` (min) over each interval window (see
         :meth:`interval_lookup`), cached while that grid is unchanged."""
-        span = int(math.ceil((step + 2 * margin) / float(self.cell.min())))
+        span = self._span(step, margin)
         if what not in ("occupancy", "minorant"):
             raise ValueError(f"what must be 'occupancy' or 'minorant', got {what!r}")
         source = getattr(self, what)
@@ -174,8 +174,19 @@ class MajorantGrid:
         if cached is None or cached[0] is not source or version is None or cached[1] != version:
             if what == "occupancy":
                 pooled = _window_pool(source, span, 0.0, True)
+                summary = float(pooled.float().mean())  # the occupied fraction (a host read, once)
             else:
-                pooled = _window_pool(source, span, math.inf, False)
-            cached = (source, version, pooled)
+                pooled, summary = _window_pool(source, span, math.inf, False), None
+            cached = (source, version, pooled, summary)
             self._pooled[(what, span)] = cached
         return cached[2]
+
+    def _span(self, step: float, margin: float) -> int:
+        """Coarse cells past its first that an interval of ``step`` (widened by ``margin``) can reach."""
+        return int(math.ceil((step + 2 * margin) / float(self.cell.min())))
+
+    def pooled_occupied_fraction(self, step: float, margin: float) -> float:
+        """Fraction of the cells occupied in ``pooled("occupancy", step, margin)``, cached with it."""
+        self.pooled("occupancy", step, margin)
+        span = self._span(step, margin)
+        return self._pooled[("occupancy", span)][3]
