@@ -45,6 +45,18 @@ TORCH_LIBRARY(torchvol, m) {
   // Each segment's value repeated over the segment: (R, C) -> (M, C) with M = offsets[R]
   // (the transpose of segmented_sum, and its backward).
   m.def("segment_broadcast(Tensor values, Tensor offsets) -> Tensor");
+  // Compositing of packed intervals along rays (torchvol/quadrature.py's composite and the
+  // depth sum in one pass): density (M,), length (M,), midpoint (M,), offsets (R + 1,),
+  // emission (M, C) or None; color: emission is a colour (source = density * colour), else
+  // a source per unit length -> (emitted (R, C), optical_depth (R,), depth (R,)).
+  m.def(
+      "composite_rays(Tensor density, Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, "
+      "bool color) -> (Tensor, Tensor, Tensor)");
+  // Its backward: gradients of density, length, midpoint and emission ((M, 0) without).
+  m.def(
+      "composite_rays_backward(Tensor grad_emitted, Tensor grad_optical_depth, Tensor grad_depth, Tensor density, "
+      "Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, bool color) "
+      "-> (Tensor, Tensor, Tensor, Tensor)");
   // Tentative collisions of a Poisson process with piecewise-constant rate
   // (the majorant, per coarse cell) along each ray, by a DDA walk over the
   // coarse grid and exponential free flights inside each cell (Woodcock /

@@ -1,11 +1,13 @@
 """Python wrappers of the C++ ops (``torch.ops.torchvol.*``) and their torch twins.
 
 Most ops here are discrete and non-differentiable (tracking decisions), and values
-that carry gradients are computed by torch ops on what they return. Two are fused
+that carry gradients are computed by torch ops on what they return. Some are fused
 and carry gradients through formulas registered here: ``segmented_cumsum`` /
-``segmented_sum`` (scans of packed samples) and ``trilinear`` (the grid lookup,
-with its own backward op: ``grid_sample`` on CPU runs on one thread for a single
-volume). Every op has a pure-torch reference with the same semantics, used where
+``segmented_sum`` / ``segment_broadcast`` (scans, sums and broadcasts of packed
+samples), ``trilinear`` (the grid lookup, with its own backward op: ``grid_sample``
+on CPU runs on one thread for a single volume) and ``composite_rays`` (compositing
+along rays, with its own backward op; its wrapper and twin are in
+:mod:`torchvol.quadrature`, next to the torch compositing they fuse). Every op has a pure-torch reference with the same semantics, used where
 the extension is not loaded or the tensors live on a device the C++ kernels do
 not cover, and tested against it.
 """
@@ -487,6 +489,45 @@ if has_extension():
         return grad_volume if want_volume else None, grad_points if want_points else None, None, None
 
     torch.library.register_autograd("torchvol::trilinear", _trilinear_backward, setup_context=_trilinear_setup)
+
+    @torch.library.register_fake("torchvol::composite_rays")
+    def _composite_rays_fake(density, length, midpoint, offsets, emission, color):
+        rays = offsets.shape[0] - 1
+        channels = 0 if emission is None else emission.shape[1]
+        return density.new_empty((rays, channels)), density.new_empty(rays), density.new_empty(rays)
+
+    @torch.library.register_fake("torchvol::composite_rays_backward")
+    def _composite_rays_backward_fake(grad_emitted, grad_optical_depth, grad_depth, density, length, midpoint,
+                                      offsets, emission, color):
+        channels = 0 if emission is None else emission.shape[1]
+        return (torch.empty_like(density), torch.empty_like(density), torch.empty_like(density),
+                density.new_empty((density.shape[0], channels)))
+
+    def _composite_rays_setup(ctx, inputs, output):
+        density, length, midpoint, offsets, emission, color = inputs
+        ctx.save_for_backward(density, length, midpoint, offsets, emission)
+        ctx.color = color
+
+    def _composite_rays_backward(ctx, grad_emitted, grad_optical_depth, grad_depth):
+        # First order only: the backward op itself is not differentiable.
+        density, length, midpoint, offsets, emission = ctx.saved_tensors
+        rays = offsets.shape[0] - 1
+        channels = 0 if emission is None else emission.shape[1]
+        zeros = lambda *shape: density.new_zeros(shape)  # noqa: E731 - outputs no loss used
+        grads = torch.ops.torchvol.composite_rays_backward(
+            zeros(rays, channels) if grad_emitted is None else grad_emitted.contiguous(),
+            zeros(rays) if grad_optical_depth is None else grad_optical_depth.contiguous(),
+            zeros(rays) if grad_depth is None else grad_depth.contiguous(),
+            density, length, midpoint, offsets, emission, ctx.color,
+        )
+        need = ctx.needs_input_grad
+        grad_density, grad_length, grad_midpoint, grad_emission = (g if n else None for g, n in zip(grads, (
+            need[0], need[1], need[2], need[4])))
+        return grad_density, grad_length, grad_midpoint, None, grad_emission, None
+
+    torch.library.register_autograd(
+        "torchvol::composite_rays", _composite_rays_backward, setup_context=_composite_rays_setup
+    )
 
     @torch.library.register_fake("torchvol::abs_channel_max")
     def _abs_channel_max_fake(floor, volume):

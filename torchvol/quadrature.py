@@ -28,14 +28,24 @@ Rules (``QUADRATURES``):
         classic ray-marching rule, kept as a baseline.
 """
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
 
+from ._ext import has_extension
 from .ops import segmented_cumsum, segmented_sum
 
-__all__ = ["QUADRATURES", "Intervals", "interval_geometry", "interval_means", "composite", "exprel_neg"]
+__all__ = [
+    "QUADRATURES",
+    "Intervals",
+    "interval_geometry",
+    "interval_means",
+    "composite",
+    "composite_rays",
+    "composite_rays_torch",
+    "exprel_neg",
+]
 
 QUADRATURES = ("midpoint", "trapezoid", "left")
 
@@ -153,3 +163,47 @@ def composite(
             per_interval = (transmittance_before * length * exprel_neg(tau))[:, None] * emission
         emitted = segmented_sum(per_interval, offsets)
     return Composite(emitted, optical_depth, transmittance_before, weights)
+
+
+def composite_rays_torch(
+    density: Tensor,
+    length: Tensor,
+    midpoint: Tensor,
+    offsets: Tensor,
+    emission: Optional[Tensor] = None,
+    emission_mode: str = "source",
+) -> Tuple[Optional[Tensor], Tensor, Tensor]:
+    """Pure-torch twin of ``torch.ops.torchvol.composite_rays``: :func:`composite` and the depth sum.
+
+    Returns:
+        (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)` = Σ_k w_k m_k with
+        ``midpoint`` m_k `(M,)` the distance of interval k's midpoint).
+    """
+    result = composite(density, length, offsets, emission, emission_mode)
+    return result.emitted, result.optical_depth, segmented_sum(result.weights * midpoint, offsets)
+
+
+def composite_rays(
+    density: Tensor,
+    length: Tensor,
+    midpoint: Tensor,
+    offsets: Tensor,
+    emission: Optional[Tensor] = None,
+    emission_mode: str = "source",
+) -> Tuple[Optional[Tensor], Tensor, Tensor]:
+    """Per-ray emitted radiance, optical depth and depth of packed intervals, in one fused pass.
+
+    The same values as :func:`composite_rays_torch` (see :func:`composite` for the
+    arguments; ``midpoint`` `(M,)` as there), from the C++ op on CPU, which
+    accumulates in float64 and has its own backward (density, length, midpoint and
+    emission); the twin elsewhere. Transmittance and weights per interval are not
+    materialised: use :func:`composite` for those.
+    """
+    if emission_mode not in ("source", "color"):
+        raise ValueError(f"emission_mode must be 'source' or 'color', got {emission_mode!r}")
+    if has_extension() and density.device.type == "cpu" and density.dtype in (torch.float32, torch.float64):
+        emitted, optical_depth, depth = torch.ops.torchvol.composite_rays(
+            density, length, midpoint, offsets, emission, emission_mode == "color"
+        )
+        return (None if emission is None else emitted), optical_depth, depth
+    return composite_rays_torch(density, length, midpoint, offsets, emission, emission_mode)

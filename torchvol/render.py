@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
 from .grid import DenseGrid
 from .ops import occupied_intervals, ray_box_intersect, segment_broadcast, segmented_sum
-from .quadrature import QUADRATURES, composite, interval_geometry, interval_means
+from .quadrature import QUADRATURES, composite_rays, interval_geometry, interval_means
 from .rays import Rays
 from .lights import Light
 from .phase import PhaseFunction
@@ -268,11 +268,13 @@ def integrate_rays(
         if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
             optical_depth.append(segmented_sum(density * intervals.length, chunk_offsets))
         else:
-            result = composite(density, intervals.length, chunk_offsets, emission_values, emission_mode)
             midpoints = gather(t0) + intervals.start + 0.5 * intervals.length
-            emitted.append(result.emitted)
-            optical_depth.append(result.optical_depth)
-            depth.append(segmented_sum(result.weights * midpoints, chunk_offsets))
+            chunk_emitted, chunk_optical_depth, chunk_depth = composite_rays(
+                density, intervals.length, midpoints, chunk_offsets, emission_values, emission_mode
+            )
+            emitted.append(chunk_emitted)
+            optical_depth.append(chunk_optical_depth)
+            depth.append(chunk_depth)
         r0 = r1
         if r0 >= n_rays:
             break

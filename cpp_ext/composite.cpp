@@ -1,0 +1,228 @@
+// Fused compositing of packed intervals along rays, and its backward.
+//
+// Per ray r, intervals k = offsets[r] .. offsets[r + 1] - 1 in order, with
+// constant density s_k over length d_k (tau_k = s_k d_k), midpoint distance m_k
+// and emission e_k (C channels):
+//
+//   T_k = exp(-sum_{j<k} tau_j),  w_k = T_k (1 - exp(-tau_k)),
+//   f_k = T_k d_k (1 - exp(-tau_k)) / tau_k   ("source": emission per unit length)
+//   f_k = w_k                                 ("color": the source is s_k e_k),
+//   emitted_r = sum_k f_k e_k,  optical_depth_r = sum_k tau_k,  depth_r = sum_k w_k m_k.
+//
+// This is torchvol/quadrature.py's `composite` plus the depth sum in one pass,
+// which is its torch twin (tests/test_composite.py). Everything is accumulated in
+// double and rounded once. The backward walks each ray from its end, carrying
+// the suffix sum of what every later interval contributes (each depends on
+// tau_k through its transmittance): d loss / d tau_k = local terms - suffix_k + g_tau.
+// T_k = exp(-before_k) with before_k scanned in double (never a product of
+// (1 - alpha)) and alpha_k = -expm1(-tau_k), both evaluated in the input's precision
+// (as the twin does); the rest, and every sum, in double.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <optional>
+#include <tuple>
+#include <vector>
+
+namespace torchvol {
+namespace {
+
+// (1 - e^{-x}) / x for x >= 0 from alpha = 1 - e^{-x} = -expm1(-x), accurate near 0.
+inline double exprel_neg(double x, double alpha) { return x < 1e-8 ? 1.0 - 0.5 * x : alpha / x; }
+
+// Its derivative, (e^{-x} - exprel(x)) / x, from alpha and exprel(x).
+inline double exprel_neg_derivative(double x, double alpha, double exprel) {
+  if (x < 1e-2) {  // sum_{n>=1} n (-1)^n x^{n-1} / (n + 1)!, Horner over 6 terms (error < 1e-16)
+    return -1.0 / 2 + x * (1.0 / 3 + x * (-1.0 / 8 + x * (1.0 / 30 + x * (-1.0 / 144 + x * (1.0 / 840)))));
+  }
+  return ((1.0 - alpha) - exprel) / x;
+}
+
+// e^{-x} and 1 - e^{-x} = -expm1(-x), evaluated in the input's precision (float32 exp
+// is cheaper, and as accurate as the float32 result and as the twin), as double.
+template <typename scalar_t>
+inline double exp_neg(double x) {
+  return static_cast<double>(std::exp(-static_cast<scalar_t>(x)));
+}
+template <typename scalar_t>
+inline double one_minus_exp_neg(double x) {
+  return -static_cast<double>(std::expm1(-static_cast<scalar_t>(x)));
+}
+
+// Stack accumulators for up to this many channels (a heap vector beyond).
+constexpr int64_t kStackChannels = 16;
+
+struct Checked {
+  at::Tensor density, length, midpoint, offsets, emission;  // emission: (M, C), C may be 0
+  int64_t rays, intervals, channels;
+};
+
+Checked check_inputs(const char* op, const at::Tensor& density, const at::Tensor& length, const at::Tensor& midpoint,
+                     const at::Tensor& offsets, const std::optional<at::Tensor>& emission) {
+  TORCH_CHECK(density.dim() == 1, op, ": density must have shape (M,), got ", density.sizes());
+  const int64_t m = density.size(0);
+  TORCH_CHECK(length.dim() == 1 && length.size(0) == m && midpoint.dim() == 1 && midpoint.size(0) == m, op,
+              ": length and midpoint must have shape (M,) = (", m, ",), got ", length.sizes(), " and ",
+              midpoint.sizes());
+  TORCH_CHECK(length.scalar_type() == density.scalar_type() && midpoint.scalar_type() == density.scalar_type(), op,
+              ": density, length and midpoint must share a dtype");
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) >= 1 && offsets.scalar_type() == at::kLong, op,
+              ": offsets must be an int64 tensor (R + 1,), got ", offsets.scalar_type(), " ", offsets.sizes());
+  Checked c;
+  c.density = density.contiguous();
+  c.length = length.contiguous();
+  c.midpoint = midpoint.contiguous();
+  c.offsets = offsets.contiguous();
+  if (emission.has_value() && emission->defined()) {
+    TORCH_CHECK(emission->dim() == 2 && emission->size(0) == m, op, ": emission must have shape (M, C) with M = ", m,
+                ", got ", emission->sizes());
+    TORCH_CHECK(emission->scalar_type() == density.scalar_type(), op, ": emission must have density's dtype");
+    c.emission = emission->contiguous();
+  } else {
+    c.emission = at::empty({m, 0}, density.options());
+  }
+  c.rays = c.offsets.size(0) - 1;
+  c.intervals = m;
+  c.channels = c.emission.size(1);
+  const int64_t* off = c.offsets.const_data_ptr<int64_t>();
+  TORCH_CHECK(off[0] == 0 && off[c.rays] == m, op, ": offsets must run from 0 to M = ", m, ", got ", off[0], " to ",
+              off[c.rays]);
+  return c;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tensor& density, const at::Tensor& length,
+                                                                  const at::Tensor& midpoint,
+                                                                  const at::Tensor& offsets,
+                                                                  const std::optional<at::Tensor>& emission,
+                                                                  bool color) {
+  const Checked in = check_inputs("composite_rays", density, length, midpoint, offsets, emission);
+  const int64_t R = in.rays, C = in.channels;
+  auto emitted = at::empty({R, C}, in.density.options());
+  auto optical_depth = at::empty({R}, in.density.options());
+  auto depth = at::empty({R}, in.density.options());
+  AT_DISPATCH_FLOATING_TYPES(in.density.scalar_type(), "composite_rays", [&] {
+    const scalar_t* s = in.density.const_data_ptr<scalar_t>();
+    const scalar_t* d = in.length.const_data_ptr<scalar_t>();
+    const scalar_t* mid = in.midpoint.const_data_ptr<scalar_t>();
+    const scalar_t* e = in.emission.const_data_ptr<scalar_t>();
+    const int64_t* off = in.offsets.const_data_ptr<int64_t>();
+    scalar_t* out_e = emitted.mutable_data_ptr<scalar_t>();
+    scalar_t* out_tau = optical_depth.mutable_data_ptr<scalar_t>();
+    scalar_t* out_depth = depth.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+      double stack[kStackChannels];
+      std::vector<double> heap(C > kStackChannels ? C : 0);
+      double* acc = C > kStackChannels ? heap.data() : stack;
+      for (int64_t r = begin; r < end; ++r) {
+        TORCH_CHECK(off[r] <= off[r + 1], "composite_rays: offsets must be non-decreasing");
+        std::fill(acc, acc + C, 0.0);
+        double before = 0.0, depth_sum = 0.0;
+        for (int64_t k = off[r]; k < off[r + 1]; ++k) {
+          const double dk = d[k], tau = static_cast<double>(s[k]) * dk;
+          const double T = exp_neg<scalar_t>(before), alpha = one_minus_exp_neg<scalar_t>(tau), w = T * alpha;
+          if (C > 0) {
+            const double f = color ? w : T * dk * exprel_neg(tau, alpha);
+            const scalar_t* ek = e + k * C;
+            for (int64_t c = 0; c < C; ++c) acc[c] += f * static_cast<double>(ek[c]);
+          }
+          depth_sum += w * static_cast<double>(mid[k]);
+          before += tau;
+        }
+        for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
+        out_tau[r] = static_cast<scalar_t>(before);
+        out_depth[r] = static_cast<scalar_t>(depth_sum);
+      }
+    });
+  });
+  return {emitted, optical_depth, depth};
+}
+
+// Gradients of density, length, midpoint and emission (the last (M, 0) without emission).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backward_cpu(
+    const at::Tensor& grad_emitted, const at::Tensor& grad_optical_depth, const at::Tensor& grad_depth,
+    const at::Tensor& density, const at::Tensor& length, const at::Tensor& midpoint, const at::Tensor& offsets,
+    const std::optional<at::Tensor>& emission, bool color) {
+  const Checked in = check_inputs("composite_rays_backward", density, length, midpoint, offsets, emission);
+  const int64_t R = in.rays, C = in.channels, M = in.intervals;
+  TORCH_CHECK(grad_emitted.dim() == 2 && grad_emitted.size(0) == R && grad_emitted.size(1) == C,
+              "composite_rays_backward: grad_emitted must have shape (R, C) = (", R, ", ", C, "), got ",
+              grad_emitted.sizes());
+  TORCH_CHECK(grad_optical_depth.dim() == 1 && grad_optical_depth.size(0) == R && grad_depth.dim() == 1 &&
+                  grad_depth.size(0) == R,
+              "composite_rays_backward: grad_optical_depth and grad_depth must have shape (R,) = (", R, ",)");
+  const auto g_e = grad_emitted.to(in.density.scalar_type()).contiguous();
+  const auto g_tau = grad_optical_depth.to(in.density.scalar_type()).contiguous();
+  const auto g_depth = grad_depth.to(in.density.scalar_type()).contiguous();
+  auto grad_density = at::empty({M}, in.density.options());
+  auto grad_length = at::empty({M}, in.density.options());
+  auto grad_midpoint = at::empty({M}, in.density.options());
+  auto grad_emission = at::empty({M, C}, in.density.options());
+  AT_DISPATCH_FLOATING_TYPES(in.density.scalar_type(), "composite_rays_backward", [&] {
+    const scalar_t* s = in.density.const_data_ptr<scalar_t>();
+    const scalar_t* d = in.length.const_data_ptr<scalar_t>();
+    const scalar_t* mid = in.midpoint.const_data_ptr<scalar_t>();
+    const scalar_t* e = in.emission.const_data_ptr<scalar_t>();
+    const int64_t* off = in.offsets.const_data_ptr<int64_t>();
+    const scalar_t* ge = g_e.const_data_ptr<scalar_t>();
+    const scalar_t* gt = g_tau.const_data_ptr<scalar_t>();
+    const scalar_t* gd = g_depth.const_data_ptr<scalar_t>();
+    scalar_t* out_s = grad_density.mutable_data_ptr<scalar_t>();
+    scalar_t* out_d = grad_length.mutable_data_ptr<scalar_t>();
+    scalar_t* out_m = grad_midpoint.mutable_data_ptr<scalar_t>();
+    scalar_t* out_e = grad_emission.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+      std::vector<double> before;  // exclusive optical depth of each interval of the ray
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t first = off[r], last = off[r + 1];
+        TORCH_CHECK(first <= last, "composite_rays_backward: offsets must be non-decreasing");
+        before.resize(last - first);
+        double running = 0.0;
+        for (int64_t k = first; k < last; ++k) {
+          before[k - first] = running;
+          running += static_cast<double>(s[k]) * static_cast<double>(d[k]);
+        }
+        const double g_tau_r = gt[r], g_depth_r = gd[r];
+        double suffix = 0.0;  // sum over later intervals j of g_j f_j + g_depth m_j w_j
+        for (int64_t k = last - 1; k >= first; --k) {
+          const double sk = s[k], dk = d[k], tau = sk * dk;
+          const double T = exp_neg<scalar_t>(before[k - first]), alpha = one_minus_exp_neg<scalar_t>(tau);
+          const double w = T * alpha, dw_dtau = T * (1.0 - alpha);
+          double g = 0.0;  // sum_c grad_emitted_c e_kc
+          for (int64_t c = 0; c < C; ++c) g += static_cast<double>(ge[r * C + c]) * static_cast<double>(e[k * C + c]);
+          double f = 0.0, df_dtau = 0.0, df_dlength = 0.0;  // df/d(length) at fixed tau
+          if (C > 0) {
+            if (color) {
+              f = w;
+              df_dtau = dw_dtau;
+            } else {
+              const double x = exprel_neg(tau, alpha);
+              f = T * dk * x;
+              df_dtau = T * dk * exprel_neg_derivative(tau, alpha, x);
+              df_dlength = T * x;
+            }
+          }
+          const double m = mid[k];
+          const double grad_tau = g * df_dtau + g_depth_r * m * dw_dtau - suffix + g_tau_r;
+          out_s[k] = static_cast<scalar_t>(grad_tau * dk);
+          out_d[k] = static_cast<scalar_t>(grad_tau * sk + g * df_dlength);
+          out_m[k] = static_cast<scalar_t>(g_depth_r * w);
+          for (int64_t c = 0; c < C; ++c) out_e[k * C + c] = static_cast<scalar_t>(static_cast<double>(ge[r * C + c]) * f);
+          suffix += g * f + g_depth_r * m * w;
+        }
+      }
+    });
+  });
+  return {grad_density, grad_length, grad_midpoint, grad_emission};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
+  m.impl("composite_rays", &composite_rays_cpu);
+  m.impl("composite_rays_backward", &composite_rays_backward_cpu);
+}
+
+}  // namespace torchvol
