@@ -6,6 +6,10 @@
 // Max and min over that box are separable, so three passes (D, H, then W), each
 // reading a (outer, n, inner) block and writing (outer, n_coarse, inner), both
 // bounds at once, in parallel over the outer x coarse rows.
+//
+// window_reduce pools such coarse grids once more, over the cells an interval of
+// the march can touch: out[i] = max (or min) of in[i .. i + span] per axis
+// (truncated at the end), separable in the same way; bool grids take the max (any).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -50,8 +54,10 @@ void pool_axis(const scalar_t* in_max, const scalar_t* in_min, scalar_t* out_max
       for (int64_t j = first + 1; j <= last; ++j) {
         const scalar_t* __restrict__ a = in_max + (o * n + j) * inner;
         const scalar_t* __restrict__ b = in_min + (o * n + j) * inner;
-        for (int64_t i = 0; i < inner; ++i) mx[i] = a[i] > mx[i] ? a[i] : mx[i];  // vectorises (no aliasing)
-        for (int64_t i = 0; i < inner; ++i) mn[i] = b[i] < mn[i] ? b[i] : mn[i];
+        for (int64_t i = 0; i < inner; ++i) {  // one sweep for both bounds; vectorises (no aliasing)
+          mx[i] = a[i] > mx[i] ? a[i] : mx[i];
+          mn[i] = b[i] < mn[i] ? b[i] : mn[i];
+        }
       }
     }
   });
@@ -111,11 +117,78 @@ at::Tensor abs_channel_max_cpu(const at::Tensor& floor, const at::Tensor& volume
   return out;
 }
 
+template <typename scalar_t, bool TakeMax>
+inline scalar_t pick(scalar_t a, scalar_t b) {
+  if constexpr (TakeMax) {
+    return a > b ? a : b;
+  } else {
+    return a < b ? a : b;
+  }
+}
+
+template <typename scalar_t, bool TakeMax>
+void window_axis(const scalar_t* in, scalar_t* out, int64_t outer, int64_t n, int64_t inner, int64_t span) {
+  if (inner == 1) {  // the contiguous axis: whole lines per task (no index division per cell)
+    at::parallel_for(0, outer, std::max<int64_t>(1, 8192 / n), [&](int64_t begin, int64_t end) {
+      for (int64_t o = begin; o < end; ++o) {
+        const scalar_t* __restrict__ src = in + o * n;
+        scalar_t* __restrict__ dst = out + o * n;
+        for (int64_t i = 0; i < n; ++i) {
+          scalar_t v = src[i];
+          const int64_t last = std::min(i + span, n - 1);
+          for (int64_t j = i + 1; j <= last; ++j) v = pick<scalar_t, TakeMax>(src[j], v);
+          dst[i] = v;
+        }
+      }
+    });
+    return;
+  }
+  at::parallel_for(0, outer * n, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {  // row = (o, i): out[o, i, :] over in[o, i .. i + span, :]
+      const int64_t o = row / n, i = row % n, last = std::min(i + span, n - 1);
+      scalar_t* __restrict__ dst = out + row * inner;
+      const scalar_t* first = in + (o * n + i) * inner;
+      std::copy(first, first + inner, dst);
+      for (int64_t j = i + 1; j <= last; ++j) {
+        const scalar_t* __restrict__ src = in + (o * n + j) * inner;
+        for (int64_t k = 0; k < inner; ++k) dst[k] = pick<scalar_t, TakeMax>(src[k], dst[k]);
+      }
+    }
+  });
+}
+
+at::Tensor window_reduce_cpu(const at::Tensor& volume, int64_t span, bool take_max) {
+  TORCH_CHECK(volume.dim() == 3, "window_reduce: volume must have shape (D, H, W), got ", volume.sizes());
+  TORCH_CHECK(span >= 0, "window_reduce: span must be >= 0, got ", span);
+  TORCH_CHECK(take_max || volume.scalar_type() != at::kBool, "window_reduce: bool volumes take the max (any)");
+  at::Tensor cur = volume.contiguous();
+  for (int axis = 0; axis < 3; ++axis) {
+    const int64_t n = cur.size(axis);
+    if (span == 0 || n == 1) continue;
+    int64_t outer = 1, inner = 1;
+    for (int a = 0; a < axis; ++a) outer *= cur.size(a);
+    for (int a = axis + 1; a < 3; ++a) inner *= cur.size(a);
+    auto next = at::empty_like(cur);
+    AT_DISPATCH_FLOATING_TYPES_AND(at::kBool, cur.scalar_type(), "window_reduce", [&] {
+      const scalar_t* in = cur.const_data_ptr<scalar_t>();
+      scalar_t* out = next.mutable_data_ptr<scalar_t>();
+      if (take_max) {
+        window_axis<scalar_t, true>(in, out, outer, n, inner, span);
+      } else {
+        window_axis<scalar_t, false>(in, out, outer, n, inner, span);
+      }
+    });
+    cur = next;
+  }
+  return cur.is_same(volume) ? cur.clone() : cur;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
   m.impl("footprint_bounds", &footprint_bounds_cpu);
   m.impl("abs_channel_max", &abs_channel_max_cpu);
+  m.impl("window_reduce", &window_reduce_cpu);
 }
 
 }  // namespace torchvol

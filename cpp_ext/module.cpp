@@ -72,6 +72,9 @@ TORCH_LIBRARY(torchvol, m) {
   // max(floor, max_c |volume[c]|) of a (C, D, H, W) volume and a (D, H, W) floor, in
   // one pass (where a density or any emission channel is non-zero).
   m.def("abs_channel_max(Tensor floor, Tensor volume) -> Tensor");
+  // out[i] = max (take_max) or min of volume[i .. i + span] per axis of a (D, H, W) grid,
+  // truncated at the end; bool grids take the max (any).
+  m.def("window_reduce(Tensor volume, int span, bool take_max) -> Tensor");
   // Trilinear lookup of a channels-last (D, H, W, C) grid at points (P, 3):
   // continuous index (p - origin) * scale per axis (x -> W, y -> H, z -> D),
   // clamped to the grid (border) -> (P, C). The backward returns the gradients

@@ -17,6 +17,7 @@ from torchvol.ops import (
     segmented_cumsum_torch,
     segmented_sum,
     segmented_sum_torch,
+    window_reduce_torch,
 )
 
 from conftest import random_rays
@@ -211,10 +212,10 @@ def test_early_termination_does_less_work():
 
 
 def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
-    # Every coarse cell occupied: render finds the stop in blocks of two coarse cells
-    # (here 16³ fine -> 8³ coarse cells of 0.25: 50 steps of 0.01), at or after the
-    # per-interval walk's stop and at most one block later.
-    from torchvol.render import place_intervals
+    # Every coarse cell occupied: render finds the stop in blocks of STOP_SEARCH_BLOCK_CELLS
+    # coarse cells (here 16³ fine -> 8³ coarse cells of 0.25, 25 steps of 0.01 each), at or
+    # after the per-interval walk's stop and at most one block later.
+    from torchvol.render import STOP_SEARCH_BLOCK_CELLS, place_intervals
 
     grid, tracker, ray_args, args = opaque_cube_walk_args()
     per_interval = occupied_intervals(*args, -math.log(1e-5))[2].diff()
@@ -222,7 +223,8 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     by_blocks = offsets.diff()
     t_near, t_far = ray_args[2], ray_args[2] + ray_args[3]
     full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
-    assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + 50, full))
+    block = 25 * STOP_SEARCH_BLOCK_CELLS
+    assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + block, full))
     assert int(by_blocks.sum()) < 0.5 * int(full.sum())
     # A prefix of each ray's march, in order.
     first = offsets[:-1][ray_index]
@@ -401,6 +403,30 @@ def test_footprint_bounds_cpp_matches_torch_twin(dtype, shape, cell_size):
     assert torch.equal(torch.ops.torchvol.footprint_bounds(flipped, cell_size)[0], ours[0])
     torch.library.opcheck(torch.ops.torchvol.footprint_bounds.default, (volume, cell_size),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+@needs_extension
+@pytest.mark.parametrize("shape", [(1, 1, 1), (7, 5, 3), (16, 9, 12), (2, 33, 4)])
+@pytest.mark.parametrize("span", [0, 1, 2, 5, 40])
+def test_window_reduce_cpp_matches_torch_twin_and_definition(shape, span):
+    g = torch.Generator().manual_seed(sum(shape) + span)
+    volume = torch.rand(shape, generator=g, dtype=torch.float64)
+    volume[volume < 0.3] = 0.0
+    for vol, take_max in [(volume, True), (volume, False), (volume.float(), True), (volume > 0.8, True)]:
+        ours = torch.ops.torchvol.window_reduce(vol, span, take_max)
+        assert ours.dtype == vol.dtype and ours.shape == vol.shape
+        assert torch.equal(ours, window_reduce_torch(vol, span, take_max))
+        # The definition, at one cell: the reduction over the window starting there.
+        d, h, w = (n // 2 for n in shape)
+        window = vol[d : d + span + 1, h : h + span + 1, w : w + span + 1]
+        expected = window.any() if vol.dtype == torch.bool else (window.max() if take_max else window.min())
+        assert ours[d, h, w] == expected
+        torch.library.opcheck(torch.ops.torchvol.window_reduce.default, (vol, span, take_max),
+                              test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    flipped = volume.transpose(0, 2).contiguous().transpose(0, 2)
+    assert torch.equal(torch.ops.torchvol.window_reduce(flipped, span, False), window_reduce_torch(volume, span, False))
+    with pytest.raises(RuntimeError, match="bool volumes take the max"):
+        torch.ops.torchvol.window_reduce(volume > 0.5, span, False)
 
 
 @needs_extension

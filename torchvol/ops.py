@@ -36,6 +36,8 @@ __all__ = [
     "footprint_bounds_torch",
     "abs_channel_max",
     "abs_channel_max_torch",
+    "window_reduce",
+    "window_reduce_torch",
     "Collisions",
     "sample_collisions",
     "sample_collisions_torch",
@@ -337,6 +339,36 @@ def abs_channel_max(floor: Tensor, volume: Tensor) -> Tensor:
     return abs_channel_max_torch(floor, volume)
 
 
+def window_reduce_torch(volume: Tensor, span: int, take_max: bool) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.window_reduce``: ``out[i] = max`` (or min)
+    of ``volume[i : i + span + 1]`` per axis of a `(D, H, W)` grid, truncated at the end
+    (bool grids: any)."""
+    if volume.dtype == torch.bool:
+        if not take_max:
+            raise ValueError("window_reduce: bool volumes take the max (any)")
+        reduce = torch.logical_or
+    else:
+        reduce = torch.maximum if take_max else torch.minimum
+    x = volume
+    for axis in range(3):  # separable: one axis at a time
+        n = x.shape[axis]
+        out = x
+        for shift in range(1, min(span, n - 1) + 1):
+            # Shifted by `shift`, the tail repeating values already in its window.
+            shifted = torch.cat([x.narrow(axis, shift, n - shift), x.narrow(axis, n - shift, shift)], dim=axis)
+            out = reduce(out, shifted)
+        x = out
+    return x if x is not volume else x.clone()
+
+
+def window_reduce(volume: Tensor, span: int, take_max: bool) -> Tensor:
+    """Max (``take_max``) or min of a `(D, H, W)` grid over windows of ``span + 1`` cells per
+    axis, starting at each cell (see :func:`window_reduce_torch`); the C++ op on CPU."""
+    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64, torch.bool):
+        return torch.ops.torchvol.window_reduce(volume, span, take_max)
+    return window_reduce_torch(volume, span, take_max)
+
+
 # --------------------------------------------------------------------------
 # Segmented scans over packed samples
 # --------------------------------------------------------------------------
@@ -528,6 +560,10 @@ if has_extension():
     torch.library.register_autograd(
         "torchvol::composite_rays", _composite_rays_backward, setup_context=_composite_rays_setup
     )
+
+    @torch.library.register_fake("torchvol::window_reduce")
+    def _window_reduce_fake(volume, span, take_max):
+        return torch.empty_like(volume, memory_format=torch.contiguous_format)
 
     @torch.library.register_fake("torchvol::abs_channel_max")
     def _abs_channel_max_fake(floor, volume):

@@ -126,6 +126,13 @@ def check_march_settings(
 #: so with fewer empty cells the full march is faster, and gives the same values.
 SKIP_MIN_EMPTY_FRACTION = 0.1
 
+#: On fully occupied grids early termination searches each ray's stop in blocks of
+#: about this many coarse cells (one minorant lookup per block): the stop comes at
+#: most one block after the per-interval walk's. Larger blocks make the search
+#: cheaper (~3 ms for 65536 rays on a 64³ coarse grid at 2, ~1.5 at 4) but cost up
+#: to a block of extra samples (~85 ns each) on every ray that does terminate.
+STOP_SEARCH_BLOCK_CELLS = 2
+
 
 def place_intervals(
     grid,
@@ -145,7 +152,7 @@ def place_intervals(
     ``SKIP_MIN_EMPTY_FRACTION`` of the coarse cells are empty); the per-interval walk of
     :func:`~torchvol.ops.occupied_intervals` over the pooled occupancy and minorant;
     and, where every coarse cell is occupied and only early termination can act,
-    a walk in blocks of about two coarse cells that finds where each ray stops
+    a walk in blocks of about ``STOP_SEARCH_BLOCK_CELLS`` coarse cells that finds where each ray stops
     (the minorant pooled over a block bounds each of its intervals, so the stop
     comes at or after the per-interval walk's, within the same error bound),
     then a full march up to there.
@@ -179,7 +186,7 @@ def place_intervals(
     if occupancy is None:  # nothing (worth) skipping
         if stop_optical_depth == math.inf:
             return full_march(path_length)
-        per_block = max(1, int(2 * float(majorant.cell.min()) // step))  # about two coarse cells
+        per_block = max(1, int(STOP_SEARCH_BLOCK_CELLS * float(majorant.cell.min()) // step))
         block = per_block * step
         everywhere = torch.ones_like(majorant.occupancy)
         return occupied_intervals(

@@ -19,7 +19,7 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-from .ops import abs_channel_max, footprint_bounds
+from .ops import abs_channel_max, footprint_bounds, window_reduce
 
 __all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
 
@@ -32,23 +32,6 @@ def footprint_max(volume: Tensor, cell_size: int) -> Tensor:
 def footprint_min(volume: Tensor, cell_size: int) -> Tensor:
     """Minorant per coarse cell of a cell-centred trilinear `(D, H, W)` field (no gradient)."""
     return footprint_bounds(volume.detach(), cell_size)[1]
-
-
-def _window_pool(volume: Tensor, span: int, pad_value: float, reduce_max: bool) -> Tensor:
-    """out[i] = reduce(volume[i : i + span + 1]) per axis (values past the end ignored)."""
-    if volume.dtype == torch.bool:
-        reduce = torch.logical_or
-    else:
-        reduce = torch.maximum if reduce_max else torch.minimum
-    x = volume
-    for axis in range(3):  # separable: one axis at a time
-        n = x.shape[axis]
-        out = x
-        for shift in range(1, min(span, n - 1) + 1):
-            shifted = torch.cat([x.narrow(axis, shift, n - shift), x.narrow(axis, n - shift, shift)], dim=axis)
-            out = reduce(out, shifted)  # the tail repeats values already in its window: ignored past the end
-        x = out
-    return x
 
 
 class MajorantGrid:
@@ -96,15 +79,17 @@ class MajorantGrid:
         density = grid.density.detach()
         self.majorant, self.minorant = footprint_bounds(density, self.cell_size)
         occupied = self.majorant > self.threshold
+        all_occupied = bool(occupied.all())
         # Emission can only add cells where the density leaves some empty (none in dense media).
-        if grid.emission is not None and grid.emission_mode == "source" and not bool(occupied.all()):
+        if grid.emission is not None and grid.emission_mode == "source" and not all_occupied:
             emission = grid.emission.detach()
             if self.threshold == 0:  # one pass: where density or emission is non-zero
                 occupied = footprint_max(abs_channel_max(density, emission), self.cell_size) > 0
             else:
                 occupied |= footprint_max(abs_channel_max(torch.zeros_like(density), emission), self.cell_size) > 0
+            all_occupied = bool(occupied.all())
         self.occupancy = occupied
-        self.all_occupied = bool(occupied.all())  # nothing to skip anywhere
+        self.all_occupied = all_occupied  # nothing to skip anywhere
         self._pooled = {}  # interval-window poolings of these grids, by (what, span)
         bounds = grid.bounds.detach()
         fine_cell = (bounds[1] - bounds[0]) / torch.tensor(density.shape[::-1], dtype=bounds.dtype, device=bounds.device)
@@ -173,10 +158,10 @@ class MajorantGrid:
         cached = self._pooled.get((what, span))
         if cached is None or cached[0] is not source or version is None or cached[1] != version:
             if what == "occupancy":
-                pooled = _window_pool(source, span, 0.0, True)
+                pooled = window_reduce(source, span, True)
                 summary = float(pooled.float().mean())  # the occupied fraction (a host read, once)
             else:
-                pooled, summary = _window_pool(source, span, math.inf, False), None
+                pooled, summary = window_reduce(source, span, False), None
             cached = (source, version, pooled, summary)
             self._pooled[(what, span)] = cached
         return cached[2]
