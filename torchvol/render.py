@@ -41,9 +41,13 @@ __all__ = [
     "DEFAULT_STOP_TRANSMITTANCE",
 ]
 
-#: Default cap on field lookups per chunk (about 4 million): with 4 channels in
-#: float32, each chunk's intermediates take a few hundred MB with autograd.
-DEFAULT_MAX_SAMPLES = 1 << 22
+#: Default cap on field lookups per chunk (about a million): with 4 channels in
+#: float32, each chunk's intermediates take about a hundred MB with autograd. Larger
+#: chunks were slower on CPU (128³ grid, 4.5M lookups, 2 threads: forward 419 ms at
+#: 2^22 against 324 ms at 2^20, forward + backward 908 against 823 ms): glibc maps
+#: each array over 32 MB afresh and the kernel zero-fills every page of it on first
+#: touch. Smaller chunks pay per-chunk overheads (2^18: backward 1185 ms).
+DEFAULT_MAX_SAMPLES = 1 << 20
 
 #: Default early-termination threshold on the transmittance (0 disables it).
 DEFAULT_STOP_TRANSMITTANCE = 1e-5
