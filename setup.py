@@ -53,7 +53,9 @@ if build_extension:
         CppExtension(
             "torchvol._C",
             sorted(glob("cpp_ext/*.cpp")),
-            extra_compile_args=["-O3", "-std=c++17"] + OPENMP,
+            # -fno-trapping-math: selects between floating-point values may be if-converted,
+            # so that branch-free loops vectorise (composite.cpp); values are unchanged.
+            extra_compile_args=["-O3", "-std=c++17", "-fno-trapping-math"] + OPENMP,
             extra_link_args=OPENMP,
         )
     )

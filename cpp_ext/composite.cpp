@@ -14,16 +14,19 @@
 // double and rounded once. The backward walks each ray from its end, carrying
 // the suffix sum of what every later interval contributes (each depends on
 // tau_k through its transmittance): d loss / d tau_k = local terms - suffix_k + g_tau.
-// T_k = exp(-before_k) with before_k scanned in double (never a product of
-// (1 - alpha)) and alpha_k = -expm1(-tau_k), both evaluated in the input's precision
-// (as the twin does); the rest, and every sum, in double.
+// T_k = exp(-before_k) with before_k scanned in double and rounded once (never a
+// product of (1 - alpha)) and alpha_k = 1 - exp(-tau_k), in the input's precision as
+// the twin has them (float32: vectorisable polynomial forms); the rest, and every sum,
+// in double.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <cmath>
+#include <cstring>
 #include <optional>
+#include <type_traits>
 #include <tuple>
 #include <vector>
 
@@ -41,23 +44,92 @@ inline double exprel_neg_derivative(double x, double alpha, double exprel) {
   return ((1.0 - alpha) - exprel) / x;
 }
 
-// e^{-x} and 1 - e^{-x} = -expm1(-x), evaluated in the input's precision (float32 exp
-// is cheaper, and as accurate as the float32 result and as the twin), as double.
-template <typename scalar_t>
-inline double exp_neg(double x) {
-  return static_cast<double>(std::exp(-static_cast<scalar_t>(x)));
+// e^{-x} for float x >= 0, branch-free so that loops over arrays vectorise (with
+// -fno-trapping-math, setup.py): x = n ln2 - r,
+// e^{-x} = 2^-n e^r with |r| <= ln2 / 2 and e^r by its Taylor polynomial to r^7
+// (truncation < 1e-8 relative: within 2 ulp of std::exp); 0 beyond x = 87 (< 2e-38).
+inline float exp_neg_float(float x) {
+  const float big = 87.0f;
+  const float xc = x < big ? x : big;
+  const int n = static_cast<int>(xc * 1.44269504f + 0.5f);  // round(x / ln2), x >= 0
+  const float nf = static_cast<float>(n);
+  const float r = (nf * 0.693145752f - xc) + nf * 1.42860677e-06f;  // n ln2 - x, ln2 split hi + lo
+  float p = 1.0f / 5040;
+  p = p * r + 1.0f / 720;
+  p = p * r + 1.0f / 120;
+  p = p * r + 1.0f / 24;
+  p = p * r + 1.0f / 6;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  const int bits = (127 - n) << 23;  // 2^-n, n <= 126
+  float scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  const float keep = x < big ? 1.0f : 0.0f;
+  return p * scale * keep;
 }
-template <typename scalar_t>
-inline double one_minus_exp_neg(double x) {
-  return -static_cast<double>(std::expm1(-static_cast<scalar_t>(x)));
+
+// 1 - e^{-x} for float x >= 0: its Taylor polynomial below 1/4 (no cancellation;
+// truncation < 1e-9 relative), else 1 - e^{-x} (cancellation at most a factor 3.5).
+inline float one_minus_exp_neg_float(float x) {
+  float p = -1.0f / 40320;
+  p = p * x + 1.0f / 5040;
+  p = p * x - 1.0f / 720;
+  p = p * x + 1.0f / 120;
+  p = p * x - 1.0f / 24;
+  p = p * x + 1.0f / 6;
+  p = p * x - 0.5f;
+  p = p * x + 1.0f;
+  const float small = p * x, large = 1.0f - exp_neg_float(x);
+  return x < 0.25f ? small : large;
 }
+
+// Per interval of one ray (n intervals): T = exp(-before) with `before` the exclusive
+// optical depth scanned in double and rounded once (never a product of (1 - alpha)),
+// and alpha = 1 - exp(-tau). float32: the branch-free forms above over whole arrays
+// (they vectorise); float64: std::exp / std::expm1.
+template <typename scalar_t>
+struct RayTerms {
+  std::vector<scalar_t> tau, before, T, alpha;
+
+  void compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
+    tau.resize(n);
+    before.resize(n);
+    T.resize(n);
+    alpha.resize(n);
+    double running = 0.0;
+    for (int64_t j = 0; j < n; ++j) {
+      tau[j] = s[j * ds] * d[j];
+      before[j] = static_cast<scalar_t>(running);
+      running += static_cast<double>(tau[j]);
+    }
+    exponentials(n);
+  }
+
+ private:
+  void exponentials(int64_t n) {
+    scalar_t* __restrict__ t = T.data();
+    scalar_t* __restrict__ a = alpha.data();
+    const scalar_t* __restrict__ b = before.data();
+    const scalar_t* __restrict__ x = tau.data();
+    if constexpr (std::is_same_v<scalar_t, float>) {
+      for (int64_t j = 0; j < n; ++j) t[j] = exp_neg_float(b[j]);
+      for (int64_t j = 0; j < n; ++j) a[j] = one_minus_exp_neg_float(x[j]);
+    } else {
+      for (int64_t j = 0; j < n; ++j) t[j] = std::exp(-b[j]);
+      for (int64_t j = 0; j < n; ++j) a[j] = -std::expm1(-x[j]);
+    }
+  }
+};
 
 // Stack accumulators for up to this many channels (a heap vector beyond).
 constexpr int64_t kStackChannels = 16;
 
 struct Checked {
-  at::Tensor density, length, midpoint, offsets, emission;  // emission: (M, C), C may be 0
-  int64_t rays, intervals, channels;
+  // density and emission keep their strides (they are usually columns of one stacked
+  // lookup: no copy); emission is (M, C), C may be 0.
+  at::Tensor density, length, midpoint, offsets, emission;
+  int64_t rays, intervals, channels, density_stride, emission_stride0, emission_stride1;
 };
 
 Checked check_inputs(const char* op, const at::Tensor& density, const at::Tensor& length, const at::Tensor& midpoint,
@@ -72,7 +144,8 @@ Checked check_inputs(const char* op, const at::Tensor& density, const at::Tensor
   TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) >= 1 && offsets.scalar_type() == at::kLong, op,
               ": offsets must be an int64 tensor (R + 1,), got ", offsets.scalar_type(), " ", offsets.sizes());
   Checked c;
-  c.density = density.contiguous();
+  c.density = density;
+  c.density_stride = density.stride(0);
   c.length = length.contiguous();
   c.midpoint = midpoint.contiguous();
   c.offsets = offsets.contiguous();
@@ -80,10 +153,12 @@ Checked check_inputs(const char* op, const at::Tensor& density, const at::Tensor
     TORCH_CHECK(emission->dim() == 2 && emission->size(0) == m, op, ": emission must have shape (M, C) with M = ", m,
                 ", got ", emission->sizes());
     TORCH_CHECK(emission->scalar_type() == density.scalar_type(), op, ": emission must have density's dtype");
-    c.emission = emission->contiguous();
+    c.emission = *emission;
   } else {
     c.emission = at::empty({m, 0}, density.options());
   }
+  c.emission_stride0 = c.emission.stride(0);
+  c.emission_stride1 = c.emission.stride(1);
   c.rays = c.offsets.size(0) - 1;
   c.intervals = m;
   c.channels = c.emission.size(1);
@@ -109,6 +184,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
     const scalar_t* mid = in.midpoint.const_data_ptr<scalar_t>();
     const scalar_t* e = in.emission.const_data_ptr<scalar_t>();
     const int64_t* off = in.offsets.const_data_ptr<int64_t>();
+    const int64_t ds = in.density_stride, es0 = in.emission_stride0, es1 = in.emission_stride1;
     scalar_t* out_e = emitted.mutable_data_ptr<scalar_t>();
     scalar_t* out_tau = optical_depth.mutable_data_ptr<scalar_t>();
     scalar_t* out_depth = depth.mutable_data_ptr<scalar_t>();
@@ -116,17 +192,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
       double stack[kStackChannels];
       std::vector<double> heap(C > kStackChannels ? C : 0);
       double* acc = C > kStackChannels ? heap.data() : stack;
+      RayTerms<scalar_t> terms;
       for (int64_t r = begin; r < end; ++r) {
-        TORCH_CHECK(off[r] <= off[r + 1], "composite_rays: offsets must be non-decreasing");
+        const int64_t first = off[r], last = off[r + 1];
+        TORCH_CHECK(first <= last, "composite_rays: offsets must be non-decreasing");
+        terms.compute(s + first * ds, ds, d + first, last - first);
         std::fill(acc, acc + C, 0.0);
         double before = 0.0, depth_sum = 0.0;
-        for (int64_t k = off[r]; k < off[r + 1]; ++k) {
-          const double dk = d[k], tau = static_cast<double>(s[k]) * dk;
-          const double T = exp_neg<scalar_t>(before), alpha = one_minus_exp_neg<scalar_t>(tau), w = T * alpha;
+        for (int64_t k = first; k < last; ++k) {
+          const int64_t j = k - first;
+          const double dk = d[k], tau = terms.tau[j];
+          const double T = terms.T[j], alpha = terms.alpha[j], w = T * alpha;
           if (C > 0) {
             const double f = color ? w : T * dk * exprel_neg(tau, alpha);
-            const scalar_t* ek = e + k * C;
-            for (int64_t c = 0; c < C; ++c) acc[c] += f * static_cast<double>(ek[c]);
+            const scalar_t* ek = e + k * es0;
+            for (int64_t c = 0; c < C; ++c) acc[c] += f * static_cast<double>(ek[c * es1]);
           }
           depth_sum += w * static_cast<double>(mid[k]);
           before += tau;
@@ -169,29 +249,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backwa
     const scalar_t* ge = g_e.const_data_ptr<scalar_t>();
     const scalar_t* gt = g_tau.const_data_ptr<scalar_t>();
     const scalar_t* gd = g_depth.const_data_ptr<scalar_t>();
+    const int64_t ds = in.density_stride, es0 = in.emission_stride0, es1 = in.emission_stride1;
     scalar_t* out_s = grad_density.mutable_data_ptr<scalar_t>();
     scalar_t* out_d = grad_length.mutable_data_ptr<scalar_t>();
     scalar_t* out_m = grad_midpoint.mutable_data_ptr<scalar_t>();
     scalar_t* out_e = grad_emission.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
-      std::vector<double> before;  // exclusive optical depth of each interval of the ray
+      RayTerms<scalar_t> terms;
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];
         TORCH_CHECK(first <= last, "composite_rays_backward: offsets must be non-decreasing");
-        before.resize(last - first);
-        double running = 0.0;
-        for (int64_t k = first; k < last; ++k) {
-          before[k - first] = running;
-          running += static_cast<double>(s[k]) * static_cast<double>(d[k]);
-        }
+        terms.compute(s + first * ds, ds, d + first, last - first);
         const double g_tau_r = gt[r], g_depth_r = gd[r];
         double suffix = 0.0;  // sum over later intervals j of g_j f_j + g_depth m_j w_j
         for (int64_t k = last - 1; k >= first; --k) {
-          const double sk = s[k], dk = d[k], tau = sk * dk;
-          const double T = exp_neg<scalar_t>(before[k - first]), alpha = one_minus_exp_neg<scalar_t>(tau);
+          const int64_t j = k - first;
+          const double sk = s[k * ds], dk = d[k], tau = terms.tau[j];
+          const double T = terms.T[j], alpha = terms.alpha[j];
           const double w = T * alpha, dw_dtau = T * (1.0 - alpha);
           double g = 0.0;  // sum_c grad_emitted_c e_kc
-          for (int64_t c = 0; c < C; ++c) g += static_cast<double>(ge[r * C + c]) * static_cast<double>(e[k * C + c]);
+          for (int64_t c = 0; c < C; ++c) g += static_cast<double>(ge[r * C + c]) * static_cast<double>(e[k * es0 + c * es1]);
           double f = 0.0, df_dtau = 0.0, df_dlength = 0.0;  // df/d(length) at fixed tau
           if (C > 0) {
             if (color) {

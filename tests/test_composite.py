@@ -68,6 +68,24 @@ def test_gradients_match_the_twin_and_gradcheck(mode):
 
 
 @needs_extension
+def test_strided_density_and_emission_views():
+    """Columns of one stacked lookup (what the grid sampler returns) are read in place."""
+    density, length, midpoint, offsets, emission = packed(torch.float64)
+    stacked = torch.cat([density[:, None], emission], dim=1).requires_grad_()
+    fused = composite_rays(stacked[:, 0], length, midpoint, offsets, stacked[:, 1:])
+    (fused[0].sum() + fused[2].sum()).backward()
+    twin_stacked = stacked.detach().clone().requires_grad_()
+    twin = composite_rays_torch(twin_stacked[:, 0], length, midpoint, offsets, twin_stacked[:, 1:])
+    (twin[0].sum() + twin[2].sum()).backward()
+    for a, b in zip(fused, twin):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(stacked.grad, twin_stacked.grad, rtol=1e-11, atol=1e-12)
+    transposed = emission.t().contiguous().t()  # column-major emission
+    torch.testing.assert_close(composite_rays(density, length, midpoint, offsets, transposed)[0],
+                               composite_rays(density, length, midpoint, offsets, emission)[0], rtol=0, atol=0)
+
+
+@needs_extension
 def test_unused_outputs_and_partial_gradients():
     density, length, midpoint, offsets, emission = packed(torch.float64)
     d = density.clone().requires_grad_()
@@ -85,6 +103,23 @@ def test_opcheck():
         for emi, color in [(emission, False), (emission, True), (None, False)]:
             args = [density.requires_grad_(), length, midpoint, offsets, emi, color]
             torch.library.opcheck(torch.ops.torchvol.composite_rays.default, args)
+
+
+@needs_extension
+def test_float32_long_rays_against_float64():
+    """Float32 (polynomial exponentials) stays within float32 rounding of the float64 answer,
+    through optical depths from 1e-9 to 80 on one ray of 4000 intervals."""
+    g = torch.Generator().manual_seed(3)
+    m = 4000
+    density = torch.cat([torch.full((100,), 1e-7, dtype=torch.float64), torch.rand(m - 100, generator=g, dtype=torch.float64) * 20])
+    length = torch.full((m,), 1e-3, dtype=torch.float64)
+    midpoint = torch.arange(m, dtype=torch.float64) * 1e-3
+    emission = torch.rand(m, 2, generator=g, dtype=torch.float64)
+    offsets = torch.tensor([0, 50, m])
+    reference = composite_rays_torch(density, length, midpoint, offsets, emission)
+    single = composite_rays(*(x.float() for x in (density, length, midpoint)), offsets, emission.float())
+    for a, b in zip(single, reference):
+        torch.testing.assert_close(a.double(), b, rtol=2e-5, atol=0)
 
 
 def test_thin_media_and_empty_rays_stay_finite():
