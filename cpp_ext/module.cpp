@@ -45,6 +45,13 @@ TORCH_LIBRARY(torchvol, m) {
   // Each segment's value repeated over the segment: (R, C) -> (M, C) with M = offsets[R]
   // (the transpose of segmented_sum, and its backward).
   m.def("segment_broadcast(Tensor values, Tensor offsets) -> Tensor");
+  // Points along rays: out[m, k] = base[r] + distances[m, k] * directions[r] for the rows m
+  // of segment r: base, directions (R, 3), distances (M, K) -> (M, K, 3); and its backward,
+  // (grad_base, grad_directions, grad_distances).
+  m.def("ray_points(Tensor base, Tensor directions, Tensor offsets, Tensor distances) -> Tensor");
+  m.def(
+      "ray_points_backward(Tensor grad, Tensor directions, Tensor offsets, Tensor distances) "
+      "-> (Tensor, Tensor, Tensor)");
   // Compositing of packed intervals along rays (torchvol/quadrature.py's composite and the
   // depth sum in one pass): density (M,), length (M,), midpoint (M,), offsets (R + 1,),
   // emission (M, C) or None; color: emission is a colour (source = density * colour), else

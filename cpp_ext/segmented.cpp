@@ -6,6 +6,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <tuple>
 #include <vector>
 
 namespace torchvol {
@@ -104,12 +105,105 @@ at::Tensor segment_broadcast_cpu(const at::Tensor& values, const at::Tensor& off
   return values.dim() == 1 ? out.reshape({total}) : out;
 }
 
+// Points along rays: out[m, k] = base[r] + distances[m, k] * directions[r] for the rows
+// m of segment r (a segment broadcast of both fused with the axpy: no (M, 3) copies).
+at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, const at::Tensor& offsets,
+                          const at::Tensor& distances) {
+  TORCH_CHECK(base.dim() == 2 && base.size(1) == 3 && directions.sizes() == base.sizes(),
+              "ray_points: base and directions must have shape (R, 3), got ", base.sizes(), " and ",
+              directions.sizes());
+  TORCH_CHECK(distances.dim() == 2, "ray_points: distances must have shape (M, K), got ", distances.sizes());
+  TORCH_CHECK(base.scalar_type() == directions.scalar_type() && base.scalar_type() == distances.scalar_type(),
+              "ray_points: base, directions and distances must share a dtype");
+  const int64_t R = base.size(0), K = distances.size(1);
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) == R + 1 && offsets.scalar_type() == at::kLong,
+              "ray_points: offsets must be an int64 tensor (R + 1,) = (", R + 1, ",), got ", offsets.scalar_type(),
+              " ", offsets.sizes());
+  const auto b = base.contiguous(), d = directions.contiguous(), s = distances.contiguous(), off = offsets.contiguous();
+  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  TORCH_CHECK(off_ptr[0] == 0 && off_ptr[R] == s.size(0), "ray_points: offsets must run from 0 to M = ", s.size(0),
+              ", got ", off_ptr[0], " to ", off_ptr[R]);
+  auto out = at::empty({s.size(0), K, 3}, s.options());
+  AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "ray_points", [&] {
+    const scalar_t* bp = b.const_data_ptr<scalar_t>();
+    const scalar_t* dp = d.const_data_ptr<scalar_t>();
+    const scalar_t* sp = s.const_data_ptr<scalar_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, R, 1024, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        TORCH_CHECK(off_ptr[r] <= off_ptr[r + 1], "ray_points: offsets must be non-decreasing");
+        const scalar_t b0 = bp[3 * r], b1 = bp[3 * r + 1], b2 = bp[3 * r + 2];
+        const scalar_t d0 = dp[3 * r], d1 = dp[3 * r + 1], d2 = dp[3 * r + 2];
+        for (int64_t i = off_ptr[r] * K; i < off_ptr[r + 1] * K; ++i) {
+          const scalar_t t = sp[i];
+          op[3 * i] = b0 + t * d0;
+          op[3 * i + 1] = b1 + t * d1;
+          op[3 * i + 2] = b2 + t * d2;
+        }
+      }
+    });
+  });
+  return out;
+}
+
+// Its backward: (grad_base (R, 3), grad_directions (R, 3), grad_distances (M, K)); the
+// per-ray sums accumulate in double.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> ray_points_backward_cpu(const at::Tensor& grad,
+                                                                       const at::Tensor& directions,
+                                                                       const at::Tensor& offsets,
+                                                                       const at::Tensor& distances) {
+  TORCH_CHECK(distances.dim() == 2 && grad.dim() == 3 && grad.size(0) == distances.size(0) &&
+                  grad.size(1) == distances.size(1) && grad.size(2) == 3,
+              "ray_points_backward: grad must have shape (M, K, 3) with distances (M, K), got ", grad.sizes(), " and ",
+              distances.sizes());
+  const int64_t R = directions.size(0), K = distances.size(1);
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) == R + 1, "ray_points_backward: offsets must have shape (R + 1,)");
+  const auto g = grad.contiguous(), d = directions.contiguous(), s = distances.contiguous(), off = offsets.contiguous();
+  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  auto grad_base = at::empty({R, 3}, s.options());
+  auto grad_dir = at::empty({R, 3}, s.options());
+  auto grad_dist = at::empty_like(s);
+  AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "ray_points_backward", [&] {
+    const scalar_t* gp = g.const_data_ptr<scalar_t>();
+    const scalar_t* dp = d.const_data_ptr<scalar_t>();
+    const scalar_t* sp = s.const_data_ptr<scalar_t>();
+    scalar_t* gb = grad_base.mutable_data_ptr<scalar_t>();
+    scalar_t* gd = grad_dir.mutable_data_ptr<scalar_t>();
+    scalar_t* gs = grad_dist.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, R, 1024, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        const double d0 = dp[3 * r], d1 = dp[3 * r + 1], d2 = dp[3 * r + 2];
+        double b0 = 0, b1 = 0, b2 = 0, e0 = 0, e1 = 0, e2 = 0;
+        for (int64_t i = off_ptr[r] * K; i < off_ptr[r + 1] * K; ++i) {
+          const double g0 = gp[3 * i], g1 = gp[3 * i + 1], g2 = gp[3 * i + 2], t = sp[i];
+          b0 += g0;
+          b1 += g1;
+          b2 += g2;
+          e0 += t * g0;
+          e1 += t * g1;
+          e2 += t * g2;
+          gs[i] = static_cast<scalar_t>(g0 * d0 + g1 * d1 + g2 * d2);
+        }
+        gb[3 * r] = static_cast<scalar_t>(b0);
+        gb[3 * r + 1] = static_cast<scalar_t>(b1);
+        gb[3 * r + 2] = static_cast<scalar_t>(b2);
+        gd[3 * r] = static_cast<scalar_t>(e0);
+        gd[3 * r + 1] = static_cast<scalar_t>(e1);
+        gd[3 * r + 2] = static_cast<scalar_t>(e2);
+      }
+    });
+  });
+  return {grad_base, grad_dir, grad_dist};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
   m.impl("segmented_cumsum", &segmented_cumsum_cpu);
   m.impl("segmented_sum", &segmented_sum_cpu);
   m.impl("segment_broadcast", &segment_broadcast_cpu);
+  m.impl("ray_points", &ray_points_cpu);
+  m.impl("ray_points_backward", &ray_points_backward_cpu);
 }
 
 }  // namespace torchvol

@@ -5,6 +5,8 @@ import torch
 
 import torchvol as tv
 from torchvol.ops import (
+    ray_points,
+    ray_points_torch,
     segment_broadcast,
     segment_broadcast_torch,
     abs_channel_max_torch,
@@ -487,6 +489,31 @@ def test_segment_broadcast_cpp_matches_twin_opcheck_and_gradcheck(dtype, channel
     assert torch.autograd.gradgradcheck(lambda v: segment_broadcast(v, offsets), (v64,))
     m64 = torch.rand(int(counts.sum()), dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradgradcheck(lambda v: segmented_sum(v, offsets), (m64,))
+
+
+@needs_extension
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("nodes", [1, 2])
+def test_ray_points_cpp_matches_twin_opcheck_and_gradcheck(dtype, nodes):
+    g = torch.Generator().manual_seed(nodes)
+    counts = torch.tensor([0, 3, 1, 0, 7, 2])
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
+    base, directions = (torch.randn(len(counts), 3, generator=g, dtype=dtype) for _ in range(2))
+    distances = torch.rand(int(counts.sum()), nodes, generator=g, dtype=dtype)
+    ours = ray_points(base, directions, offsets, distances)
+    twin = ray_points_torch(base, directions, offsets, distances)
+    assert ours.shape == (int(counts.sum()), nodes, 3)
+    torch.testing.assert_close(ours, twin, rtol=0, atol=0)
+    leaves = [x.clone().requires_grad_() for x in (base, directions, distances)]
+    weights = torch.randn(ours.shape, generator=g, dtype=dtype)
+    (ray_points(leaves[0], leaves[1], offsets, leaves[2]) * weights).sum().backward()
+    twin_leaves = [x.clone().requires_grad_() for x in (base, directions, distances)]
+    (ray_points_torch(twin_leaves[0], twin_leaves[1], offsets, twin_leaves[2]) * weights).sum().backward()
+    for a, b in zip(leaves, twin_leaves):
+        torch.testing.assert_close(a.grad, b.grad)
+    torch.library.opcheck(torch.ops.torchvol.ray_points.default, (leaves[0], leaves[1], offsets, leaves[2]))
+    if dtype == torch.float64:
+        assert torch.autograd.gradcheck(lambda b, d, s: ray_points(b, d, offsets, s), leaves)
 
 
 def test_segmented_cumsum_is_per_segment_not_global():

@@ -29,6 +29,8 @@ __all__ = [
     "segmented_sum",
     "segment_broadcast",
     "segment_broadcast_torch",
+    "ray_points",
+    "ray_points_torch",
     "segmented_sum_torch",
     "trilinear",
     "trilinear_torch",
@@ -458,6 +460,26 @@ def segment_broadcast(values: Tensor, offsets: Tensor, segment_ids: Optional[Ten
     return segment_broadcast_torch(values, offsets)
 
 
+def ray_points_torch(base: Tensor, directions: Tensor, offsets: Tensor, distances: Tensor,
+                     segment_ids: Optional[Tensor] = None) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.ray_points``: ``base[r] + distances[m, k] *
+    directions[r]`` for the rows m of segment r, `(M, K, 3)` (differentiable)."""
+    return (segment_broadcast(base, offsets, segment_ids)[:, None, :]
+            + distances[..., None] * segment_broadcast(directions, offsets, segment_ids)[:, None, :])
+
+
+def ray_points(base: Tensor, directions: Tensor, offsets: Tensor, distances: Tensor,
+               segment_ids: Optional[Tensor] = None) -> Tensor:
+    """Points at ``distances`` `(M, K)` along rays `(R, 3)` (origins ``base``, ``directions``)
+    whose rows are packed by ``offsets`` -> `(M, K, 3)`, differentiable in all three: the C++
+    op on CPU (no per-sample copies of the rays), its twin elsewhere (see
+    :func:`segment_broadcast` for ``segment_ids``)."""
+    if (has_extension() and distances.device.type == "cpu" and distances.dtype in (torch.float32, torch.float64)
+            and base.dtype == distances.dtype and directions.dtype == distances.dtype):
+        return torch.ops.torchvol.ray_points(base, directions, offsets, distances)
+    return ray_points_torch(base, directions, offsets, distances, segment_ids)
+
+
 if has_extension():
 
     @torch.library.register_fake("torchvol::segment_broadcast")
@@ -475,6 +497,31 @@ if has_extension():
     torch.library.register_autograd(
         "torchvol::segment_broadcast", _segment_broadcast_backward, setup_context=_segment_broadcast_setup
     )
+
+    @torch.library.register_fake("torchvol::ray_points")
+    def _ray_points_fake(base, directions, offsets, distances):
+        return distances.new_empty((distances.shape[0], distances.shape[1], 3))
+
+    @torch.library.register_fake("torchvol::ray_points_backward")
+    def _ray_points_backward_fake(grad, directions, offsets, distances):
+        return directions.new_empty(directions.shape), directions.new_empty(directions.shape), torch.empty_like(
+            distances, memory_format=torch.contiguous_format)
+
+    def _ray_points_setup(ctx, inputs, output):
+        base, directions, offsets, distances = inputs
+        ctx.save_for_backward(directions, offsets, distances)
+
+    def _ray_points_backward(ctx, grad):
+        # First order only: the backward op itself is not differentiable.
+        directions, offsets, distances = ctx.saved_tensors
+        grad_base, grad_directions, grad_distances = torch.ops.torchvol.ray_points_backward(
+            grad.contiguous(), directions, offsets, distances
+        )
+        need = ctx.needs_input_grad
+        return (grad_base if need[0] else None, grad_directions if need[1] else None, None,
+                grad_distances if need[3] else None)
+
+    torch.library.register_autograd("torchvol::ray_points", _ray_points_backward, setup_context=_ray_points_setup)
 
     @torch.library.register_fake("torchvol::segmented_sum")
     def _segmented_sum_fake(values, offsets):

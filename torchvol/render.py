@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
 from .grid import DenseGrid
-from .ops import occupied_intervals, ray_box_intersect, segment_broadcast, segmented_sum
+from .ops import occupied_intervals, ray_box_intersect, ray_points, segment_broadcast, segmented_sum
 from .quadrature import QUADRATURES, composite_rays, interval_geometry, interval_means
 from .rays import Rays
 from .lights import Light
@@ -264,9 +264,7 @@ def integrate_rays(
         gather = lambda per_ray: segment_broadcast(per_ray, chunk_offsets, rays)  # noqa: E731
         intervals = interval_geometry(interval_index[lo:hi], gather(length), step, quadrature)
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
-        d_rays = gather(d)
-        points = gather(o + t0[:, None] * d)[:, None, :] + intervals.nodes[..., None] * d_rays[:, None, :]
-        points = points.reshape(-1, 3)
+        points = ray_points(o + t0[:, None] * d, d, chunk_offsets, intervals.nodes, rays).reshape(-1, 3)
         density, emission_values = sample(points)
         if scatter is not None:
             nodes = intervals.nodes.shape[1]
