@@ -5,7 +5,9 @@
 // y -> H, z -> D), clamped to [0, n - 1] (border padding), and takes the
 // trilinear blend of its 8 neighbours. torch.nn.functional.grid_sample with
 // padding_mode="border" is the same map (torchvol/ops.py, trilinear_torch).
-// Forward and backward are parallel over points; the volume gradient is
+// The volume is read with its strides where it is a dense permutation (a channels-first
+// grid seen channels-last), so no copy is needed. Forward and backward are parallel
+// over points; the volume gradient is
 // accumulated in one buffer per thread chunk where memory allows, then summed.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
@@ -49,9 +51,22 @@ struct Lookup {
   Corner<scalar_t> x, y, z;
 };
 
+// Element strides of a (D, H, W, C) volume: its own where it is a dense, non-overlapping
+// permutation (a channels-first grid seen channels-last: no copy), else those of a
+// contiguous copy. The gradient volume has the same layout (zeros_like preserves it).
+struct Strides {
+  int64_t d, h, w, c;
+};
+
+at::Tensor usable_layout(const at::Tensor& volume) {
+  return volume.is_non_overlapping_and_dense() ? volume : volume.contiguous();
+}
+
+Strides strides_of(const at::Tensor& v) { return {v.stride(0), v.stride(1), v.stride(2), v.stride(3)}; }
+
 template <typename scalar_t>
 inline Lookup<scalar_t> locate(const scalar_t* p, const scalar_t* origin, const scalar_t* scale, int64_t D,
-                               int64_t H, int64_t W, int64_t C) {
+                               int64_t H, int64_t W, const Strides& st) {
   Lookup<scalar_t> l;
   l.x = corner(p[0], origin[0], scale[0], W);
   l.y = corner(p[1], origin[1], scale[1], H);
@@ -62,7 +77,7 @@ inline Lookup<scalar_t> locate(const scalar_t* p, const scalar_t* origin, const 
   for (int a = 0; a < 2; ++a)
     for (int b = 0; b < 2; ++b)
       for (int c = 0; c < 2; ++c, ++k) {
-        l.index[k] = ((zs[a] * H + ys[b]) * W + xs[c]) * C;
+        l.index[k] = zs[a] * st.d + ys[b] * st.h + xs[c] * st.w;
         l.weight[k] = wz[a] * wy[b] * wx[c];
       }
   return l;
@@ -85,8 +100,9 @@ void check_inputs(const at::Tensor& volume, const at::Tensor& points, const at::
 at::Tensor trilinear_cpu(const at::Tensor& volume, const at::Tensor& points, const at::Tensor& origin,
                          const at::Tensor& scale) {
   check_inputs(volume, points, origin, scale);
-  const auto v = volume.contiguous(), p = points.contiguous(), o = origin.contiguous(), s = scale.contiguous();
+  const auto v = usable_layout(volume), p = points.contiguous(), o = origin.contiguous(), s = scale.contiguous();
   const int64_t D = v.size(0), H = v.size(1), W = v.size(2), C = v.size(3), P = p.size(0);
+  const Strides st = strides_of(v);
   auto out = at::empty({P, C}, v.options());
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "trilinear", [&] {
     const scalar_t* vp = v.const_data_ptr<scalar_t>();
@@ -96,10 +112,11 @@ at::Tensor trilinear_cpu(const at::Tensor& volume, const at::Tensor& points, con
     scalar_t* outp = out.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, P, 2048, [&](int64_t begin, int64_t end) {
       for (int64_t i = begin; i < end; ++i) {
-        const auto l = locate(pp + 3 * i, op, sp, D, H, W, C);
+        const auto l = locate(pp + 3 * i, op, sp, D, H, W, st);
         for (int64_t c = 0; c < C; ++c) {
           scalar_t acc = 0;
-          for (int k = 0; k < 8; ++k) acc += l.weight[k] * vp[l.index[k] + c];
+          const scalar_t* q = vp + c * st.c;
+          for (int k = 0; k < 8; ++k) acc += l.weight[k] * q[l.index[k]];
           outp[i * C + c] = acc;
         }
       }
@@ -113,9 +130,10 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
                                                           const at::Tensor& scale, bool volume_grad,
                                                           bool points_grad) {
   check_inputs(volume, points, origin, scale);
-  const auto g = grad.contiguous(), v = volume.contiguous(), p = points.contiguous(), o = origin.contiguous(),
+  const auto g = grad.contiguous(), v = usable_layout(volume), p = points.contiguous(), o = origin.contiguous(),
              s = scale.contiguous();
   const int64_t D = v.size(0), H = v.size(1), W = v.size(2), C = v.size(3), P = p.size(0);
+  const Strides st = strides_of(v);
   TORCH_CHECK(g.dim() == 2 && g.size(0) == P && g.size(1) == C, "trilinear_backward: grad must have shape (", P,
               ", ", C, "), got ", g.sizes());
   // Gradients not asked for come back empty (numel 0).
@@ -153,11 +171,11 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
         }
         scalar_t* gpt = points_grad ? grad_points.mutable_data_ptr<scalar_t>() : nullptr;
         for (int64_t i = chunk * per_chunk; i < std::min(P, (chunk + 1) * per_chunk); ++i) {
-          const auto l = locate(pp + 3 * i, op, sp, D, H, W, C);
+          const auto l = locate(pp + 3 * i, op, sp, D, H, W, st);
           const scalar_t* gi = gp + i * C;
           if (gv) {
             for (int k = 0; k < 8; ++k)
-              for (int64_t c = 0; c < C; ++c) gv[l.index[k] + c] += l.weight[k] * gi[c];
+              for (int64_t c = 0; c < C; ++c) gv[l.index[k] + c * st.c] += l.weight[k] * gi[c];
           }
           if (gpt) {
             // d value / d t per axis: differences of the corner values along that axis,
@@ -165,7 +183,7 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
             const scalar_t tx = l.x.t, ty = l.y.t, tz = l.z.t;
             scalar_t dx = 0, dy = 0, dz = 0;
             for (int64_t c = 0; c < C; ++c) {
-              const scalar_t* q = vp + c;
+              const scalar_t* q = vp + c * st.c;
               const scalar_t v000 = q[l.index[0]], v001 = q[l.index[1]], v010 = q[l.index[2]], v011 = q[l.index[3]];
               const scalar_t v100 = q[l.index[4]], v101 = q[l.index[5]], v110 = q[l.index[6]], v111 = q[l.index[7]];
               const scalar_t gx = ((1 - tz) * ((1 - ty) * (v001 - v000) + ty * (v011 - v010)) +

@@ -109,3 +109,25 @@ def test_bad_grid_raises(kwargs, error, message):
     args.update(kwargs)
     with pytest.raises(error, match=message):
         tv.DenseGrid(**args)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sampler_stacked_and_in_place_lookups_agree(dtype):
+    """Few expected points: density and emission are read in place (no channels-last copy);
+    many: from one stacked volume. Same values and gradients either way."""
+    g = torch.Generator().manual_seed(1)
+    density = torch.rand(6, 5, 7, generator=g, dtype=dtype)
+    emission = torch.rand(3, 6, 5, 7, generator=g, dtype=dtype)
+    bounds = torch.tensor([[-1.0, -0.5, 0.0], [1.0, 0.5, 2.0]], dtype=dtype)
+    points = torch.rand(50, 3, generator=g, dtype=dtype) * (bounds[1] - bounds[0]) + bounds[0]
+    results = []
+    for expected in (1, None, 10**9):
+        d, e = density.clone().requires_grad_(), emission.clone().requires_grad_()
+        grid = tv.DenseGrid(d, bounds, emission=e)
+        sigma, emitted = grid.sampler(expected_points=expected)(points)
+        (sigma.sum() + (emitted * torch.arange(1.0, 4.0, dtype=dtype)).sum()).backward()
+        results.append((sigma, emitted, d.grad, e.grad))
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            torch.testing.assert_close(a, b, rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=1e-7)
+    assert results[0][3].shape == emission.shape

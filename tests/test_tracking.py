@@ -379,6 +379,32 @@ def test_trilinear_cpp_matches_grid_sample_twin_values_and_gradients(dtype, shap
 
 
 @needs_extension
+@needs_extension
+def test_trilinear_reads_channels_first_grids_in_place():
+    """A (C, D, H, W) grid permuted to (D, H, W, C) is read with its strides: same values
+    and gradients as a contiguous copy, the volume gradient in the volume's layout."""
+    g = torch.Generator().manual_seed(2)
+    volume = torch.rand(3, 5, 4, 6, generator=g, dtype=torch.float64)
+    points = torch.rand(40, 3, generator=g, dtype=torch.float64) * 1.2 - 0.1
+    origin, scale = torch.zeros(3, dtype=torch.float64), torch.tensor([5.0, 3.0, 4.0], dtype=torch.float64)
+    strided = volume.clone().requires_grad_()
+    view = strided.permute(1, 2, 3, 0)
+    assert not view.is_contiguous()
+    copy = view.detach().contiguous().requires_grad_()
+    weights = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    a = torch.ops.torchvol.trilinear(view, points, origin, scale)
+    b = torch.ops.torchvol.trilinear(copy, points, origin, scale)
+    assert torch.equal(a, b)
+    (a * weights).sum().backward()
+    (b * weights).sum().backward()
+    torch.testing.assert_close(strided.grad.permute(1, 2, 3, 0), copy.grad, rtol=0, atol=1e-15)
+    torch.library.opcheck(torch.ops.torchvol.trilinear.default, (view, points, origin, scale),
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    sliced = volume.permute(1, 2, 3, 0)[:, 1:3]  # not a dense permutation: copied inside
+    torch.testing.assert_close(torch.ops.torchvol.trilinear(sliced, points, origin, scale),
+                               trilinear_torch(sliced, points, origin, scale))
+
+
 def test_trilinear_gradcheck_and_opcheck():
     generator = torch.Generator().manual_seed(9)
     volume = torch.rand(4, 3, 5, 2, generator=generator, dtype=torch.float64, requires_grad=True)

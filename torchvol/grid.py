@@ -39,6 +39,14 @@ class Fields(NamedTuple):
     albedo: Optional[Tensor]
 
 
+#: A render with emission stacks density and emission channels-last (one copy of the
+#: grid) when it looks up at least this many points per grid cell; below, it reads both
+#: in place (two lookups, the channels-first one ~1.8x slower per point). Measured on a
+#: 128³ grid with 3 emission channels, points along rays: the copy costs ~14 ms, as much
+#: as the slower lookups of ~0.6M points.
+STACK_MIN_POINTS_PER_CELL = 0.3
+
+
 class DenseGrid(nn.Module):
     """A participating medium on a dense grid: extinction, emission, albedo.
 
@@ -140,29 +148,39 @@ class DenseGrid(nn.Module):
             f"bounds={self.bounds.tolist()}, dtype={self.density.dtype}"
         )
 
-    def sampler(self, emission: bool = True) -> Sampler:
+    def sampler(self, emission: bool = True, expected_points: Optional[int] = None) -> Sampler:
         """A function ``points -> (density, emission)`` for points known to lie in the box.
 
-        The renderer calls this once per render: the fields are stacked channels-last
-        into one volume here so each lookup is a single :func:`torchvol.ops.trilinear`. Points past the
-        box faces (rounding) take the border value; callers clip to the box first.
+        The renderer calls this once per render. With emission, the fields are stacked
+        channels-last into one volume so that each lookup is a single
+        :func:`torchvol.ops.trilinear` reading each corner's channels together — unless
+        ``expected_points`` says the render looks up fewer than
+        ``1 / STACK_MIN_POINTS_PER_CELL`` points per grid cell, where building that volume
+        costs more than it saves and density and emission are looked up in place. Points
+        past the box faces (rounding) take the border value; callers clip to the box first.
 
         Args:
             emission: also look up emission (when the grid has it).
+            expected_points: how many points the render will look up in all (None: many).
 
         Returns:
             ``sample(points (P, 3)) -> (density (P,), emission (P, C) or None)``.
         """
         with_emission = emission and self.emission is not None
-        # Channels last, so that one lookup reads each corner's channels together.
-        if with_emission:
+        origin, scale = _index_map(self.bounds, self.density.shape)
+        stack = with_emission and (
+            expected_points is None or expected_points >= STACK_MIN_POINTS_PER_CELL * self.density.numel()
+        )
+        if stack:
             volume = torch.cat([self.density[..., None], self.emission.permute(1, 2, 3, 0)], dim=-1)  # (D, H, W, 1 + C)
         else:
             volume = self.density[..., None]  # a view
-        origin, scale = _index_map(self.bounds, self.density.shape)
+        emission_view = self.emission.permute(1, 2, 3, 0) if with_emission and not stack else None  # no copy
 
         def sample(points: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
-            values = trilinear(volume, points, origin, scale)  # (P, 1 + C)
+            values = trilinear(volume, points, origin, scale)  # (P, 1) or (P, 1 + C)
+            if emission_view is not None:
+                return values.reshape(-1), trilinear(emission_view, points, origin, scale)
             if not with_emission:
                 return values.reshape(-1), None
             density, emitted = values.split([1, values.shape[1] - 1], dim=1)  # one backward (a cat)

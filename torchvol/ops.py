@@ -551,7 +551,8 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::trilinear_backward")
     def _trilinear_backward_fake(grad, volume, points, origin, scale, volume_grad, points_grad):
-        return (volume.new_empty(volume.shape) if volume_grad else volume.new_empty(0),  # contiguous, as the op's
+        # The op's volume gradient has the volume's layout where that is a dense permutation (as empty_like).
+        return (torch.empty_like(volume) if volume_grad else volume.new_empty(0),
                 points.new_empty(points.shape) if points_grad else points.new_empty(0))
 
     def _trilinear_setup(ctx, inputs, output):

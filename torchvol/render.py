@@ -243,11 +243,15 @@ def integrate_rays(
     ray_index, interval_index, offsets = place_intervals(
         grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance, majorant
     )
-    sample = grid.sampler(emission=emission)
+    nodes_per_interval = 2 if quadrature == "trapezoid" else 1
+    offsets_host = offsets.cpu()
+    if isinstance(grid, DenseGrid):  # it decides how to store the fields for this many lookups
+        sample = grid.sampler(emission=emission, expected_points=int(offsets_host[-1]) * nodes_per_interval)
+    else:
+        sample = grid.sampler(emission=emission)
     emission_mode = getattr(grid, "emission_mode", "source")
     n_rays = origins.shape[0]
-    budget = max(1, max_samples // (2 if quadrature == "trapezoid" else 1))  # intervals per chunk
-    offsets_host = offsets.cpu()
+    budget = max(1, max_samples // nodes_per_interval)  # intervals per chunk
     emitted, optical_depth, depth = [], [], []
     r0 = 0
     while True:
