@@ -128,8 +128,8 @@ class CountingGrid(tv.DenseGrid):
         super().__init__(*args, **kwargs)
         self.lookups = 0
 
-    def sampler(self, emission: bool = True):
-        inner = super().sampler(emission)
+    def sampler(self, emission: bool = True, expected_points=None):
+        inner = super().sampler(emission, expected_points)
 
         def sample(points):
             self.lookups += points.shape[0]

@@ -131,3 +131,22 @@ def test_sampler_stacked_and_in_place_lookups_agree(dtype):
         for a, b in zip(results[0], other):
             torch.testing.assert_close(a, b, rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=1e-7)
     assert results[0][3].shape == emission.shape
+
+
+def test_render_works_with_subclasses_overriding_sampler():
+    """A DenseGrid subclass with the older sampler(emission) signature still renders."""
+
+    class Counting(tv.DenseGrid):
+        def sampler(self, emission=True):
+            inner = super().sampler(emission)
+            self.calls = getattr(self, "calls", 0) + 1
+            return inner
+
+    density = torch.rand(4, 4, 4, dtype=torch.float64)
+    emission = torch.rand(2, 4, 4, 4, dtype=torch.float64)
+    rays = tv.Rays(torch.tensor([[0.0, 0.0, -3.0]], dtype=torch.float64), torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64))
+    bounds = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+    grid = Counting(density, bounds, emission=emission)
+    out = tv.render(grid, rays, 0.1)
+    plain = tv.render(tv.DenseGrid(density, bounds, emission=emission), rays, 0.1)
+    assert grid.calls == 1 and torch.allclose(out.radiance, plain.radiance)

@@ -16,6 +16,7 @@ point (background plus emission), and the transmittance error at most
 Samples are processed in chunks of at most ``max_samples`` field lookups, so
 batches larger than memory allows at once work.
 """
+import inspect
 import math
 from typing import Callable, NamedTuple, Optional, Sequence, Tuple, Union
 
@@ -245,9 +246,10 @@ def integrate_rays(
     )
     nodes_per_interval = 2 if quadrature == "trapezoid" else 1
     offsets_host = offsets.cpu()
-    if isinstance(grid, DenseGrid):  # it decides how to store the fields for this many lookups
-        sample = grid.sampler(emission=emission, expected_points=int(offsets_host[-1]) * nodes_per_interval)
-    else:
+    expected = int(offsets_host[-1]) * nodes_per_interval
+    if isinstance(grid, DenseGrid) and "expected_points" in inspect.signature(grid.sampler).parameters:
+        sample = grid.sampler(emission=emission, expected_points=expected)  # it picks the layout for this many
+    else:  # duck-typed fields, or subclasses with their own sampler(emission)
         sample = grid.sampler(emission=emission)
     emission_mode = getattr(grid, "emission_mode", "source")
     n_rays = origins.shape[0]
