@@ -11,7 +11,9 @@
 // along; the ray stops after the interval where it passes stop_optical_depth,
 // so everything dropped is weighted by T <= exp(-stop_optical_depth).
 // Fast paths: with every cell occupied the kept intervals are a prefix of the
-// march (counted first, then written in place); without a stop, all of it.
+// march (counted first, then written in place); without a stop, all of it. In
+// sparse grids, an occupancy pooled over groups of intervals lets the walk pass
+// empty groups with one lookup.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -21,6 +23,7 @@
 #include <cmath>
 #include <limits>
 #include <numeric>
+#include <optional>
 #include <tuple>
 #include <vector>
 
@@ -41,6 +44,8 @@ struct IntervalWalk {
   scalar_t step;
   scalar_t margin;
   double stop_optical_depth;
+  const bool* group_occupancy = nullptr;  // pooled over groups of group_every intervals (or null)
+  int64_t group_every = 1;
   bool trivial;  // a single occupied cell and no stop: every interval is kept
   bool dense;    // every cell occupied: the kept intervals are a prefix 0 .. K - 1 of the march
   double max_minorant;  // over the grid: a ray whose length times it is below the stop never stops
@@ -94,21 +99,33 @@ struct IntervalWalk {
     const scalar_t* const lower = minorant;
     const scalar_t h = step, m = margin;
     const double stop = stop_optical_depth;
+    // The pooled cell of [a, b] along the ray: the index of the end the ray comes from.
+    const auto cell_of = [&](scalar_t a, scalar_t b) {
+      return index(u0[0] + (back_x ? b : a) * du[0], top[0]) + index(u0[1] + (back_y ? b : a) * du[1], top[1]) * stride_y +
+             index(u0[2] + (back_z ? b : a) * du[2], top[2]) * stride_z;
+    };
     double optical_depth = 0.0;
     int64_t count = 0;
-    for (int64_t k = 0; k < n_intervals; ++k) {
-      const scalar_t start = static_cast<scalar_t>(k) * h;
-      const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
-      const scalar_t a = start - m;
-      const scalar_t b = start + delta + m;
-      const int64_t flat = index(u0[0] + (back_x ? b : a) * du[0], top[0]) +
-                           index(u0[1] + (back_y ? b : a) * du[1], top[1]) * stride_y +
-                           index(u0[2] + (back_z ? b : a) * du[2], top[2]) * stride_z;
-      if (!occ[flat]) continue;
-      emit(k, count);
-      ++count;
-      optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
-      if (optical_depth >= stop) break;
+    // Groups of G intervals whose (pooled) window is empty are passed with one lookup;
+    // that window covers every window of its intervals, so the same intervals are kept.
+    const int64_t G = group_occupancy ? group_every : n_intervals;
+    for (int64_t k0 = 0; k0 < n_intervals; k0 += G) {
+      const int64_t k1 = std::min(n_intervals, k0 + G);
+      if (group_occupancy) {
+        const scalar_t start = static_cast<scalar_t>(k0) * h;
+        const scalar_t end = std::min(static_cast<scalar_t>(k1) * h, length);
+        if (!group_occupancy[cell_of(start - m, end + m)]) continue;
+      }
+      for (int64_t k = k0; k < k1; ++k) {
+        const scalar_t start = static_cast<scalar_t>(k) * h;
+        const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
+        const int64_t flat = cell_of(start - m, start + delta + m);
+        if (!occ[flat]) continue;
+        emit(k, count);
+        ++count;
+        optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
+        if (optical_depth >= stop) return count;
+      }
     }
     return count;
   }
@@ -118,7 +135,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near,
     const at::Tensor& path_length, const at::Tensor& occupancy, const at::Tensor& minorant,
     const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin,
-    double stop_optical_depth, int64_t lookup_every) {
+    double stop_optical_depth, int64_t lookup_every, const std::optional<at::Tensor>& group_occupancy) {
   TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
               "occupied_intervals: origins must have shape (R, 3), got ", origins.sizes());
   TORCH_CHECK(directions.sizes() == origins.sizes(),
@@ -170,10 +187,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     // lookup_every = G > 1 (every cell occupied): the bound is taken per group of G
     // intervals, by the walk at step G * step (the minorant must be pooled for it);
     // a ray keeps its intervals up to the end of the group where the bound passes the stop.
-    TORCH_CHECK(lookup_every == 1 || walk.dense,
-                "occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere");
+    // With group_occupancy (occupancy pooled once more, over the windows of G intervals),
+    // lookup_every = G > 1 skips empty groups of G intervals at once: the same intervals.
+    const bool grouped = group_occupancy.has_value() && group_occupancy->defined();
+    const int64_t bound_every = grouped ? 1 : lookup_every;  // with groups G is theirs, not the bound's
+    TORCH_CHECK(lookup_every == 1 || walk.dense || grouped,
+                "occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere, or a "
+                "group_occupancy");
+    at::Tensor group_occ;
+    if (grouped && !walk.dense && lookup_every > 1) {
+      TORCH_CHECK(group_occupancy->sizes() == occ.sizes() && group_occupancy->scalar_type() == at::kBool,
+                  "occupied_intervals: group_occupancy must be a bool tensor of shape ", occ.sizes(), ", got ",
+                  group_occupancy->scalar_type(), " ", group_occupancy->sizes());
+      group_occ = group_occupancy->contiguous();
+      walk.group_occupancy = group_occ.const_data_ptr<bool>();
+      walk.group_every = lookup_every;
+    }
     IntervalWalk<scalar_t> groups = walk;
-    groups.step = static_cast<scalar_t>(step * static_cast<double>(lookup_every));
+    groups.step = static_cast<scalar_t>(step * static_cast<double>(bound_every));
     // One walk per ray. Kept intervals come in runs of consecutive indices, so each
     // block of rays keeps its runs [first, last) in a small local buffer (dense walks
     // keep one prefix run per ray, known from the count); after a scan of the
@@ -192,9 +223,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
           for (int64_t r = b * block; r < r_end; ++r) {
             if (walk.trivial) {
               count_ptr[r + 1] = walk.n_intervals(r);
-            } else if (lookup_every > 1) {
+            } else if (bound_every > 1) {  // dense: the bound per group of G intervals
               count_ptr[r + 1] =
-                  std::min(walk.n_intervals(r), groups.walk(r, [](int64_t, int64_t) {}) * lookup_every);
+                  std::min(walk.n_intervals(r), groups.walk(r, [](int64_t, int64_t) {}) * bound_every);
             } else {
               count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
             }

@@ -313,6 +313,13 @@ def test_occupied_intervals_cpp_matches_torch_twin(dtype, step, stop):
         want = occupied_intervals_torch(*args, step, margin, stop, max_elements=5000)
         for g, w in zip(got, want):
             assert torch.equal(g, w)
+        # Passing empty groups of G intervals at once keeps exactly the same intervals.
+        for every in (2, 7):
+            groups = tracker.pooled_groups(step, margin, every)
+            grouped = torch.ops.torchvol.occupied_intervals(*args, step, margin, stop, every, groups)
+            twin = occupied_intervals_torch(*args, step, margin, stop, every, groups, max_elements=5000)
+            for g, t, w in zip(grouped, twin, want):
+                assert torch.equal(g, w) and torch.equal(t, w)
     # Bounds per group of 3 intervals (every cell occupied, minorant pooled for the group).
     grid = dense_grid(dtype)
     rays = hard_rays(dtype, n=700)
@@ -379,7 +386,6 @@ def test_trilinear_cpp_matches_grid_sample_twin_values_and_gradients(dtype, shap
 
 
 @needs_extension
-@needs_extension
 def test_trilinear_reads_channels_first_grids_in_place():
     """A (C, D, H, W) grid permuted to (D, H, W, C) is read with its strides: same values
     and gradients as a contiguous copy, the volume gradient in the volume's layout."""
@@ -405,6 +411,7 @@ def test_trilinear_reads_channels_first_grids_in_place():
                                trilinear_torch(sliced, points, origin, scale))
 
 
+@needs_extension
 def test_trilinear_gradcheck_and_opcheck():
     generator = torch.Generator().manual_seed(9)
     volume = torch.rand(4, 3, 5, 2, generator=generator, dtype=torch.float64, requires_grad=True)

@@ -126,6 +126,7 @@ def occupied_intervals_torch(
     margin: float,
     stop_optical_depth: float,
     lookup_every: int = 1,
+    group_occupancy: Optional[Tensor] = None,
     max_elements: int = 1 << 22,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Pure-torch twin of ``torch.ops.torchvol.occupied_intervals`` (same semantics, same numbers).
@@ -148,9 +149,13 @@ def occupied_intervals_torch(
         inv_cell: `(3,)` inverse coarse cell size per axis.
         step: interval length; margin: widening of the end points (world units);
         stop_optical_depth: early termination threshold (``inf`` never stops).
-        lookup_every: G > 1 needs ``occupancy`` true everywhere: the bound is then summed
-            per group of G intervals (the walk at step ``G * step``, with ``minorant`` pooled
-            for it), and a ray keeps its first ``min(ceil(L / step), G * groups kept)`` intervals.
+        lookup_every: G > 1 without ``group_occupancy`` needs ``occupancy`` true everywhere:
+            the bound is then summed per group of G intervals (the walk at step ``G * step``,
+            with ``minorant`` pooled for it), and a ray keeps its first
+            ``min(ceil(L / step), G * groups kept)`` intervals.
+        group_occupancy: ``occupancy`` pooled once more over the windows of G intervals
+            (bool, its shape): the C++ walk passes groups empty there with one lookup; the
+            kept intervals are those of ``lookup_every=1`` (this twin computes them so).
         max_elements: rays are processed in chunks of about this many intervals.
 
     Returns:
@@ -158,12 +163,15 @@ def occupied_intervals_torch(
         intervals are ``offsets[r]:offsets[r + 1]``, in order along the ray.
     """
     n_rays = origins.shape[0]
+    if group_occupancy is not None:
+        lookup_every = 1  # groups only speed up the C++ walk: the same intervals
+    elif lookup_every > 1 and not bool(occupancy.all()):
+        raise ValueError("occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere, "
+                         "or a group_occupancy")
     if lookup_every > 1:
-        if not bool(occupancy.all()):
-            raise ValueError("occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere")
         _, _, group_offsets = occupied_intervals_torch(
             origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step * lookup_every,
-            margin, stop_optical_depth, 1, max_elements,
+            margin, stop_optical_depth, 1, None, max_elements,
         )
         n_per_ray = torch.ceil(path_length / step).to(torch.int64).clamp_min(0)
         counts = torch.minimum(n_per_ray, group_offsets.diff() * lookup_every)
@@ -221,6 +229,7 @@ def occupied_intervals(
     margin: float,
     stop_optical_depth: float,
     lookup_every: int = 1,
+    group_occupancy: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Kept intervals of each ray, packed: the C++ op on CPU, its torch twin elsewhere.
 
@@ -230,9 +239,9 @@ def occupied_intervals(
     args = [t.detach() for t in (origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell)]
     if has_extension() and origins.device.type == "cpu":
         return torch.ops.torchvol.occupied_intervals(
-            *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every)
+            *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every), group_occupancy
         )
-    return occupied_intervals_torch(*args, step, margin, stop_optical_depth, lookup_every)
+    return occupied_intervals_torch(*args, step, margin, stop_optical_depth, lookup_every, group_occupancy)
 
 
 # --------------------------------------------------------------------------
@@ -540,7 +549,7 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::occupied_intervals")
     def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,
-                                 step, margin, stop_optical_depth, lookup_every=1):
+                                 step, margin, stop_optical_depth, lookup_every=1, group_occupancy=None):
         n_kept = torch.library.get_ctx().new_dynamic_size()
         index = origins.new_empty(n_kept, dtype=torch.int64)
         return index, origins.new_empty(n_kept, dtype=torch.int64), origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)

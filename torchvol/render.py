@@ -131,6 +131,10 @@ def check_march_settings(
 #: so with fewer empty cells the full march is faster, and gives the same values.
 SKIP_MIN_EMPTY_FRACTION = 0.1
 
+#: The skipping walk passes empty stretches of about this many coarse cells with one
+#: lookup (an occupancy pooled over groups of intervals); the kept intervals are the same.
+SKIP_GROUP_CELLS = 4
+
 #: On fully occupied grids early termination searches each ray's stop in blocks of
 #: about this many coarse cells (one minorant lookup per block): the stop comes at
 #: most one block after the per-interval walk's. Larger blocks make the search
@@ -200,9 +204,11 @@ def place_intervals(
         )
     # Without a stop the minorant is not read: the unpooled one has the right shape.
     minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
+    per_group = max(1, int(SKIP_GROUP_CELLS * float(majorant.cell.min()) // step))
+    groups = majorant.pooled_groups(step, margin, per_group) if per_group > 1 else None
     return occupied_intervals(
         origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin,
-        stop_optical_depth,
+        stop_optical_depth, lookup_every=per_group, group_occupancy=groups,
     )
 
 

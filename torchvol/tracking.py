@@ -166,6 +166,17 @@ class MajorantGrid:
             self._pooled[(what, span)] = cached
         return cached[2]
 
+    def pooled_groups(self, step: float, margin: float, every: int) -> Tensor:
+        """``pooled("occupancy", step, margin)`` pooled once more over the windows of ``every``
+        intervals: false where a whole group of intervals can skip at once (cached with it)."""
+        base = self.pooled("occupancy", step, margin)
+        key = ("groups", self._span(step, margin), self._span(every * step, margin))
+        cached = self._pooled.get(key)
+        if cached is None or cached[0] is not base:  # rebuilt with its base
+            cached = (base, window_reduce(base, key[2], True))
+            self._pooled[key] = cached
+        return cached[1]
+
     def _span(self, step: float, margin: float) -> int:
         """Coarse cells past its first that an interval of ``step`` (widened by ``margin``) can reach."""
         return int(math.ceil((step + 2 * margin) / float(self.cell.min())))
