@@ -29,8 +29,8 @@ their noise-free images), which weighs on the held-out PSNR: the defaults
 reach about 38 dB against Mitsuba's targets and 42 dB against torchvol's
 noise-free ones.
 
-Run it from the repository root (100 to 150 s on two busy CPU cores, about
-40% of it Mitsuba's renders)::
+Run it from the repository root (about 40 s on two idle CPU cores, 40 % of it
+Mitsuba's renders of the targets)::
 
     python examples/fit_single_scattering.py
     python examples/fit_single_scattering.py --renderer torchvol       # without Mitsuba
