@@ -44,14 +44,16 @@ inline double exprel_neg_derivative(double x, double alpha, double exprel) {
   return ((1.0 - alpha) - exprel) / x;
 }
 
-// e^{-x} for float x >= 0, branch-free so that loops over arrays vectorise (with
-// -fno-trapping-math, setup.py): x = n ln2 - r,
-// e^{-x} = 2^-n e^r with |r| <= ln2 / 2 and e^r by its Taylor polynomial to r^7
-// (truncation < 1e-8 relative: within 2 ulp of std::exp); 0 beyond x = 87 (< 2e-38).
+// e^{-x} for float x, branch-free so that loops over arrays vectorise (with
+// -fno-trapping-math, setup.py): x = n ln2 - r, e^{-x} = 2^-n e^r with |r| <= ln2 / 2
+// and e^r by its Taylor polynomial to r^7 (truncation < 1e-8 relative: within 2 ulp of
+// std::exp); 0 beyond x = 87 (< 2e-38); x below -87 (negative optical depths, from
+// unvalidated grids) is taken as -87 (e^87 = 6e37, where std::exp overflows at 88.7).
 inline float exp_neg_float(float x) {
   const float big = 87.0f;
-  const float xc = x < big ? x : big;
-  const int n = static_cast<int>(xc * 1.44269504f + 0.5f);  // round(x / ln2), x >= 0
+  const float xc = x < big ? (x > -big ? x : -big) : big;
+  const float v = xc * 1.44269504f;
+  const int n = static_cast<int>(v + (v >= 0.0f ? 0.5f : -0.5f));  // round(x / ln2), |n| <= 126
   const float nf = static_cast<float>(n);
   const float r = (nf * 0.693145752f - xc) + nf * 1.42860677e-06f;  // n ln2 - x, ln2 split hi + lo
   float p = 1.0f / 5040;
@@ -62,14 +64,14 @@ inline float exp_neg_float(float x) {
   p = p * r + 0.5f;
   p = p * r + 1.0f;
   p = p * r + 1.0f;
-  const int bits = (127 - n) << 23;  // 2^-n, n <= 126
+  const int bits = (127 - n) << 23;  // 2^-n
   float scale;
   std::memcpy(&scale, &bits, sizeof scale);
   const float keep = x < big ? 1.0f : 0.0f;
   return p * scale * keep;
 }
 
-// 1 - e^{-x} for float x >= 0: its Taylor polynomial below 1/4 (no cancellation;
+// 1 - e^{-x} for float x: its Taylor polynomial for |x| < 1/4 (no cancellation;
 // truncation < 1e-9 relative), else 1 - e^{-x} (cancellation at most a factor 3.5).
 inline float one_minus_exp_neg_float(float x) {
   float p = -1.0f / 40320;
@@ -81,7 +83,7 @@ inline float one_minus_exp_neg_float(float x) {
   p = p * x - 0.5f;
   p = p * x + 1.0f;
   const float small = p * x, large = 1.0f - exp_neg_float(x);
-  return x < 0.25f ? small : large;
+  return (x < 0.25f && x > -0.25f) ? small : large;
 }
 
 // Per interval of one ray (n intervals): T = exp(-before) with `before` the exclusive

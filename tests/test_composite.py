@@ -1,4 +1,6 @@
 """The fused compositing op (``torch.ops.torchvol.composite_rays``) against its torch twin."""
+import math
+
 import pytest
 import torch
 
@@ -120,6 +122,31 @@ def test_float32_long_rays_against_float64():
     single = composite_rays(*(x.float() for x in (density, length, midpoint)), offsets, emission.float())
     for a, b in zip(single, reference):
         torch.testing.assert_close(a.double(), b, rtol=2e-5, atol=0)
+
+
+@needs_extension
+def test_float32_exponentials_across_their_range():
+    """One interval per ray with tau from -80 (negative densities of an unvalidated grid)
+    to 1e4: emitted = -expm1(-tau) / sigma in color mode, as std::exp has it (float64)."""
+    tau = torch.cat([-torch.logspace(-6, math.log10(80), 200), torch.zeros(1), torch.logspace(-9, 4, 400)])
+    tau = tau.to(torch.float64)
+    length = torch.ones_like(tau)
+    offsets = torch.arange(len(tau) + 1)
+    emission = torch.ones(len(tau), 1, dtype=torch.float64)
+    ref = composite_rays_torch(tau, length, length * 0.5, offsets, emission, "color")
+    single = composite_rays(tau.float(), length.float(), (length * 0.5).float(), offsets, emission.float(), "color")
+    torch.testing.assert_close(single[0].double(), ref[0], rtol=3e-7, atol=1e-30)
+    torch.testing.assert_close(single[2].double(), ref[2], rtol=3e-7, atol=1e-30)
+    # A second interval sees T = exp(-tau) of the first.
+    pair = torch.stack([tau, torch.full_like(tau, 0.5)], dim=1).reshape(-1)
+    offsets2 = torch.arange(len(tau) + 1) * 2
+    ones = torch.ones_like(pair)
+    ref2 = composite_rays_torch(pair, ones, ones, offsets2, ones[:, None], "color")[0]
+    got2 = composite_rays(pair.float(), ones.float(), ones.float(), offsets2, ones[:, None].float(), "color")[0]
+    finite = ref2.abs() < 1e37  # float32 clamps e^-tau at tau = -87 (std::exp overflows at -88.7)
+    scale = 1.0 + torch.exp(-tau)  # the size of the two terms (they cancel for tau < 0)
+    error = (got2.double()[:, 0] - ref2[:, 0]).abs() / scale
+    assert float(error[finite[:, 0]].max()) < 1e-6
 
 
 def test_thin_media_and_empty_rays_stay_finite():
