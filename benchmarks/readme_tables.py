@@ -1,0 +1,88 @@
+"""Copy the benchmark tables from benchmarks/results/*.md into README.md's Benchmarks section.
+
+Run from the repository root after the three benchmarks (all at one git commit, which it checks):
+``python benchmarks/readme_tables.py``. The prose around the tables is written here.
+"""
+import re
+readme = open('README.md').read()
+q = open('benchmarks/results/quadrature.md').read()
+t = open('benchmarks/results/tracking.md').read()
+s = open('benchmarks/results/scattering.md').read()
+commit = re.search(r"git ([0-9a-f]{7})", t).group(1)
+assert commit == re.search(r"git ([0-9a-f]{7})", q).group(1) == re.search(r"git ([0-9a-f]{7})", s).group(1)
+
+def table_after(text, marker):
+    lines = text[text.index(marker):].splitlines()
+    out, started = [], False
+    for line in lines[1:]:
+        if line.startswith('|'):
+            out.append(line); started = True
+        elif started:
+            break
+    return "\n".join(out)
+
+quad_table = table_after(q, '- total benchmark wall time')
+order_table = table_after(q, 'Observed convergence order')
+sparse = table_after(t, '### sparse')
+dense = table_after(t, '### dense')
+goals = t[t.index('**Goals**'):].split('\n## ')[0].strip()
+summary = s[s.index('## Summary'):].split('\n## ')[0].replace('## Summary', '').strip()
+est = table_after(t, '## 3. Transmittance estimators')
+dense_build = re.findall(r"build: ([0-9.]+) \(", t)[1]
+start = readme.index('## Benchmarks')
+end = readme.index('## Layout')
+new = f'''## Benchmarks
+
+Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), all at
+git {commit}; each script prints its table and writes it, with plots, to `benchmarks/results/`
+(where the scene, the reference and the timing protocol are spelled out). Times are medians of
+rounds over all configurations; speed-ups are ratios within one run. Reproduce with
+`.venv/bin/python benchmarks/bench_quadrature.py` (or `bench_tracking.py`, `bench_scattering.py`;
+about two minutes each).
+
+**Quadrature: time against error** (`bench_quadrature.py`; 128³ heterogeneous density + 3-channel
+emission, 256×256 rays, float32, error against a float64 reference at step 2/4096; early
+termination off):
+
+{quad_table}
+
+Measured convergence order (radiance, transmittance in brackets):
+
+{order_table}
+
+**Empty-space skipping and early termination** (`bench_tracking.py`; 128³ grids, 256×256 rays,
+step 2/256; differences against the full march; *walk* is the interval placement alone):
+
+Sparse scene (2.3 % of coarse cells occupied):
+
+{sparse}
+
+Dense scene (every cell occupied, no ray dark enough to stop):
+
+{dense}
+
+{goals}
+
+On the dense scene every configuration does the full march's work plus a fixed cost: the
+MajorantGrid build ({dense_build} ms) and, with early termination on, the search for where rays
+stop (about 3 ms for these 65536 rays): 2–4 % of a forward pass that now takes under 200 ms, so
+the strict "never slower" goal is not met (see the issue note).
+
+Transmittance estimators on a 64³ medium, 4096 rays (RMSE against float64 quadrature at step 2/8192):
+
+{est}
+
+**Single scattering: time to 1 % RMSE** (`bench_scattering.py`; 64³ lumpy medium, albedo 0.8,
+HG g = 0.5; rays from Mitsuba's sensor; *plain* = one marched shadow ray per camera sample, no
+skipping, no early termination, no caching; Mitsuba 3 `scalar_rgb` `volpath` max_depth=2, its time
+to 1 % extrapolated from its measured noise ∝ 1/√spp):
+
+{summary}
+
+The goal of reaching 1 % RMSE 10× sooner than the plain march is not met: the camera march
+alone, which any shadow method must pay, is already a large part of torchvol's time at 1 % (the
+"ceiling" above is the plain march's time over it); see the issue note.
+
+'''
+open('README.md', 'w').write(readme[:start] + new + readme[end:])
+print("README benchmarks from", commit)
