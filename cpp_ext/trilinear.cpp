@@ -6,9 +6,9 @@
 // trilinear blend of its 8 neighbours. torch.nn.functional.grid_sample with
 // padding_mode="border" is the same map (torchvol/ops.py, trilinear_torch).
 // The volume is read with its strides where it is a dense permutation (a channels-first
-// grid seen channels-last), so no copy is needed. Forward and backward are parallel
-// over points; the volume gradient is
-// accumulated in one buffer per thread chunk where memory allows, then summed.
+// grid seen channels-last), so no copy is needed. The forward and the points' gradient
+// are parallel over points; the volume gradient over slabs of z (each task scatters
+// the corners in its slab), deterministic whatever the thread count.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -138,76 +138,92 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
               ", ", C, "), got ", g.sizes());
   // Gradients not asked for come back empty (numel 0).
   auto grad_volume = volume_grad ? at::zeros_like(v) : at::empty({0}, v.options());
-  auto grad_points = points_grad ? at::zeros_like(p) : at::empty({0}, p.options());
+  auto grad_points = points_grad ? at::empty_like(p) : at::empty({0}, p.options());
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "trilinear_backward", [&] {
     const scalar_t* gp = g.const_data_ptr<scalar_t>();
     const scalar_t* vp = v.const_data_ptr<scalar_t>();
     const scalar_t* pp = p.const_data_ptr<scalar_t>();
     const scalar_t* op = o.const_data_ptr<scalar_t>();
     const scalar_t* sp = s.const_data_ptr<scalar_t>();
-    const int64_t size = v.numel();
-    // Chunks of points, each scattering into its own buffer (chunk 0 into grad_volume),
-    // as many as memory allows (the buffers are summed in order: deterministic for a
-    // given thread count).
-    int64_t n_chunks = points_grad && !volume_grad ? at::get_num_threads() : 1;
     if (volume_grad) {
-      const int64_t budget = int64_t(1) << 27;  // bytes of extra buffers
-      n_chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(),
-                                                        budget / std::max<int64_t>(1, size * sizeof(scalar_t)) + 1));
-    }
-    n_chunks = std::max<int64_t>(1, std::min<int64_t>(n_chunks, (P + 2047) / 2048));
-    std::vector<std::vector<scalar_t>> extra(volume_grad ? n_chunks - 1 : 0);
-    const int64_t per_chunk = (P + n_chunks - 1) / n_chunks;
-    at::parallel_for(0, n_chunks, 1, [&](int64_t begin, int64_t end) {
-      for (int64_t chunk = begin; chunk < end; ++chunk) {
-        scalar_t* gv = nullptr;
-        if (volume_grad) {
-          if (chunk == 0) {
-            gv = grad_volume.mutable_data_ptr<scalar_t>();
-          } else {
-            extra[chunk - 1].assign(size, scalar_t(0));
-            gv = extra[chunk - 1].data();
+      // The volume is cut into slabs along z, one task each; every task reads all points
+      // and scatters only the corners in its slab: no per-thread copies of the volume
+      // to zero and sum, and each cell's sum runs over the points in order, so the
+      // result does not depend on the thread count. The cuts balance the points' z
+      // (from a sample of them).
+      scalar_t* gv = grad_volume.mutable_data_ptr<scalar_t>();
+      const int64_t n_slabs = std::max<int64_t>(1, std::min<int64_t>({at::get_num_threads(), D, (P + 4095) / 4096}));
+      std::vector<int64_t> cuts(n_slabs + 1, 0);
+      cuts[n_slabs] = D;
+      if (n_slabs > 1) {
+        std::vector<int64_t> histogram(D, 0);
+        const int64_t stride = std::max<int64_t>(1, P / 65536);
+        int64_t sampled = 0;
+        for (int64_t i = 0; i < P; i += stride, ++sampled) ++histogram[corner(pp[3 * i + 2], op[2], sp[2], D).i0];
+        int64_t running = 0, slab = 1;
+        for (int64_t z = 0; z < D && slab < n_slabs; ++z) {
+          running += histogram[z];
+          while (slab < n_slabs && running * n_slabs >= slab * sampled) cuts[slab++] = z + 1;
+        }
+        for (; slab < n_slabs; ++slab) cuts[slab] = D;
+      }
+      at::parallel_for(0, n_slabs, 1, [&](int64_t begin, int64_t end) {
+        for (int64_t slab = begin; slab < end; ++slab) {
+          const int64_t z_lo = cuts[slab], z_hi = cuts[slab + 1];
+          if (z_lo >= z_hi) continue;
+          const bool whole = z_lo == 0 && z_hi == D;  // one slab: every corner is in it
+          for (int64_t i = 0; i < P; ++i) {
+            const auto l = [&] {
+              return locate(pp + 3 * i, op, sp, D, H, W, st);
+            };
+            const scalar_t* gi = gp + i * C;
+            if (whole) {
+              const auto all = l();
+              for (int k = 0; k < 8; ++k)
+                for (int64_t c = 0; c < C; ++c) gv[all.index[k] + c * st.c] += all.weight[k] * gi[c];
+              continue;
+            }
+            const auto cz = corner(pp[3 * i + 2], op[2], sp[2], D);
+            if (cz.i1 < z_lo || cz.i0 >= z_hi) continue;  // no corner in this slab
+            const auto some = l();
+            for (int a = 0; a < 2; ++a) {
+              const int64_t z = a == 0 ? cz.i0 : cz.i1;
+              if (z < z_lo || z >= z_hi) continue;
+              for (int k = 4 * a; k < 4 * a + 4; ++k)
+                for (int64_t c = 0; c < C; ++c) gv[some.index[k] + c * st.c] += some.weight[k] * gi[c];
+            }
           }
         }
-        scalar_t* gpt = points_grad ? grad_points.mutable_data_ptr<scalar_t>() : nullptr;
-        for (int64_t i = chunk * per_chunk; i < std::min(P, (chunk + 1) * per_chunk); ++i) {
+      });
+    }
+    if (points_grad) {
+      scalar_t* gpt = grad_points.mutable_data_ptr<scalar_t>();
+      at::parallel_for(0, P, 2048, [&](int64_t begin, int64_t end) {
+        for (int64_t i = begin; i < end; ++i) {
           const auto l = locate(pp + 3 * i, op, sp, D, H, W, st);
           const scalar_t* gi = gp + i * C;
-          if (gv) {
-            for (int k = 0; k < 8; ++k)
-              for (int64_t c = 0; c < C; ++c) gv[l.index[k] + c * st.c] += l.weight[k] * gi[c];
+          // d value / d t per axis: differences of the corner values along that axis,
+          // blended over the other two; times d t / d p (0 where clamped).
+          const scalar_t tx = l.x.t, ty = l.y.t, tz = l.z.t;
+          scalar_t dx = 0, dy = 0, dz = 0;
+          for (int64_t c = 0; c < C; ++c) {
+            const scalar_t* q = vp + c * st.c;
+            const scalar_t v000 = q[l.index[0]], v001 = q[l.index[1]], v010 = q[l.index[2]], v011 = q[l.index[3]];
+            const scalar_t v100 = q[l.index[4]], v101 = q[l.index[5]], v110 = q[l.index[6]], v111 = q[l.index[7]];
+            const scalar_t gx = ((1 - tz) * ((1 - ty) * (v001 - v000) + ty * (v011 - v010)) +
+                                 tz * ((1 - ty) * (v101 - v100) + ty * (v111 - v110)));
+            const scalar_t gy = ((1 - tz) * ((1 - tx) * (v010 - v000) + tx * (v011 - v001)) +
+                                 tz * ((1 - tx) * (v110 - v100) + tx * (v111 - v101)));
+            const scalar_t gz = ((1 - ty) * ((1 - tx) * (v100 - v000) + tx * (v101 - v001)) +
+                                 ty * ((1 - tx) * (v110 - v010) + tx * (v111 - v011)));
+            dx += gi[c] * gx;
+            dy += gi[c] * gy;
+            dz += gi[c] * gz;
           }
-          if (gpt) {
-            // d value / d t per axis: differences of the corner values along that axis,
-            // blended over the other two; times d t / d p (0 where clamped).
-            const scalar_t tx = l.x.t, ty = l.y.t, tz = l.z.t;
-            scalar_t dx = 0, dy = 0, dz = 0;
-            for (int64_t c = 0; c < C; ++c) {
-              const scalar_t* q = vp + c * st.c;
-              const scalar_t v000 = q[l.index[0]], v001 = q[l.index[1]], v010 = q[l.index[2]], v011 = q[l.index[3]];
-              const scalar_t v100 = q[l.index[4]], v101 = q[l.index[5]], v110 = q[l.index[6]], v111 = q[l.index[7]];
-              const scalar_t gx = ((1 - tz) * ((1 - ty) * (v001 - v000) + ty * (v011 - v010)) +
-                                   tz * ((1 - ty) * (v101 - v100) + ty * (v111 - v110)));
-              const scalar_t gy = ((1 - tz) * ((1 - tx) * (v010 - v000) + tx * (v011 - v001)) +
-                                   tz * ((1 - tx) * (v110 - v100) + tx * (v111 - v101)));
-              const scalar_t gz = ((1 - ty) * ((1 - tx) * (v100 - v000) + tx * (v101 - v001)) +
-                                   ty * ((1 - tx) * (v110 - v010) + tx * (v111 - v011)));
-              dx += gi[c] * gx;
-              dy += gi[c] * gy;
-              dz += gi[c] * gz;
-            }
-            gpt[3 * i] = dx * l.x.didp;
-            gpt[3 * i + 1] = dy * l.y.didp;
-            gpt[3 * i + 2] = dz * l.z.didp;
-          }
+          gpt[3 * i] = dx * l.x.didp;
+          gpt[3 * i + 1] = dy * l.y.didp;
+          gpt[3 * i + 2] = dz * l.z.didp;
         }
-      }
-    });
-    if (volume_grad && !extra.empty()) {
-      scalar_t* gv = grad_volume.mutable_data_ptr<scalar_t>();
-      at::parallel_for(0, size, 1 << 14, [&](int64_t begin, int64_t end) {
-        for (const auto& buffer : extra)
-          for (int64_t j = begin; j < end; ++j) gv[j] += buffer[j];
       });
     }
   });

@@ -386,6 +386,31 @@ def test_trilinear_cpp_matches_grid_sample_twin_values_and_gradients(dtype, shap
 
 
 @needs_extension
+def test_trilinear_volume_gradient_by_slabs_matches_twin_and_is_thread_independent():
+    """Many points: the volume gradient is scattered by z-slabs, one task each (points
+    crossing slab cuts, clamped ones and points bunched in z included): equal to the
+    grid_sample twin's, and bitwise the same on 1 and 2 threads."""
+    g = torch.Generator().manual_seed(4)
+    volume = torch.rand(9, 6, 7, 2, generator=g, dtype=torch.float64)
+    points = torch.rand(30000, 3, generator=g, dtype=torch.float64) * 1.4 - 0.2
+    points[:10000, 2] = points[:10000, 2] * 0.1 + 0.6  # most points in a few z cells
+    origin, scale = torch.zeros(3, dtype=torch.float64), torch.tensor([6.0, 5.0, 8.0], dtype=torch.float64)
+    grad = torch.rand(30000, 2, generator=g, dtype=torch.float64)
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            results.append(torch.ops.torchvol.trilinear_backward(grad, volume, points, origin, scale, True, True))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+    leaf = volume.clone().requires_grad_()
+    (trilinear_torch(leaf, points, origin, scale) * grad).sum().backward()
+    torch.testing.assert_close(results[1][0], leaf.grad, rtol=1e-12, atol=1e-12)
+
+
+@needs_extension
 def test_trilinear_reads_channels_first_grids_in_place():
     """A (C, D, H, W) grid permuted to (D, H, W, C) is read with its strides: same values
     and gradients as a contiguous copy, the volume gradient in the volume's layout."""
