@@ -94,7 +94,8 @@ template <typename scalar_t>
 struct RayTerms {
   std::vector<scalar_t> tau, before, T, alpha;
 
-  void compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
+  // Fills the per-interval terms; returns the ray's optical depth (the scan's total).
+  double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
     tau.resize(n);
     before.resize(n);
     T.resize(n);
@@ -106,6 +107,7 @@ struct RayTerms {
       running += static_cast<double>(tau[j]);
     }
     exponentials(n);
+    return running;
   }
 
  private:
@@ -198,9 +200,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];
         TORCH_CHECK(first <= last, "composite_rays: offsets must be non-decreasing");
-        terms.compute(s + first * ds, ds, d + first, last - first);
+        const double optical = terms.compute(s + first * ds, ds, d + first, last - first);
         std::fill(acc, acc + C, 0.0);
-        double before = 0.0, depth_sum = 0.0;
+        double depth_sum = 0.0;
         for (int64_t k = first; k < last; ++k) {
           const int64_t j = k - first;
           const double dk = d[k], tau = terms.tau[j];
@@ -211,10 +213,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
             for (int64_t c = 0; c < C; ++c) acc[c] += f * static_cast<double>(ek[c * es1]);
           }
           depth_sum += w * static_cast<double>(mid[k]);
-          before += tau;
         }
         for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
-        out_tau[r] = static_cast<scalar_t>(before);
+        out_tau[r] = static_cast<scalar_t>(optical);
         out_depth[r] = static_cast<scalar_t>(depth_sum);
       }
     });

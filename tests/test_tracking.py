@@ -165,7 +165,7 @@ def test_sparse_scene_places_far_fewer_samples():
     rays = hard_rays(torch.float32)
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
     tracker = tv.MajorantGrid(grid)
-    occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
+    occupancy, minorant = tracker.pooled("occupancy", 0.01, 1e-4), tracker.pooled("minorant", 0.01, 1e-4)
     args = (rays.origins, rays.directions, t_near, t_far - t_near)
     kept = occupied_intervals(*args, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4, math.inf)[0]
     everything = torch.ceil((t_far - t_near) / 0.01).sum()
@@ -198,7 +198,7 @@ def opaque_cube_walk_args(dtype=torch.float32):
     rays = hard_rays(dtype, n=200)
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
     tracker = tv.MajorantGrid(grid)
-    occupancy, minorant = tracker.interval_lookup(0.01, 1e-4, True)
+    occupancy, minorant = tracker.pooled("occupancy", 0.01, 1e-4), tracker.pooled("minorant", 0.01, 1e-4)
     ray_args = (rays.origins, rays.directions, t_near, t_far - t_near)
     return grid, tracker, ray_args, (*ray_args, occupancy, minorant, tracker.lo, 1 / tracker.cell, 0.01, 1e-4)
 
@@ -306,7 +306,7 @@ def test_occupied_intervals_cpp_matches_torch_twin(dtype, step, stop):
         t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
         tracker = tv.MajorantGrid(grid, cell_size=5)
         margin = 1e-3 * float(tracker.cell.min())
-        occupancy, minorant = tracker.interval_lookup(step, margin, True)
+        occupancy, minorant = tracker.pooled("occupancy", step, margin), tracker.pooled("minorant", step, margin)
         args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo,
                 1 / tracker.cell)
         got = torch.ops.torchvol.occupied_intervals(*args, step, margin, stop)
@@ -344,7 +344,7 @@ def test_occupied_intervals_opcheck():
     rays = hard_rays(torch.float64, n=50)
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
     tracker = tv.MajorantGrid(grid)
-    occupancy, minorant = tracker.interval_lookup(0.05, 1e-4, True)
+    occupancy, minorant = tracker.pooled("occupancy", 0.05, 1e-4), tracker.pooled("minorant", 0.05, 1e-4)
     args = (rays.origins, rays.directions, t_near, t_far - t_near, occupancy, minorant, tracker.lo, 1 / tracker.cell,
             0.05, 1e-4, 3.0)
     torch.library.opcheck(torch.ops.torchvol.occupied_intervals.default, args,

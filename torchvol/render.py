@@ -16,6 +16,7 @@ point (background plus emission), and the transmittance error at most
 Samples are processed in chunks of at most ``max_samples`` field lookups, so
 batches larger than memory allows at once work.
 """
+import functools
 import inspect
 import math
 from typing import Callable, NamedTuple, Optional, Sequence, Tuple, Union
@@ -143,6 +144,13 @@ SKIP_GROUP_CELLS = 4
 STOP_SEARCH_BLOCK_CELLS = 2
 
 
+@functools.lru_cache(maxsize=None)
+def _sampler_takes_expected_points(grid_type: type) -> bool:
+    """Whether ``grid_type.sampler`` accepts the ``expected_points`` hint (DenseGrid's does; a
+    subclass may override it with the older ``sampler(emission)``); once per class."""
+    return "expected_points" in inspect.signature(grid_type.sampler).parameters
+
+
 def place_intervals(
     grid,
     origins: Tensor,
@@ -253,7 +261,7 @@ def integrate_rays(
     nodes_per_interval = 2 if quadrature == "trapezoid" else 1
     offsets_host = offsets.cpu()
     expected = int(offsets_host[-1]) * nodes_per_interval
-    if isinstance(grid, DenseGrid) and "expected_points" in inspect.signature(grid.sampler).parameters:
+    if isinstance(grid, DenseGrid) and _sampler_takes_expected_points(type(grid)):
         sample = grid.sampler(emission=emission, expected_points=expected)  # it picks the layout for this many
     else:  # duck-typed fields, or subclasses with their own sampler(emission)
         sample = grid.sampler(emission=emission)
@@ -279,8 +287,8 @@ def integrate_rays(
         points = ray_points(o + t0[:, None] * d, d, chunk_offsets, intervals.nodes, rays).reshape(-1, 3)
         density, emission_values = sample(points)
         if scatter is not None:
-            nodes = intervals.nodes.shape[1]
-            scattered = scatter(points, d, rays if nodes == 1 else rays.repeat_interleave(nodes))
+            ray_of_point = rays if nodes_per_interval == 1 else rays.repeat_interleave(nodes_per_interval)
+            scattered = scatter(points, d, ray_of_point)
             scattered = scattered if emission_mode == "color" else density[:, None] * scattered
             emission_values = scattered if emission_values is None else emission_values + scattered
         density = interval_means(density.reshape(intervals.nodes.shape))

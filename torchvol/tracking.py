@@ -14,7 +14,6 @@ The grids are derived state: :meth:`MajorantGrid.update` rebuilds them in place
 :meth:`MajorantGrid.maybe_update` every step and have it rebuild every N steps.
 """
 import math
-from typing import Tuple
 
 import torch
 from torch import Tensor
@@ -131,23 +130,11 @@ class MajorantGrid:
                 f"got a grid of resolution {tuple(grid.density.shape)} with corner {grid.bounds[0].tolist()}"
             )
 
-    def interval_lookup(self, step: float, margin: float, skip_empty: bool) -> Tuple[Tensor, Tensor]:
-        """Occupancy and minorant pooled over the cells an interval of ``step`` can touch.
-
-        An interval shorter than a coarse cell spans at most 2 cells per axis, so
-        the windows are 2 wide; longer steps widen them. With ``skip_empty`` False
-        every cell counts as occupied (only early termination acts). The pooled
-        grids are cached (see :meth:`pooled`).
-        """
-        if skip_empty:
-            occupancy = self.pooled("occupancy", step, margin)
-        else:
-            occupancy = torch.ones_like(self.occupancy)
-        return occupancy, self.pooled("minorant", step, margin)
-
     def pooled(self, what: str, step: float, margin: float) -> Tensor:
-        """``"occupancy"`` (any) or ``"minorant"`` (min) over each interval window (see
-        :meth:`interval_lookup`), cached while that grid is unchanged."""
+        """``"occupancy"`` (any) or ``"minorant"`` (min) over the cells an interval of
+        ``step`` (end points widened by ``margin``) can touch, cached while that grid is
+        unchanged. An interval shorter than a coarse cell spans at most 2 cells per axis,
+        so the windows are 2 wide; longer steps widen them."""
         span = self._span(step, margin)
         if what not in ("occupancy", "minorant"):
             raise ValueError(f"what must be 'occupancy' or 'minorant', got {what!r}")
