@@ -19,6 +19,7 @@
 #include <tuple>
 #include <vector>
 
+#include "dda.h"
 #include "random.h"
 
 namespace torchvol {
@@ -41,31 +42,15 @@ struct CollisionWalk {
   // control optical depth.
   template <typename Emit>
   double walk(int64_t r, Emit&& emit) const {
-    constexpr scalar_t inf = std::numeric_limits<scalar_t>::infinity();
     const scalar_t t0 = t_near[r];
     const scalar_t length = t_far[r] - t0;
     if (!(length > scalar_t(0))) return 0.0;
-    scalar_t entry[3], dir[3], s_next[3], s_delta[3];
-    int64_t idx[3], step[3];
+    scalar_t entry[3], dir[3];
     for (int a = 0; a < 3; ++a) {
       dir[a] = directions[3 * r + a];
       entry[a] = origins[3 * r + a] + t0 * dir[a];
-      const scalar_t u = std::floor((entry[a] - lo[a]) / cell[a]);
-      idx[a] = static_cast<int64_t>(std::min(std::max(u, scalar_t(0)), scalar_t(dims[a] - 1)));
-      if (dir[a] > scalar_t(0)) {
-        s_next[a] = (lo[a] + scalar_t(idx[a] + 1) * cell[a] - entry[a]) / dir[a];
-        s_delta[a] = cell[a] / dir[a];
-        step[a] = 1;
-      } else if (dir[a] < scalar_t(0)) {
-        s_next[a] = (lo[a] + scalar_t(idx[a]) * cell[a] - entry[a]) / dir[a];
-        s_delta[a] = -cell[a] / dir[a];
-        step[a] = -1;
-      } else {
-        s_next[a] = inf;
-        s_delta[a] = inf;
-        step[a] = 0;
-      }
     }
+    CellWalk<scalar_t> cells(entry, dir, lo, cell, dims);
     const uint32_t key = ray_key(seed, static_cast<uint32_t>(r));
     uint32_t draw = 0;
     double control_depth = 0.0;
@@ -75,11 +60,9 @@ struct CollisionWalk {
     double budget = -1.0;
     scalar_t s = 0;
     while (s < length) {
-      int axis = 0;
-      if (s_next[1] < s_next[axis]) axis = 1;
-      if (s_next[2] < s_next[axis]) axis = 2;
-      const scalar_t s_exit = std::min(s_next[axis], length);
-      const int64_t flat = (idx[2] * dims[1] + idx[1]) * dims[0] + idx[0];
+      const int axis = cells.axis();
+      const scalar_t s_exit = std::min(cells.s_next[axis], length);
+      const int64_t flat = cells.flat();
       const scalar_t mu = rate[flat];
       scalar_t x = s;
       if (mu > scalar_t(0)) {
@@ -98,9 +81,7 @@ struct CollisionWalk {
       if (s_exit > s) control_depth += static_cast<double>(control[flat]) * static_cast<double>(s_exit - s);
       s = s_exit;
       // Next cell; leaving the grid ends the walk (the box is inside the grid).
-      idx[axis] += step[axis];
-      s_next[axis] += s_delta[axis];
-      if (idx[axis] < 0 || idx[axis] >= dims[axis]) break;
+      if (!cells.advance(axis)) break;
     }
     return control_depth;
   }

@@ -67,14 +67,12 @@ TORCH_LIBRARY(torchvol, m) {
       "composite_rays_backward(Tensor grad_emitted, Tensor grad_optical_depth, Tensor grad_depth, Tensor density, "
       "Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, bool color) "
       "-> (Tensor, Tensor, Tensor, Tensor)");
-  // Tentative collisions of a Poisson process with piecewise-constant rate
-  // (the majorant, per coarse cell) along each ray, by a DDA walk over the
-  // coarse grid and exponential free flights inside each cell (Woodcock /
-  // delta tracking's proposal). Counter-based random numbers keyed by
-  // (seed, ray, draw): reproducible whatever the thread count. Also integrates
-  // a piecewise-constant control density along each ray (residual ratio
-  // tracking). Returns (ray_index, t, rate_at, control_at, offsets,
-  // control_optical_depth).
+  // Whether the integral of a piecewise-constant (D, H, W) field (corner grid_lo, cell size
+  // cell) along each ray over [t_near, t_near + path_length] reaches threshold -> bool (R,);
+  // each walk ends as soon as its answer is known.
+  m.def(
+      "optical_depth_reaches(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, "
+      "Tensor bound, Tensor grid_lo, Tensor cell, float threshold) -> Tensor");
   // Max and min of a cell-centred trilinear (D, H, W) field over each coarse
   // cell of cell_size^3 fine cells (its footprint: the cell's fine values and
   // one neighbour on each side, clamped) -> (majorant, minorant), ceil(n / s) per axis.
@@ -93,6 +91,14 @@ TORCH_LIBRARY(torchvol, m) {
   m.def(
       "trilinear_backward(Tensor grad, Tensor volume, Tensor points, Tensor origin, Tensor scale, "
       "bool volume_grad, bool points_grad) -> (Tensor, Tensor)");
+  // Tentative collisions of a Poisson process with piecewise-constant rate
+  // (the majorant, per coarse cell) along each ray, by a DDA walk over the
+  // coarse grid and exponential free flights inside each cell (Woodcock /
+  // delta tracking's proposal). Counter-based random numbers keyed by
+  // (seed, ray, draw): reproducible whatever the thread count. Also integrates
+  // a piecewise-constant control density along each ray (residual ratio
+  // tracking). Returns (ray_index, t, rate_at, control_at, offsets,
+  // control_optical_depth).
   m.def(
       "sample_collisions(Tensor origins, Tensor directions, Tensor t_near, Tensor t_far, Tensor rate, "
       "Tensor control, Tensor grid_lo, Tensor cell, int seed) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");

@@ -1,4 +1,5 @@
 import math
+import sys
 
 import pytest
 import torch
@@ -21,6 +22,8 @@ from torchvol.ops import (
     segmented_sum_torch,
     window_reduce_torch,
 )
+
+from torchvol.tracking import footprint_max
 
 from conftest import random_rays
 
@@ -231,6 +234,81 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     # A prefix of each ray's march, in order.
     first = offsets[:-1][ray_index]
     assert torch.equal(interval_index, torch.arange(len(ray_index)) - first)
+
+
+def test_optical_depth_bound_walk_is_exact_and_bounds_the_optical_depth(dtype):
+    # The twin integrates the piecewise-constant field exactly per cell: on a constant field it is
+    # value * path length; with the density's footprint maximum per block, it bounds the optical depth.
+    from torchvol.ops import optical_depth_reaches, optical_depth_reaches_torch, sample_collisions_torch
+
+    grid = dense_grid(torch.float64)
+    rays = hard_rays(torch.float64, n=400)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    length = (t_far - t_near).clamp_min(0)
+    for block in (1, 3, 8, 24):
+        bound = footprint_max(grid.density, block)
+        cell = grid.cell_size * block
+        walk = sample_collisions_torch(rays.origins, rays.directions, t_near, t_far, torch.zeros_like(bound), bound,
+                                       grid.bounds[0], cell, 0)
+        exact = tv.render(grid, rays, 0.002, skip_empty=False, stop_transmittance=0).optical_depth
+        assert bool((walk.control_optical_depth >= exact * (1 - 1e-9)).all()), block
+        for threshold in (0.0, 0.5, float(exact[exact > 0].median()), float(exact.max()) * 1.2):
+            args = [t.to(dtype) for t in (rays.origins, rays.directions, t_near, length, bound, grid.bounds[0], cell)]
+            twin = optical_depth_reaches_torch(*args, threshold)
+            assert torch.equal(twin, walk.control_optical_depth.to(dtype) >= threshold)
+            assert torch.equal(optical_depth_reaches(*args, threshold), twin), (block, threshold)
+    constant = torch.full((2, 3, 4), 2.5, dtype=torch.float64)
+    cell = (grid.bounds[1] - grid.bounds[0]) / torch.tensor([4.0, 3.0, 2.0], dtype=torch.float64)
+    walk = sample_collisions_torch(rays.origins, rays.directions, t_near, t_far, torch.zeros_like(constant), constant,
+                                   grid.bounds[0], cell, 0)
+    torch.testing.assert_close(walk.control_optical_depth, 2.5 * length, rtol=1e-12, atol=1e-12)
+
+
+@needs_extension
+def test_optical_depth_reaches_opcheck():
+    rays = hard_rays(torch.float64, n=60)
+    bounds = torch.tensor(BOUNDS, dtype=torch.float64)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, bounds)
+    bound = torch.rand(3, 4, 5, dtype=torch.float64) * 3
+    cell = torch.tensor([0.4, 0.5, 2 / 3], dtype=torch.float64)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near, bound, bounds[0], cell, 2.0)
+    torch.library.opcheck(torch.ops.torchvol.optical_depth_reaches.default, args,
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    with pytest.raises(RuntimeError, match="bound must be a non-empty"):
+        torch.ops.torchvol.optical_depth_reaches(*args[:4], bound[0], *args[5:])
+
+
+@pytest.mark.parametrize("majorant", [False, True], ids=["built", "given"])
+def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant):
+    # Density > 0 everywhere and every ray's optical depth far below the stop: render marches
+    # every step without building a majorant grid (or searching with the one it is given), and
+    # the answer is the full march's; so does skipping alone. A thick medium still stops.
+    from torchvol.render import place_intervals
+
+    render_module = sys.modules["torchvol.render"]
+    rays = hard_rays(torch.float64, n=300)
+    thin = tv.DenseGrid(dense_grid(torch.float64).density * 0.2, BOUNDS)  # optical depths < 6, stop at 11.5
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, thin.bounds)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near, 0.01)
+    full = place_intervals(thin, *args, False, 0.0, None)
+    tracker = tv.MajorantGrid(thin) if majorant else None
+    calls = []
+    real = render_module.occupied_intervals
+    monkeypatch.setattr(render_module, "occupied_intervals", lambda *a, **k: calls.append(k) or real(*a, **k))
+    if not majorant:
+        monkeypatch.setattr(render_module, "MajorantGrid", None)  # building one would fail
+    for skip_empty, stop in ((True, 1e-5), (False, 1e-5), (True, 0.0)):
+        calls.clear()
+        placed = place_intervals(thin, *args, skip_empty, stop, tracker)
+        assert all(torch.equal(a, b) for a, b in zip(placed, full))
+        assert calls == [{}]  # one walk, the full march's (no lookup_every: no stop search)
+    monkeypatch.undo()
+    thick = tv.DenseGrid(thin.density * 40, BOUNDS)
+    stopped = place_intervals(thick, *args, True, 1e-5, tv.MajorantGrid(thick) if majorant else None)
+    assert stopped[0].numel() < 0.7 * full[0].numel()
+    torch.testing.assert_close(tv.render(thin, rays, 0.01, background=1.0).radiance,
+                               tv.render(thin, rays, 0.01, background=1.0, stop_transmittance=0).radiance,
+                               rtol=0, atol=0)
 
 
 def test_render_under_inference_mode():

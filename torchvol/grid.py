@@ -137,6 +137,12 @@ class DenseGrid(nn.Module):
         return tuple(self.density.shape)
 
     @property
+    def cell_size(self) -> Tensor:
+        """`(3,)` size of one grid cell in world units (x, y, z), detached."""
+        bounds = self.bounds.detach()
+        return (bounds[1] - bounds[0]) / bounds.new_tensor(self.density.shape[::-1])
+
+    @property
     def channels(self) -> Optional[int]:
         """C of ``emission``, or None without emission."""
         return None if self.emission is None else self.emission.shape[0]

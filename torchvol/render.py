@@ -25,8 +25,9 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
+from ._ext import has_extension
 from .grid import DenseGrid
-from .ops import occupied_intervals, ray_box_intersect, ray_points, segment_broadcast, segmented_sum
+from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches, ray_box_intersect, ray_points, segment_broadcast, segmented_sum
 from .quadrature import QUADRATURES, composite_rays, interval_geometry, interval_means
 from .rays import Rays
 from .lights import Light
@@ -143,6 +144,14 @@ SKIP_GROUP_CELLS = 4
 #: to a block of extra samples (~85 ns each) on every ray that does terminate.
 STOP_SEARCH_BLOCK_CELLS = 2
 
+#: Before searching where rays stop, render bounds each ray's optical depth from above
+#: on a grid of about this many cells along the longest axis (the density's maximum over
+#: each cell's footprint): if no ray can reach the stop, nothing can terminate early
+#: and every step is marched, without the search or (when nothing can be skipped either)
+#: a majorant grid. At 8, a 128³ grid costs ~0.5 ms to bound and ~2 ms per 65536 rays to
+#: walk (bench_tracking.py's dense scene: bounds 9.9 against the stop's 11.5; 16.0 at 4).
+STOP_CHECK_CELLS = 8
+
 
 @functools.lru_cache(maxsize=None)
 def _sampler_takes_expected_points(grid_type: type) -> bool:
@@ -172,7 +181,12 @@ def place_intervals(
     a walk in blocks of about ``STOP_SEARCH_BLOCK_CELLS`` coarse cells that finds where each ray stops
     (the minorant pooled over a block bounds each of its intervals, so the stop
     comes at or after the per-interval walk's, within the same error bound),
-    then a full march up to there.
+    then a full march up to there. Before that search (and, without a given
+    ``majorant``, before building one when the density is > 0 everywhere) each ray's
+    optical depth is bounded from above on a grid of about ``STOP_CHECK_CELLS`` cells
+    per axis: if none can reach the stop, no ray would stop and the full march is the
+    same answer, without the search. The same grid's minimum tells, without a majorant
+    grid, that the density is > 0 everywhere (nothing to skip).
     """
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = grid.bounds.detach()
@@ -184,10 +198,32 @@ def place_intervals(
             1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf,
         )
 
+    def stop_reachable(bound: Tensor, cell: Tensor) -> bool:
+        """Whether some ray's optical depth may reach the stop, with ``bound`` a majorant per cell."""
+        # (The threshold lowered by a margin for the walk's rounding.)
+        threshold = stop_optical_depth / (1.0 + 1e-4)
+        if not (has_extension() and origins.device.type == "cpu"):
+            # The torch twin's lockstep walk costs more than the search it could save: only
+            # the global maximum is checked (either way the answer is the same; this picks the path).
+            return path_length.numel() > 0 and float(path_length.max()) * float(bound.max()) >= threshold
+        reaches = optical_depth_reaches(origins, directions, t_near, path_length, bound, bounds[0], cell, threshold)
+        return bool(reaches.any())
+
     no_bounds = majorant is None and not isinstance(grid, DenseGrid)
     if no_bounds or (not skip_empty and stop_optical_depth == math.inf):
         return full_march(path_length)
+    checked = False  # whether stop_reachable has answered True
     if majorant is None:
+        # Before building a majorant grid, bounds on a much coarser one: if nothing can be
+        # skipped (density > 0 everywhere, or skipping off) and no ray can stop, the full
+        # march is the answer.
+        density = grid.density.detach()
+        block = max(1, -(-max(density.shape) // STOP_CHECK_CELLS))
+        bound, floor = footprint_bounds(density, block)
+        if not skip_empty or float(floor.min()) > 0:
+            if stop_optical_depth == math.inf or not stop_reachable(bound, grid.cell_size * block):
+                return full_march(path_length)
+            checked = True
         majorant = MajorantGrid(grid)
     else:
         majorant.check_compatible(grid)
@@ -201,7 +237,7 @@ def place_intervals(
         if majorant.threshold == 0 and majorant.pooled_occupied_fraction(step, margin) > 1.0 - SKIP_MIN_EMPTY_FRACTION:
             occupancy = None  # too little to skip: the walk would cost more than it saves
     if occupancy is None:  # nothing (worth) skipping
-        if stop_optical_depth == math.inf:
+        if stop_optical_depth == math.inf or (not checked and not stop_reachable(*majorant.coarse_majorant(STOP_CHECK_CELLS))):
             return full_march(path_length)
         per_block = max(1, int(STOP_SEARCH_BLOCK_CELLS * float(majorant.cell.min()) // step))
         block = per_block * step

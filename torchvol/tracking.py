@@ -14,6 +14,7 @@ The grids are derived state: :meth:`MajorantGrid.update` rebuilds them in place
 :meth:`MajorantGrid.maybe_update` every step and have it rebuild every N steps.
 """
 import math
+from typing import Tuple
 
 import torch
 from torch import Tensor
@@ -90,10 +91,8 @@ class MajorantGrid:
         self.occupancy = occupied
         self.all_occupied = all_occupied  # nothing to skip anywhere
         self._pooled = {}  # interval-window poolings of these grids, by (what, span)
-        bounds = grid.bounds.detach()
-        fine_cell = (bounds[1] - bounds[0]) / torch.tensor(density.shape[::-1], dtype=bounds.dtype, device=bounds.device)
-        self.lo = bounds[0].clone()
-        self.cell = fine_cell * self.cell_size
+        self.lo = grid.bounds.detach()[0].clone()
+        self.cell = grid.cell_size * self.cell_size
         self.resolution = tuple(density.shape)
         return self
 
@@ -163,6 +162,20 @@ class MajorantGrid:
             cached = (base, window_reduce(base, key[2], True))
             self._pooled[key] = cached
         return cached[1]
+
+    def coarse_majorant(self, cells: int) -> Tuple[Tensor, Tensor]:
+        """The majorant over blocks of ``k = ceil(max(Dc, Hc, Wc) / cells)`` coarse cells per axis
+        (about ``cells`` blocks along the longest axis) and the block size `(3,)` in world units,
+        cached while the majorant is unchanged. Each block's value is the density's maximum
+        over the block's footprint, as :func:`footprint_max` at ``k * cell_size`` would give."""
+        k = max(1, -(-max(self.majorant.shape) // cells))
+        key = ("coarse", k)
+        cached = self._pooled.get(key)
+        if cached is None or cached[0] is not self.majorant:  # rebuilt with the majorant
+            blocks = window_reduce(self.majorant, k - 1, True)[::k, ::k, ::k].contiguous()
+            cached = (self.majorant, blocks, self.cell * k)
+            self._pooled[key] = cached
+        return cached[1], cached[2]
 
     def _span(self, step: float, margin: float) -> int:
         """Coarse cells past its first that an interval of ``step`` (widened by ``margin``) can reach."""
