@@ -7,6 +7,8 @@
 // reading a (outer, n, inner) block and writing (outer, n_coarse, inner), both
 // bounds at once, in parallel over the outer x coarse rows.
 //
+// Bool grids (occupied_voxels' masks) pool the same way: max is any, min is all.
+//
 // window_reduce pools such coarse grids once more, over the cells an interval of
 // the march can touch: out[i] = max (or min) of in[i .. i + span] per axis
 // (truncated at the end), separable in the same way; bool grids take the max (any).
@@ -79,7 +81,7 @@ std::tuple<at::Tensor, at::Tensor> footprint_bounds_cpu(const at::Tensor& volume
     dims[axis] = n_coarse;
     auto next_max = at::empty({dims[0], dims[1], dims[2]}, v.options());
     auto next_min = at::empty({dims[0], dims[1], dims[2]}, v.options());
-    AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "footprint_bounds", [&] {
+    AT_DISPATCH_FLOATING_TYPES_AND(at::kBool, v.scalar_type(), "footprint_bounds", [&] {
       pool_axis<scalar_t>(cur_max.const_data_ptr<scalar_t>(), cur_min.const_data_ptr<scalar_t>(),
                           next_max.mutable_data_ptr<scalar_t>(), next_min.mutable_data_ptr<scalar_t>(), outer, n,
                           inner, n_coarse, s);
@@ -90,27 +92,36 @@ std::tuple<at::Tensor, at::Tensor> footprint_bounds_cpu(const at::Tensor& volume
   return {cur_max, cur_min};
 }
 
-at::Tensor abs_channel_max_cpu(const at::Tensor& floor, const at::Tensor& volume) {
-  TORCH_CHECK(volume.dim() == 4 && floor.dim() == 3 && volume.sizes().slice(1) == floor.sizes(),
-              "abs_channel_max: volume must have shape (C, D, H, W) and floor (D, H, W), got ", volume.sizes(),
-              " and ", floor.sizes());
-  TORCH_CHECK(volume.scalar_type() == floor.scalar_type(), "abs_channel_max: dtypes differ: ",
-              volume.scalar_type(), " and ", floor.scalar_type());
-  const auto v = volume.contiguous(), f = floor.contiguous();
-  auto out = at::empty_like(f);
-  const int64_t C = v.size(0), n = f.numel();
-  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "abs_channel_max", [&] {
-    const scalar_t* vp = v.const_data_ptr<scalar_t>();
-    const scalar_t* fp = f.const_data_ptr<scalar_t>();
-    scalar_t* __restrict__ op = out.mutable_data_ptr<scalar_t>();
+at::Tensor occupied_voxels_cpu(const at::Tensor& density, const at::Tensor& emission, double threshold) {
+  TORCH_CHECK(emission.dim() == 4 && density.dim() == 3 && emission.sizes().slice(1) == density.sizes(),
+              "occupied_voxels: emission must have shape (C, D, H, W) and density (D, H, W), got ",
+              emission.sizes(), " and ", density.sizes());
+  TORCH_CHECK(emission.scalar_type() == density.scalar_type(), "occupied_voxels: dtypes differ: ",
+              density.scalar_type(), " and ", emission.scalar_type());
+  const auto e = emission.contiguous(), d = density.contiguous();
+  auto out = at::empty(d.sizes(), d.options().dtype(at::kBool));
+  const int64_t C = e.size(0), n = d.numel();
+  AT_DISPATCH_FLOATING_TYPES(d.scalar_type(), "occupied_voxels", [&] {
+    const scalar_t* ep = e.const_data_ptr<scalar_t>();
+    const scalar_t* dp = d.const_data_ptr<scalar_t>();
+    const scalar_t limit = static_cast<scalar_t>(threshold);
+    bool* op = out.mutable_data_ptr<bool>();
     at::parallel_for(0, n, 1 << 15, [&](int64_t begin, int64_t end) {
-      std::copy(fp + begin, fp + end, op + begin);
-      for (int64_t c = 0; c < C; ++c) {
-        const scalar_t* __restrict__ src = vp + c * n;
-        for (int64_t i = begin; i < end; ++i) {
-          const scalar_t a = src[i] < scalar_t(0) ? -src[i] : src[i];
-          op[i] = a > op[i] ? a : op[i];
+      // Per block of cells, in a small buffer: max(density > limit, max_c |emission_c|) as
+      // values (loops over floats vectorise; byte-wise boolean ones did not), then the test.
+      constexpr int64_t block = 1024;
+      scalar_t level[block];
+      for (int64_t first = begin; first < end; first += block) {
+        const int64_t count = std::min(block, end - first);
+        for (int64_t i = 0; i < count; ++i) level[i] = dp[first + i] > limit ? scalar_t(1) : scalar_t(0);
+        for (int64_t c = 0; c < C; ++c) {
+          const scalar_t* __restrict__ src = ep + c * n + first;
+          for (int64_t i = 0; i < count; ++i) {
+            const scalar_t a = src[i] < scalar_t(0) ? -src[i] : src[i];
+            level[i] = a > level[i] ? a : level[i];
+          }
         }
+        for (int64_t i = 0; i < count; ++i) op[first + i] = level[i] > scalar_t(0);
       }
     });
   });
@@ -187,7 +198,7 @@ at::Tensor window_reduce_cpu(const at::Tensor& volume, int64_t span, bool take_m
 
 TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
   m.impl("footprint_bounds", &footprint_bounds_cpu);
-  m.impl("abs_channel_max", &abs_channel_max_cpu);
+  m.impl("occupied_voxels", &occupied_voxels_cpu);
   m.impl("window_reduce", &window_reduce_cpu);
 }
 

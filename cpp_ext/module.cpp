@@ -76,10 +76,11 @@ TORCH_LIBRARY(torchvol, m) {
   // Max and min of a cell-centred trilinear (D, H, W) field over each coarse
   // cell of cell_size^3 fine cells (its footprint: the cell's fine values and
   // one neighbour on each side, clamped) -> (majorant, minorant), ceil(n / s) per axis.
+  // Bool volumes too (any, all).
   m.def("footprint_bounds(Tensor volume, int cell_size) -> (Tensor, Tensor)");
-  // max(floor, max_c |volume[c]|) of a (C, D, H, W) volume and a (D, H, W) floor, in
-  // one pass (where a density or any emission channel is non-zero).
-  m.def("abs_channel_max(Tensor floor, Tensor volume) -> Tensor");
+  // Where density (D, H, W) > threshold or any channel of emission (C, D, H, W) is
+  // non-zero -> bool (D, H, W), in one pass (the fine cells an occupancy grid keeps).
+  m.def("occupied_voxels(Tensor density, Tensor emission, float threshold) -> Tensor");
   // out[i] = max (take_max) or min of volume[i .. i + span] per axis of a (D, H, W) grid,
   // truncated at the end; bool grids take the max (any).
   m.def("window_reduce(Tensor volume, int span, bool take_max) -> Tensor");

@@ -10,7 +10,7 @@ from torchvol.ops import (
     ray_points_torch,
     segment_broadcast,
     segment_broadcast_torch,
-    abs_channel_max_torch,
+    occupied_voxels_torch,
     trilinear_torch,
     footprint_bounds_torch,
     occupied_intervals,
@@ -430,13 +430,17 @@ def test_occupied_intervals_opcheck():
 
 
 @needs_extension
-def test_abs_channel_max_cpp_matches_twin(dtype):
+def test_occupied_voxels_cpp_matches_twin(dtype):
     generator = torch.Generator().manual_seed(4)
-    floor = torch.rand(5, 6, 7, generator=generator, dtype=dtype)
-    volume = torch.randn(3, 5, 6, 7, generator=generator, dtype=dtype)
-    volume[:, :2] = 0.0
-    assert torch.equal(torch.ops.torchvol.abs_channel_max(floor, volume), abs_channel_max_torch(floor, volume))
-    torch.library.opcheck(torch.ops.torchvol.abs_channel_max.default, (floor, volume),
+    density = torch.rand(5, 6, 7, generator=generator, dtype=dtype) * (torch.rand(5, 6, 7, generator=generator) > 0.5)
+    emission = torch.randn(3, 5, 6, 7, generator=generator, dtype=dtype) * (torch.rand(3, 5, 6, 7, generator=generator) > 0.9)
+    emission[:, :2] = 0.0
+    emission[1, 0, 0, 0] = -0.5  # negative emission is non-zero too
+    for threshold in (0.0, 0.5):
+        got = torch.ops.torchvol.occupied_voxels(density, emission, threshold)
+        assert torch.equal(got, occupied_voxels_torch(density, emission, threshold))
+        assert 0 < int(got.sum()) < got.numel()
+    torch.library.opcheck(torch.ops.torchvol.occupied_voxels.default, (density, emission, 0.0),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 
@@ -539,6 +543,11 @@ def test_footprint_bounds_cpp_matches_torch_twin(dtype, shape, cell_size):
     # A non-contiguous input gives the same answer.
     flipped = volume.transpose(0, 2).contiguous().transpose(0, 2)
     assert torch.equal(torch.ops.torchvol.footprint_bounds(flipped, cell_size)[0], ours[0])
+    # Bool masks pool as any / all, like the max / min of their 0/1 values.
+    mask = volume > 0
+    any_, all_ = torch.ops.torchvol.footprint_bounds(mask, cell_size)
+    assert any_.dtype == torch.bool and torch.equal(any_, ours[0] > 0) and torch.equal(all_, ours[1] > 0)
+    assert all(torch.equal(a, b) for a, b in zip(footprint_bounds_torch(mask, cell_size), (any_, all_)))
     torch.library.opcheck(torch.ops.torchvol.footprint_bounds.default, (volume, cell_size),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 

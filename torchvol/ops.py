@@ -36,8 +36,8 @@ __all__ = [
     "trilinear_torch",
     "footprint_bounds",
     "footprint_bounds_torch",
-    "abs_channel_max",
-    "abs_channel_max_torch",
+    "occupied_voxels",
+    "occupied_voxels_torch",
     "window_reduce",
     "window_reduce_torch",
     "Collisions",
@@ -330,26 +330,28 @@ def footprint_bounds_torch(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tens
 
 
 def footprint_bounds(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tensor]:
-    """Majorant and minorant of a trilinear `(D, H, W)` field per coarse cell (no gradient):
-    the C++ op on CPU (one pass per axis for both), its torch twin elsewhere."""
+    """Majorant and minorant of a trilinear `(D, H, W)` field per coarse cell (no gradient;
+    bool volumes: any and all): the C++ op on CPU (one pass per axis for both), its torch
+    twin elsewhere."""
     volume = volume.detach()
-    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64):
+    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64, torch.bool):
         return torch.ops.torchvol.footprint_bounds(volume, int(cell_size))
     return footprint_bounds_torch(volume, cell_size)
 
 
-def abs_channel_max_torch(floor: Tensor, volume: Tensor) -> Tensor:
-    """Pure-torch twin of ``torch.ops.torchvol.abs_channel_max``: max(floor, max_c |volume[c]|),
-    `(D, H, W)` and `(C, D, H, W)` -> `(D, H, W)`."""
-    return torch.maximum(floor, volume.abs().amax(dim=0))
+def occupied_voxels_torch(density: Tensor, emission: Tensor, threshold: float) -> Tensor:
+    """Pure-torch twin of ``torch.ops.torchvol.occupied_voxels``: where density `(D, H, W)` >
+    threshold or any channel of emission `(C, D, H, W)` is non-zero, bool `(D, H, W)`."""
+    return (density > threshold) | (emission != 0).any(dim=0)
 
 
-def abs_channel_max(floor: Tensor, volume: Tensor) -> Tensor:
-    """max(floor, max_c |volume[c]|) (no gradient): the C++ op on CPU, its twin elsewhere."""
-    floor, volume = floor.detach(), volume.detach()
-    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64):
-        return torch.ops.torchvol.abs_channel_max(floor, volume)
-    return abs_channel_max_torch(floor, volume)
+def occupied_voxels(density: Tensor, emission: Tensor, threshold: float) -> Tensor:
+    """Bool `(D, H, W)`: density > threshold or some emission channel non-zero (no gradient);
+    the C++ op on CPU (one pass), its twin elsewhere."""
+    density, emission = density.detach(), emission.detach()
+    if has_extension() and density.device.type == "cpu" and density.dtype in (torch.float32, torch.float64):
+        return torch.ops.torchvol.occupied_voxels(density, emission, float(threshold))
+    return occupied_voxels_torch(density, emission, threshold)
 
 
 def window_reduce_torch(volume: Tensor, span: int, take_max: bool) -> Tensor:
@@ -624,9 +626,9 @@ if has_extension():
     def _window_reduce_fake(volume, span, take_max):
         return torch.empty_like(volume, memory_format=torch.contiguous_format)
 
-    @torch.library.register_fake("torchvol::abs_channel_max")
-    def _abs_channel_max_fake(floor, volume):
-        return torch.empty_like(floor)
+    @torch.library.register_fake("torchvol::occupied_voxels")
+    def _occupied_voxels_fake(density, emission, threshold):
+        return torch.empty_like(density, dtype=torch.bool, memory_format=torch.contiguous_format)
 
     @torch.library.register_fake("torchvol::footprint_bounds")
     def _footprint_bounds_fake(volume, cell_size):

@@ -19,7 +19,7 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-from .ops import abs_channel_max, footprint_bounds, window_reduce
+from .ops import footprint_bounds, occupied_voxels, window_reduce
 
 __all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
 
@@ -81,12 +81,11 @@ class MajorantGrid:
         occupied = self.majorant > self.threshold
         all_occupied = bool(occupied.all())
         # Emission can only add cells where the density leaves some empty (none in dense media).
+        # The majorant is above the threshold where some fine value of the footprint is, so
+        # both come from one mask of the fine cells, pooled like the majorant (any).
         if grid.emission is not None and grid.emission_mode == "source" and not all_occupied:
-            emission = grid.emission.detach()
-            if self.threshold == 0:  # one pass: where density or emission is non-zero
-                occupied = footprint_max(abs_channel_max(density, emission), self.cell_size) > 0
-            else:
-                occupied |= footprint_max(abs_channel_max(torch.zeros_like(density), emission), self.cell_size) > 0
+            voxels = occupied_voxels(density, grid.emission.detach(), self.threshold)
+            occupied = footprint_bounds(voxels, self.cell_size)[0]
             all_occupied = bool(occupied.all())
         self.occupancy = occupied
         self.all_occupied = all_occupied  # nothing to skip anywhere
