@@ -135,7 +135,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near,
     const at::Tensor& path_length, const at::Tensor& occupancy, const at::Tensor& minorant,
     const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin,
-    double stop_optical_depth, int64_t lookup_every, const std::optional<at::Tensor>& group_occupancy) {
+    double stop_optical_depth, int64_t lookup_every, const std::optional<at::Tensor>& group_occupancy,
+    bool want_ray_index) {
   TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
               "occupied_intervals: origins must have shape (R, 3), got ", origins.sizes());
   TORCH_CHECK(directions.sizes() == origins.sizes(),
@@ -247,14 +248,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     });
     for (int64_t r = 0; r < n_rays; ++r) count_ptr[r + 1] += count_ptr[r];
     const int64_t total = count_ptr[n_rays];
-    ray_index = at::empty({total}, counts.options());
+    ray_index = at::empty({want_ray_index ? total : 0}, counts.options());
     interval_index = at::empty({total}, counts.options());
-    int64_t* ray_ptr = ray_index.mutable_data_ptr<int64_t>();
+    int64_t* ray_ptr = want_ray_index ? ray_index.mutable_data_ptr<int64_t>() : nullptr;
     int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
     at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
         const int64_t r_end = std::min(n_rays, (b + 1) * block);
-        for (int64_t r = b * block; r < r_end; ++r) std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
+        if (want_ray_index) {
+          for (int64_t r = b * block; r < r_end; ++r) std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
+        }
         if (walk.dense) {
           for (int64_t r = b * block; r < r_end; ++r)
             std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));

@@ -34,11 +34,13 @@ TORCH_LIBRARY(torchvol, m) {
   // interval_index, offsets) with offsets (R + 1,) per-ray starts. With group_occupancy
   // (the occupancy pooled over the windows of G = lookup_every intervals) on a sparse
   // grid, empty groups are passed with one lookup: the same result, faster (lookup_every
-  // then sizes those groups; the bound stays per interval).
+  // then sizes those groups; the bound stays per interval). ray_index=False leaves the
+  // first output empty (its ray of each interval follows from the offsets).
   m.def(
       "occupied_intervals(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, "
       "Tensor occupancy, Tensor minorant, Tensor grid_lo, Tensor inv_cell, float step, float margin, "
-      "float stop_optical_depth, int lookup_every=1, Tensor? group_occupancy=None) -> (Tensor, Tensor, Tensor)");
+      "float stop_optical_depth, int lookup_every=1, Tensor? group_occupancy=None, bool ray_index=True) "
+      "-> (Tensor, Tensor, Tensor)");
   // Exclusive cumulative sum within each segment [offsets[r], offsets[r + 1])
   // of a packed array, accumulated in double; reverse=True sums from the end
   // (that is the backward of the forward scan).

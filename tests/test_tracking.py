@@ -301,7 +301,7 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
         calls.clear()
         placed = place_intervals(thin, *args, skip_empty, stop, tracker)
         assert all(torch.equal(a, b) for a, b in zip(placed, full))
-        assert calls == [{}]  # one walk, the full march's (no lookup_every: no stop search)
+        assert calls == [{"ray_index": True}]  # one walk, the full march's (no lookup_every: no stop search)
     monkeypatch.undo()
     thick = tv.DenseGrid(thin.density * 40, BOUNDS)
     stopped = place_intervals(thick, *args, True, 1e-5, tv.MajorantGrid(thick) if majorant else None)
@@ -414,6 +414,29 @@ def test_occupied_intervals_cpp_matches_torch_twin(dtype, step, stop):
         fine = (*args[:5], tracker.pooled("minorant", step, margin), *args[6:])
         per_interval = occupied_intervals_torch(*fine, step, margin, stop)[2].diff()
         assert torch.all(got[2].diff() >= per_interval)
+
+
+@pytest.mark.parametrize("stop", [math.inf, 2.0])
+def test_occupied_intervals_without_ray_index_and_segment_ids(stop):
+    # ray_index=False drops only the first output (C++ and twin paths alike); segment_ids
+    # rebuilds it from the offsets.
+    from torchvol.ops import segment_ids
+
+    grid = sparse_grid(torch.float64)
+    rays = hard_rays(torch.float64, n=300)
+    tracker = tv.MajorantGrid(grid)
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    args = (rays.origins, rays.directions, t_near, t_far - t_near, tracker.pooled("occupancy", 0.02, 1e-4),
+            tracker.pooled("minorant", 0.02, 1e-4), tracker.lo, 1 / tracker.cell, 0.02, 1e-4, stop)
+    rays_of, intervals, offsets = occupied_intervals(*args)
+    empty, intervals_only, offsets_only = occupied_intervals(*args, ray_index=False)
+    assert empty.shape == (0,) and empty.dtype == torch.int64
+    assert torch.equal(intervals_only, intervals) and torch.equal(offsets_only, offsets)
+    assert rays_of.numel() > 100 and torch.equal(segment_ids(offsets), rays_of)
+    assert torch.equal(segment_ids(offsets, int(offsets[-1])), rays_of)
+    if tv.has_extension():
+        empty, intervals_only, _ = torch.ops.torchvol.occupied_intervals(*args, 1, None, False)
+        assert empty.numel() == 0 and torch.equal(intervals_only, intervals)
 
 
 @needs_extension

@@ -29,6 +29,7 @@ __all__ = [
     "segmented_sum",
     "segment_broadcast",
     "segment_broadcast_torch",
+    "segment_ids",
     "ray_points",
     "ray_points_torch",
     "segmented_sum_torch",
@@ -115,6 +116,13 @@ def ray_box_intersect(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tu
 # --------------------------------------------------------------------------
 
 
+def segment_ids(offsets: Tensor, total: Optional[int] = None) -> Tensor:
+    """`(M,)` int64: the segment of each row of a packed array with ``offsets`` `(R + 1,)`
+    (M = ``offsets[-1]``; pass it as ``total`` if known, which saves a host read on GPUs)."""
+    counts = offsets[1:] - offsets[:-1]
+    return torch.repeat_interleave(torch.arange(counts.shape[0], device=offsets.device), counts, output_size=total)
+
+
 def occupied_intervals_torch(
     origins: Tensor,
     directions: Tensor,
@@ -178,7 +186,7 @@ def occupied_intervals_torch(
         n_per_ray = torch.ceil(path_length / step).to(torch.int64).clamp_min(0)
         counts = torch.minimum(n_per_ray, group_offsets.diff() * lookup_every)
         offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, dim=0)])
-        ray_index = torch.repeat_interleave(torch.arange(n_rays, device=origins.device), counts)
+        ray_index = segment_ids(offsets)
         return ray_index, torch.arange(ray_index.shape[0], device=origins.device) - offsets[:-1][ray_index], offsets
     dims = torch.tensor(occupancy.shape[::-1], device=origins.device)  # (W, H, D): x, y, z
     n_per_ray = torch.ceil(path_length / step).to(torch.int64).clamp_min(0)
@@ -232,18 +240,24 @@ def occupied_intervals(
     stop_optical_depth: float,
     lookup_every: int = 1,
     group_occupancy: Optional[Tensor] = None,
+    ray_index: bool = True,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Kept intervals of each ray, packed: the C++ op on CPU, its torch twin elsewhere.
 
     See :func:`occupied_intervals_torch` for the semantics. No gradients (it only
-    decides where samples go).
+    decides where samples go). ``ray_index=False`` returns an empty first output (the
+    C++ op then does not write it: an int64 per interval, the offsets tell the same).
     """
     args = [t.detach() for t in (origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell)]
     if has_extension() and origins.device.type == "cpu":
         return torch.ops.torchvol.occupied_intervals(
-            *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every), group_occupancy
+            *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every), group_occupancy,
+            bool(ray_index),
         )
-    return occupied_intervals_torch(*args, step, margin, stop_optical_depth, lookup_every, group_occupancy)
+    rays, intervals, offsets = occupied_intervals_torch(
+        *args, step, margin, stop_optical_depth, lookup_every, group_occupancy
+    )
+    return (rays if ray_index else rays.new_empty(0)), intervals, offsets
 
 
 # --------------------------------------------------------------------------
@@ -408,7 +422,7 @@ def segmented_cumsum_torch(values: Tensor, offsets: Tensor, reverse: bool = Fals
     n_segments = counts.shape[0]
     if values.numel() == 0:
         return values.clone()
-    segment = torch.repeat_interleave(torch.arange(n_segments, device=values.device), counts)
+    segment = segment_ids(offsets, values.shape[0])
     position = torch.arange(values.shape[0], device=values.device) - offsets[:-1][segment]
     if reverse:
         position = counts[segment] - 1 - position
@@ -437,7 +451,7 @@ def segmented_sum_torch(values: Tensor, offsets: Tensor) -> Tensor:
         `(R,)` or `(R, C)`, dtype of ``values``; differentiable.
     """
     counts = offsets[1:] - offsets[:-1]
-    segment = torch.repeat_interleave(torch.arange(counts.shape[0], device=values.device), counts, output_size=values.shape[0])
+    segment = segment_ids(offsets, values.shape[0])
     acc = accumulation_dtype(values.dtype, values.device)
     total = values.new_zeros((counts.shape[0], *values.shape[1:]), dtype=acc)
     return total.index_add(0, segment, values.to(acc)).to(values.dtype)
@@ -553,9 +567,10 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::occupied_intervals")
     def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,
-                                 step, margin, stop_optical_depth, lookup_every=1, group_occupancy=None):
+                                 step, margin, stop_optical_depth, lookup_every=1, group_occupancy=None,
+                                 ray_index=True):
         n_kept = torch.library.get_ctx().new_dynamic_size()
-        index = origins.new_empty(n_kept, dtype=torch.int64)
+        index = origins.new_empty(n_kept if ray_index else 0, dtype=torch.int64)
         return index, origins.new_empty(n_kept, dtype=torch.int64), origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)
 
     @torch.library.register_fake("torchvol::trilinear")

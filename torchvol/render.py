@@ -27,7 +27,16 @@ from torch import Tensor, nn
 from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
 from ._ext import has_extension
 from .grid import DenseGrid
-from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches, ray_box_intersect, ray_points, segment_broadcast, segmented_sum
+from .ops import (
+    footprint_bounds,
+    occupied_intervals,
+    optical_depth_reaches,
+    ray_box_intersect,
+    ray_points,
+    segment_broadcast,
+    segment_ids,
+    segmented_sum,
+)
 from .quadrature import QUADRATURES, composite_rays, interval_geometry, interval_means
 from .rays import Rays
 from .lights import Light
@@ -170,8 +179,10 @@ def place_intervals(
     skip_empty: bool,
     stop_transmittance: float,
     majorant: Optional[MajorantGrid],
+    ray_index: bool = True,
 ):
-    """The kept intervals of flat rays, packed: ``(ray_index, interval_index, offsets)``.
+    """The kept intervals of flat rays, packed: ``(ray_index, interval_index, offsets)``
+    (``ray_index`` empty unless asked for: the offsets tell the same).
 
     Chooses the walk: a full march when nothing can be skipped or stopped (or the
     field is a function no majorant grid bounds, or fewer than
@@ -195,7 +206,7 @@ def place_intervals(
         occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
         return occupied_intervals(
             origins, directions, t_near, length, occupancy, bounds.new_zeros(1, 1, 1), bounds[0],
-            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf,
+            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf, ray_index=ray_index,
         )
 
     def stop_reachable(bound: Tensor, cell: Tensor) -> bool:
@@ -244,7 +255,7 @@ def place_intervals(
         everywhere = torch.ones_like(majorant.occupancy)
         return occupied_intervals(
             origins, directions, t_near, path_length, everywhere, majorant.pooled("minorant", block, margin), grid_lo,
-            inv_cell, step, margin, stop_optical_depth, lookup_every=per_block,
+            inv_cell, step, margin, stop_optical_depth, lookup_every=per_block, ray_index=ray_index,
         )
     # Without a stop the minorant is not read: the unpooled one has the right shape.
     minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
@@ -252,7 +263,7 @@ def place_intervals(
     groups = majorant.pooled_groups(step, margin, per_group) if per_group > 1 else None
     return occupied_intervals(
         origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin,
-        stop_optical_depth, lookup_every=per_group, group_occupancy=groups,
+        stop_optical_depth, lookup_every=per_group, group_occupancy=groups, ray_index=ray_index,
     )
 
 
@@ -291,9 +302,13 @@ def integrate_rays(
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     path_length = (t_far - t_near).clamp_min(0.0)
-    ray_index, interval_index, offsets = place_intervals(
-        grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance, majorant
+    _, interval_index, offsets = place_intervals(
+        grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance, majorant,
+        ray_index=False,
     )
+    # The ray of each interval, per chunk, where something needs it: the torch twins gather
+    # with it (no host syncs on GPUs) and the in-scattering callback takes it.
+    need_ray_ids = scatter is not None or not (has_extension() and origins.device.type == "cpu")
     nodes_per_interval = 2 if quadrature == "trapezoid" else 1
     offsets_host = offsets.cpu()
     expected = int(offsets_host[-1]) * nodes_per_interval
@@ -311,10 +326,10 @@ def integrate_rays(
         r1 = int(torch.searchsorted(offsets_host, offsets_host[r0] + budget, right=True)) - 1
         r1 = min(max(r1, r0 + 1), n_rays)
         lo, hi = int(offsets_host[r0]), int(offsets_host[r1])
-        rays = ray_index[lo:hi] - r0
+        chunk_offsets = offsets[r0 : r1 + 1] - lo
+        rays = segment_ids(chunk_offsets, hi - lo) if need_ray_ids else None
         ray_slice = slice(r0, r1)
         o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
-        chunk_offsets = offsets[r0 : r1 + 1] - lo
         # Per-ray values to the chunk's packed intervals (sorted by ray): a segment broadcast,
         # whose backward is a segmented sum (not index_select / index_add).
         gather = lambda per_ray: segment_broadcast(per_ray, chunk_offsets, rays)  # noqa: E731
