@@ -1,11 +1,13 @@
-// Segmented (per-ray) exclusive scans over packed samples (DESIGN.md §6: one
-// scan per ray, never one float32 cumsum across rays). Accumulates in double.
+// Segmented (per-ray) work over packed samples: exclusive scans and sums (DESIGN.md §6:
+// one scan per ray, never one float32 cumsum across rays; accumulated in double),
+// broadcasts, sample positions and the intervals' geometry.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
+#include <optional>
 #include <tuple>
 #include <vector>
 
@@ -146,6 +148,79 @@ at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, 
   return out;
 }
 
+// Geometry of packed intervals (torchvol/quadrature.py's interval_geometry and the
+// midpoint distances render needs, in one pass): interval k of ray r (path length L_r)
+// is [k step, min((k + 1) step, L_r)] from the box entry, its length min(max(L_r - k step,
+// 0), step) taken directly (DESIGN.md §6); nodes are the midpoint, the start ("left") or
+// both ends ("trapezoid"); midpoint[m] = (t_near[r] + start) + length / 2 where t_near is
+// given. The same float operations as the torch twin, in the same order.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const at::Tensor& interval_index,
+                                                                  const at::Tensor& offsets,
+                                                                  const at::Tensor& path_length,
+                                                                  const std::optional<at::Tensor>& t_near, double step,
+                                                                  c10::string_view rule) {
+  TORCH_CHECK(interval_index.dim() == 1 && interval_index.scalar_type() == at::kLong,
+              "interval_nodes: interval_index must be an int64 tensor (M,), got ", interval_index.scalar_type(), " ",
+              interval_index.sizes());
+  TORCH_CHECK(path_length.dim() == 1, "interval_nodes: path_length must have shape (R,), got ", path_length.sizes());
+  const int64_t R = path_length.size(0), M = interval_index.size(0);
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) == R + 1 && offsets.scalar_type() == at::kLong,
+              "interval_nodes: offsets must be an int64 tensor (R + 1,) = (", R + 1, ",), got ",
+              offsets.scalar_type(), " ", offsets.sizes());
+  const bool with_midpoint = t_near.has_value() && t_near->defined();
+  if (with_midpoint) {
+    TORCH_CHECK(t_near->sizes() == path_length.sizes() && t_near->scalar_type() == path_length.scalar_type(),
+                "interval_nodes: t_near must match path_length (", R, ",) ", path_length.scalar_type(), ", got ",
+                t_near->scalar_type(), " ", t_near->sizes());
+  }
+  TORCH_CHECK(step > 0, "interval_nodes: step must be > 0, got ", step);
+  int kind = -1;  // 0 midpoint, 1 left, 2 trapezoid
+  if (rule == "midpoint") kind = 0;
+  if (rule == "left") kind = 1;
+  if (rule == "trapezoid") kind = 2;
+  TORCH_CHECK(kind >= 0, "interval_nodes: rule must be 'midpoint', 'trapezoid' or 'left', got '", rule, "'");
+  const int64_t K = kind == 2 ? 2 : 1;
+  const auto idx = interval_index.contiguous(), off = offsets.contiguous(), len = path_length.contiguous();
+  const at::Tensor tn = with_midpoint ? t_near->contiguous() : at::Tensor();
+  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  TORCH_CHECK(off_ptr[0] == 0 && off_ptr[R] == M, "interval_nodes: offsets must run from 0 to M = ", M, ", got ",
+              off_ptr[0], " to ", off_ptr[R]);
+  auto length = at::empty({M}, len.options());
+  auto nodes = at::empty({M, K}, len.options());
+  auto midpoint = at::empty({with_midpoint ? M : 0}, len.options());
+  AT_DISPATCH_FLOATING_TYPES(len.scalar_type(), "interval_nodes", [&] {
+    const int64_t* kp = idx.const_data_ptr<int64_t>();
+    const scalar_t* lp = len.const_data_ptr<scalar_t>();
+    const scalar_t* tp = with_midpoint ? tn.const_data_ptr<scalar_t>() : nullptr;
+    scalar_t* out_length = length.mutable_data_ptr<scalar_t>();
+    scalar_t* out_nodes = nodes.mutable_data_ptr<scalar_t>();
+    scalar_t* out_mid = with_midpoint ? midpoint.mutable_data_ptr<scalar_t>() : nullptr;
+    const scalar_t h = static_cast<scalar_t>(step), half = static_cast<scalar_t>(0.5);
+    at::parallel_for(0, R, 1024, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        TORCH_CHECK(off_ptr[r] <= off_ptr[r + 1], "interval_nodes: offsets must be non-decreasing");
+        const scalar_t L = lp[r];
+        for (int64_t m = off_ptr[r]; m < off_ptr[r + 1]; ++m) {
+          const scalar_t start = static_cast<scalar_t>(kp[m]) * h;
+          const scalar_t rest = L - start;
+          const scalar_t d = rest < scalar_t(0) ? scalar_t(0) : (rest > h ? h : rest);
+          out_length[m] = d;
+          if (kind == 0) {
+            out_nodes[m] = start + half * d;
+          } else if (kind == 1) {
+            out_nodes[m] = start;
+          } else {
+            out_nodes[2 * m] = start;
+            out_nodes[2 * m + 1] = start + d;
+          }
+          if (with_midpoint) out_mid[m] = (tp[r] + start) + half * d;
+        }
+      }
+    });
+  });
+  return {length, nodes, midpoint};
+}
+
 // Its backward: (grad_base (R, 3), grad_directions (R, 3), grad_distances (M, K)); the
 // per-ray sums accumulate in double.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> ray_points_backward_cpu(const at::Tensor& grad,
@@ -204,6 +279,7 @@ TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
   m.impl("segment_broadcast", &segment_broadcast_cpu);
   m.impl("ray_points", &ray_points_cpu);
   m.impl("ray_points_backward", &ray_points_backward_cpu);
+  m.impl("interval_nodes", &interval_nodes_cpu);
 }
 
 }  // namespace torchvol

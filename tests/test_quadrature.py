@@ -74,3 +74,45 @@ def test_float32_optical_depth_accumulates_in_float64():
     result = composite(density, length, torch.tensor([0, n]))
     exact = n * float(torch.tensor(0.1, dtype=torch.float32) * torch.tensor(1e-3, dtype=torch.float32))
     assert abs(result.optical_depth.item() - exact) / exact < 1e-6
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("rule", QUADRATURES)
+@pytest.mark.parametrize("with_midpoint", [True, False])
+def test_interval_nodes_cpp_matches_twin_bitwise(dtype, rule, with_midpoint):
+    # Packed intervals as skipping leaves them (gaps in k, rays with none, a short last step).
+    import torchvol as tv
+    from torchvol.quadrature import interval_nodes, interval_nodes_torch
+
+    generator = torch.Generator().manual_seed(3)
+    step = 0.037
+    path_length = (torch.rand(50, generator=generator, dtype=torch.float64) * 2).to(dtype)
+    path_length[::7] = 0.0
+    n_per_ray = torch.ceil(path_length.double() / step).long()
+    kept = [torch.nonzero(torch.rand(int(n), generator=generator) > 0.3).squeeze(1) for n in n_per_ray]
+    interval_index = torch.cat(kept)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(torch.tensor([len(k) for k in kept]), 0)])
+    t_near = (torch.rand(50, generator=generator, dtype=torch.float64) * 3 + 1).to(dtype) if with_midpoint else None
+    want = interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule)
+    ids = torch.repeat_interleave(torch.arange(50), offsets.diff())
+    by_ids = interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids=ids)
+    got = interval_nodes(interval_index, offsets, path_length, t_near, step, rule)
+    assert (got[2] is None) == (want[2] is None) == (by_ids[2] is None) == (not with_midpoint)
+    for g, b, w in zip(got, by_ids, want):
+        if w is not None:
+            assert g.dtype == dtype and torch.equal(g, w) and torch.equal(b, w)
+    lengths = want[0]
+    assert bool((lengths > 0).all()) and bool((lengths <= step * (1 + 1e-6)).all())
+    # The same as interval_geometry on per-interval path lengths.
+    geometry = interval_geometry(interval_index, path_length[ids], step, rule)
+    assert torch.equal(geometry.length, lengths) and torch.equal(geometry.nodes, want[1])
+    if with_midpoint:
+        assert torch.equal(want[2], t_near[ids] + geometry.start + 0.5 * geometry.length)
+    if tv.has_extension():
+        args = (interval_index, offsets, path_length, t_near, step, rule)
+        torch.library.opcheck(torch.ops.torchvol.interval_nodes.default, args,
+                              test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+        with pytest.raises(RuntimeError, match="rule must be"):
+            torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near, step, "simpson")
+    with pytest.raises(ValueError, match="quadrature must be one of"):
+        interval_nodes(interval_index, offsets, path_length, t_near, step, "simpson")

@@ -598,6 +598,13 @@ if has_extension():
 
     torch.library.register_autograd("torchvol::trilinear", _trilinear_backward, setup_context=_trilinear_setup)
 
+    @torch.library.register_fake("torchvol::interval_nodes")
+    def _interval_nodes_fake(interval_index, offsets, path_length, t_near, step, rule):
+        m = interval_index.shape[0]
+        k = 2 if rule == "trapezoid" else 1
+        return (path_length.new_empty(m), path_length.new_empty((m, k)),
+                path_length.new_empty(m if t_near is not None else 0))
+
     @torch.library.register_fake("torchvol::composite_rays")
     def _composite_rays_fake(density, length, midpoint, offsets, emission, color):
         rays = offsets.shape[0] - 1

@@ -40,6 +40,8 @@ __all__ = [
     "QUADRATURES",
     "Intervals",
     "interval_geometry",
+    "interval_nodes",
+    "interval_nodes_torch",
     "interval_means",
     "composite",
     "composite_rays",
@@ -88,6 +90,60 @@ def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float, 
     else:
         raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
     return Intervals(start, length, nodes)
+
+
+def interval_nodes_torch(
+    interval_index: Tensor,
+    offsets: Tensor,
+    path_length: Tensor,
+    t_near: Optional[Tensor],
+    step: float,
+    rule: str,
+    segment_ids: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+    """Pure-torch twin of ``torch.ops.torchvol.interval_nodes``: :func:`interval_geometry` of
+    packed intervals and their midpoints' distance from the ray origin.
+
+    Args:
+        interval_index: k per interval `(M,)`; offsets: `(R + 1,)` per-ray starts.
+        path_length: `(R,)` each ray's length in the box; t_near: `(R,)` its box entry, or None.
+        step, rule: as :func:`interval_geometry`.
+        segment_ids: optional `(M,)` ray of each interval, to gather with (no host sync on GPUs).
+
+    Returns:
+        (length `(M,)`, nodes `(M, K)` from the box entry, midpoint `(M,)` = t_near + start +
+        length / 2, or None without ``t_near``).
+    """
+    def gather(per_ray: Tensor) -> Tensor:
+        if segment_ids is not None:
+            return per_ray.index_select(0, segment_ids)
+        return torch.repeat_interleave(per_ray, offsets[1:] - offsets[:-1], output_size=interval_index.shape[0])
+
+    intervals = interval_geometry(interval_index, gather(path_length), step, rule)
+    midpoint = None if t_near is None else gather(t_near) + intervals.start + 0.5 * intervals.length
+    return intervals.length, intervals.nodes, midpoint
+
+
+def interval_nodes(
+    interval_index: Tensor,
+    offsets: Tensor,
+    path_length: Tensor,
+    t_near: Optional[Tensor],
+    step: float,
+    rule: str,
+    segment_ids: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+    """Lengths, lookup nodes and midpoint distances of packed intervals (no gradient: they
+    are placement): the C++ op on CPU, one pass; :func:`interval_nodes_torch` elsewhere."""
+    if rule not in QUADRATURES:
+        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
+    path_length = path_length.detach()
+    t_near = None if t_near is None else t_near.detach()
+    if has_extension() and path_length.device.type == "cpu" and path_length.dtype in (torch.float32, torch.float64):
+        length, nodes, midpoint = torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near,
+                                                                    float(step), rule)
+        return length, nodes, (None if t_near is None else midpoint)
+    return interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids)
 
 
 def interval_means(values: Tensor) -> Tensor:

@@ -33,11 +33,10 @@ from .ops import (
     optical_depth_reaches,
     ray_box_intersect,
     ray_points,
-    segment_broadcast,
     segment_ids,
     segmented_sum,
 )
-from .quadrature import QUADRATURES, composite_rays, interval_geometry, interval_means
+from .quadrature import QUADRATURES, composite_rays, interval_means, interval_nodes
 from .rays import Rays
 from .lights import Light
 from .phase import PhaseFunction
@@ -330,27 +329,26 @@ def integrate_rays(
         rays = segment_ids(chunk_offsets, hi - lo) if need_ray_ids else None
         ray_slice = slice(r0, r1)
         o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
-        # Per-ray values to the chunk's packed intervals (sorted by ray): a segment broadcast,
-        # whose backward is a segmented sum (not index_select / index_add).
-        gather = lambda per_ray: segment_broadcast(per_ray, chunk_offsets, rays)  # noqa: E731
-        intervals = interval_geometry(interval_index[lo:hi], gather(length), step, quadrature)
+        # Lengths, nodes and (for the depth) midpoint distances of the chunk's intervals.
+        lengths, nodes, midpoints = interval_nodes(
+            interval_index[lo:hi], chunk_offsets, length, None if optical_depth_only else t0, step, quadrature, rays
+        )
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
-        points = ray_points(o + t0[:, None] * d, d, chunk_offsets, intervals.nodes, rays).reshape(-1, 3)
+        points = ray_points(o + t0[:, None] * d, d, chunk_offsets, nodes, rays).reshape(-1, 3)
         density, emission_values = sample(points)
         if scatter is not None:
             ray_of_point = rays if nodes_per_interval == 1 else rays.repeat_interleave(nodes_per_interval)
             scattered = scatter(points, d, ray_of_point)
             scattered = scattered if emission_mode == "color" else density[:, None] * scattered
             emission_values = scattered if emission_values is None else emission_values + scattered
-        density = interval_means(density.reshape(intervals.nodes.shape))
+        density = interval_means(density.reshape(nodes.shape))
         if emission_values is not None:
-            emission_values = interval_means(emission_values.reshape(*intervals.nodes.shape, emission_values.shape[-1]))
+            emission_values = interval_means(emission_values.reshape(*nodes.shape, emission_values.shape[-1]))
         if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
-            optical_depth.append(segmented_sum(density * intervals.length, chunk_offsets))
+            optical_depth.append(segmented_sum(density * lengths, chunk_offsets))
         else:
-            midpoints = gather(t0) + intervals.start + 0.5 * intervals.length
             chunk_emitted, chunk_optical_depth, chunk_depth = composite_rays(
-                density, intervals.length, midpoints, chunk_offsets, emission_values, emission_mode
+                density, lengths, midpoints, chunk_offsets, emission_values, emission_mode
             )
             emitted.append(chunk_emitted)
             optical_depth.append(chunk_optical_depth)
