@@ -23,6 +23,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <optional>
@@ -92,7 +93,7 @@ inline float one_minus_exp_neg_float(float x) {
 // (they vectorise); float64: std::exp / std::expm1.
 template <typename scalar_t>
 struct RayTerms {
-  std::vector<scalar_t> tau, before, T, alpha;
+  std::vector<scalar_t> tau, before, T, alpha, rel;
 
   // Fills the per-interval terms; returns the ray's optical depth (the scan's total).
   double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
@@ -110,6 +111,23 @@ struct RayTerms {
     return running;
   }
 
+  // rel = (1 - exp(-tau)) / tau (exprel_neg) after compute: the source factor of "source"
+  // emission. float32 as a branch-free select over the array (the division vectorises).
+  void source_factors(int64_t n) {
+    rel.resize(n);
+    scalar_t* __restrict__ out = rel.data();
+    const scalar_t* __restrict__ a = alpha.data();
+    const scalar_t* __restrict__ x = tau.data();
+    if constexpr (std::is_same_v<scalar_t, float>) {
+      for (int64_t j = 0; j < n; ++j) {
+        const float quotient = a[j] / x[j], series = 1.0f - 0.5f * x[j];  // (0 / 0 where unused)
+        out[j] = x[j] < 1e-8f ? series : quotient;
+      }
+    } else {
+      for (int64_t j = 0; j < n; ++j) out[j] = exprel_neg(x[j], a[j]);
+    }
+  }
+
  private:
   void exponentials(int64_t n) {
     scalar_t* __restrict__ t = T.data();
@@ -125,6 +143,48 @@ struct RayTerms {
     }
   }
 };
+
+// What the forward reads per interval besides the RayTerms (copied into the worker, so
+// that the loop keeps them in registers).
+template <typename scalar_t>
+struct ForwardInputs {
+  const scalar_t* length;
+  const scalar_t* midpoint;
+  const scalar_t* emission;
+  int64_t emission_stride0, emission_stride1, channels;
+  bool color;
+};
+
+// One ray's emitted radiance (into acc[0 .. C)) and depth sum (returned), sums in double.
+// NC is the channel count when known at compile time (its sums then stay in registers),
+// -1 for any.
+template <typename scalar_t, int NC>
+inline double ray_forward(const RayTerms<scalar_t>& terms, const ForwardInputs<scalar_t> in, int64_t first,
+                          int64_t last, double* acc) {
+  const int64_t C = NC >= 0 ? NC : in.channels;
+  constexpr int kLocal = NC > 0 ? NC : 1;
+  double local[kLocal] = {};
+  double* sums = NC >= 0 ? local : acc;
+  if (NC < 0) std::fill(acc, acc + C, 0.0);
+  double depth_sum = 0.0;
+  const scalar_t* __restrict__ d = in.length;
+  const scalar_t* __restrict__ mid = in.midpoint;
+  const scalar_t* __restrict__ e = in.emission;
+  const int64_t es0 = in.emission_stride0, es1 = in.emission_stride1;
+  for (int64_t k = first; k < last; ++k) {
+    const int64_t j = k - first;
+    const double dk = d[k];
+    const double T = terms.T[j], alpha = terms.alpha[j], w = T * alpha;
+    if (NC != 0) {
+      const double f = in.color ? w : T * dk * static_cast<double>(terms.rel[j]);
+      const scalar_t* ek = e + k * es0;
+      for (int64_t c = 0; c < C; ++c) sums[c] += f * static_cast<double>(ek[c * es1]);
+    }
+    depth_sum += w * static_cast<double>(mid[k]);
+  }
+  if (NC > 0) std::copy(local, local + NC, acc);
+  return depth_sum;
+}
 
 // Stack accumulators for up to this many channels (a heap vector beyond).
 constexpr int64_t kStackChannels = 16;
@@ -197,22 +257,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
       std::vector<double> heap(C > kStackChannels ? C : 0);
       double* acc = C > kStackChannels ? heap.data() : stack;
       RayTerms<scalar_t> terms;
+      const ForwardInputs<scalar_t> args{d, mid, e, es0, es1, C, color};
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];
         TORCH_CHECK(first <= last, "composite_rays: offsets must be non-decreasing");
         const double optical = terms.compute(s + first * ds, ds, d + first, last - first);
-        std::fill(acc, acc + C, 0.0);
-        double depth_sum = 0.0;
-        for (int64_t k = first; k < last; ++k) {
-          const int64_t j = k - first;
-          const double dk = d[k], tau = terms.tau[j];
-          const double T = terms.T[j], alpha = terms.alpha[j], w = T * alpha;
-          if (C > 0) {
-            const double f = color ? w : T * dk * exprel_neg(tau, alpha);
-            const scalar_t* ek = e + k * es0;
-            for (int64_t c = 0; c < C; ++c) acc[c] += f * static_cast<double>(ek[c * es1]);
-          }
-          depth_sum += w * static_cast<double>(mid[k]);
+        if (C > 0 && !color) terms.source_factors(last - first);
+        double depth_sum;
+        switch (C) {  // the usual channel counts with their sums in registers
+          case 0: depth_sum = ray_forward<scalar_t, 0>(terms, args, first, last, acc); break;
+          case 1: depth_sum = ray_forward<scalar_t, 1>(terms, args, first, last, acc); break;
+          case 3: depth_sum = ray_forward<scalar_t, 3>(terms, args, first, last, acc); break;
+          case 4: depth_sum = ray_forward<scalar_t, 4>(terms, args, first, last, acc); break;
+          default: depth_sum = ray_forward<scalar_t, -1>(terms, args, first, last, acc);
         }
         for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
         out_tau[r] = static_cast<scalar_t>(optical);
