@@ -280,11 +280,76 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
   return {emitted, optical_depth, depth};
 }
 
-// Gradients of density, length, midpoint and emission (the last (M, 0) without emission).
+// What the backward reads and writes per interval besides the RayTerms.
+template <typename scalar_t>
+struct BackwardArgs {
+  const scalar_t* density;
+  int64_t density_stride;
+  const scalar_t* length;
+  const scalar_t* midpoint;
+  const scalar_t* emission;
+  int64_t emission_stride0, emission_stride1, channels;
+  bool color;
+  scalar_t* grad_density;
+  scalar_t* grad_length;    // null where not asked for
+  scalar_t* grad_midpoint;  // null where not asked for
+  scalar_t* grad_emission;
+};
+
+// One ray's gradients, from its end: NC channels when known at compile time (-1: any),
+// the ray's output gradients ge[0 .. C), g_tau, g_depth.
+template <typename scalar_t, int NC>
+inline void ray_backward(const RayTerms<scalar_t>& terms, const BackwardArgs<scalar_t> a, const scalar_t* ge,
+                         double g_tau, double g_depth, int64_t first, int64_t last) {
+  const int64_t C = NC >= 0 ? NC : a.channels;
+  constexpr int kLocal = NC > 0 ? NC : 1;
+  double ge_local[kLocal] = {};
+  if (NC > 0) {
+    for (int c = 0; c < NC; ++c) ge_local[c] = static_cast<double>(ge[c]);
+  }
+  const scalar_t* __restrict__ s = a.density;
+  const scalar_t* __restrict__ d = a.length;
+  const scalar_t* __restrict__ mid = a.midpoint;
+  const scalar_t* __restrict__ e = a.emission;
+  const int64_t ds = a.density_stride, es0 = a.emission_stride0, es1 = a.emission_stride1;
+  double suffix = 0.0;  // sum over later intervals j of g_j f_j + g_depth m_j w_j
+  for (int64_t k = last - 1; k >= first; --k) {
+    const int64_t j = k - first;
+    const double sk = s[k * ds], dk = d[k], tau = terms.tau[j];
+    const double T = terms.T[j], alpha = terms.alpha[j];
+    const double w = T * alpha, dw_dtau = T * (1.0 - alpha);
+    double g = 0.0;  // sum_c grad_emitted_c e_kc
+    const scalar_t* ek = e + k * es0;
+    for (int64_t c = 0; c < C; ++c) g += (NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * static_cast<double>(ek[c * es1]);
+    double f = 0.0, df_dtau = 0.0, df_dlength = 0.0;  // df/d(length) at fixed tau
+    if (NC != 0) {
+      if (a.color) {
+        f = w;
+        df_dtau = dw_dtau;
+      } else {
+        const double x = exprel_neg(tau, alpha);
+        f = T * dk * x;
+        df_dtau = T * dk * exprel_neg_derivative(tau, alpha, x);
+        df_dlength = T * x;
+      }
+    }
+    const double m = mid[k];
+    const double grad_tau = g * df_dtau + g_depth * m * dw_dtau - suffix + g_tau;
+    a.grad_density[k] = static_cast<scalar_t>(grad_tau * dk);
+    if (a.grad_length) a.grad_length[k] = static_cast<scalar_t>(grad_tau * sk + g * df_dlength);
+    if (a.grad_midpoint) a.grad_midpoint[k] = static_cast<scalar_t>(g_depth * w);
+    scalar_t* out_e = a.grad_emission + k * C;
+    for (int64_t c = 0; c < C; ++c) out_e[c] = static_cast<scalar_t>((NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * f);
+    suffix += g * f + g_depth * m * w;
+  }
+}
+
+// Gradients of density, length, midpoint and emission (the last (M, 0) without emission;
+// length's and midpoint's (0,) unless asked for).
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backward_cpu(
     const at::Tensor& grad_emitted, const at::Tensor& grad_optical_depth, const at::Tensor& grad_depth,
     const at::Tensor& density, const at::Tensor& length, const at::Tensor& midpoint, const at::Tensor& offsets,
-    const std::optional<at::Tensor>& emission, bool color) {
+    const std::optional<at::Tensor>& emission, bool color, bool length_grad, bool midpoint_grad) {
   const Checked in = check_inputs("composite_rays_backward", density, length, midpoint, offsets, emission);
   const int64_t R = in.rays, C = in.channels, M = in.intervals;
   TORCH_CHECK(grad_emitted.dim() == 2 && grad_emitted.size(0) == R && grad_emitted.size(1) == C,
@@ -297,57 +362,41 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backwa
   const auto g_tau = grad_optical_depth.to(in.density.scalar_type()).contiguous();
   const auto g_depth = grad_depth.to(in.density.scalar_type()).contiguous();
   auto grad_density = at::empty({M}, in.density.options());
-  auto grad_length = at::empty({M}, in.density.options());
-  auto grad_midpoint = at::empty({M}, in.density.options());
+  auto grad_length = at::empty({length_grad ? M : 0}, in.density.options());
+  auto grad_midpoint = at::empty({midpoint_grad ? M : 0}, in.density.options());
   auto grad_emission = at::empty({M, C}, in.density.options());
   AT_DISPATCH_FLOATING_TYPES(in.density.scalar_type(), "composite_rays_backward", [&] {
-    const scalar_t* s = in.density.const_data_ptr<scalar_t>();
-    const scalar_t* d = in.length.const_data_ptr<scalar_t>();
-    const scalar_t* mid = in.midpoint.const_data_ptr<scalar_t>();
-    const scalar_t* e = in.emission.const_data_ptr<scalar_t>();
+    const BackwardArgs<scalar_t> args{in.density.const_data_ptr<scalar_t>(),
+                                      in.density_stride,
+                                      in.length.const_data_ptr<scalar_t>(),
+                                      in.midpoint.const_data_ptr<scalar_t>(),
+                                      in.emission.const_data_ptr<scalar_t>(),
+                                      in.emission_stride0,
+                                      in.emission_stride1,
+                                      C,
+                                      color,
+                                      grad_density.mutable_data_ptr<scalar_t>(),
+                                      length_grad ? grad_length.mutable_data_ptr<scalar_t>() : nullptr,
+                                      midpoint_grad ? grad_midpoint.mutable_data_ptr<scalar_t>() : nullptr,
+                                      grad_emission.mutable_data_ptr<scalar_t>()};
     const int64_t* off = in.offsets.const_data_ptr<int64_t>();
     const scalar_t* ge = g_e.const_data_ptr<scalar_t>();
     const scalar_t* gt = g_tau.const_data_ptr<scalar_t>();
     const scalar_t* gd = g_depth.const_data_ptr<scalar_t>();
-    const int64_t ds = in.density_stride, es0 = in.emission_stride0, es1 = in.emission_stride1;
-    scalar_t* out_s = grad_density.mutable_data_ptr<scalar_t>();
-    scalar_t* out_d = grad_length.mutable_data_ptr<scalar_t>();
-    scalar_t* out_m = grad_midpoint.mutable_data_ptr<scalar_t>();
-    scalar_t* out_e = grad_emission.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
       RayTerms<scalar_t> terms;
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];
         TORCH_CHECK(first <= last, "composite_rays_backward: offsets must be non-decreasing");
-        terms.compute(s + first * ds, ds, d + first, last - first);
-        const double g_tau_r = gt[r], g_depth_r = gd[r];
-        double suffix = 0.0;  // sum over later intervals j of g_j f_j + g_depth m_j w_j
-        for (int64_t k = last - 1; k >= first; --k) {
-          const int64_t j = k - first;
-          const double sk = s[k * ds], dk = d[k], tau = terms.tau[j];
-          const double T = terms.T[j], alpha = terms.alpha[j];
-          const double w = T * alpha, dw_dtau = T * (1.0 - alpha);
-          double g = 0.0;  // sum_c grad_emitted_c e_kc
-          for (int64_t c = 0; c < C; ++c) g += static_cast<double>(ge[r * C + c]) * static_cast<double>(e[k * es0 + c * es1]);
-          double f = 0.0, df_dtau = 0.0, df_dlength = 0.0;  // df/d(length) at fixed tau
-          if (C > 0) {
-            if (color) {
-              f = w;
-              df_dtau = dw_dtau;
-            } else {
-              const double x = exprel_neg(tau, alpha);
-              f = T * dk * x;
-              df_dtau = T * dk * exprel_neg_derivative(tau, alpha, x);
-              df_dlength = T * x;
-            }
-          }
-          const double m = mid[k];
-          const double grad_tau = g * df_dtau + g_depth_r * m * dw_dtau - suffix + g_tau_r;
-          out_s[k] = static_cast<scalar_t>(grad_tau * dk);
-          out_d[k] = static_cast<scalar_t>(grad_tau * sk + g * df_dlength);
-          out_m[k] = static_cast<scalar_t>(g_depth_r * w);
-          for (int64_t c = 0; c < C; ++c) out_e[k * C + c] = static_cast<scalar_t>(static_cast<double>(ge[r * C + c]) * f);
-          suffix += g * f + g_depth_r * m * w;
+        terms.compute(args.density + first * args.density_stride, args.density_stride, args.length + first,
+                      last - first);
+        const scalar_t* ge_r = ge + r * C;
+        switch (C) {  // the usual channel counts with their gradients in registers
+          case 0: ray_backward<scalar_t, 0>(terms, args, ge_r, gt[r], gd[r], first, last); break;
+          case 1: ray_backward<scalar_t, 1>(terms, args, ge_r, gt[r], gd[r], first, last); break;
+          case 3: ray_backward<scalar_t, 3>(terms, args, ge_r, gt[r], gd[r], first, last); break;
+          case 4: ray_backward<scalar_t, 4>(terms, args, ge_r, gt[r], gd[r], first, last); break;
+          default: ray_backward<scalar_t, -1>(terms, args, ge_r, gt[r], gd[r], first, last);
         }
       }
     });

@@ -71,11 +71,12 @@ TORCH_LIBRARY(torchvol, m) {
   m.def(
       "composite_rays(Tensor density, Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, "
       "bool color) -> (Tensor, Tensor, Tensor)");
-  // Its backward: gradients of density, length, midpoint and emission ((M, 0) without).
+  // Its backward: gradients of density, length, midpoint and emission ((M, 0) without);
+  // length's and midpoint's are (0,) unless length_grad / midpoint_grad.
   m.def(
       "composite_rays_backward(Tensor grad_emitted, Tensor grad_optical_depth, Tensor grad_depth, Tensor density, "
-      "Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, bool color) "
-      "-> (Tensor, Tensor, Tensor, Tensor)");
+      "Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, bool color, bool length_grad=True, "
+      "bool midpoint_grad=True) -> (Tensor, Tensor, Tensor, Tensor)");
   // Whether the integral of a piecewise-constant (D, H, W) field (corner grid_lo, cell size
   // cell) along each ray over [t_near, t_near + path_length] reaches threshold -> bool (R,);
   // each walk ends as soon as its answer is known.

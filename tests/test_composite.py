@@ -70,6 +70,24 @@ def test_gradients_match_the_twin_and_gradcheck(mode):
 
 
 @needs_extension
+@pytest.mark.parametrize("channels", [1, 3, 4, 5, 17])
+@pytest.mark.parametrize("mode", ["source", "color"])
+def test_every_channel_count_matches_the_twin(channels, mode):
+    # 1, 3 and 4 channels have their own compiled loops; 5 and 17 take the generic one (17: heap sums).
+    density, length, midpoint, offsets, emission = packed(torch.float64, channels=channels)
+
+    def run(fn):
+        d, e = density.clone().requires_grad_(), emission.clone().requires_grad_()
+        emitted, tau, depth = fn(d, length, midpoint, offsets, e, mode)
+        weights = torch.linspace(0.3, 1.7, emitted.numel(), dtype=torch.float64).reshape(emitted.shape)
+        ((emitted * weights).sum() + tau.sum() + depth.sum()).backward()
+        return emitted, tau, depth, d.grad, e.grad
+
+    for a, b in zip(run(composite_rays), run(composite_rays_torch)):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-12)
+
+
+@needs_extension
 def test_strided_density_and_emission_views():
     """Columns of one stacked lookup (what the grid sampler returns) are read in place."""
     density, length, midpoint, offsets, emission = packed(torch.float64)
@@ -96,6 +114,14 @@ def test_unused_outputs_and_partial_gradients():
     d2 = density.clone().requires_grad_()
     composite_rays_torch(d2, length, midpoint, offsets, emission)[0].sum().backward()
     torch.testing.assert_close(d.grad, d2.grad, rtol=1e-11, atol=1e-12)
+    # The backward op leaves out the length and midpoint gradients unless asked for them.
+    grads = [torch.rand(offsets.shape[0] - 1, 3, dtype=torch.float64), torch.rand(offsets.shape[0] - 1, dtype=torch.float64),
+             torch.rand(offsets.shape[0] - 1, dtype=torch.float64)]
+    every = torch.ops.torchvol.composite_rays_backward(*grads, density, length, midpoint, offsets, emission, False)
+    some = torch.ops.torchvol.composite_rays_backward(*grads, density, length, midpoint, offsets, emission, False,
+                                                      False, False)
+    assert some[1].shape == some[2].shape == (0,)
+    assert torch.equal(some[0], every[0]) and torch.equal(some[3], every[3])
 
 
 @needs_extension

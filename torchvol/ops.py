@@ -613,10 +613,11 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::composite_rays_backward")
     def _composite_rays_backward_fake(grad_emitted, grad_optical_depth, grad_depth, density, length, midpoint,
-                                      offsets, emission, color):
+                                      offsets, emission, color, length_grad=True, midpoint_grad=True):
         channels = 0 if emission is None else emission.shape[1]
-        return (torch.empty_like(density), torch.empty_like(density), torch.empty_like(density),
-                density.new_empty((density.shape[0], channels)))
+        m = density.shape[0]
+        return (density.new_empty(m), density.new_empty(m if length_grad else 0),
+                density.new_empty(m if midpoint_grad else 0), density.new_empty((m, channels)))
 
     def _composite_rays_setup(ctx, inputs, output):
         density, length, midpoint, offsets, emission, color = inputs
@@ -629,13 +630,13 @@ if has_extension():
         rays = offsets.shape[0] - 1
         channels = 0 if emission is None else emission.shape[1]
         zeros = lambda *shape: density.new_zeros(shape)  # noqa: E731 - outputs no loss used
+        need = ctx.needs_input_grad
         grads = torch.ops.torchvol.composite_rays_backward(
             zeros(rays, channels) if grad_emitted is None else grad_emitted.contiguous(),
             zeros(rays) if grad_optical_depth is None else grad_optical_depth.contiguous(),
             zeros(rays) if grad_depth is None else grad_depth.contiguous(),
-            density, length, midpoint, offsets, emission, ctx.color,
+            density, length, midpoint, offsets, emission, ctx.color, need[1], need[2],
         )
-        need = ctx.needs_input_grad
         grad_density, grad_length, grad_midpoint, grad_emission = (g if n else None for g, n in zip(grads, (
             need[0], need[1], need[2], need[4])))
         return grad_density, grad_length, grad_midpoint, None, grad_emission, None
