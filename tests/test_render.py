@@ -184,6 +184,51 @@ def test_chunking_does_not_change_the_answer(max_samples):
         torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
 
 
+def test_rays_in_any_order_give_the_same_answer(monkeypatch):
+    # render marches a batch of incoherent rays (a random training batch) in a coherent
+    # order and puts the results back: each ray's values are those of the same rays in
+    # image order (bitwise: rays are independent), and so are the gradients.
+    import sys
+
+    from torchvol.render import _coherent_order
+
+    monkeypatch.setattr(sys.modules["torchvol.render"], "SORT_RAYS_MIN_GRID_BYTES", 0)  # sort even this small grid
+
+    K, poses = tv.orbit_cameras(n_views=2, resolution=24)
+    image = tv.rays_from_pinhole(K.double(), poses.double(), 24, 24)
+    origins, directions = image.origins.reshape(-1, 3), image.directions.reshape(-1, 3)
+    perm = torch.randperm(origins.shape[0], generator=torch.Generator().manual_seed(3))
+    t_near, t_far = tv.ops.ray_box_intersect(origins, directions, torch.tensor(BOUNDS, dtype=torch.float64))
+    length = (t_far - t_near).clamp_min(0)
+    assert _coherent_order(origins, directions, t_near, length, torch.tensor(BOUNDS)) is None  # kept as it is
+    order = _coherent_order(origins[perm], directions[perm], t_near[perm], length[perm], torch.tensor(BOUNDS))
+    assert order is not None and torch.equal(torch.sort(order).values, torch.arange(len(perm)))
+    density = smooth_grid(torch.float64, emission=True)
+
+    weights = torch.linspace(0.5, 1.5, origins.shape[0], dtype=torch.float64)  # per ray, in image order
+
+    def run(o, d, w):
+        o, d = o.clone().requires_grad_(), d.clone().requires_grad_()
+        sigma, emission = density.density.clone().requires_grad_(), density.emission.clone().requires_grad_()
+        out = tv.render(tv.DenseGrid(sigma, BOUNDS, emission=emission), tv.Rays(o, d), 0.05, background=0.5)
+        ((out.radiance * w[:, None]).sum() + (out.depth * w).sum()).backward()
+        return out, o.grad, d.grad, sigma.grad, emission.grad
+
+    render_module = sys.modules["torchvol.render"]
+    sorted_batches = []
+    monkeypatch.setattr(render_module, "_coherent_order",
+                        lambda *a: sorted_batches.append(_coherent_order(*a) is not None) or _coherent_order(*a))
+    straight = run(origins, directions, weights)
+    mixed = run(origins[perm], directions[perm], weights[perm])
+    assert sorted_batches == [False, True]  # the image as it is, the shuffled batch reordered
+    for a, b in zip(straight[0], mixed[0]):
+        assert torch.equal(a[perm], b)
+    for a, b in zip(straight[1:3], mixed[1:3]):
+        torch.testing.assert_close(a[perm], b, rtol=1e-12, atol=1e-14)
+    for a, b in zip(straight[3:], mixed[3:]):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+
+
 def test_renderer_module_is_render():
     rays, _ = ray_batch(50, seed=11, dtype=torch.float64)
     grid = smooth_grid(torch.float64, emission=True)

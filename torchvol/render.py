@@ -301,6 +301,12 @@ def integrate_rays(
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     path_length = (t_far - t_near).clamp_min(0.0)
+    # Rays in no particular order (random training batches) are marched in a coherent one,
+    # where the grid is too large for the cache to hold it anyway.
+    big = isinstance(grid, DenseGrid) and _grid_bytes(grid) >= SORT_RAYS_MIN_GRID_BYTES
+    order = _coherent_order(origins, directions, t_near, path_length, grid.bounds) if big else None
+    if order is not None:
+        origins, directions, t_near, path_length = (x[order] for x in (origins, directions, t_near, path_length))
     _, interval_index, offsets = place_intervals(
         grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance, majorant,
         ray_index=False,
@@ -356,10 +362,78 @@ def integrate_rays(
         r0 = r1
         if r0 >= n_rays:
             break
+    if order is not None:
+        inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
+        back = lambda parts: torch.cat(parts)[inverse]  # noqa: E731
+    else:
+        back = torch.cat
     if optical_depth_only:
-        return None, torch.cat(optical_depth), None
-    emitted = None if emitted[0] is None else torch.cat(emitted)
-    return emitted, torch.cat(optical_depth), torch.cat(depth)
+        return None, back(optical_depth), None
+    emitted = None if emitted[0] is None else back(emitted)
+    return emitted, back(optical_depth), back(depth)
+
+
+#: Rays are reordered (and their results put back) when consecutive rays' paths are on
+#: average farther apart than this fraction of the box (per axis, entry and exit points):
+#: then lookups of consecutive rays share no cached cells. Shuffled 256² camera rays through
+#: a 128³ grid with 3 emission channels: forward 270 -> 164 ms, forward + backward 666 ->
+#: 444 ms (bench_quadrature's scene); rays in image order (~0.008 apart) are left as they are.
+SORT_RAYS_MEAN_GAP = 1.0 / 16
+
+#: ... and only for grids of at least this many bytes (density and emission): lookups into
+#: smaller ones hit the cache in any order (one thread, 262144 lookups and their backward,
+#: random against sorted rays: 48³ 1.08x, 64³ 1.26x, 96³ 1.35x, 128³ 1.71x faster sorted;
+#: sorting 4096 rays costs ~0.8 ms, more than it saved at 48³ in examples/fit_density.py).
+SORT_RAYS_MIN_GRID_BYTES = 1 << 20
+
+
+def _grid_bytes(grid: DenseGrid) -> int:
+    """Bytes of the fields a lookup reads: density and emission."""
+    channels = 1 + (grid.emission.shape[0] if grid.emission is not None else 0)
+    return grid.density.numel() * channels * grid.density.element_size()
+
+#: Bits per coordinate of the sort key (six coordinates: the entry and exit points), and
+#: how many leading rays judge whether the batch is already coherent.
+_SORT_BITS = 5
+_SORT_CHECK_RAYS = 4096
+
+
+def _coherent_order(
+    origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, bounds: Tensor
+) -> Optional[Tensor]:
+    """`(R,)` permutation that puts rays with nearby paths through the box next to each other
+    (a Morton order of their entry and exit points: two segments whose end points are close are
+    close everywhere), or None where consecutive rays already are (judged on the first
+    ``_SORT_CHECK_RAYS``; see ``SORT_RAYS_MEAN_GAP``). Rays that miss go last."""
+    bounds = bounds.detach()
+    lo, size = bounds[0].repeat(2), (bounds[1] - bounds[0]).repeat(2)
+
+    def ends(rows: slice) -> Tensor:  # (n, 6) entry and exit points, in box units [0, 1]
+        o, d = origins[rows].detach(), directions[rows].detach()
+        entry = o + t_near[rows, None] * d
+        return (torch.cat([entry, entry + path_length[rows, None] * d], dim=1) - lo) / size
+
+    head = ends(slice(0, _SORT_CHECK_RAYS))[path_length[:_SORT_CHECK_RAYS] > 0]
+    if head.shape[0] < 2 or float((head[1:] - head[:-1]).abs().mean()) <= SORT_RAYS_MEAN_GAP:
+        return None
+    levels = 1 << _SORT_BITS
+    q = (ends(slice(None)) * levels).long().clamp(0, levels - 1)
+    spread = _morton_spread(q.device)
+    key = spread[q[:, 0]]
+    for axis in range(1, 6):
+        key = key | (spread[q[:, axis]] << axis)
+    key = torch.where(path_length > 0, key, torch.full_like(key, 1 << (6 * _SORT_BITS)))
+    return torch.argsort(key, stable=True)
+
+
+@functools.lru_cache(maxsize=None)
+def _morton_spread(device: torch.device) -> Tensor:
+    """`(2^bits,)` int64: each value's bits moved to every sixth position (6-D Morton codes)."""
+    values = torch.arange(1 << _SORT_BITS)
+    spread = torch.zeros_like(values)
+    for b in range(_SORT_BITS):
+        spread |= ((values >> b) & 1) << (6 * b)
+    return spread.to(device)
 
 
 def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional[int]:
