@@ -452,6 +452,39 @@ def main():
               f"fwd+bwd {r['t_bwd'] * 1e3:7.0f} ({r['t_bwd_min'] * 1e3:5.0f}) ms  "
               f"rad err {r['err_rad']:.2e}  T err {r['err_T']:.2e}", flush=True)
 
+    # ---- ray order: the same rays in image order and shuffled (a random training batch), midpoint at
+    # the finest benchmarked step; render puts the shuffled rays in a coherent order (and back).
+    order_step = min(steps)
+    perm = torch.randperm(rays.origins.reshape(-1, 3).shape[0], generator=torch.Generator().manual_seed(0))
+    shuffled = tv.Rays(rays.origins.reshape(-1, 3)[perm.to(device)], rays.directions.reshape(-1, 3)[perm.to(device)])
+    flat = tv.Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3))
+    density_leaf = density.clone().requires_grad_(True)
+    emission_leaf = emission.clone().requires_grad_(True)
+    order_rows = {"image order": {"rays": flat}, "shuffled": {"rays": shuffled}}
+    for name, row in order_rows.items():
+        row["radiance"] = fwd(grid, row["rays"], order_step, "midpoint", args.max_samples).radiance
+        row["times_fwd"], row["times_bwd"] = [], []
+    for rnd in range(args.repeats + 1):
+        for name in (list(order_rows) if rnd % 2 == 0 else list(order_rows)[::-1]):
+            row = order_rows[name]
+            for key, run in (
+                ("times_fwd", lambda: fwd(grid, row["rays"], order_step, "midpoint", args.max_samples)),
+                ("times_bwd", lambda: fwd_bwd(density_leaf, emission_leaf, row["rays"], order_step, "midpoint",
+                                              args.max_samples)),
+            ):
+                sync(device)
+                t1 = time.perf_counter()
+                run()
+                sync(device)
+                if rnd:
+                    row[key].append(time.perf_counter() - t1)
+    del density_leaf, emission_leaf
+    order_diff = float((order_rows["shuffled"]["radiance"] - order_rows["image order"]["radiance"][perm.to(device)]).abs().max())
+    for name, row in order_rows.items():
+        row["t_fwd"], row["t_fwd_min"] = statistics.median(row["times_fwd"]), min(row["times_fwd"])
+        row["t_bwd"], row["t_bwd_min"] = statistics.median(row["times_bwd"]), min(row["times_bwd"])
+        print(f"ray order {name:12s} fwd {row['t_fwd'] * 1e3:7.0f} ms  fwd+bwd {row['t_bwd'] * 1e3:7.0f} ms", flush=True)
+
     # ---- peak memory, after all timings: fresh subprocesses on CPU (run `--memory-jobs` at a time)
     if not args.no_memory:
         t0 = time.perf_counter()
@@ -512,6 +545,22 @@ def main():
             f"{r['t_bwd'] * 1e3:.0f} ({r['t_bwd_min'] * 1e3:.0f}) | {r['fwd_mb']:.0f} | {r['fwd_bwd_mb']:.0f} | "
             f"{r['err_rad']:.2e} | {r['err_T']:.2e} |"
         )
+    image_row, shuffled_row = order_rows["image order"], order_rows["shuffled"]
+    md += [
+        "",
+        f"Ray order (midpoint, step {step_label(order_step)}): the same rays in image order and shuffled (a fixed random "
+        f"permutation, as a random training batch is); render marches incoherent batches in a coherent order and "
+        f"puts the results back. Max abs radiance difference (shuffled, unshuffled, against image order): "
+        f"{order_diff:.1e}.",
+        "",
+        "| rays | fwd ms median (min) | fwd+bwd ms median (min) |",
+        "|---|---:|---:|",
+    ]
+    for name, row in order_rows.items():
+        md.append(f"| {name} | {row['t_fwd'] * 1e3:.0f} ({row['t_fwd_min'] * 1e3:.0f}) | "
+                  f"{row['t_bwd'] * 1e3:.0f} ({row['t_bwd_min'] * 1e3:.0f}) |")
+    md.append(f"| shuffled / image order | {shuffled_row['t_fwd'] / image_row['t_fwd']:.2f}× | "
+              f"{shuffled_row['t_bwd'] / image_row['t_bwd']:.2f}× |")
     md += ["", "Observed convergence order, log(err(h) / err(h/2)) / log 2: radiance rel RMS (transmittance max abs)", ""]
     pairs = [f"{step_label(a)} → {step_label(b)}" for a, b, _, _ in orders[tv.QUADRATURES[0]]]
     md += ["| rule | " + " | ".join(pairs) + " |", "|---|" + "---:|" * len(pairs)]
