@@ -460,13 +460,21 @@ def main():
     flat = tv.Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3))
     density_leaf = density.clone().requires_grad_(True)
     emission_leaf = emission.clone().requires_grad_(True)
-    order_rows = {"image order": {"rays": flat}, "shuffled": {"rays": shuffled}}
+    # "shuffled, not reordered": render's reordering switched off (its gap threshold set to infinity).
+    render_module = sys.modules[tv.render.__module__]
+    gap = getattr(render_module, "SORT_RAYS_MEAN_GAP", None)
+    order_rows = {"image order": {"rays": flat, "gap": gap}, "shuffled": {"rays": shuffled, "gap": gap}}
+    if gap is not None:
+        order_rows["shuffled, not reordered"] = {"rays": shuffled, "gap": math.inf}
     for name, row in order_rows.items():
-        row["radiance"] = fwd(grid, row["rays"], order_step, "midpoint", args.max_samples).radiance
         row["times_fwd"], row["times_bwd"] = [], []
     for rnd in range(args.repeats + 1):
         for name in (list(order_rows) if rnd % 2 == 0 else list(order_rows)[::-1]):
             row = order_rows[name]
+            if gap is not None:
+                render_module.SORT_RAYS_MEAN_GAP = row["gap"]
+            if rnd == 0:
+                row["radiance"] = fwd(grid, row["rays"], order_step, "midpoint", args.max_samples).radiance
             for key, run in (
                 ("times_fwd", lambda: fwd(grid, row["rays"], order_step, "midpoint", args.max_samples)),
                 ("times_bwd", lambda: fwd_bwd(density_leaf, emission_leaf, row["rays"], order_step, "midpoint",
@@ -478,6 +486,8 @@ def main():
                 sync(device)
                 if rnd:
                     row[key].append(time.perf_counter() - t1)
+    if gap is not None:
+        render_module.SORT_RAYS_MEAN_GAP = gap
     del density_leaf, emission_leaf
     order_diff = float((order_rows["shuffled"]["radiance"] - order_rows["image order"]["radiance"][perm.to(device)]).abs().max())
     for name, row in order_rows.items():
@@ -545,7 +555,7 @@ def main():
             f"{r['t_bwd'] * 1e3:.0f} ({r['t_bwd_min'] * 1e3:.0f}) | {r['fwd_mb']:.0f} | {r['fwd_bwd_mb']:.0f} | "
             f"{r['err_rad']:.2e} | {r['err_T']:.2e} |"
         )
-    image_row, shuffled_row = order_rows["image order"], order_rows["shuffled"]
+    image_row = order_rows["image order"]
     md += [
         "",
         f"Ray order (midpoint, step {step_label(order_step)}): the same rays in image order and shuffled (a fixed random "
@@ -559,8 +569,10 @@ def main():
     for name, row in order_rows.items():
         md.append(f"| {name} | {row['t_fwd'] * 1e3:.0f} ({row['t_fwd_min'] * 1e3:.0f}) | "
                   f"{row['t_bwd'] * 1e3:.0f} ({row['t_bwd_min'] * 1e3:.0f}) |")
-    md.append(f"| shuffled / image order | {shuffled_row['t_fwd'] / image_row['t_fwd']:.2f}× | "
-              f"{shuffled_row['t_bwd'] / image_row['t_bwd']:.2f}× |")
+    for name, row in order_rows.items():
+        if name != "image order":
+            md.append(f"| {name} / image order | {row['t_fwd'] / image_row['t_fwd']:.2f}× | "
+                      f"{row['t_bwd'] / image_row['t_bwd']:.2f}× |")
     md += ["", "Observed convergence order, log(err(h) / err(h/2)) / log 2: radiance rel RMS (transmittance max abs)", ""]
     pairs = [f"{step_label(a)} → {step_label(b)}" for a, b, _, _ in orders[tv.QUADRATURES[0]]]
     md += ["| rule | " + " | ".join(pairs) + " |", "|---|" + "---:|" * len(pairs)]

@@ -505,6 +505,9 @@ def main():
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     parser.add_argument("--repeats", type=int,
                         help="timed rounds over all configs of a part, after one warm-up round (default 3, quick 5)")
+    parser.add_argument("--scene-repeats", type=int,
+                        help="timed rounds of part 1, where the goals are judged (default 9, quick 5): its dense "
+                             "configurations differ by about 1 %%, within a few runs' noise")
     parser.add_argument("--skip", nargs="+", choices=["scenes", "sweep", "estimators"], default=[],
                         help="parts to leave out")
     parser.add_argument("--out-dir", default=None,
@@ -523,6 +526,7 @@ def main():
     n_est_rays = args.est_rays or (512 if quick else 4096)
     ref_div = args.ref_steps or (2048 if quick else 8192)
     repeats = args.repeats or (5 if quick else 3)
+    scene_repeats = args.scene_repeats or (5 if quick else 9)
     radii = [0.25, 0.6, 1.0, 1.8] if quick else [0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8]
     quad_divs = [16, 32, 64, 128, 256]
     counts = [1, 4, 16, 64]
@@ -539,7 +543,8 @@ def main():
     md += [f"- {line}" for line in info]
     md += [
         f"- reproduce: `{command}` (from the repository root)",
-        f"- times: median (min) in ms of {repeats} repeats, taken in rounds over all configs of a part after a "
+        f"- times: median (min) in ms of {scene_repeats} repeats in part 1, {repeats} in parts 2 and 3, taken in "
+        "rounds over all configs of a part after a "
         "warm-up round (the order alternating, so a slow spell of a shared machine spreads over all); speed-ups are "
         "ratios of medians of the same run; fwd under torch.no_grad, fwd+bwd = "
         "DenseGrid(density, emission leaves) + render + radiance.sum().backward()",
@@ -552,7 +557,7 @@ def main():
     if "scenes" not in args.skip:
         rays = make_rays(n_rays, device)
         scenes = [("sparse", *sparse_fields(n_grid, device)), ("dense", *make_fields(n_grid, device))]
-        scene_results = bench_scenes(scenes, rays, step, device, repeats)
+        scene_results = bench_scenes(scenes, rays, step, device, scene_repeats)
         del scenes
         md += [
             "## 1. Skipping and early termination at the same step",

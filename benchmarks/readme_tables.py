@@ -23,6 +23,7 @@ def table_after(text, marker):
 
 quad_table = table_after(q, '- total benchmark wall time')
 order_table = table_after(q, 'Observed convergence order')
+ray_order_table = table_after(q, 'Ray order (midpoint')
 sparse = table_after(t, '### sparse')
 dense = table_after(t, '### dense')
 goals = t[t.index('**Goals**'):].split('\n## ')[0].strip()
@@ -49,6 +50,11 @@ termination off):
 Measured convergence order (radiance, transmittance in brackets):
 
 {order_table}
+
+Ray order (midpoint, step 2/256; the same rays shuffled, as a random training batch is; render
+reorders incoherent batches and puts the results back, bitwise the same radiance):
+
+{ray_order_table}
 
 **Empty-space skipping and early termination** (`bench_tracking.py`; 128³ grids, 256×256 rays,
 step 2/256; differences against the full march; *walk* is the interval placement alone):
