@@ -14,7 +14,9 @@ behind a point where a lower bound of the transmittance is below
 point (background plus emission), and the transmittance error at most
 ``stop_transmittance``. Rays that miss the box get no samples and T = 1.
 Samples are processed in chunks of at most ``max_samples`` field lookups, so
-batches larger than memory allows at once work.
+batches larger than memory allows at once work. A batch of rays in no coherent
+order (a random training batch) is marched in one, for the cache's sake, and its
+results are put back in the caller's order (``SORT_RAYS_MEAN_GAP``).
 """
 import functools
 import inspect
