@@ -69,10 +69,12 @@ Dense scene (every cell occupied, no ray dark enough to stop):
 
 {goals}
 
-On the dense scene every configuration does the full march's work plus a fixed cost: the
-MajorantGrid build ({dense_build} ms) and, with early termination on, the search for where rays
-stop (about 3 ms for these 65536 rays): 2–4 % of a forward pass that now takes under 200 ms, so
-the strict "never slower" goal is not met (see the issue note).
+On the dense scene nothing can be skipped and no ray can stop; render finds that out before it
+builds a MajorantGrid ({dense_build} ms, no longer paid here) or searches for stops (~3 ms): an 8³
+grid of footprint maxima (~0.5 ms) and a walk per ray bounding its optical depth (~1 ms for these
+65536 rays), then it marches every step. That check is what remains of the difference, 1–2 % of
+the forward pass, about the run-to-run noise; it is not zero, so the strict "never slower" goal is
+not met (see the issue note).
 
 Transmittance estimators on a 64³ medium, 4096 rays (RMSE against float64 quadrature at step 2/8192):
 
