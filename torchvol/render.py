@@ -55,11 +55,12 @@ __all__ = [
 ]
 
 #: Default cap on field lookups per chunk (about a million): with 4 channels in
-#: float32, each chunk's intermediates take about a hundred MB with autograd. Larger
-#: chunks were slower on CPU (128³ grid, 4.5M lookups, 2 threads: forward 419 ms at
-#: 2^22 against 324 ms at 2^20, forward + backward 908 against 823 ms): glibc maps
-#: each array over 32 MB afresh and the kernel zero-fills every page of it on first
-#: touch. Smaller chunks pay per-chunk overheads (2^18: backward 1185 ms).
+#: float32, each chunk's intermediates take about a hundred MB with autograd. A
+#: compromise on CPU (128³ grid with 3 emission channels, 4.5M lookups, 2 threads,
+#: forward / forward + backward ms: 2^19 154 / 506, 2^20 159 / 460, 2^21 167 / 437,
+#: 2^22 181 / 466): larger chunks pay page faults (glibc maps each array over 32 MB
+#: afresh and the kernel zero-fills every page of it on first touch), smaller ones the
+#: dense volume gradient every chunk's backward zeroes and autograd adds up.
 DEFAULT_MAX_SAMPLES = 1 << 20
 
 #: Default early-termination threshold on the transmittance (0 disables it).
