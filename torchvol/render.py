@@ -159,9 +159,22 @@ STOP_SEARCH_BLOCK_CELLS = 2
 #: on a grid of about this many cells along the longest axis (the density's maximum over
 #: each cell's footprint): if no ray can reach the stop, nothing can terminate early
 #: and every step is marched, without the search or (when nothing can be skipped either)
-#: a majorant grid. At 8, a 128³ grid costs ~0.5 ms to bound and ~2 ms per 65536 rays to
+#: a majorant grid. At 8, a 128³ grid costs ~0.5 ms to bound and ~1 ms per 65536 rays to
 #: walk (bench_tracking.py's dense scene: bounds 9.9 against the stop's 11.5; 16.0 at 4).
 STOP_CHECK_CELLS = 8
+
+#: Rays are reordered (and their results put back) when consecutive rays' paths are on
+#: average farther apart than this fraction of the box (per axis, entry and exit points):
+#: then lookups of consecutive rays share no cached cells. Shuffled 256² camera rays through
+#: a 128³ grid with 3 emission channels (bench_quadrature.py): forward 261 -> 155 ms, forward
+#: + backward 638 -> 424 ms; rays in image order (~0.008 apart) are left as they are.
+SORT_RAYS_MEAN_GAP = 1.0 / 16
+
+#: ... and only for grids of at least this many bytes (density and emission): lookups into
+#: smaller ones hit the cache in any order (one thread, 262144 lookups and their backward,
+#: random against sorted rays: 48³ 1.08x, 64³ 1.26x, 96³ 1.35x, 128³ 1.71x faster sorted;
+#: sorting 4096 rays costs ~0.8 ms, more than it saved at 48³ in examples/fit_density.py).
+SORT_RAYS_MIN_GRID_BYTES = 1 << 20
 
 
 @functools.lru_cache(maxsize=None)
@@ -376,24 +389,11 @@ def integrate_rays(
     return emitted, back(optical_depth), back(depth)
 
 
-#: Rays are reordered (and their results put back) when consecutive rays' paths are on
-#: average farther apart than this fraction of the box (per axis, entry and exit points):
-#: then lookups of consecutive rays share no cached cells. Shuffled 256² camera rays through
-#: a 128³ grid with 3 emission channels: forward 270 -> 164 ms, forward + backward 666 ->
-#: 444 ms (bench_quadrature's scene); rays in image order (~0.008 apart) are left as they are.
-SORT_RAYS_MEAN_GAP = 1.0 / 16
-
-#: ... and only for grids of at least this many bytes (density and emission): lookups into
-#: smaller ones hit the cache in any order (one thread, 262144 lookups and their backward,
-#: random against sorted rays: 48³ 1.08x, 64³ 1.26x, 96³ 1.35x, 128³ 1.71x faster sorted;
-#: sorting 4096 rays costs ~0.8 ms, more than it saved at 48³ in examples/fit_density.py).
-SORT_RAYS_MIN_GRID_BYTES = 1 << 20
-
-
 def _grid_bytes(grid: DenseGrid) -> int:
     """Bytes of the fields a lookup reads: density and emission."""
     channels = 1 + (grid.emission.shape[0] if grid.emission is not None else 0)
     return grid.density.numel() * channels * grid.density.element_size()
+
 
 #: Bits per coordinate of the sort key (six coordinates: the entry and exit points), and
 #: how many leading rays judge whether the batch is already coherent.
