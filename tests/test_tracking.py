@@ -311,6 +311,34 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
                                rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_stop_check_never_changes_the_placement(dtype):
+    # Near the stop (max optical depth around -log(1e-5) = 11.5), placement with the pre-check
+    # must equal the stop search's: whenever the check skips the search, the search would have
+    # kept every interval (its bound is the density's maximum, the search's the minorant).
+    from torchvol.render import STOP_SEARCH_BLOCK_CELLS, place_intervals
+
+    rays = hard_rays(dtype, n=400)
+    base = dense_grid(torch.float64).density
+    stopped = []
+    for target in (8.0, 11.0, 11.4, 11.6, 12.5, 30.0):
+        grid = tv.DenseGrid((base * (target / 12.0)).to(dtype), BOUNDS)
+        tracker = tv.MajorantGrid(grid)
+        t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+        args = (rays.origins, rays.directions, t_near, t_far - t_near)
+        checked = place_intervals(grid, *args, 0.01, True, 1e-5, None)
+        margin = 1e-3 * float(tracker.cell.min())
+        per_block = max(1, int(STOP_SEARCH_BLOCK_CELLS * float(tracker.cell.min()) // 0.01))
+        searched = occupied_intervals(
+            *args, torch.ones_like(tracker.occupancy), tracker.pooled("minorant", per_block * 0.01, margin), tracker.lo,
+            1 / tracker.cell, 0.01, margin, -math.log(1e-5), lookup_every=per_block,
+        )
+        assert torch.equal(checked[1], searched[1]) and torch.equal(checked[2], searched[2]), target
+        full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
+        stopped.append(bool((searched[2].diff() < full).any()))
+    assert stopped[0] is False and stopped[-1] is True  # both sides of the stop are covered
+
+
 def test_render_under_inference_mode():
     # Inference tensors have no version counter: the pooled-grid cache must not need one.
     density = torch.rand(16, 16, 16) * (torch.rand(16, 16, 16) > 0.6)
