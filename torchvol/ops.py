@@ -464,9 +464,13 @@ def segmented_sum(values: Tensor, offsets: Tensor) -> Tensor:
     return segmented_sum_torch(values, offsets)
 
 
-def segment_broadcast_torch(values: Tensor, offsets: Tensor) -> Tensor:
+def segment_broadcast_torch(values: Tensor, offsets: Tensor, segment_ids: Optional[Tensor] = None) -> Tensor:
     """Pure-torch twin of ``torch.ops.torchvol.segment_broadcast``: segment r's value repeated
-    over ``[offsets[r], offsets[r + 1])``, `(R, ...)` -> `(M, ...)` (differentiable)."""
+    over ``[offsets[r], offsets[r + 1])``, `(R, ...)` -> `(M, ...)` (differentiable). With
+    ``segment_ids`` `(M,)` (the segment of each output row) it gathers with them instead
+    (``index_select``: no host read of the output size on GPUs)."""
+    if segment_ids is not None:
+        return values.index_select(0, segment_ids)
     counts = offsets[1:] - offsets[:-1]
     return torch.repeat_interleave(values, counts, dim=0, output_size=int(offsets[-1]))
 
@@ -477,14 +481,12 @@ def segment_broadcast(values: Tensor, offsets: Tensor, segment_ids: Optional[Ten
     The renderer gathers per-ray quantities to its packed samples with it.
 
     Args:
-        segment_ids: optional `(M,)` segment of each output row; where given, the twin
-            gathers with it (``index_select``: no host sync for the output size on GPUs).
+        segment_ids: optional `(M,)` segment of each output row, for the twin (see
+            :func:`segment_broadcast_torch`).
     """
     if has_extension() and values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
         return torch.ops.torchvol.segment_broadcast(values, offsets)
-    if segment_ids is not None:
-        return values.index_select(0, segment_ids)
-    return segment_broadcast_torch(values, offsets)
+    return segment_broadcast_torch(values, offsets, segment_ids)
 
 
 def ray_points_torch(base: Tensor, directions: Tensor, offsets: Tensor, distances: Tensor,

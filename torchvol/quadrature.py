@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from ._ext import has_extension
-from .ops import segmented_cumsum, segmented_sum
+from .ops import segment_broadcast_torch, segmented_cumsum, segmented_sum
 
 __all__ = [
     "QUADRATURES",
@@ -114,13 +114,10 @@ def interval_nodes_torch(
         (length `(M,)`, nodes `(M, K)` from the box entry, midpoint `(M,)` = t_near + start +
         length / 2, or None without ``t_near``).
     """
-    def gather(per_ray: Tensor) -> Tensor:
-        if segment_ids is not None:
-            return per_ray.index_select(0, segment_ids)
-        return torch.repeat_interleave(per_ray, offsets[1:] - offsets[:-1], output_size=interval_index.shape[0])
-
-    intervals = interval_geometry(interval_index, gather(path_length), step, rule)
-    midpoint = None if t_near is None else gather(t_near) + intervals.start + 0.5 * intervals.length
+    intervals = interval_geometry(interval_index, segment_broadcast_torch(path_length, offsets, segment_ids), step, rule)
+    if t_near is None:
+        return intervals.length, intervals.nodes, None
+    midpoint = segment_broadcast_torch(t_near, offsets, segment_ids) + intervals.start + 0.5 * intervals.length
     return intervals.length, intervals.nodes, midpoint
 
 

@@ -239,6 +239,7 @@ def place_intervals(
     if no_bounds or (not skip_empty and stop_optical_depth == math.inf):
         return full_march(path_length)
     checked = False  # whether stop_reachable has answered True
+    coarse = None  # (majorant per block, block size): the grid stop_reachable walks
     if majorant is None:
         # Before building a majorant grid, bounds on a much coarser one: if nothing can be
         # skipped (density > 0 everywhere, or skipping off) and no ray can stop, the full
@@ -246,8 +247,9 @@ def place_intervals(
         density = grid.density.detach()
         block = max(1, -(-max(density.shape) // STOP_CHECK_CELLS))
         bound, floor = footprint_bounds(density, block)
+        coarse = (bound, grid.cell_size * block)
         if not skip_empty or float(floor.min()) > 0:
-            if stop_optical_depth == math.inf or not stop_reachable(bound, grid.cell_size * block):
+            if stop_optical_depth == math.inf or not stop_reachable(*coarse):
                 return full_march(path_length)
             checked = True
         majorant = MajorantGrid(grid)
@@ -263,7 +265,9 @@ def place_intervals(
         if majorant.threshold == 0 and majorant.pooled_occupied_fraction(step, margin) > 1.0 - SKIP_MIN_EMPTY_FRACTION:
             occupancy = None  # too little to skip: the walk would cost more than it saves
     if occupancy is None:  # nothing (worth) skipping
-        if stop_optical_depth == math.inf or (not checked and not stop_reachable(*majorant.coarse_majorant(STOP_CHECK_CELLS))):
+        if stop_optical_depth == math.inf:
+            return full_march(path_length)
+        if not checked and not stop_reachable(*(coarse or majorant.coarse_majorant(STOP_CHECK_CELLS))):
             return full_march(path_length)
         per_block = max(1, int(STOP_SEARCH_BLOCK_CELLS * float(majorant.cell.min()) // step))
         block = per_block * step
