@@ -169,6 +169,30 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
+def time_rounds(jobs: dict, device, repeats: int, label: str, warmup: bool = True) -> dict:
+    """{key: (median, min)} wall times (s) of the callables in ``jobs``.
+
+    One warm-up round over all jobs (unless ``warmup`` is False: the caller ran them), then
+    ``repeats`` timed rounds, the order alternating, so that a slow spell of a shared machine
+    spreads over every job instead of skewing a few. Shared by the three benchmarks.
+    """
+    keys = list(jobs)
+    times = {k: [] for k in keys}
+    t0 = time.perf_counter()
+    first = 0 if warmup else 1
+    for rnd in range(first, repeats + 1):
+        for k in (keys if rnd % 2 == 0 else keys[::-1]):
+            sync(device)
+            t1 = time.perf_counter()
+            jobs[k]()
+            sync(device)
+            if rnd:
+                times[k].append(time.perf_counter() - t1)
+        print(f"  {label}: timing round {rnd}{' (warm-up)' if rnd == 0 else f'/{repeats}'} done at "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return {k: (statistics.median(v), min(v)) for k, v in times.items()}
+
+
 def _proc_status_kb(key: str):
     try:
         with open("/proc/self/status") as f:
@@ -466,33 +490,28 @@ def main():
     order_rows = {"image order": {"rays": flat, "gap": gap}, "shuffled": {"rays": shuffled, "gap": gap}}
     if gap is not None:
         order_rows["shuffled, not reordered"] = {"rays": shuffled, "gap": math.inf}
-    for name, row in order_rows.items():
-        row["times_fwd"], row["times_bwd"] = [], []
-    for rnd in range(args.repeats + 1):
-        for name in (list(order_rows) if rnd % 2 == 0 else list(order_rows)[::-1]):
-            row = order_rows[name]
+
+    def job(row, run):  # with render's reordering set as the row wants it
+        def timed():
             if gap is not None:
                 render_module.SORT_RAYS_MEAN_GAP = row["gap"]
-            if rnd == 0:
-                row["radiance"] = fwd(grid, row["rays"], order_step, "midpoint", args.max_samples).radiance
-            for key, run in (
-                ("times_fwd", lambda: fwd(grid, row["rays"], order_step, "midpoint", args.max_samples)),
-                ("times_bwd", lambda: fwd_bwd(density_leaf, emission_leaf, row["rays"], order_step, "midpoint",
-                                              args.max_samples)),
-            ):
-                sync(device)
-                t1 = time.perf_counter()
-                run()
-                sync(device)
-                if rnd:
-                    row[key].append(time.perf_counter() - t1)
+            return run()
+        return timed
+
+    jobs = {}
+    for name, row in order_rows.items():
+        row["radiance"] = job(row, lambda: fwd(grid, row["rays"], order_step, "midpoint", args.max_samples))().radiance
+        jobs[name, "fwd"] = job(row, lambda row=row: fwd(grid, row["rays"], order_step, "midpoint", args.max_samples))
+        jobs[name, "bwd"] = job(row, lambda row=row: fwd_bwd(density_leaf, emission_leaf, row["rays"], order_step,
+                                                              "midpoint", args.max_samples))
+    times = time_rounds(jobs, device, args.repeats, "ray order")
     if gap is not None:
         render_module.SORT_RAYS_MEAN_GAP = gap
-    del density_leaf, emission_leaf
+    del density_leaf, emission_leaf, jobs
+    for name, row in order_rows.items():
+        (row["t_fwd"], row["t_fwd_min"]), (row["t_bwd"], row["t_bwd_min"]) = times[name, "fwd"], times[name, "bwd"]
     order_diff = float((order_rows["shuffled"]["radiance"] - order_rows["image order"]["radiance"][perm.to(device)]).abs().max())
     for name, row in order_rows.items():
-        row["t_fwd"], row["t_fwd_min"] = statistics.median(row["times_fwd"]), min(row["times_fwd"])
-        row["t_bwd"], row["t_bwd_min"] = statistics.median(row["times_bwd"]), min(row["times_bwd"])
         print(f"ray order {name:12s} fwd {row['t_fwd'] * 1e3:7.0f} ms  fwd+bwd {row['t_bwd'] * 1e3:7.0f} ms", flush=True)
 
     # ---- peak memory, after all timings: fresh subprocesses on CPU (run `--memory-jobs` at a time)

@@ -100,7 +100,7 @@ import torch
 
 import torchvol as tv
 
-from bench_quadrature import CountingGrid, machine_info as _machine_info  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from bench_quadrature import CountingGrid, machine_info as _machine_info, sync, time_rounds  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -242,11 +242,6 @@ def machine_info(device, threads, mitsuba_line):
 # --------------------------------------------------------------------------- helpers
 
 
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def step_label(step: float) -> str:
     n = BOX / step
     return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
@@ -269,26 +264,6 @@ def fmt_ms(t) -> str:
 
 def fmt_x(x) -> str:
     return "—" if x is None or not math.isfinite(x) else (f"{x:.0f}×" if x >= 99.5 else f"{x:.2g}×")
-
-
-def time_rounds(jobs: dict, device, repeats: int, label: str) -> dict:
-    """{key: (median, min, all times)} of the callables in ``jobs`` (already warmed up).
-
-    ``repeats`` timed rounds over all jobs, the order alternating (as bench_quadrature.py and
-    bench_tracking.py do), so that a slow spell of a shared machine spreads over every job.
-    """
-    keys = list(jobs)
-    times = {k: [] for k in keys}
-    t0 = time.perf_counter()
-    for rnd in range(repeats):
-        for k in (keys if rnd % 2 == 0 else keys[::-1]):
-            sync(device)
-            t1 = time.perf_counter()
-            jobs[k]()
-            sync(device)
-            times[k].append(time.perf_counter() - t1)
-        print(f"  {label}: timing round {rnd + 1}/{repeats} done at {time.perf_counter() - t0:.0f} s", flush=True)
-    return {k: (statistics.median(v), min(v), v) for k, v in times.items()}
 
 
 def time_to_target(rows: list, target: float = TARGET) -> tuple:
@@ -427,9 +402,10 @@ def bench_torchvol(scene, density, light_spec, rays_np, args, device, steps):
         result["rows"].append(dict(method="camera only", step=h, err=row["err"], lookups=emitting.lookups / n_rays,
                                    shadow="none (no lights)", t_volume=math.nan, kwargs={}))
         jobs[("camera only", round(BOX / h))] = lambda h=h: camera_only(emitting, rays32, h)
-    timings = time_rounds(jobs, device, args.repeats, f"{scene} {rays_np[0].shape[1]}×{rays_np[0].shape[0]}")
+    timings = time_rounds(jobs, device, args.repeats, f"{scene} {rays_np[0].shape[1]}×{rays_np[0].shape[0]}",
+                          warmup=False)  # (each config ran once for its error)
     for row in result["rows"]:
-        t, t_min, _ = timings[(row["method"], round(BOX / row["step"]))]
+        t, t_min = timings[(row["method"], round(BOX / row["step"]))]
         row["t"], row["t_min"] = t, t_min
     for key in [k for k, _ in result["methods"]] + ["camera only"]:
         rows = [r for r in result["rows"] if r["method"] == key]

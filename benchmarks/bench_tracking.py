@@ -48,7 +48,6 @@ import argparse
 import math
 import os
 import shlex
-import statistics
 import sys
 import tempfile
 import time
@@ -70,7 +69,7 @@ SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE
 
 # --------------------------------------------------------------------------- scenes
 # The dense scene and the camera are those of bench_quadrature.py (imported, so both stay the same).
-from bench_quadrature import CountingGrid, machine_info, make_fields, make_rays, sync  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from bench_quadrature import CountingGrid, machine_info, make_fields, make_rays, sync, time_rounds  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def _centres(n: int, device):
@@ -136,29 +135,6 @@ def random_rays(n: int, device, dtype=torch.float32, seed: int = 11) -> tv.Rays:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def time_rounds(jobs: dict, device, repeats: int, label: str) -> dict:
-    """{key: (median, min)} wall times (s) of the callables in ``jobs``.
-
-    As in bench_quadrature.py: one warm-up round over all jobs, then ``repeats``
-    timed rounds, the order alternating, so that a slow spell of a shared
-    machine spreads over every job instead of skewing a few.
-    """
-    keys = list(jobs)
-    times = {k: [] for k in keys}
-    t0 = time.perf_counter()
-    for rnd in range(repeats + 1):
-        for k in (keys if rnd % 2 == 0 else keys[::-1]):
-            sync(device)
-            t1 = time.perf_counter()
-            jobs[k]()
-            sync(device)
-            if rnd:
-                times[k].append(time.perf_counter() - t1)
-        print(f"  {label}: timing round {rnd}{' (warm-up)' if rnd == 0 else ''} done at "
-              f"{time.perf_counter() - t0:.0f} s", flush=True)
-    return {k: (statistics.median(v), min(v)) for k, v in times.items()}
 
 
 def step_label(step: float, box: float = 2.0) -> str:
