@@ -31,6 +31,8 @@
 #include <tuple>
 #include <vector>
 
+#include "segments.h"
+
 namespace torchvol {
 namespace {
 
@@ -252,7 +254,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
     scalar_t* out_e = emitted.mutable_data_ptr<scalar_t>();
     scalar_t* out_tau = optical_depth.mutable_data_ptr<scalar_t>();
     scalar_t* out_depth = depth.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       double stack[kStackChannels];
       std::vector<double> heap(C > kStackChannels ? C : 0);
       double* acc = C > kStackChannels ? heap.data() : stack;
@@ -383,7 +385,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backwa
     const scalar_t* ge = g_e.const_data_ptr<scalar_t>();
     const scalar_t* gt = g_tau.const_data_ptr<scalar_t>();
     const scalar_t* gd = g_depth.const_data_ptr<scalar_t>();
-    at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       RayTerms<scalar_t> terms;
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];

@@ -11,6 +11,8 @@
 #include <tuple>
 #include <vector>
 
+#include "segments.h"
+
 namespace torchvol {
 namespace {
 
@@ -30,7 +32,7 @@ at::Tensor segmented_cumsum_cpu(const at::Tensor& values, const at::Tensor& offs
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "segmented_cumsum", [&] {
     const scalar_t* in = v.const_data_ptr<scalar_t>();
     scalar_t* o = out.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, n_segments, 1024, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off_ptr, n_segments, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t s = begin; s < end; ++s) {
         const int64_t first = off_ptr[s], last = off_ptr[s + 1];
         TORCH_CHECK(first <= last, "segmented_cumsum: offsets must be non-decreasing");
@@ -69,7 +71,7 @@ at::Tensor segmented_sum_cpu(const at::Tensor& values, const at::Tensor& offsets
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "segmented_sum", [&] {
     const scalar_t* in = v.const_data_ptr<scalar_t>();
     scalar_t* o = out.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, n_segments, 1024, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off_ptr, n_segments, kSegmentGrain, [&](int64_t begin, int64_t end) {
       std::vector<double> running(channels);
       for (int64_t s = begin; s < end; ++s) {
         std::fill(running.begin(), running.end(), 0.0);
@@ -98,7 +100,7 @@ at::Tensor segment_broadcast_cpu(const at::Tensor& values, const at::Tensor& off
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "segment_broadcast", [&] {
     const scalar_t* in = v.const_data_ptr<scalar_t>();
     scalar_t* o = out.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, n_segments, 1024, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off_ptr, n_segments, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t s = begin; s < end; ++s)
         for (int64_t i = off_ptr[s]; i < off_ptr[s + 1]; ++i)
           for (int64_t c = 0; c < channels; ++c) o[i * channels + c] = in[s * channels + c];
@@ -131,7 +133,7 @@ at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, 
     const scalar_t* dp = d.const_data_ptr<scalar_t>();
     const scalar_t* sp = s.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, R, 1024, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off_ptr, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         TORCH_CHECK(off_ptr[r] <= off_ptr[r + 1], "ray_points: offsets must be non-decreasing");
         const scalar_t b0 = bp[3 * r], b1 = bp[3 * r + 1], b2 = bp[3 * r + 2];
@@ -196,7 +198,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const at::Tens
     scalar_t* out_nodes = nodes.mutable_data_ptr<scalar_t>();
     scalar_t* out_mid = with_midpoint ? midpoint.mutable_data_ptr<scalar_t>() : nullptr;
     const scalar_t h = static_cast<scalar_t>(step), half = static_cast<scalar_t>(0.5);
-    at::parallel_for(0, R, 1024, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off_ptr, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         TORCH_CHECK(off_ptr[r] <= off_ptr[r + 1], "interval_nodes: offsets must be non-decreasing");
         const scalar_t L = lp[r];
@@ -245,7 +247,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> ray_points_backward_cpu(const at:
     scalar_t* gb = grad_base.mutable_data_ptr<scalar_t>();
     scalar_t* gd = grad_dir.mutable_data_ptr<scalar_t>();
     scalar_t* gs = grad_dist.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, R, 1024, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(off_ptr, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         const double d0 = dp[3 * r], d1 = dp[3 * r + 1], d2 = dp[3 * r + 2];
         double b0 = 0, b1 = 0, b2 = 0, e0 = 0, e1 = 0, e2 = 0;

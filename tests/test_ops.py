@@ -136,6 +136,61 @@ def test_extension_is_compiled_with_openmp():
     assert torch.ops.torchvol.compiled_with_openmp()
 
 
+def _uneven_segments(seed=0):
+    """Packed intervals of 3000 rays whose lengths ramp from 0 to 200 (many rays without any):
+    enough work for the per-ray ops to cut it into several tasks, and cuts that equal ray
+    counts would put in the wrong place."""
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.linspace(0, 200, 3000).long()
+    counts[::5] = 0
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
+    m = int(offsets[-1])
+    return g, offsets, m, len(counts)
+
+
+def _per_ray_op_results():
+    g, offsets, m, r = _uneven_segments()
+    density = torch.rand(m, generator=g) * 4
+    length = torch.rand(m, generator=g) * 0.02 + 1e-3
+    midpoint = torch.rand(m, generator=g)
+    emission = torch.rand(m, 3, generator=g)
+    ops = torch.ops.torchvol
+    out = list(ops.composite_rays(density, length, midpoint, offsets, emission, False))
+    grads = (torch.rand(r, 3, generator=g), torch.rand(r, generator=g), torch.rand(r, generator=g))
+    out += ops.composite_rays_backward(*grads, density, length, midpoint, offsets, emission, False)
+    out += [ops.segmented_cumsum(density, offsets, False), ops.segmented_cumsum(density, offsets, True),
+            ops.segmented_sum(emission, offsets), ops.segment_broadcast(grads[0], offsets)]
+    base, directions = torch.rand(r, 3, generator=g), torch.rand(r, 3, generator=g)
+    distances = torch.rand(m, 2, generator=g)
+    out.append(ops.ray_points(base, directions, offsets, distances))
+    out += ops.ray_points_backward(torch.rand(m, 2, 3, generator=g), directions, offsets, distances)
+    index = torch.cat([torch.arange(int(c)) for c in offsets.diff()])
+    out += ops.interval_nodes(index, offsets, offsets.diff().float() * 0.01 + 0.005, None, 0.01, "midpoint")
+    volume = torch.rand(16, 12, 20, 4, generator=g)
+    points = torch.rand(m, 3, generator=g) * 2.2 - 1.1
+    origin, scale = torch.full((3,), -1.0), torch.tensor([9.5, 5.5, 7.5])
+    out.append(ops.trilinear(volume, points, origin, scale))
+    out += ops.trilinear_backward(torch.rand(m, 4, generator=g), volume, points, origin, scale, True, True)
+    return out
+
+
+@needs_extension
+def test_per_ray_ops_give_the_same_bits_whatever_the_thread_count():
+    # The per-ray ops cut uneven rays into tasks of equal work and trilinear's backward into
+    # z slabs per thread: neither may change a value.
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = _per_ray_op_results()
+        torch.set_num_threads(max(2, threads))
+        many = _per_ray_op_results()
+    finally:
+        torch.set_num_threads(threads)
+    assert len(one) == len(many)
+    for a, b in zip(one, many):
+        assert torch.equal(a, b)
+
+
 SCENE_FOR_BOTH_PATHS = """
 import torch, torchvol as tv
 g = torch.Generator().manual_seed(0)
