@@ -25,10 +25,6 @@
 #include <type_traits>
 #include <vector>
 
-#ifdef __linux__
-#include <sys/mman.h>
-#endif
-
 namespace torchvol {
 namespace {
 
@@ -44,29 +40,6 @@ at::Tensor usable_layout(const at::Tensor& volume) {
 }
 
 Strides strides_of(const at::Tensor& v) { return {v.stride(0), v.stride(1), v.stride(2), v.stride(3)}; }
-
-// A zero volume with the layout of v. Large ones come from their own anonymous mapping
-// with transparent huge pages asked for (Linux): fresh pages read as zero, so there is
-// nothing to fill, and faulting them in costs ~1/3 of faulting 4 KB pages; the backward
-// allocates one per call (per render chunk), so this is a large share of its time.
-at::Tensor zero_volume_like(const at::Tensor& v) {
-#ifdef __linux__
-  constexpr size_t kHugePage = size_t(2) << 20;
-  const size_t bytes = static_cast<size_t>(v.numel()) * v.element_size();
-  if (v.device().is_cpu() && bytes >= 4 * kHugePage) {
-    const size_t length = bytes + kHugePage;
-    void* mapping = mmap(nullptr, length, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    if (mapping != MAP_FAILED) {
-      const uintptr_t start = (reinterpret_cast<uintptr_t>(mapping) + kHugePage - 1) & ~(kHugePage - 1);
-      madvise(reinterpret_cast<void*>(start), (bytes + kHugePage - 1) & ~(kHugePage - 1), MADV_HUGEPAGE);
-      return at::from_blob(
-          reinterpret_cast<void*>(start), v.sizes(), v.strides(),
-          [mapping, length](void*) { munmap(mapping, length); }, v.options());
-    }
-  }
-#endif
-  return at::zeros_like(v);
-}
 
 constexpr int kBlock = 64;
 
@@ -270,7 +243,7 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
   TORCH_CHECK(g.dim() == 2 && g.size(0) == P && g.size(1) == C, "trilinear_backward: grad must have shape (", P,
               ", ", C, "), got ", g.sizes());
   // Gradients not asked for come back empty (numel 0).
-  auto grad_volume = volume_grad ? zero_volume_like(v) : at::empty({0}, v.options());
+  auto grad_volume = volume_grad ? at::zeros_like(v) : at::empty({0}, v.options());
   auto grad_points = points_grad ? at::empty_like(p) : at::empty({0}, p.options());
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "trilinear_backward", [&] {
     const scalar_t* gp = g.const_data_ptr<scalar_t>();
