@@ -25,6 +25,8 @@
 #include <type_traits>
 #include <vector>
 
+#include "clones.h"
+
 namespace torchvol {
 namespace {
 
@@ -54,8 +56,9 @@ struct CornerBlock {
   scalar_t tx[kBlock], ty[kBlock], tz[kBlock];
   scalar_t gx[kBlock], gy[kBlock], gz[kBlock];  // d index / d point (with_slopes only)
 
-  void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale, int64_t D, int64_t H,
-            int64_t W, const Strides& st, bool with_slopes) {
+  // (Also compiled for AVX2, clones.h: 8 lanes where the CPU has them.)
+  TORCHVOL_AVX2_CLONES void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale,
+                                 int64_t D, int64_t H, int64_t W, const Strides& st, bool with_slopes) {
     const scalar_t topx = static_cast<scalar_t>(W - 1), topy = static_cast<scalar_t>(H - 1),
                    topz = static_cast<scalar_t>(D - 1);
     const index_t sw = static_cast<index_t>(st.w), sh = static_cast<index_t>(st.h), sd = static_cast<index_t>(st.d);

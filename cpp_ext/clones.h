@@ -1,0 +1,15 @@
+// TORCHVOL_AVX2_CLONES: a function so marked is also compiled for AVX2 and the copy to
+// run is picked when the extension loads (GCC/Clang target_clones, which needs glibc's
+// ifunc: x86-64 Linux with glibc only; elsewhere it is one ordinary function). The
+// extension itself is built for baseline x86-64 (SSE2), so loops the compiler
+// vectorises run 4 float lanes wide there and 8 in the AVX2 copy. FMA is deliberately
+// not in the target: no contraction of a * b + c, so both copies give the same bits.
+#pragma once
+
+#include <cstdlib>  // a libc header: defines __GLIBC__ where glibc is the libc
+
+#if defined(__x86_64__) && defined(__GLIBC__) && (defined(__GNUC__) || defined(__clang__))
+#define TORCHVOL_AVX2_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define TORCHVOL_AVX2_CLONES
+#endif
