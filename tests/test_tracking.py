@@ -28,6 +28,13 @@ from torchvol.tracking import footprint_max
 from conftest import random_rays
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
+
+
+@pytest.fixture(autouse=True)
+def _never_the_small_march_shortcut(monkeypatch):
+    # These tests are about the skipping and termination machinery: render must not skip it
+    # for marches too small to pay for a majorant grid (tested on its own below).
+    monkeypatch.setattr(sys.modules["torchvol.render"], "SMALL_MARCH_SAMPLES_PER_CELL", 0.0)
 BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 
@@ -302,13 +309,40 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
         placed = place_intervals(thin, *args, skip_empty, stop, tracker)
         assert all(torch.equal(a, b) for a, b in zip(placed, full))
         assert calls == [{"ray_index": True}]  # one walk, the full march's (no lookup_every: no stop search)
-    monkeypatch.undo()
+    monkeypatch.setattr(render_module, "occupied_intervals", real)
+    monkeypatch.setattr(render_module, "MajorantGrid", tv.MajorantGrid)
     thick = tv.DenseGrid(thin.density * 40, BOUNDS)
     stopped = place_intervals(thick, *args, True, 1e-5, tv.MajorantGrid(thick) if majorant else None)
     assert stopped[0].numel() < 0.7 * full[0].numel()
     torch.testing.assert_close(tv.render(thin, rays, 0.01, background=1.0).radiance,
                                tv.render(thin, rays, 0.01, background=1.0, stop_transmittance=0).radiance,
                                rtol=0, atol=0)
+
+
+def test_a_march_too_small_for_any_grid_builds_none(monkeypatch):
+    # Fewer samples than SMALL_MARCH_SAMPLES_PER_CELL of the grid's cells: render marches every
+    # step without building a majorant grid or bounding the density, and the answer is the full
+    # march's (which early termination could only have approximated); a larger batch does build.
+    render_module = sys.modules["torchvol.render"]
+    monkeypatch.setattr(render_module, "SMALL_MARCH_SAMPLES_PER_CELL", 1.0 / 8)
+    grid = sparse_grid(torch.float64)
+    cells = grid.density.numel()
+    rays = hard_rays(torch.float64, n=4)
+    step = 0.2
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    assert float((t_far - t_near).sum()) / step < cells / 8  # the scene is small enough
+    built, real_bounds = [], render_module.footprint_bounds
+    monkeypatch.setattr(render_module, "MajorantGrid", lambda *a, **k: built.append(1) or tv.MajorantGrid(*a, **k))
+    monkeypatch.setattr(render_module, "footprint_bounds", None)  # bounding the density would fail
+    small = tv.render(grid, rays, step, background=0.5)
+    assert not built
+    full = tv.render(grid, rays, step, background=0.5, skip_empty=False, stop_transmittance=0)
+    for a, b in zip(small, full):
+        assert torch.equal(a, b)
+    monkeypatch.setattr(render_module, "footprint_bounds", real_bounds)
+    many = hard_rays(torch.float64, n=2000)
+    tv.render(grid, many, 0.01, background=0.5)
+    assert built
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -163,6 +163,13 @@ STOP_SEARCH_BLOCK_CELLS = 2
 #: walk (bench_tracking.py's dense scene: bounds 9.9 against the stop's 11.5; 16.0 at 4).
 STOP_CHECK_CELLS = 8
 
+#: Without a given ``majorant``, render builds none (nor bounds the density for the stop)
+#: when the march has fewer samples than this fraction of the grid's cells: pooling the
+#: grid costs ~2-3 ns per cell, a sample ~10-25 ns forward, so skipping every sample
+#: could not pay for the build (a 64³ grid: ~0.9 ms of a 2 ms render of 36 rays). Every
+#: step is marched then, which is exact (early termination only ever drops error).
+SMALL_MARCH_SAMPLES_PER_CELL = 1.0 / 8
+
 #: Rays are reordered (and their results put back) when consecutive rays' paths are on
 #: average farther apart than this fraction of the box (per axis, entry and exit points):
 #: then lookups of consecutive rays share no cached cells. Shuffled 256² camera rays through
@@ -241,10 +248,12 @@ def place_intervals(
     checked = False  # whether stop_reachable has answered True
     coarse = None  # (majorant per block, block size): the grid stop_reachable walks
     if majorant is None:
+        density = grid.density.detach()
+        if float(path_length.sum()) < step * SMALL_MARCH_SAMPLES_PER_CELL * density.numel():
+            return full_march(path_length)  # too few samples for any grid to pay
         # Before building a majorant grid, bounds on a much coarser one: if nothing can be
         # skipped (density > 0 everywhere, or skipping off) and no ray can stop, the full
         # march is the answer.
-        density = grid.density.detach()
         block = max(1, -(-max(density.shape) // STOP_CHECK_CELLS))
         bound, floor = footprint_bounds(density, block)
         coarse = (bound, grid.cell_size * block)
@@ -505,7 +514,9 @@ def render(
             to save memory. Default :data:`DEFAULT_MAX_SAMPLES`.
         skip_empty: drop the intervals in coarse cells where the field is exactly 0
             (when at least ``SKIP_MIN_EMPTY_FRACTION`` = 10 % of the cells are empty;
-            with fewer, skipping costs more than it saves and every step is marched).
+            with fewer, skipping costs more than it saves and every step is marched; so it
+            is, without a given ``majorant``, for marches of fewer samples than
+            ``SMALL_MARCH_SAMPLES_PER_CELL`` = 1/8 of the grid's cells).
             Values do not change; gradients do not either, except that grid values
             of 0 inside empty cells get none (see :class:`MajorantGrid`).
         stop_transmittance: stop a ray once a lower bound of its transmittance is
