@@ -310,51 +310,84 @@ struct BackwardArgs {
   scalar_t* grad_emission;
 };
 
-// One ray's gradients, from its end: NC channels when known at compile time (-1: any),
-// the ray's output gradients ge[0 .. C), g_tau, g_depth.
+// Per-interval scratch of the backward (double), reused across rays.
+struct BackwardScratch {
+  std::vector<double> local, contrib, df_dlength;
+  void resize(int64_t n) {
+    local.resize(n);
+    contrib.resize(n);
+    df_dlength.resize(n);
+  }
+};
+
+// One ray's gradients: NC channels when known at compile time (-1: any), the ray's output
+// gradients ge[0 .. C), g_tau, g_depth. Two passes: first every interval's own terms (no
+// dependence between intervals, so the loop vectorises: branch-free selects where the
+// scalar forms branch, the same values), then the scan from the ray's end that subtracts
+// what every later interval contributes through its transmittance.
 template <typename scalar_t, int NC>
 inline void ray_backward(const RayTerms<scalar_t>& terms, const BackwardArgs<scalar_t> a, const scalar_t* ge,
-                         double g_tau, double g_depth, int64_t first, int64_t last) {
+                         double g_tau, double g_depth, int64_t first, int64_t last, BackwardScratch& scratch) {
   const int64_t C = NC >= 0 ? NC : a.channels;
+  const int64_t n = last - first;
   constexpr int kLocal = NC > 0 ? NC : 1;
   double ge_local[kLocal] = {};
   if (NC > 0) {
     for (int c = 0; c < NC; ++c) ge_local[c] = static_cast<double>(ge[c]);
   }
-  const scalar_t* __restrict__ s = a.density;
-  const scalar_t* __restrict__ d = a.length;
-  const scalar_t* __restrict__ mid = a.midpoint;
-  const scalar_t* __restrict__ e = a.emission;
-  const int64_t ds = a.density_stride, es0 = a.emission_stride0, es1 = a.emission_stride1;
-  double suffix = 0.0;  // sum over later intervals j of g_j f_j + g_depth m_j w_j
-  for (int64_t k = last - 1; k >= first; --k) {
-    const int64_t j = k - first;
-    const double sk = s[k * ds], dk = d[k], tau = terms.tau[j];
-    const double T = terms.T[j], alpha = terms.alpha[j];
+  scratch.resize(n);
+  double* __restrict__ local = scratch.local.data();      // d/d tau of the interval's own terms
+  double* __restrict__ contrib = scratch.contrib.data();  // what it adds to the suffix
+  double* __restrict__ slope = scratch.df_dlength.data();  // g df/d(length) at fixed tau
+  const scalar_t* __restrict__ d = a.length + first;
+  const scalar_t* __restrict__ mid = a.midpoint + first;
+  const scalar_t* __restrict__ e = a.emission + first * a.emission_stride0;
+  const scalar_t* __restrict__ tau_p = terms.tau.data();
+  const scalar_t* __restrict__ T_p = terms.T.data();
+  const scalar_t* __restrict__ alpha_p = terms.alpha.data();
+  scalar_t* __restrict__ out_e = a.grad_emission + first * C;
+  const int64_t es0 = a.emission_stride0, es1 = a.emission_stride1;
+  const bool color = a.color;
+  for (int64_t j = 0; j < n; ++j) {
+    const double dk = d[j], tau = tau_p[j], T = T_p[j], alpha = alpha_p[j];
     const double w = T * alpha, dw_dtau = T * (1.0 - alpha);
     double g = 0.0;  // sum_c grad_emitted_c e_kc
-    const scalar_t* ek = e + k * es0;
-    for (int64_t c = 0; c < C; ++c) g += (NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * static_cast<double>(ek[c * es1]);
-    double f = 0.0, df_dtau = 0.0, df_dlength = 0.0;  // df/d(length) at fixed tau
+    for (int64_t c = 0; c < C; ++c)
+      g += (NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * static_cast<double>(e[j * es0 + c * es1]);
+    double f = 0.0, df_dtau = 0.0, df_dlength = 0.0;
     if (NC != 0) {
-      if (a.color) {
-        f = w;
-        df_dtau = dw_dtau;
-      } else {
-        const double x = exprel_neg(tau, alpha);
-        f = T * dk * x;
-        df_dtau = T * dk * exprel_neg_derivative(tau, alpha, x);
-        df_dlength = T * x;
-      }
+      // "source": exprel_neg and exprel_neg_derivative as selects (both sides computed,
+      // no branch: the loop vectorises), the same values; "color": w and its slope.
+      const double x = tau < 1e-8 ? 1.0 - 0.5 * tau : alpha / tau;
+      const double series =
+          -1.0 / 2 + tau * (1.0 / 3 + tau * (-1.0 / 8 + tau * (1.0 / 30 + tau * (-1.0 / 144 + tau * (1.0 / 840)))));
+      const double dx = tau < 1e-2 ? series : ((1.0 - alpha) - x) / tau;
+      f = color ? w : T * dk * x;
+      df_dtau = color ? dw_dtau : T * dk * dx;
+      df_dlength = color ? 0.0 : T * x;
     }
-    const double m = mid[k];
-    const double grad_tau = g * df_dtau + g_depth * m * dw_dtau - suffix + g_tau;
-    a.grad_density[k] = static_cast<scalar_t>(grad_tau * dk);
-    if (a.grad_length) a.grad_length[k] = static_cast<scalar_t>(grad_tau * sk + g * df_dlength);
-    if (a.grad_midpoint) a.grad_midpoint[k] = static_cast<scalar_t>(g_depth * w);
-    scalar_t* out_e = a.grad_emission + k * C;
-    for (int64_t c = 0; c < C; ++c) out_e[c] = static_cast<scalar_t>((NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * f);
-    suffix += g * f + g_depth * m * w;
+    const double m = mid[j];
+    local[j] = g * df_dtau + g_depth * m * dw_dtau;
+    contrib[j] = g * f + g_depth * m * w;
+    slope[j] = g * df_dlength;
+    for (int64_t c = 0; c < C; ++c)
+      out_e[j * C + c] = static_cast<scalar_t>((NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * f);
+  }
+  if (a.grad_midpoint) {
+    for (int64_t j = 0; j < n; ++j) {
+      a.grad_midpoint[first + j] = static_cast<scalar_t>(g_depth * (static_cast<double>(T_p[j]) * alpha_p[j]));
+    }
+  }
+  const scalar_t* __restrict__ s = a.density + first * a.density_stride;
+  const int64_t ds = a.density_stride;
+  scalar_t* __restrict__ gd = a.grad_density + first;
+  scalar_t* __restrict__ gl = a.grad_length ? a.grad_length + first : nullptr;
+  double suffix = 0.0;  // sum over later intervals j of g_j f_j + g_depth m_j w_j
+  for (int64_t j = n - 1; j >= 0; --j) {
+    const double grad_tau = local[j] - suffix + g_tau;
+    gd[j] = static_cast<scalar_t>(grad_tau * static_cast<double>(d[j]));
+    if (gl) gl[j] = static_cast<scalar_t>(grad_tau * static_cast<double>(s[j * ds]) + slope[j]);
+    suffix += contrib[j];
   }
 }
 
@@ -399,6 +432,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backwa
     const scalar_t* gd = g_depth.const_data_ptr<scalar_t>();
     parallel_for_segments(off, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       RayTerms<scalar_t> terms;
+      BackwardScratch scratch;
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];
         TORCH_CHECK(first <= last, "composite_rays_backward: offsets must be non-decreasing");
@@ -406,11 +440,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backwa
                       last - first);
         const scalar_t* ge_r = ge + r * C;
         switch (C) {  // the usual channel counts with their gradients in registers
-          case 0: ray_backward<scalar_t, 0>(terms, args, ge_r, gt[r], gd[r], first, last); break;
-          case 1: ray_backward<scalar_t, 1>(terms, args, ge_r, gt[r], gd[r], first, last); break;
-          case 3: ray_backward<scalar_t, 3>(terms, args, ge_r, gt[r], gd[r], first, last); break;
-          case 4: ray_backward<scalar_t, 4>(terms, args, ge_r, gt[r], gd[r], first, last); break;
-          default: ray_backward<scalar_t, -1>(terms, args, ge_r, gt[r], gd[r], first, last);
+          case 0: ray_backward<scalar_t, 0>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+          case 1: ray_backward<scalar_t, 1>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+          case 3: ray_backward<scalar_t, 3>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+          case 4: ray_backward<scalar_t, 4>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+          default: ray_backward<scalar_t, -1>(terms, args, ge_r, gt[r], gd[r], first, last, scratch);
         }
       }
     });
