@@ -72,9 +72,12 @@ Dense scene (every cell occupied, no ray dark enough to stop):
 On the dense scene nothing can be skipped and no ray can stop; render finds that out before it
 builds a MajorantGrid ({dense_build} ms, no longer paid here) or searches for stops (~3 ms): an 8³
 grid of footprint maxima (~0.5 ms) and a walk per ray bounding its optical depth (~1 ms for these
-65536 rays), then it marches every step. That check is what remains of the difference, 1–2 % of
-the forward pass, about the run-to-run noise; it is not zero, so the strict "never slower" goal is
-not met (see the issue note).
+65536 rays), then it marches every step. That check is what remains of the difference: the
+placement alone took 6.1 ms for the full march and 8.4 ms with the defaults (2 ms, about 2 % of the
+~100 ms forward pass; measured on 2026-12-14). Medians of one run vary by more than that between
+configurations on this machine (five runs of this benchmark that day gave the defaults' dense
+forward between 0.91× and 1.00×; the two configurations alone, 9 alternating rounds, 0.98×), but
+the check is not free, so the strict "never slower" goal is not met (see the issue note).
 
 Transmittance estimators on a 64³ medium, 4096 rays (RMSE against float64 quadrature at step 2/8192):
 
