@@ -27,6 +27,11 @@ TORCH_LIBRARY(torchvol, m) {
   // interval [t_near, t_far] of each ray inside the box, t_near clamped to 0
   // (rays starting inside), both 0 for rays that miss.
   m.def("ray_box_intersect(Tensor origins, Tensor directions, Tensor bounds) -> (Tensor, Tensor)");
+  // Sort keys (R,) int64 of rays by where they cross the box: the 6-D Morton code of their
+  // entry and exit points, `bits` bits per coordinate; misses last (ray_order.cpp).
+  m.def(
+      "ray_order_keys(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, Tensor bounds, "
+      "int bits) -> Tensor");
   // Empty-space skipping and early termination: which of each ray's fixed-step
   // intervals touch an occupied coarse cell, up to where a lower bound of the
   // optical depth passes stop_optical_depth (with lookup_every = G > 1 and every cell

@@ -34,6 +34,7 @@ from .ops import (
     occupied_intervals,
     optical_depth_reaches,
     ray_box_intersect,
+    ray_order_keys,
     ray_points,
     segment_ids,
     segmented_sum,
@@ -432,24 +433,8 @@ def _coherent_order(
     head = ends(slice(0, _SORT_CHECK_RAYS))[path_length[:_SORT_CHECK_RAYS] > 0]
     if head.shape[0] < 2 or float((head[1:] - head[:-1]).abs().mean()) <= SORT_RAYS_MEAN_GAP:
         return None
-    levels = 1 << _SORT_BITS
-    q = (ends(slice(None)) * levels).long().clamp(0, levels - 1)
-    spread = _morton_spread(q.device)
-    key = spread[q[:, 0]]
-    for axis in range(1, 6):
-        key = key | (spread[q[:, axis]] << axis)
-    key = torch.where(path_length > 0, key, torch.full_like(key, 1 << (6 * _SORT_BITS)))
+    key = ray_order_keys(origins, directions, t_near, path_length, bounds, _SORT_BITS)
     return torch.argsort(key, stable=True)
-
-
-@functools.lru_cache(maxsize=None)
-def _morton_spread(device: torch.device) -> Tensor:
-    """`(2^bits,)` int64: each value's bits moved to every sixth position (6-D Morton codes)."""
-    values = torch.arange(1 << _SORT_BITS)
-    spread = torch.zeros_like(values)
-    for b in range(_SORT_BITS):
-        spread |= ((values >> b) & 1) << (6 * b)
-    return spread.to(device)
 
 
 def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional[int]:
