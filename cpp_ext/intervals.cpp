@@ -27,6 +27,8 @@
 #include <tuple>
 #include <vector>
 
+#include "segments.h"
+
 namespace torchvol {
 namespace {
 
@@ -217,7 +219,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
       int64_t first, last;
     };
     std::vector<std::vector<Run>> runs(walk.dense ? 0 : n_blocks);
-    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    // Blocks go to threads by their work (each ray's full-march interval count + 1), not
+    // by number: a batch sorted by where rays cross the box has all its misses at the end,
+    // and an even split by blocks left one thread with all the hits (2x slower).
+    std::vector<int64_t> block_work(n_blocks + 1, 0);
+    at::parallel_for(0, n_blocks, 16, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        int64_t w = 0;
+        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r) w += walk.n_intervals(r) + 1;
+        block_work[b + 1] = w;
+      }
+    });
+    for (int64_t b = 0; b < n_blocks; ++b) block_work[b + 1] += block_work[b];
+    parallel_for_segments(block_work.data(), n_blocks, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
         const int64_t r_end = std::min(n_rays, (b + 1) * block);
         if (walk.dense) {
@@ -252,7 +266,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     interval_index = at::empty({total}, counts.options());
     int64_t* ray_ptr = want_ray_index ? ray_index.mutable_data_ptr<int64_t>() : nullptr;
     int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
-    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    parallel_for_segments(block_work.data(), n_blocks, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
         const int64_t r_end = std::min(n_rays, (b + 1) * block);
         if (want_ray_index) {

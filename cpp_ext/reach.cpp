@@ -54,8 +54,16 @@ at::Tensor optical_depth_reaches_cpu(const at::Tensor& origins, const at::Tensor
     }
     const int64_t dims[3] = {b.size(2), b.size(1), b.size(0)};
     const double top = static_cast<double>(*std::max_element(field, field + b.numel()));
-    at::parallel_for(0, n_rays, 1024, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
+    // Blocks of rays dealt to tasks in turn (task t takes blocks t, t + T, ...), not in
+    // contiguous ranges: a batch sorted by where rays cross the box has its misses (no work)
+    // at the end, and contiguous ranges left one thread with every hit.
+    constexpr int64_t block = 256;
+    const int64_t n_blocks = (n_rays + block - 1) / block;
+    const int64_t n_tasks = std::max<int64_t>(1, std::min<int64_t>(n_blocks, 4 * at::get_num_threads()));
+    at::parallel_for(0, n_tasks, 1, [&](int64_t task_begin, int64_t task_end) {
+      for (int64_t task = task_begin; task < task_end; ++task)
+      for (int64_t blk = task; blk < n_blocks; blk += n_tasks)
+      for (int64_t r = blk * block; r < std::min(n_rays, (blk + 1) * block); ++r) {
         const scalar_t length = lp[r];
         if (!(length > scalar_t(0))) {  // an empty path: the integral is 0
           reaches[r] = threshold <= 0.0;
