@@ -75,7 +75,7 @@ grid of footprint maxima (~0.5 ms) and a walk per ray bounding its optical depth
 65536 rays), then it marches every step. That check is what remains of the difference: the
 placement alone took 6.1 ms for the full march and 8.4 ms with the defaults (2 ms, about 2 % of the
 ~100 ms forward pass; measured on 2026-12-14). Medians of one run vary by more than that between
-configurations on this machine (five runs of this benchmark that day gave the defaults' dense
+configurations on this machine (six runs of this benchmark that day gave the defaults' dense
 forward between 0.91× and 1.00×; the two configurations alone, 9 alternating rounds, 0.98×), but
 the check is not free, so the strict "never slower" goal is not met (see the issue note).
 
