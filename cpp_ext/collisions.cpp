@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "dda.h"
+#include "segments.h"
 #include "random.h"
 
 namespace torchvol {
@@ -133,18 +134,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     constexpr int64_t block = 256;
     const int64_t n_blocks = (n_rays + block - 1) / block;
     std::vector<std::vector<scalar_t>> buffers(n_blocks);  // (t, rate, control) triples
-    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        auto& buffer = buffers[b];
-        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r) {
-          const size_t before = buffer.size();
-          depth[r] = static_cast<scalar_t>(walk.walk(r, [&](scalar_t tc, scalar_t m, scalar_t ctl) {
-            buffer.push_back(tc);
-            buffer.push_back(m);
-            buffer.push_back(ctl);
-          }));
-          off[r + 1] = static_cast<int64_t>((buffer.size() - before) / 3);
-        }
+    parallel_for_dealt_blocks(n_blocks, [&](int64_t b) {  // in turn: rays' walks differ (segments.h)
+      auto& buffer = buffers[b];
+      for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r) {
+        const size_t before = buffer.size();
+        depth[r] = static_cast<scalar_t>(walk.walk(r, [&](scalar_t tc, scalar_t m, scalar_t ctl) {
+          buffer.push_back(tc);
+          buffer.push_back(m);
+          buffer.push_back(ctl);
+        }));
+        off[r + 1] = static_cast<int64_t>((buffer.size() - before) / 3);
       }
     });
     for (int64_t r = 0; r < n_rays; ++r) off[r + 1] += off[r];
@@ -157,18 +156,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     scalar_t* t_ptr = t.mutable_data_ptr<scalar_t>();
     scalar_t* rate_ptr = rate_at.mutable_data_ptr<scalar_t>();
     scalar_t* control_ptr = control_at.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        const auto& buffer = buffers[b];
-        const int64_t first = off[std::min(n_rays, b * block)];
-        for (size_t i = 0; i < buffer.size() / 3; ++i) {
-          t_ptr[first + i] = buffer[3 * i];
-          rate_ptr[first + i] = buffer[3 * i + 1];
-          control_ptr[first + i] = buffer[3 * i + 2];
-        }
-        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
-          std::fill(ray_ptr + off[r], ray_ptr + off[r + 1], r);
+    parallel_for_dealt_blocks(n_blocks, [&](int64_t b) {
+      const auto& buffer = buffers[b];
+      const int64_t first = off[std::min(n_rays, b * block)];
+      for (size_t i = 0; i < buffer.size() / 3; ++i) {
+        t_ptr[first + i] = buffer[3 * i];
+        rate_ptr[first + i] = buffer[3 * i + 1];
+        control_ptr[first + i] = buffer[3 * i + 2];
       }
+      for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r)
+        std::fill(ray_ptr + off[r], ray_ptr + off[r + 1], r);
     });
   });
   return {ray_index, t, rate_at, control_at, offsets, control_depth};

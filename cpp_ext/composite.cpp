@@ -313,10 +313,10 @@ struct BackwardArgs {
 // Per-interval scratch of the backward (double), reused across rays.
 struct BackwardScratch {
   std::vector<double> local, contrib, df_dlength;
-  void resize(int64_t n) {
+  void resize(int64_t n, bool with_length) {
     local.resize(n);
     contrib.resize(n);
-    df_dlength.resize(n);
+    if (with_length) df_dlength.resize(n);
   }
 };
 
@@ -335,10 +335,11 @@ inline void ray_backward(const RayTerms<scalar_t>& terms, const BackwardArgs<sca
   if (NC > 0) {
     for (int c = 0; c < NC; ++c) ge_local[c] = static_cast<double>(ge[c]);
   }
-  scratch.resize(n);
+  scratch.resize(n, a.grad_length != nullptr);
   double* __restrict__ local = scratch.local.data();      // d/d tau of the interval's own terms
   double* __restrict__ contrib = scratch.contrib.data();  // what it adds to the suffix
   double* __restrict__ slope = scratch.df_dlength.data();  // g df/d(length) at fixed tau
+  const bool want_length = a.grad_length != nullptr;
   const scalar_t* __restrict__ d = a.length + first;
   const scalar_t* __restrict__ mid = a.midpoint + first;
   const scalar_t* __restrict__ e = a.emission + first * a.emission_stride0;
@@ -369,7 +370,7 @@ inline void ray_backward(const RayTerms<scalar_t>& terms, const BackwardArgs<sca
     const double m = mid[j];
     local[j] = g * df_dtau + g_depth * m * dw_dtau;
     contrib[j] = g * f + g_depth * m * w;
-    slope[j] = g * df_dlength;
+    if (want_length) slope[j] = g * df_dlength;  // (invariant: the compiler unswitches it)
     for (int64_t c = 0; c < C; ++c)
       out_e[j * C + c] = static_cast<scalar_t>((NC > 0 ? ge_local[c] : static_cast<double>(ge[c])) * f);
   }

@@ -213,51 +213,40 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     // keep one prefix run per ray, known from the count); after a scan of the
     // counts, the runs are written into place. Memory traffic is that of the output.
     int64_t* count_ptr = counts.mutable_data_ptr<int64_t>();
-    constexpr int64_t block = 1024;
+    constexpr int64_t block = 256;
     const int64_t n_blocks = (n_rays + block - 1) / block;
     struct Run {
       int64_t first, last;
     };
     std::vector<std::vector<Run>> runs(walk.dense ? 0 : n_blocks);
-    // Blocks go to threads by their work (each ray's full-march interval count + 1), not
-    // by number: a batch sorted by where rays cross the box has all its misses at the end,
-    // and an even split by blocks left one thread with all the hits (2x slower).
-    std::vector<int64_t> block_work(n_blocks + 1, 0);
-    at::parallel_for(0, n_blocks, 16, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        int64_t w = 0;
-        for (int64_t r = b * block; r < std::min(n_rays, (b + 1) * block); ++r) w += walk.n_intervals(r) + 1;
-        block_work[b + 1] = w;
-      }
-    });
-    for (int64_t b = 0; b < n_blocks; ++b) block_work[b + 1] += block_work[b];
-    parallel_for_segments(block_work.data(), n_blocks, kSegmentGrain, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        const int64_t r_end = std::min(n_rays, (b + 1) * block);
-        if (walk.dense) {
-          for (int64_t r = b * block; r < r_end; ++r) {
-            if (walk.trivial) {
-              count_ptr[r + 1] = walk.n_intervals(r);
-            } else if (bound_every > 1) {  // dense: the bound per group of G intervals
-              count_ptr[r + 1] =
-                  std::min(walk.n_intervals(r), groups.walk(r, [](int64_t, int64_t) {}) * bound_every);
-            } else {
-              count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
-            }
-          }
-          continue;
-        }
-        auto& buffer = runs[b];
+    // Blocks are dealt to the threads in turn (segments.h): a batch sorted by where rays
+    // cross the box has all its misses at the end, and contiguous ranges of blocks gave
+    // one thread every hit (2x slower).
+    parallel_for_dealt_blocks(n_blocks, [&](int64_t b) {
+      const int64_t r_end = std::min(n_rays, (b + 1) * block);
+      if (walk.dense) {
         for (int64_t r = b * block; r < r_end; ++r) {
-          const size_t ray_start = buffer.size();
-          count_ptr[r + 1] = walk.walk(r, [&](int64_t k, int64_t) {
-            if (buffer.size() > ray_start && buffer.back().last == k) {
-              ++buffer.back().last;
-            } else {
-              buffer.push_back({k, k + 1});
-            }
-          });
+          if (walk.trivial) {
+            count_ptr[r + 1] = walk.n_intervals(r);
+          } else if (bound_every > 1) {  // dense: the bound per group of G intervals
+            count_ptr[r + 1] =
+                std::min(walk.n_intervals(r), groups.walk(r, [](int64_t, int64_t) {}) * bound_every);
+          } else {
+            count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
+          }
         }
+        return;
+      }
+      auto& buffer = runs[b];
+      for (int64_t r = b * block; r < r_end; ++r) {
+        const size_t ray_start = buffer.size();
+        count_ptr[r + 1] = walk.walk(r, [&](int64_t k, int64_t) {
+          if (buffer.size() > ray_start && buffer.back().last == k) {
+            ++buffer.back().last;
+          } else {
+            buffer.push_back({k, k + 1});
+          }
+        });
       }
     });
     for (int64_t r = 0; r < n_rays; ++r) count_ptr[r + 1] += count_ptr[r];
@@ -266,22 +255,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     interval_index = at::empty({total}, counts.options());
     int64_t* ray_ptr = want_ray_index ? ray_index.mutable_data_ptr<int64_t>() : nullptr;
     int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
-    parallel_for_segments(block_work.data(), n_blocks, kSegmentGrain, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        const int64_t r_end = std::min(n_rays, (b + 1) * block);
-        if (want_ray_index) {
-          for (int64_t r = b * block; r < r_end; ++r) std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
-        }
-        if (walk.dense) {
-          for (int64_t r = b * block; r < r_end; ++r)
-            std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));
-          continue;
-        }
-        int64_t* out = interval_ptr + count_ptr[b * block];  // the block's intervals are contiguous
-        for (const Run& run : runs[b]) {
-          std::iota(out, out + (run.last - run.first), run.first);
-          out += run.last - run.first;
-        }
+    parallel_for_dealt_blocks(n_blocks, [&](int64_t b) {
+      const int64_t r_end = std::min(n_rays, (b + 1) * block);
+      if (want_ray_index) {
+        for (int64_t r = b * block; r < r_end; ++r) std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
+      }
+      if (walk.dense) {
+        for (int64_t r = b * block; r < r_end; ++r)
+          std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));
+        return;
+      }
+      int64_t* out = interval_ptr + count_ptr[b * block];  // the block's intervals are contiguous
+      for (const Run& run : runs[b]) {
+        std::iota(out, out + (run.last - run.first), run.first);
+        out += run.last - run.first;
       }
     });
   });

@@ -12,6 +12,7 @@
 #include <algorithm>
 
 #include "dda.h"
+#include "segments.h"
 
 namespace torchvol {
 namespace {
@@ -54,52 +55,45 @@ at::Tensor optical_depth_reaches_cpu(const at::Tensor& origins, const at::Tensor
     }
     const int64_t dims[3] = {b.size(2), b.size(1), b.size(0)};
     const double top = static_cast<double>(*std::max_element(field, field + b.numel()));
-    // Blocks of rays dealt to tasks in turn (task t takes blocks t, t + T, ...), not in
-    // contiguous ranges: a batch sorted by where rays cross the box has its misses (no work)
-    // at the end, and contiguous ranges left one thread with every hit.
+    // Rays in blocks dealt to the threads in turn (segments.h): a sorted batch has its
+    // misses, which cost nothing, at the end.
     constexpr int64_t block = 256;
-    const int64_t n_blocks = (n_rays + block - 1) / block;
-    const int64_t n_tasks = std::max<int64_t>(1, std::min<int64_t>(n_blocks, 4 * at::get_num_threads()));
-    at::parallel_for(0, n_tasks, 1, [&](int64_t task_begin, int64_t task_end) {
-      for (int64_t task = task_begin; task < task_end; ++task) {
-        for (int64_t blk = task; blk < n_blocks; blk += n_tasks) {
-          for (int64_t r = blk * block; r < std::min(n_rays, (blk + 1) * block); ++r) {
-            const scalar_t length = lp[r];
-            if (!(length > scalar_t(0))) {  // an empty path: the integral is 0
-              reaches[r] = threshold <= 0.0;
-              continue;
-            }
-            if (top * static_cast<double>(length) < threshold) {  // not even at the maximum everywhere
-              reaches[r] = false;
-              continue;
-            }
-            scalar_t entry[3], dir[3];
-            for (int a = 0; a < 3; ++a) {
-              dir[a] = dp[3 * r + a];
-              entry[a] = op[3 * r + a] + tp[r] * dir[a];
-            }
-            CellWalk<scalar_t> cells(entry, dir, lo, size, dims);
-            double sum = 0.0;
-            bool known = false, answer = false;
-            scalar_t s = 0;
-            while (s < length) {
-              const int axis = cells.axis();
-              const scalar_t s_exit = std::min(cells.s_next[axis], length);
-              if (s_exit > s) sum += static_cast<double>(field[cells.flat()]) * static_cast<double>(s_exit - s);
-              s = s_exit;
-              if (sum >= threshold) {
-                known = answer = true;
-                break;
-              }
-              if (sum + top * static_cast<double>(length - s) < threshold) {
-                known = true;
-                break;
-              }
-              if (!cells.advance(axis)) break;
-            }
-            reaches[r] = known ? answer : sum >= threshold;
-          }
+    parallel_for_dealt_blocks((n_rays + block - 1) / block, [&](int64_t blk) {
+      for (int64_t r = blk * block; r < std::min(n_rays, (blk + 1) * block); ++r) {
+        const scalar_t length = lp[r];
+        if (!(length > scalar_t(0))) {  // an empty path: the integral is 0
+          reaches[r] = threshold <= 0.0;
+          continue;
         }
+        if (top * static_cast<double>(length) < threshold) {  // not even at the maximum everywhere
+          reaches[r] = false;
+          continue;
+        }
+        scalar_t entry[3], dir[3];
+        for (int a = 0; a < 3; ++a) {
+          dir[a] = dp[3 * r + a];
+          entry[a] = op[3 * r + a] + tp[r] * dir[a];
+        }
+        CellWalk<scalar_t> cells(entry, dir, lo, size, dims);
+        double sum = 0.0;
+        bool known = false, answer = false;
+        scalar_t s = 0;
+        while (s < length) {
+          const int axis = cells.axis();
+          const scalar_t s_exit = std::min(cells.s_next[axis], length);
+          if (s_exit > s) sum += static_cast<double>(field[cells.flat()]) * static_cast<double>(s_exit - s);
+          s = s_exit;
+          if (sum >= threshold) {
+            known = answer = true;
+            break;
+          }
+          if (sum + top * static_cast<double>(length - s) < threshold) {
+            known = true;
+            break;
+          }
+          if (!cells.advance(axis)) break;
+        }
+        reaches[r] = known ? answer : sum >= threshold;
       }
     });
   });

@@ -1,10 +1,14 @@
-// Parallel loops over segments (rays) of packed samples, split by work, not by count.
+// Parallel loops over rays whose work differs a lot from ray to ray, balanced.
 //
 // Rays in image order differ a lot in length (the box's edge against its middle, rays
-// that miss it), so equal numbers of rays per thread leave one thread with most of the
-// intervals: measured 1.35x instead of 2x on two threads for a chunk of an image.
-// Here the rays are cut into tasks of about equal work, counting each interval and each
-// ray as one unit, a few tasks per thread.
+// that miss it), and a batch sorted by where rays cross the box (render's reordering)
+// has every miss at the end, so at::parallel_for's contiguous, equal ranges leave one
+// thread with most of the work (measured 1.35x instead of 2x on two threads for a chunk
+// of an image; 2x slower placement for a sorted batch). Two remedies:
+// * parallel_for_segments, where the work is known (packed samples with offsets): tasks
+//   of about equal work, counting each interval and each ray as one unit;
+// * parallel_for_dealt_blocks, where it is not (walks whose length shows as they go):
+//   blocks of rays dealt to tasks in turn.
 #pragma once
 
 #include <ATen/Parallel.h>
@@ -47,6 +51,20 @@ void parallel_for_segments(const int64_t* offsets, int64_t n_segments, int64_t g
   at::parallel_for(0, n_tasks, 1, [&](int64_t begin, int64_t end) {
     for (int64_t t = begin; t < end; ++t) {
       if (cuts[t] < cuts[t + 1]) f(cuts[t], cuts[t + 1]);
+    }
+  });
+}
+
+// Calls f(b) once for every block b in [0, n_blocks), in parallel: a few tasks per thread,
+// task t taking blocks t, t + T, t + 2T, ... (not a contiguous range), so that a run of
+// costly or of empty blocks is shared out.
+template <typename F>
+void parallel_for_dealt_blocks(int64_t n_blocks, const F& f) {
+  if (n_blocks <= 0) return;
+  const int64_t n_tasks = std::max<int64_t>(1, std::min<int64_t>(n_blocks, 4 * at::get_num_threads()));
+  at::parallel_for(0, n_tasks, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t task = begin; task < end; ++task) {
+      for (int64_t b = task; b < n_blocks; b += n_tasks) f(b);
     }
   });
 }

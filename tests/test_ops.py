@@ -218,6 +218,18 @@ def _per_ray_op_results():
     origin, scale = torch.full((3,), -1.0), torch.tensor([9.5, 5.5, 7.5])
     out.append(ops.trilinear(volume, points, origin, scale))
     out += ops.trilinear_backward(torch.rand(m, 4, generator=g), volume, points, origin, scale, True, True)
+    # The walks deal blocks of rays to the threads in turn: sorted rays, misses last.
+    origins, directions = (x.float() for x in random_rays(5000, g, spread=2.0))
+    bounds = torch.tensor([[-1.0, -1, -1], [1, 1, 1]])
+    t_near, t_far = ops.ray_box_intersect(origins, directions, bounds)
+    order = torch.argsort(ops.ray_order_keys(origins, directions, t_near, t_far - t_near, bounds, 5))
+    walk = (origins[order], directions[order], t_near[order], (t_far - t_near)[order])
+    occupancy = torch.rand(8, 8, 8, generator=g) > 0.5
+    minorant = torch.rand(8, 8, 8, generator=g) * 3
+    cell = torch.full((3,), 0.25)
+    out += ops.occupied_intervals(*walk, occupancy, minorant, bounds[0], 1 / cell, 0.02, 1e-4, 3.0)
+    out.append(ops.optical_depth_reaches(*walk, minorant, bounds[0], cell, 2.0))
+    out += ops.sample_collisions(*walk[:3], walk[2] + walk[3], minorant, minorant * 0.5, bounds[0], cell, 7)
     return out
 
 

@@ -22,6 +22,7 @@ from ._ext import has_extension
 __all__ = [
     "ray_box_intersect",
     "ray_box_intersect_torch",
+    "ray_end_points",
     "ray_order_keys",
     "ray_order_keys_torch",
     "occupied_intervals",
@@ -118,6 +119,14 @@ def ray_box_intersect(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tu
 # --------------------------------------------------------------------------
 
 
+def ray_end_points(origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, bounds: Tensor) -> Tensor:
+    """`(R, 6)` each ray's entry point ``origins + t_near * directions`` and exit point
+    (``path_length`` further), in box units (0 at ``bounds[0]``, 1 at ``bounds[1]``)."""
+    lo, size = bounds[0].repeat(2), (bounds[1] - bounds[0]).repeat(2)
+    entry = origins + t_near[:, None] * directions
+    return (torch.cat([entry, entry + path_length[:, None] * directions], dim=1) - lo) / size
+
+
 def ray_order_keys_torch(
     origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, bounds: Tensor, bits: int
 ) -> Tensor:
@@ -129,11 +138,8 @@ def ray_order_keys_torch(
     take bit offsets 0 .. 5 of every 6): rays with close end points get close keys. Rays
     whose ``path_length`` is not > 0 get ``1 << (6 * bits)``, after all others.
     """
-    lo, size = bounds[0].repeat(2), (bounds[1] - bounds[0]).repeat(2)
-    entry = origins + t_near[:, None] * directions
-    ends = (torch.cat([entry, entry + path_length[:, None] * directions], dim=1) - lo) / size
     levels = 1 << bits
-    scaled = ends * levels
+    scaled = ray_end_points(origins, directions, t_near, path_length, bounds) * levels
     q = torch.where(scaled > 0, scaled, torch.zeros_like(scaled)).clamp(max=levels - 1).long()
     key = torch.zeros(q.shape[0], dtype=torch.int64, device=q.device)
     for j in range(bits):

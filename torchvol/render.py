@@ -34,6 +34,7 @@ from .ops import (
     occupied_intervals,
     optical_depth_reaches,
     ray_box_intersect,
+    ray_end_points,
     ray_order_keys,
     ray_points,
     segment_ids,
@@ -423,14 +424,9 @@ def _coherent_order(
     close everywhere), or None where consecutive rays already are (judged on the first
     ``_SORT_CHECK_RAYS``; see ``SORT_RAYS_MEAN_GAP``). Rays that miss go last."""
     bounds = bounds.detach()
-    lo, size = bounds[0].repeat(2), (bounds[1] - bounds[0]).repeat(2)
-
-    def ends(rows: slice) -> Tensor:  # (n, 6) entry and exit points, in box units [0, 1]
-        o, d = origins[rows].detach(), directions[rows].detach()
-        entry = o + t_near[rows, None] * d
-        return (torch.cat([entry, entry + path_length[rows, None] * d], dim=1) - lo) / size
-
-    head = ends(slice(0, _SORT_CHECK_RAYS))[path_length[:_SORT_CHECK_RAYS] > 0]
+    n = _SORT_CHECK_RAYS
+    head = ray_end_points(origins[:n].detach(), directions[:n].detach(), t_near[:n], path_length[:n], bounds)
+    head = head[path_length[:n] > 0]
     if head.shape[0] < 2 or float((head[1:] - head[:-1]).abs().mean()) <= SORT_RAYS_MEAN_GAP:
         return None
     key = ray_order_keys(origins, directions, t_near, path_length, bounds, _SORT_BITS)
