@@ -138,7 +138,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const at::Tensor& path_length, const at::Tensor& occupancy, const at::Tensor& minorant,
     const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin,
     double stop_optical_depth, int64_t lookup_every, const std::optional<at::Tensor>& group_occupancy,
-    bool want_ray_index) {
+    bool want_ray_index, bool want_interval_index) {
   TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
               "occupied_intervals: origins must have shape (R, 3), got ", origins.sizes());
   TORCH_CHECK(directions.sizes() == origins.sizes(),
@@ -185,6 +185,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const bool* occ_ptr = occ.const_data_ptr<bool>();
     const scalar_t* mn_ptr = mn.const_data_ptr<scalar_t>();
     walk.dense = std::all_of(occ_ptr, occ_ptr + occ.numel(), [](bool o) { return o; });
+    TORCH_CHECK(want_interval_index || walk.dense,
+                "occupied_intervals: interval_index=False needs an occupancy that is true everywhere (the kept "
+                "intervals are then each ray's first ones, which the offsets tell)");
     walk.trivial = walk.dense && std::isinf(stop_optical_depth);
     walk.max_minorant = mn.numel() ? static_cast<double>(*std::max_element(mn_ptr, mn_ptr + mn.numel())) : 0.0;
     // lookup_every = G > 1 (every cell occupied): the bound is taken per group of G
@@ -252,7 +255,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     for (int64_t r = 0; r < n_rays; ++r) count_ptr[r + 1] += count_ptr[r];
     const int64_t total = count_ptr[n_rays];
     ray_index = at::empty({want_ray_index ? total : 0}, counts.options());
-    interval_index = at::empty({total}, counts.options());
+    interval_index = at::empty({want_interval_index ? total : 0}, counts.options());
     int64_t* ray_ptr = want_ray_index ? ray_index.mutable_data_ptr<int64_t>() : nullptr;
     int64_t* interval_ptr = interval_index.mutable_data_ptr<int64_t>();
     parallel_for_dealt_blocks(n_blocks, [&](int64_t b) {
@@ -261,6 +264,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
         for (int64_t r = b * block; r < r_end; ++r) std::fill(ray_ptr + count_ptr[r], ray_ptr + count_ptr[r + 1], r);
       }
       if (walk.dense) {
+        if (!want_interval_index) return;
         for (int64_t r = b * block; r < r_end; ++r)
           std::iota(interval_ptr + count_ptr[r], interval_ptr + count_ptr[r + 1], int64_t(0));
         return;

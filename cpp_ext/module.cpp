@@ -40,11 +40,14 @@ TORCH_LIBRARY(torchvol, m) {
   // (the occupancy pooled over the windows of G = lookup_every intervals) on a sparse
   // grid, empty groups are passed with one lookup: the same result, faster (lookup_every
   // then sizes those groups; the bound stays per interval). ray_index=False leaves the
-  // first output empty (its ray of each interval follows from the offsets).
+  // first output empty (its ray of each interval follows from the offsets);
+  // interval_index=False, with an occupancy true everywhere, the second: each ray keeps
+  // its first intervals then, k = 0 .. offsets[r + 1] - offsets[r] - 1.
   m.def(
       "occupied_intervals(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, "
       "Tensor occupancy, Tensor minorant, Tensor grid_lo, Tensor inv_cell, float step, float margin, "
-      "float stop_optical_depth, int lookup_every=1, Tensor? group_occupancy=None, bool ray_index=True) "
+      "float stop_optical_depth, int lookup_every=1, Tensor? group_occupancy=None, bool ray_index=True, "
+      "bool interval_index=True) "
       "-> (Tensor, Tensor, Tensor)");
   // Exclusive cumulative sum within each segment [offsets[r], offsets[r + 1])
   // of a packed array, accumulated in double; reverse=True sums from the end
@@ -62,12 +65,13 @@ TORCH_LIBRARY(torchvol, m) {
   m.def(
       "ray_points_backward(Tensor grad, Tensor directions, Tensor offsets, Tensor distances) "
       "-> (Tensor, Tensor, Tensor)");
-  // Geometry of packed intervals: interval_index (M,) with per-ray offsets (R + 1,), path
+  // Geometry of packed intervals: interval_index (M,) (None: each ray's first intervals,
+  // k = m - offsets[r]) with per-ray offsets (R + 1,), path
   // lengths (R,), optional box entries t_near (R,), step and rule ("midpoint", "trapezoid",
   // "left") -> (length (M,), nodes (M, K) distances from the entry, midpoint (M,) distances
   // from the origin, or (0,) without t_near). Not differentiable (placement).
   m.def(
-      "interval_nodes(Tensor interval_index, Tensor offsets, Tensor path_length, Tensor? t_near, float step, "
+      "interval_nodes(Tensor? interval_index, Tensor offsets, Tensor path_length, Tensor? t_near, float step, "
       "str rule) -> (Tensor, Tensor, Tensor)");
   // Compositing of packed intervals along rays (torchvol/quadrature.py's composite and the
   // depth sum in one pass): density (M,), length (M,), midpoint (M,), offsets (R + 1,),

@@ -156,19 +156,25 @@ at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, 
 // 0), step) taken directly (DESIGN.md §6); nodes are the midpoint, the start ("left") or
 // both ends ("trapezoid"); midpoint[m] = (t_near[r] + start) + length / 2 where t_near is
 // given. The same float operations as the torch twin, in the same order.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const at::Tensor& interval_index,
+std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::optional<at::Tensor>& interval_index,
                                                                   const at::Tensor& offsets,
                                                                   const at::Tensor& path_length,
                                                                   const std::optional<at::Tensor>& t_near, double step,
                                                                   c10::string_view rule) {
-  TORCH_CHECK(interval_index.dim() == 1 && interval_index.scalar_type() == at::kLong,
-              "interval_nodes: interval_index must be an int64 tensor (M,), got ", interval_index.scalar_type(), " ",
-              interval_index.sizes());
+  const bool indexed = interval_index.has_value() && interval_index->defined();
+  if (indexed) {
+    TORCH_CHECK(interval_index->dim() == 1 && interval_index->scalar_type() == at::kLong,
+                "interval_nodes: interval_index must be an int64 tensor (M,), got ", interval_index->scalar_type(),
+                " ", interval_index->sizes());
+  }
   TORCH_CHECK(path_length.dim() == 1, "interval_nodes: path_length must have shape (R,), got ", path_length.sizes());
-  const int64_t R = path_length.size(0), M = interval_index.size(0);
+  const int64_t R = path_length.size(0);
   TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) == R + 1 && offsets.scalar_type() == at::kLong,
               "interval_nodes: offsets must be an int64 tensor (R + 1,) = (", R + 1, ",), got ",
               offsets.scalar_type(), " ", offsets.sizes());
+  const auto off = offsets.contiguous();
+  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  const int64_t M = indexed ? interval_index->size(0) : off_ptr[R];
   const bool with_midpoint = t_near.has_value() && t_near->defined();
   if (with_midpoint) {
     TORCH_CHECK(t_near->sizes() == path_length.sizes() && t_near->scalar_type() == path_length.scalar_type(),
@@ -182,16 +188,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const at::Tens
   if (rule == "trapezoid") kind = 2;
   TORCH_CHECK(kind >= 0, "interval_nodes: rule must be 'midpoint', 'trapezoid' or 'left', got '", rule, "'");
   const int64_t K = kind == 2 ? 2 : 1;
-  const auto idx = interval_index.contiguous(), off = offsets.contiguous(), len = path_length.contiguous();
+  const at::Tensor idx = indexed ? interval_index->contiguous() : at::Tensor();
+  const auto len = path_length.contiguous();
   const at::Tensor tn = with_midpoint ? t_near->contiguous() : at::Tensor();
-  const int64_t* off_ptr = off.const_data_ptr<int64_t>();
   TORCH_CHECK(off_ptr[0] == 0 && off_ptr[R] == M, "interval_nodes: offsets must run from 0 to M = ", M, ", got ",
               off_ptr[0], " to ", off_ptr[R]);
   auto length = at::empty({M}, len.options());
   auto nodes = at::empty({M, K}, len.options());
   auto midpoint = at::empty({with_midpoint ? M : 0}, len.options());
   AT_DISPATCH_FLOATING_TYPES(len.scalar_type(), "interval_nodes", [&] {
-    const int64_t* kp = idx.const_data_ptr<int64_t>();
+    const int64_t* kp = indexed ? idx.const_data_ptr<int64_t>() : nullptr;
     const scalar_t* lp = len.const_data_ptr<scalar_t>();
     const scalar_t* tp = with_midpoint ? tn.const_data_ptr<scalar_t>() : nullptr;
     scalar_t* out_length = length.mutable_data_ptr<scalar_t>();
@@ -202,8 +208,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const at::Tens
       for (int64_t r = begin; r < end; ++r) {
         TORCH_CHECK(off_ptr[r] <= off_ptr[r + 1], "interval_nodes: offsets must be non-decreasing");
         const scalar_t L = lp[r];
-        for (int64_t m = off_ptr[r]; m < off_ptr[r + 1]; ++m) {
-          const scalar_t start = static_cast<scalar_t>(kp[m]) * h;
+        const int64_t first = off_ptr[r];
+        for (int64_t m = first; m < off_ptr[r + 1]; ++m) {
+          const scalar_t start = static_cast<scalar_t>(kp ? kp[m] : m - first) * h;
           const scalar_t rest = L - start;
           const scalar_t d = rest < scalar_t(0) ? scalar_t(0) : (rest > h ? h : rest);
           out_length[m] = d;

@@ -116,3 +116,19 @@ def test_interval_nodes_cpp_matches_twin_bitwise(dtype, rule, with_midpoint):
             torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near, step, "simpson")
     with pytest.raises(ValueError, match="quadrature must be one of"):
         interval_nodes(interval_index, offsets, path_length, t_near, step, "simpson")
+    # interval_index None: each ray's first intervals (a full march, or one stopped early on
+    # a fully occupied grid), the same numbers as that index written out.
+    prefix_counts = torch.minimum(n_per_ray, offsets.diff() + 3)
+    prefix_offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(prefix_counts, 0)])
+    prefix_ids = torch.repeat_interleave(torch.arange(50), prefix_counts)
+    prefix_index = torch.arange(len(prefix_ids)) - prefix_offsets[:-1][prefix_ids]
+    want = interval_nodes_torch(prefix_index, prefix_offsets, path_length, t_near, step, rule)
+    for got in (interval_nodes(None, prefix_offsets, path_length, t_near, step, rule),
+                interval_nodes_torch(None, prefix_offsets, path_length, t_near, step, rule),
+                interval_nodes_torch(None, prefix_offsets, path_length, t_near, step, rule, segment_ids=prefix_ids)):
+        for g, w in zip(got, want):
+            assert (g is None) == (w is None) and (w is None or torch.equal(g, w))
+    if tv.has_extension():
+        args = (None, prefix_offsets, path_length, t_near, step, rule)
+        torch.library.opcheck(torch.ops.torchvol.interval_nodes.default, args,
+                              test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))

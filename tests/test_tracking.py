@@ -238,9 +238,8 @@ def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
     block = 25 * STOP_SEARCH_BLOCK_CELLS
     assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + block, full))
     assert int(by_blocks.sum()) < 0.5 * int(full.sum())
-    # A prefix of each ray's march, in order.
-    first = offsets[:-1][ray_index]
-    assert torch.equal(interval_index, torch.arange(len(ray_index)) - first)
+    # A prefix of each ray's march: no interval index is written (None, the offsets tell it).
+    assert interval_index is None
 
 
 def test_optical_depth_bound_walk_is_exact_and_bounds_the_optical_depth(dtype):
@@ -298,6 +297,7 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, thin.bounds)
     args = (rays.origins, rays.directions, t_near, t_far - t_near, 0.01)
     full = place_intervals(thin, *args, False, 0.0, None)
+    assert full[1] is None  # the full march: each ray's first intervals, no index written
     tracker = tv.MajorantGrid(thin) if majorant else None
     calls = []
     real = render_module.occupied_intervals
@@ -307,8 +307,9 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
     for skip_empty, stop in ((True, 1e-5), (False, 1e-5), (True, 0.0)):
         calls.clear()
         placed = place_intervals(thin, *args, skip_empty, stop, tracker)
-        assert all(torch.equal(a, b) for a, b in zip(placed, full))
-        assert calls == [{"ray_index": True}]  # one walk, the full march's (no lookup_every: no stop search)
+        assert placed[1] is None and torch.equal(placed[0], full[0]) and torch.equal(placed[2], full[2])
+        # One walk, the full march's (no lookup_every: no stop search).
+        assert calls == [{"ray_index": True, "interval_index": False}]
     monkeypatch.setattr(render_module, "occupied_intervals", real)
     monkeypatch.setattr(render_module, "MajorantGrid", tv.MajorantGrid)
     thick = tv.DenseGrid(thin.density * 40, BOUNDS)
@@ -367,7 +368,9 @@ def test_stop_check_never_changes_the_placement(dtype):
             *args, torch.ones_like(tracker.occupancy), tracker.pooled("minorant", per_block * 0.01, margin), tracker.lo,
             1 / tracker.cell, 0.01, margin, -math.log(1e-5), lookup_every=per_block,
         )
-        assert torch.equal(checked[1], searched[1]) and torch.equal(checked[2], searched[2]), target
+        # (Both are prefixes of the march: the placement writes no interval index.)
+        assert checked[1] is None and torch.equal(checked[2], searched[2]), target
+        assert torch.equal(searched[1], torch.arange(len(searched[1])) - searched[2][:-1][searched[0]])
         full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
         stopped.append(bool((searched[2].diff() < full).any()))
     assert stopped[0] is False and stopped[-1] is True  # both sides of the stop are covered
@@ -499,6 +502,25 @@ def test_occupied_intervals_without_ray_index_and_segment_ids(stop):
     if tv.has_extension():
         empty, intervals_only, _ = torch.ops.torchvol.occupied_intervals(*args, 1, None, False)
         assert empty.numel() == 0 and torch.equal(intervals_only, intervals)
+
+
+@pytest.mark.parametrize("stop", [math.inf, 2.0])
+def test_occupied_intervals_without_interval_index_on_a_full_occupancy(stop):
+    # interval_index=False, occupancy true everywhere: each ray keeps its first intervals,
+    # so only the second output is dropped (C++ and twin paths alike); on a partly empty
+    # occupancy it is refused, since the index would be needed.
+    grid, tracker, ray_args, args = opaque_cube_walk_args(torch.float64)
+    everywhere = (*ray_args, torch.ones_like(tracker.occupancy), *args[5:], stop)
+    rays_of, intervals, offsets = occupied_intervals(*everywhere)
+    assert torch.equal(intervals, torch.arange(len(intervals)) - offsets[:-1][rays_of])
+    same_rays, empty, same_offsets = occupied_intervals(*everywhere, interval_index=False)
+    assert empty.shape == (0,) and empty.dtype == torch.int64
+    assert torch.equal(same_rays, rays_of) and torch.equal(same_offsets, offsets)
+    sparse = tv.MajorantGrid(sparse_grid(torch.float64))
+    partly = (*ray_args, sparse.pooled("occupancy", 0.01, 1e-4), sparse.pooled("minorant", 0.01, 1e-4), sparse.lo,
+              1 / sparse.cell, 0.01, 1e-4, stop)
+    with pytest.raises((ValueError, RuntimeError), match="interval_index=False needs an occupancy"):
+        occupied_intervals(*partly, interval_index=False)
 
 
 @needs_extension

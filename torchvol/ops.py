@@ -297,23 +297,29 @@ def occupied_intervals(
     lookup_every: int = 1,
     group_occupancy: Optional[Tensor] = None,
     ray_index: bool = True,
+    interval_index: bool = True,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Kept intervals of each ray, packed: the C++ op on CPU, its torch twin elsewhere.
 
     See :func:`occupied_intervals_torch` for the semantics. No gradients (it only
     decides where samples go). ``ray_index=False`` returns an empty first output (the
     C++ op then does not write it: an int64 per interval, the offsets tell the same).
+    ``interval_index=False`` returns an empty second output; it needs an ``occupancy``
+    true everywhere, where each ray keeps its first intervals (k = 0, 1, ... up to its
+    count in the offsets: :func:`~torchvol.quadrature.interval_nodes` takes None for them).
     """
     args = [t.detach() for t in (origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell)]
     if has_extension() and origins.device.type == "cpu":
         return torch.ops.torchvol.occupied_intervals(
             *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every), group_occupancy,
-            bool(ray_index),
+            bool(ray_index), bool(interval_index),
         )
+    if not interval_index and not bool(occupancy.all()):
+        raise ValueError("occupied_intervals: interval_index=False needs an occupancy that is true everywhere")
     rays, intervals, offsets = occupied_intervals_torch(
         *args, step, margin, stop_optical_depth, lookup_every, group_occupancy
     )
-    return (rays if ray_index else rays.new_empty(0)), intervals, offsets
+    return (rays if ray_index else rays.new_empty(0)), (intervals if interval_index else intervals.new_empty(0)), offsets
 
 
 # --------------------------------------------------------------------------
@@ -626,10 +632,11 @@ if has_extension():
     @torch.library.register_fake("torchvol::occupied_intervals")
     def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,
                                  step, margin, stop_optical_depth, lookup_every=1, group_occupancy=None,
-                                 ray_index=True):
+                                 ray_index=True, interval_index=True):
         n_kept = torch.library.get_ctx().new_dynamic_size()
-        index = origins.new_empty(n_kept if ray_index else 0, dtype=torch.int64)
-        return index, origins.new_empty(n_kept, dtype=torch.int64), origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)
+        rays = origins.new_empty(n_kept if ray_index else 0, dtype=torch.int64)
+        intervals = origins.new_empty(n_kept if interval_index else 0, dtype=torch.int64)
+        return rays, intervals, origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)
 
     @torch.library.register_fake("torchvol::trilinear")
     def _trilinear_fake(volume, points, origin, scale):
@@ -658,7 +665,7 @@ if has_extension():
 
     @torch.library.register_fake("torchvol::interval_nodes")
     def _interval_nodes_fake(interval_index, offsets, path_length, t_near, step, rule):
-        m = interval_index.shape[0]
+        m = interval_index.shape[0] if interval_index is not None else torch.library.get_ctx().new_dynamic_size()
         k = 2 if rule == "trapezoid" else 1
         return (path_length.new_empty(m), path_length.new_empty((m, k)),
                 path_length.new_empty(m if t_near is not None else 0))

@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from ._ext import has_extension
-from .ops import segment_broadcast_torch, segmented_cumsum, segmented_sum
+from .ops import segment_broadcast_torch, segment_ids as segment_ids_of, segmented_cumsum, segmented_sum
 
 __all__ = [
     "QUADRATURES",
@@ -93,7 +93,7 @@ def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float, 
 
 
 def interval_nodes_torch(
-    interval_index: Tensor,
+    interval_index: Optional[Tensor],
     offsets: Tensor,
     path_length: Tensor,
     t_near: Optional[Tensor],
@@ -105,7 +105,8 @@ def interval_nodes_torch(
     packed intervals and their midpoints' distance from the ray origin.
 
     Args:
-        interval_index: k per interval `(M,)`; offsets: `(R + 1,)` per-ray starts.
+        interval_index: k per interval `(M,)`, or None where each ray's intervals are its
+            first ones (k = m - offsets[r]); offsets: `(R + 1,)` per-ray starts.
         path_length: `(R,)` each ray's length in the box; t_near: `(R,)` its box entry, or None.
         step, rule: as :func:`interval_geometry`.
         segment_ids: optional `(M,)` ray of each interval, to gather with (no host sync on GPUs).
@@ -114,6 +115,9 @@ def interval_nodes_torch(
         (length `(M,)`, nodes `(M, K)` from the box entry, midpoint `(M,)` = t_near + start +
         length / 2, or None without ``t_near``).
     """
+    if interval_index is None:
+        ids = segment_ids if segment_ids is not None else segment_ids_of(offsets)
+        interval_index = torch.arange(ids.shape[0], device=offsets.device) - offsets[:-1][ids]
     intervals = interval_geometry(interval_index, segment_broadcast_torch(path_length, offsets, segment_ids), step, rule)
     if t_near is None:
         return intervals.length, intervals.nodes, None
@@ -122,7 +126,7 @@ def interval_nodes_torch(
 
 
 def interval_nodes(
-    interval_index: Tensor,
+    interval_index: Optional[Tensor],
     offsets: Tensor,
     path_length: Tensor,
     t_near: Optional[Tensor],

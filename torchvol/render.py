@@ -206,7 +206,9 @@ def place_intervals(
     ray_index: bool = True,
 ):
     """The kept intervals of flat rays, packed: ``(ray_index, interval_index, offsets)``
-    (``ray_index`` empty unless asked for: the offsets tell the same).
+    (``ray_index`` empty unless asked for: the offsets tell the same; ``interval_index``
+    None where every ray keeps its first intervals, k = 0, 1, ..., which a full march
+    and an early-terminated one on a fully occupied grid do: not written then).
 
     Chooses the walk: a full march when nothing can be skipped or stopped (or the
     field is a function no majorant grid bounds, or fewer than
@@ -226,12 +228,15 @@ def place_intervals(
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = grid.bounds.detach()
 
+    def prefixes(placed):  # (every ray keeps its first intervals: no interval_index)
+        return placed[0], None, placed[2]
+
     def full_march(length: Tensor):
         occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
-        return occupied_intervals(
+        return prefixes(occupied_intervals(
             origins, directions, t_near, length, occupancy, bounds.new_zeros(1, 1, 1), bounds[0],
-            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf, ray_index=ray_index,
-        )
+            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf, ray_index=ray_index, interval_index=False,
+        ))
 
     def stop_reachable(bound: Tensor, cell: Tensor) -> bool:
         """Whether some ray's optical depth may reach the stop, with ``bound`` a majorant per cell."""
@@ -283,10 +288,11 @@ def place_intervals(
         per_block = max(1, int(STOP_SEARCH_BLOCK_CELLS * float(majorant.cell.min()) // step))
         block = per_block * step
         everywhere = torch.ones_like(majorant.occupancy)
-        return occupied_intervals(
+        return prefixes(occupied_intervals(
             origins, directions, t_near, path_length, everywhere, majorant.pooled("minorant", block, margin), grid_lo,
             inv_cell, step, margin, stop_optical_depth, lookup_every=per_block, ray_index=ray_index,
-        )
+            interval_index=False,
+        ))
     # Without a stop the minorant is not read: the unpooled one has the right shape.
     minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
     per_group = max(1, int(SKIP_GROUP_CELLS * float(majorant.cell.min()) // step))
@@ -368,7 +374,7 @@ def integrate_rays(
         o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
         # Lengths, nodes and (for the depth) midpoint distances of the chunk's intervals.
         lengths, nodes, midpoints = interval_nodes(
-            interval_index[lo:hi], chunk_offsets, length, None if optical_depth_only else t0, step, quadrature, rays
+            None if interval_index is None else interval_index[lo:hi], chunk_offsets, length, None if optical_depth_only else t0, step, quadrature, rays
         )
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
         points = ray_points(o + t0[:, None] * d, d, chunk_offsets, nodes, rays).reshape(-1, 3)
