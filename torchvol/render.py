@@ -223,7 +223,8 @@ def place_intervals(
     optical depth is bounded from above on a grid of about ``STOP_CHECK_CELLS`` cells
     per axis: if none can reach the stop, no ray would stop and the full march is the
     same answer, without the search. The same grid's minimum tells, without a majorant
-    grid, that the density is > 0 everywhere (nothing to skip).
+    grid, that the density is > 0 everywhere (nothing to skip); without a stop, the
+    density's own minimum does (one pass, no bounds).
     """
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = grid.bounds.detach()
@@ -258,16 +259,20 @@ def place_intervals(
         density = grid.density.detach()
         if float(path_length.sum()) < step * SMALL_MARCH_SAMPLES_PER_CELL * density.numel():
             return full_march(path_length)  # too few samples for any grid to pay
-        # Before building a majorant grid, bounds on a much coarser one: if nothing can be
-        # skipped (density > 0 everywhere, or skipping off) and no ray can stop, the full
-        # march is the answer.
-        block = max(1, -(-max(density.shape) // STOP_CHECK_CELLS))
-        bound, floor = footprint_bounds(density, block)
-        coarse = (bound, grid.cell_size * block)
-        if not skip_empty or float(floor.min()) > 0:
-            if stop_optical_depth == math.inf or not stop_reachable(*coarse):
-                return full_march(path_length)
-            checked = True
+        if stop_optical_depth == math.inf:  # skipping alone (skip_empty: see above)
+            if float(density.min()) > 0:
+                return full_march(path_length)  # density > 0 everywhere: nothing to skip
+        else:
+            # Before building a majorant grid, bounds on a much coarser one: if nothing can
+            # be skipped (density > 0 everywhere, or skipping off) and no ray can stop, the
+            # full march is the answer.
+            block = max(1, -(-max(density.shape) // STOP_CHECK_CELLS))
+            bound, floor = footprint_bounds(density, block)
+            coarse = (bound, grid.cell_size * block)
+            if not skip_empty or float(floor.min()) > 0:
+                if not stop_reachable(*coarse):
+                    return full_march(path_length)
+                checked = True
         majorant = MajorantGrid(grid)
     else:
         majorant.check_compatible(grid)
