@@ -48,6 +48,7 @@ import argparse
 import math
 import os
 import shlex
+import statistics
 import sys
 import tempfile
 import time
@@ -262,6 +263,10 @@ def bench_scenes(scenes, rays, step, device, repeats):
             walk = interval_walk(grid, rays, step, settings, None if settings is FULL else majorant)
             if walk is not None:
                 jobs[(name, i, "walk")] = walk
+            # For the paired A/B: the placement as this configuration's render does it (its own
+            # MajorantGrid build and checks included where it builds one).
+            row["run"] = dict(fwd=jobs[(name, i, "fwd")], bwd=jobs[(name, i, "bwd")],
+                              placement=interval_walk(grid, rays, step, settings, majorant if reuse else None))
         jobs[(name, "build")] = lambda grid=grid: tv.MajorantGrid(grid)
         d_leaf.grad = e_leaf.grad = None
         del ref, out, grads
@@ -285,6 +290,56 @@ def bench_scenes(scenes, rays, step, device, repeats):
             print(f"  {r['label']:47s} fwd {fmt_ms_min(*r['t_fwd'])} ms  fwd+bwd {fmt_ms_min(*r['t_bwd'])} ms  "
                   f"walk {fmt_ms_min(*r['t_walk'])} ms", flush=True)
     return results
+
+
+def median_ci(values):
+    """Median of ``values`` and a distribution-free ~95 % confidence interval for it (order
+    statistics j and n + 1 - j with j the largest rank where P(Binomial(n, 1/2) < j) <= 2.5 %)."""
+    v = sorted(values)
+    n = len(v)
+    cdf, j = 0.0, 0
+    while j < n and cdf + math.comb(n, j) / 2.0 ** n <= 0.025:
+        cdf += math.comb(n, j) / 2.0 ** n
+        j += 1
+    lo, hi = (v[j - 1], v[n - j]) if j >= 1 else (v[0], v[-1])
+    return statistics.median(v), lo, hi
+
+
+def paired(base, other, n, device):
+    """Per-pair time ratios base / other (and differences other - base, s) of n pairs run back to
+    back, which of the two goes first alternating: a slow spell of the machine then hits both
+    sides of a pair, which the rounds of ``time_rounds`` (minutes apart) cannot promise."""
+    base(), other()
+    ratios, differences = [], []
+    for i in range(n):
+        t = {}
+        for key, f in (((0, base), (1, other)) if i % 2 == 0 else ((1, other), (0, base))):
+            sync(device)
+            t0 = time.perf_counter()
+            f()
+            sync(device)
+            t[key] = time.perf_counter() - t0
+        ratios.append(t[0] / t[1])
+        differences.append(t[1] - t[0])
+    return ratios, differences
+
+
+def bench_dense_pairs(rows, device, n_fwd, n_bwd, n_placement):
+    """Each dense configuration against the full march in back-to-back pairs: fwd and fwd+bwd time
+    ratios (median, 95 % CI), and the extra placement time (the only work that differs)."""
+    full = rows[0]["run"]
+    out = []
+    for r in rows[1:]:
+        run = r["run"]
+        res = dict(label=r["label"])
+        res["fwd"] = median_ci(paired(full["fwd"], run["fwd"], n_fwd, device)[0])
+        res["bwd"] = median_ci(paired(full["bwd"], run["bwd"], n_bwd, device)[0])
+        if full["placement"] is not None and run["placement"] is not None:
+            res["placement"] = median_ci(paired(full["placement"], run["placement"], n_placement, device)[1])
+        out.append(res)
+        print(f"  paired, {r['label']:45s} fwd {res['fwd'][0]:.3f}x [{res['fwd'][1]:.3f}, {res['fwd'][2]:.3f}]  "
+              f"fwd+bwd {res['bwd'][0]:.3f}x [{res['bwd'][1]:.3f}, {res['bwd'][2]:.3f}]", flush=True)
+    return out
 
 
 # --------------------------------------------------------------------------- part 2
@@ -484,6 +539,9 @@ def main():
     parser.add_argument("--scene-repeats", type=int,
                         help="timed rounds of part 1, where the goals are judged (default 9, quick 5): its dense "
                              "configurations differ by about 1 %%, within a few runs' noise")
+    parser.add_argument("--pairs", type=int,
+                        help="back-to-back pairs (full march, configuration) per dense configuration, forward; "
+                             "half as many (at least 5) with the backward (default 21, quick 7)")
     parser.add_argument("--skip", nargs="+", choices=["scenes", "sweep", "estimators"], default=[],
                         help="parts to leave out")
     parser.add_argument("--out-dir", default=None,
@@ -535,6 +593,12 @@ def main():
         scenes = [("sparse", *sparse_fields(n_grid, device)), ("dense", *make_fields(n_grid, device))]
         scene_results = bench_scenes(scenes, rays, step, device, scene_repeats)
         del scenes
+        n_pairs = args.pairs or (7 if quick else 21)
+        dense_rows = {i["name"]: rows for i, rows in scene_results}.get("dense")
+        pairs = bench_dense_pairs(dense_rows, device, n_pairs, max(5, n_pairs // 2), 2 * n_pairs + 1) if dense_rows else []
+        for _, rows in scene_results:
+            for r in rows:
+                r.pop("run", None)
         md += [
             "## 1. Skipping and early termination at the same step",
             "",
@@ -582,9 +646,33 @@ def main():
                     f"{r['d_T']:.1e} | {r['d_grad']:.1e} ({fmt_e(rel)}) | {fmt_e(r['bound_ratio'])} |"
                 )
             md.append("")
+        if pairs:
+            full_fwd = dense_rows[0]["t_fwd"][0]
+            md += [
+                "### dense: each configuration against the full march, in back-to-back pairs",
+                "",
+                "The table above takes each configuration's median over rounds minutes apart, and on this shared "
+                "machine medians of identical work differ by a few %, more than the configurations here do. So each "
+                f"dense configuration is also run in {n_pairs} back-to-back pairs with the full march "
+                f"({max(5, n_pairs // 2)} with the backward), which one goes first alternating: the ratio is full march "
+                "/ configuration per pair, given as the median of the pairs with a distribution-free ~95 % confidence "
+                "interval (order statistics). *extra placement* is the only work that differs: the placement of the "
+                f"configuration (with its checks and, where it builds one, its MajorantGrid) minus the full march's, "
+                f"median of {2 * n_pairs + 1} pairs, and its share of the full-march forward ({fmt_ms(full_fwd)} ms).",
+                "",
+                "| configuration | fwd: full / config | fwd+bwd: full / config | extra placement ms | share of the fwd |",
+                "|---|---:|---:|---:|---:|",
+            ]
+            for res in pairs:
+                extra = res.get("placement")
+                extra_cells = (f"{extra[0] * 1e3:.2f} [{extra[1] * 1e3:.2f}, {extra[2] * 1e3:.2f}] | "
+                               f"{100 * extra[0] / full_fwd:.1f} %") if extra else "— | —"
+                md.append(f"| {res['label']} | {res['fwd'][0]:.3f}× [{res['fwd'][1]:.3f}, {res['fwd'][2]:.3f}] | "
+                          f"{res['bwd'][0]:.3f}× [{res['bwd'][1]:.3f}, {res['bwd'][2]:.3f}] | {extra_cells} |")
+            md.append("")
         by_name = {i["name"]: rows for i, rows in scene_results}
         goal = ["**Goals** (default settings, i.e. skipping + early termination with the MajorantGrid built per call, "
-                "against the full march):", ""]
+                "against the full march; dense: from the back-to-back pairs, with their ~95 % interval):", ""]
         def ratios(full, r, key):
             return full[key][0] / r[key][0], full[key][1] / r[key][1]  # of medians, of mins
 
@@ -594,13 +682,16 @@ def main():
                 med, best = ratios(full, r, key)
                 goal.append(f"- sparse, {what}: {med:.2f}× faster (of min times {best:.2f}×; goal ≥ 4×): "
                             f"{'met' if med >= 4 else 'NOT met'}")
-        if "dense" in by_name:
-            for idx in (1, 2, 3):
-                r, full = by_name["dense"][idx], by_name["dense"][0]
-                for key, what in (("t_fwd", "fwd"), ("t_bwd", "fwd+bwd")):
-                    med, best = ratios(full, r, key)
-                    goal.append(f"- dense, {r['label']}, {what}: {med:.2f}× (of min times {best:.2f}×; goal ≥ 1×, "
-                                f"never slower): {'met' if med >= 1 else 'NOT met'}")
+        for res in pairs:
+            for key, what in (("fwd", "fwd"), ("bwd", "fwd+bwd")):
+                med, lo, hi = res[key]
+                verdict = ("met" if med >= 1 else
+                           "NOT met, but within the noise (the interval reaches 1×)" if hi >= 1 else "NOT met")
+                goal.append(f"- dense, {res['label']}, {what}: {med:.3f}× [{lo:.3f}, {hi:.3f}] (goal ≥ 1×, never "
+                            f"slower): {verdict}")
+            if res.get("placement"):
+                goal.append(f"  (the extra work, placement: {res['placement'][0] * 1e3:.2f} ms, "
+                            f"{100 * res['placement'][0] / full_fwd:.1f} % of the full-march forward)")
         md += goal + [""]
 
     # ---------------------------------------------------------------- part 2
