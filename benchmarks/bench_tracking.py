@@ -683,15 +683,23 @@ def main():
                 goal.append(f"- sparse, {what}: {med:.2f}× faster (of min times {best:.2f}×; goal ≥ 4×): "
                             f"{'met' if med >= 4 else 'NOT met'}")
         for res in pairs:
+            # Strictly "never slower" needs no extra work at all (the placement's interval reaching 0);
+            # whole-render pairs alone cannot show a difference below their own spread.
+            extra = res.get("placement")
+            free = extra is not None and extra[1] <= 0
             for key, what in (("fwd", "fwd"), ("bwd", "fwd+bwd")):
                 med, lo, hi = res[key]
-                verdict = ("met" if med >= 1 else
-                           "NOT met, but within the noise (the interval reaches 1×)" if hi >= 1 else "NOT met")
+                if hi < 1:
+                    verdict = "NOT met (slower in the pairs)"
+                elif free:
+                    verdict = "met"
+                elif extra is None:
+                    verdict = "not measurably slower in the pairs (extra work not timed)"
+                else:
+                    verdict = (f"NOT met strictly: not measurably slower in the pairs, but {extra[0] * 1e3:.2f} ms of "
+                               f"extra placement ({100 * extra[0] / full_fwd:.1f} % of the full-march forward)")
                 goal.append(f"- dense, {res['label']}, {what}: {med:.3f}× [{lo:.3f}, {hi:.3f}] (goal ≥ 1×, never "
                             f"slower): {verdict}")
-            if res.get("placement"):
-                goal.append(f"  (the extra work, placement: {res['placement'][0] * 1e3:.2f} ms, "
-                            f"{100 * res['placement'][0] / full_fwd:.1f} % of the full-march forward)")
         md += goal + [""]
 
     # ---------------------------------------------------------------- part 2

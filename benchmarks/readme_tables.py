@@ -30,6 +30,11 @@ goals = t[t.index('**Goals**'):].split('\n## ')[0].strip()
 summary = s[s.index('## Summary'):].split('\n## ')[0].replace('## Summary', '').strip()
 est = table_after(t, '## 3. Transmittance estimators')
 dense_build = re.findall(r"build: ([0-9.]+) \(", t)[1]
+pairs = table_after(t, '### dense: each configuration')
+pair_lines = [line for line in pairs.splitlines() if line.startswith('| skipping')]
+extra = {line.split(' | ')[0][2:]: (line.split(' | ')[3].split(' ')[0], line.split(' | ')[4].rstrip(' |'))
+         for line in pair_lines}
+extra_skip, extra_et = extra['skipping'], extra['skipping + early termination']
 start = readme.index('## Benchmarks')
 end = readme.index('## Layout')
 new = f'''## Benchmarks
@@ -67,17 +72,22 @@ Dense scene (every cell occupied, no ray dark enough to stop):
 
 {dense}
 
+The same dense configurations in back-to-back pairs with the full march (median ratio of the
+pairs, ~95 % interval; *extra placement* is the only work that differs, timed alone):
+
+{pairs}
+
 {goals}
 
-On the dense scene nothing can be skipped and no ray can stop; render finds that out before it
-builds a MajorantGrid ({dense_build} ms, no longer paid here) or searches for stops (~3 ms): an 8³
-grid of footprint maxima (~0.5 ms) and a walk per ray bounding its optical depth (~1 ms for these
-65536 rays), then it marches every step. That check is what remains of the difference: the
-placement alone took 6.1 ms for the full march and 8.4 ms with the defaults (2 ms, about 2 % of the
-~100 ms forward pass; measured on 2026-12-14). Medians of one run vary by more than that between
-configurations on this machine (six runs of this benchmark that day gave the defaults' dense
-forward between 0.91× and 1.00×; the two configurations alone, 9 alternating rounds, 0.98×), but
-the check is not free, so the strict "never slower" goal is not met (see the issue note).
+On the dense scene nothing can be skipped and no ray can stop, and render finds that out before
+it builds a MajorantGrid ({dense_build} ms, not paid here) or searches for stops (~3 ms): skipping
+alone from the density's minimum (one pass over the grid: {extra_skip[0]} ms, {extra_skip[1]} of the
+forward pass), early termination from a bound of each ray's optical depth on an 8³ grid of
+footprint maxima (a pass over the grid and a short walk per ray: {extra_et[0]} ms with the
+defaults, {extra_et[1]}); then it marches every step, which is the full march's work. Whole renders
+of the same work vary by more than that from run to run here, so the pairs' intervals reach 1×,
+but the check is not free: the strict "never slower" goal is not met with early termination on
+(see the issue note).
 
 Transmittance estimators on a 64³ medium, 4096 rays (RMSE against float64 quadrature at step 2/8192):
 
