@@ -3,9 +3,8 @@
 // Coarse cell c (cell_size s fine cells per axis) is reached by the trilinear
 // field through fine indices c s - 1 ... (c + 1) s, clamped to the grid: the
 // cell's own s values and one neighbour on each side (torchvol/tracking.py).
-// Max and min over that box are separable, so three passes (D, H, then W), each
-// reading a (outer, n, inner) block and writing (outer, n_coarse, inner), both
-// bounds at once, in parallel over the outer x coarse rows.
+// Max and min over that box are separable: reduced along D, then H, then W, both
+// bounds at once, one coarse z-slab per task (footprint_slabs).
 //
 // Bool grids (occupied_voxels' masks) pool the same way: max is any, min is all.
 //
@@ -19,46 +18,65 @@
 
 #include <algorithm>
 #include <tuple>
+#include <memory>
+#include <utility>
 
 namespace torchvol {
 namespace {
 
+// One coarse z-slab at a time, per thread: the slab's planes folded into one (max and min
+// per (y, x)), its rows folded per coarse y, then each row's runs per coarse x; the same
+// comparisons, in the same order, as reducing the whole volume along D, then H, then W,
+// without writing the two intermediate volumes (at cell_size 2 they are half and a quarter
+// of the grid, twice: most of the time).
 template <typename scalar_t>
-void pool_axis(const scalar_t* in_max, const scalar_t* in_min, scalar_t* out_max, scalar_t* out_min,
-               int64_t outer, int64_t n, int64_t inner, int64_t n_coarse, int64_t s) {
-  if (inner == 1) {  // the contiguous axis: one pass along each row
-    at::parallel_for(0, outer, 64, [&](int64_t begin, int64_t end) {
-      for (int64_t o = begin; o < end; ++o) {
-        const scalar_t* a = in_max + o * n;
-        const scalar_t* b = in_min + o * n;
-        for (int64_t c = 0; c < n_coarse; ++c) {
-          const int64_t first = std::max<int64_t>(c * s - 1, 0), last = std::min<int64_t>((c + 1) * s, n - 1);
-          scalar_t mx = a[first], mn = b[first];
-          for (int64_t j = first + 1; j <= last; ++j) {
-            mx = a[j] > mx ? a[j] : mx;
-            mn = b[j] < mn ? b[j] : mn;
-          }
-          out_max[o * n_coarse + c] = mx;
-          out_min[o * n_coarse + c] = mn;
+void footprint_slabs(const scalar_t* volume, int64_t D, int64_t H, int64_t W, int64_t s, scalar_t* out_max,
+                     scalar_t* out_min) {
+  const int64_t Dc = (D + s - 1) / s, Hc = (H + s - 1) / s, Wc = (W + s - 1) / s, plane = H * W;
+  const auto span = [s](int64_t c, int64_t n) {  // the fine indices coarse cell c's footprint reaches
+    return std::make_pair(std::max<int64_t>(c * s - 1, 0), std::min<int64_t>((c + 1) * s, n - 1));
+  };
+  at::parallel_for(0, Dc, 1, [&](int64_t begin, int64_t end) {
+    std::unique_ptr<scalar_t[]> plane_max(new scalar_t[plane]), plane_min(new scalar_t[plane]),
+        row_max(new scalar_t[W]), row_min(new scalar_t[W]);
+    for (int64_t cz = begin; cz < end; ++cz) {
+      const auto [z0, z1] = span(cz, D);
+      scalar_t* __restrict__ pmx = plane_max.get();
+      scalar_t* __restrict__ pmn = plane_min.get();
+      std::copy(volume + z0 * plane, volume + (z0 + 1) * plane, pmx);
+      std::copy(volume + z0 * plane, volume + (z0 + 1) * plane, pmn);
+      for (int64_t z = z0 + 1; z <= z1; ++z) {
+        const scalar_t* __restrict__ a = volume + z * plane;
+        for (int64_t i = 0; i < plane; ++i) {  // one sweep for both bounds; vectorises
+          pmx[i] = a[i] > pmx[i] ? a[i] : pmx[i];
+          pmn[i] = a[i] < pmn[i] ? a[i] : pmn[i];
         }
       }
-    });
-    return;
-  }
-  at::parallel_for(0, outer * n_coarse, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t o = row / n_coarse, c = row % n_coarse;
-      const int64_t first = std::max<int64_t>(c * s - 1, 0), last = std::min<int64_t>((c + 1) * s, n - 1);
-      scalar_t* __restrict__ mx = out_max + row * inner;
-      scalar_t* __restrict__ mn = out_min + row * inner;
-      std::copy(in_max + (o * n + first) * inner, in_max + (o * n + first + 1) * inner, mx);
-      std::copy(in_min + (o * n + first) * inner, in_min + (o * n + first + 1) * inner, mn);
-      for (int64_t j = first + 1; j <= last; ++j) {
-        const scalar_t* __restrict__ a = in_max + (o * n + j) * inner;
-        const scalar_t* __restrict__ b = in_min + (o * n + j) * inner;
-        for (int64_t i = 0; i < inner; ++i) {  // one sweep for both bounds; vectorises (no aliasing)
-          mx[i] = a[i] > mx[i] ? a[i] : mx[i];
-          mn[i] = b[i] < mn[i] ? b[i] : mn[i];
+      for (int64_t cy = 0; cy < Hc; ++cy) {
+        const auto [y0, y1] = span(cy, H);
+        scalar_t* __restrict__ rmx = row_max.get();
+        scalar_t* __restrict__ rmn = row_min.get();
+        std::copy(pmx + y0 * W, pmx + (y0 + 1) * W, rmx);
+        std::copy(pmn + y0 * W, pmn + (y0 + 1) * W, rmn);
+        for (int64_t y = y0 + 1; y <= y1; ++y) {
+          const scalar_t* __restrict__ a = pmx + y * W;
+          const scalar_t* __restrict__ b = pmn + y * W;
+          for (int64_t x = 0; x < W; ++x) {
+            rmx[x] = a[x] > rmx[x] ? a[x] : rmx[x];
+            rmn[x] = b[x] < rmn[x] ? b[x] : rmn[x];
+          }
+        }
+        scalar_t* omx = out_max + (cz * Hc + cy) * Wc;
+        scalar_t* omn = out_min + (cz * Hc + cy) * Wc;
+        for (int64_t cx = 0; cx < Wc; ++cx) {
+          const auto [x0, x1] = span(cx, W);
+          scalar_t mx = rmx[x0], mn = rmn[x0];
+          for (int64_t x = x0 + 1; x <= x1; ++x) {
+            mx = rmx[x] > mx ? rmx[x] : mx;
+            mn = rmn[x] < mn ? rmn[x] : mn;
+          }
+          omx[cx] = mx;
+          omn[cx] = mn;
         }
       }
     }
@@ -70,26 +88,20 @@ std::tuple<at::Tensor, at::Tensor> footprint_bounds_cpu(const at::Tensor& volume
   TORCH_CHECK(cell_size >= 1, "footprint_bounds: cell_size must be >= 1, got ", cell_size);
   TORCH_CHECK(volume.numel() > 0, "footprint_bounds: volume must not be empty, got ", volume.sizes());
   const auto v = volume.contiguous();
-  const int64_t s = cell_size;
-  int64_t dims[3] = {v.size(0), v.size(1), v.size(2)};
-  at::Tensor cur_max = v, cur_min = v;
-  for (int axis = 0; axis < 3; ++axis) {
-    const int64_t n = dims[axis], n_coarse = (n + s - 1) / s;
-    int64_t outer = 1, inner = 1;
-    for (int a = 0; a < axis; ++a) outer *= dims[a];
-    for (int a = axis + 1; a < 3; ++a) inner *= dims[a];
-    dims[axis] = n_coarse;
-    auto next_max = at::empty({dims[0], dims[1], dims[2]}, v.options());
-    auto next_min = at::empty({dims[0], dims[1], dims[2]}, v.options());
-    AT_DISPATCH_FLOATING_TYPES_AND(at::kBool, v.scalar_type(), "footprint_bounds", [&] {
-      pool_axis<scalar_t>(cur_max.const_data_ptr<scalar_t>(), cur_min.const_data_ptr<scalar_t>(),
-                          next_max.mutable_data_ptr<scalar_t>(), next_min.mutable_data_ptr<scalar_t>(), outer, n,
-                          inner, n_coarse, s);
-    });
-    cur_max = next_max;
-    cur_min = next_min;
+  const int64_t s = cell_size, D = v.size(0), H = v.size(1), W = v.size(2);
+  auto out_max = at::empty({(D + s - 1) / s, (H + s - 1) / s, (W + s - 1) / s}, v.options());
+  auto out_min = at::empty_like(out_max);
+  if (v.scalar_type() == at::kBool) {  // as bytes 0 / 1: the same max and min, and the loops vectorise
+    footprint_slabs<uint8_t>(reinterpret_cast<const uint8_t*>(v.const_data_ptr<bool>()), D, H, W, s,
+                             reinterpret_cast<uint8_t*>(out_max.mutable_data_ptr<bool>()),
+                             reinterpret_cast<uint8_t*>(out_min.mutable_data_ptr<bool>()));
+    return {out_max, out_min};
   }
-  return {cur_max, cur_min};
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "footprint_bounds", [&] {
+    footprint_slabs<scalar_t>(v.const_data_ptr<scalar_t>(), D, H, W, s, out_max.mutable_data_ptr<scalar_t>(),
+                              out_min.mutable_data_ptr<scalar_t>());
+  });
+  return {out_max, out_min};
 }
 
 at::Tensor occupied_voxels_cpu(const at::Tensor& density, const at::Tensor& emission, double threshold) {
