@@ -119,8 +119,9 @@ at::Tensor occupied_voxels_cpu(const at::Tensor& density, const at::Tensor& emis
     const scalar_t limit = static_cast<scalar_t>(threshold);
     bool* op = out.mutable_data_ptr<bool>();
     at::parallel_for(0, n, 1 << 15, [&](int64_t begin, int64_t end) {
-      // Per block of cells, in a small buffer: max(density > limit, max_c |emission_c|) as
-      // values (loops over floats vectorise; byte-wise boolean ones did not), then the test.
+      // Per block of cells, in a small buffer: density > limit, or some emission channel
+      // != 0 (NaN too, as the twin: a NaN must not be skipped out of sight), as values 1 / 0
+      // (loops over floats vectorise; byte-wise boolean ones did not), then the test.
       constexpr int64_t block = 1024;
       scalar_t level[block];
       for (int64_t first = begin; first < end; first += block) {
@@ -128,10 +129,7 @@ at::Tensor occupied_voxels_cpu(const at::Tensor& density, const at::Tensor& emis
         for (int64_t i = 0; i < count; ++i) level[i] = dp[first + i] > limit ? scalar_t(1) : scalar_t(0);
         for (int64_t c = 0; c < C; ++c) {
           const scalar_t* __restrict__ src = ep + c * n + first;
-          for (int64_t i = 0; i < count; ++i) {
-            const scalar_t a = src[i] < scalar_t(0) ? -src[i] : src[i];
-            level[i] = a > level[i] ? a : level[i];
-          }
+          for (int64_t i = 0; i < count; ++i) level[i] = src[i] != scalar_t(0) ? scalar_t(1) : level[i];
         }
         for (int64_t i = 0; i < count; ++i) op[first + i] = level[i] > scalar_t(0);
       }

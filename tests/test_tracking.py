@@ -543,6 +543,8 @@ def test_occupied_voxels_cpp_matches_twin(dtype):
     emission = torch.randn(3, 5, 6, 7, generator=generator, dtype=dtype) * (torch.rand(3, 5, 6, 7, generator=generator) > 0.9)
     emission[:, :2] = 0.0
     emission[1, 0, 0, 0] = -0.5  # negative emission is non-zero too
+    emission[2, 0, 0, 1] = float("nan")  # so is NaN (it must not be skipped out of sight)
+    density[0, 1, 0] = float("nan")  # NaN density is not above the threshold
     for threshold in (0.0, 0.5):
         got = torch.ops.torchvol.occupied_voxels(density, emission, threshold)
         assert torch.equal(got, occupied_voxels_torch(density, emission, threshold))
