@@ -42,7 +42,8 @@ new = f'''## Benchmarks
 Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), all at
 git {commit}; each script prints its table and writes it, with plots, to `benchmarks/results/`
 (where the scene, the reference and the timing protocol are spelled out). Times are medians of
-rounds over all configurations; speed-ups are ratios within one run. Reproduce with
+rounds over all configurations; speed-ups are ratios within one run (the dense tracking scene's
+also in back-to-back pairs, which this shared machine's noise calls for). Reproduce with
 `.venv/bin/python benchmarks/bench_quadrature.py` (or `bench_tracking.py`, `bench_scattering.py`;
 about two minutes each).
 
