@@ -20,7 +20,9 @@ Three parts:
    march (skipping only must give the same numbers; early termination is
    checked against its bound ``stop * (background + ∫ L_e ds)`` per ray).
    The interval walk (``occupied_intervals``) and the MajorantGrid build are
-   also timed alone.
+   also timed alone. The dense configurations are also run in back-to-back
+   pairs with the full march (median ratio and a ~95 % interval), with the
+   extra placement each does timed alone: the dense goals are judged on those.
 2. **Occupancy sweep.** A textured ball of growing radius (1 % ... 100 % of the
    coarse cells occupied): forward time of skipping and of the full march,
    lookups per ray, interval-walk time.
@@ -294,12 +296,13 @@ def bench_scenes(scenes, rays, step, device, repeats):
 
 def median_ci(values):
     """Median of ``values`` and a distribution-free ~95 % confidence interval for it (order
-    statistics j and n + 1 - j with j the largest rank where P(Binomial(n, 1/2) < j) <= 2.5 %)."""
+    statistics j and n + 1 - j with j the largest rank where P(Binomial(n, 1/2) < j) <= 2.5 %;
+    n >= 6 for that: below, the range of the values, which covers less)."""
     v = sorted(values)
     n = len(v)
-    cdf, j = 0.0, 0
-    while j < n and cdf + math.comb(n, j) / 2.0 ** n <= 0.025:
-        cdf += math.comb(n, j) / 2.0 ** n
+    below, j = 0, 0  # 2^n P(Binomial(n, 1/2) < j), in integers
+    while j < n and 40 * (below + math.comb(n, j)) <= 2 ** n:
+        below += math.comb(n, j)
         j += 1
     lo, hi = (v[j - 1], v[n - j]) if j >= 1 else (v[0], v[-1])
     return statistics.median(v), lo, hi
@@ -537,11 +540,12 @@ def main():
     parser.add_argument("--repeats", type=int,
                         help="timed rounds over all configs of a part, after one warm-up round (default 3, quick 5)")
     parser.add_argument("--scene-repeats", type=int,
-                        help="timed rounds of part 1, where the goals are judged (default 9, quick 5): its dense "
+                        help="timed rounds of part 1, where the sparse goals are judged (default 9, quick 5; the "
+                             "dense ones on the pairs, see --pairs): its dense "
                              "configurations differ by about 1 %%, within a few runs' noise")
     parser.add_argument("--pairs", type=int,
                         help="back-to-back pairs (full march, configuration) per dense configuration, forward; "
-                             "half as many (at least 5) with the backward (default 21, quick 7)")
+                             "half as many (at least 6) with the backward (default 21, quick 7)")
     parser.add_argument("--skip", nargs="+", choices=["scenes", "sweep", "estimators"], default=[],
                         help="parts to leave out")
     parser.add_argument("--out-dir", default=None,
@@ -595,7 +599,7 @@ def main():
         del scenes
         n_pairs = args.pairs or (7 if quick else 21)
         dense_rows = {i["name"]: rows for i, rows in scene_results}.get("dense")
-        pairs = bench_dense_pairs(dense_rows, device, n_pairs, max(5, n_pairs // 2), 2 * n_pairs + 1) if dense_rows else []
+        pairs = bench_dense_pairs(dense_rows, device, n_pairs, max(6, n_pairs // 2), 2 * n_pairs + 1) if dense_rows else []
         for _, rows in scene_results:
             for r in rows:
                 r.pop("run", None)
@@ -654,7 +658,7 @@ def main():
                 "The table above takes each configuration's median over rounds minutes apart, and on this shared "
                 "machine medians of identical work differ by a few %, more than the configurations here do. So each "
                 f"dense configuration is also run in {n_pairs} back-to-back pairs with the full march "
-                f"({max(5, n_pairs // 2)} with the backward), which one goes first alternating: the ratio is full march "
+                f"({max(6, n_pairs // 2)} with the backward), which one goes first alternating: the ratio is full march "
                 "/ configuration per pair, given as the median of the pairs with a distribution-free ~95 % confidence "
                 "interval (order statistics). *extra placement* is the only work that differs: the placement of the "
                 f"configuration (with its checks and, where it builds one, its MajorantGrid) minus the full march's, "

@@ -174,6 +174,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::opt
               offsets.scalar_type(), " ", offsets.sizes());
   const auto off = offsets.contiguous();
   const int64_t* off_ptr = off.const_data_ptr<int64_t>();
+  TORCH_CHECK(off_ptr[0] == 0 && off_ptr[R] >= 0, "interval_nodes: offsets must run from 0 to M >= 0, got ",
+              off_ptr[0], " to ", off_ptr[R]);
   const int64_t M = indexed ? interval_index->size(0) : off_ptr[R];
   const bool with_midpoint = t_near.has_value() && t_near->defined();
   if (with_midpoint) {

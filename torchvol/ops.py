@@ -407,8 +407,8 @@ def footprint_bounds_torch(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tens
 
 def footprint_bounds(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tensor]:
     """Majorant and minorant of a trilinear `(D, H, W)` field per coarse cell (no gradient;
-    bool volumes: any and all): the C++ op on CPU (one pass per axis for both), its torch
-    twin elsewhere."""
+    bool volumes: any and all): the C++ op on CPU (both at once, one coarse z-slab at a
+    time), its torch twin elsewhere."""
     volume = volume.detach()
     if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64, torch.bool):
         return torch.ops.torchvol.footprint_bounds(volume, int(cell_size))

@@ -378,8 +378,9 @@ def integrate_rays(
         ray_slice = slice(r0, r1)
         o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
         # Lengths, nodes and (for the depth) midpoint distances of the chunk's intervals.
+        chunk_index = None if interval_index is None else interval_index[lo:hi]  # None: each ray's first
         lengths, nodes, midpoints = interval_nodes(
-            None if interval_index is None else interval_index[lo:hi], chunk_offsets, length, None if optical_depth_only else t0, step, quadrature, rays
+            chunk_index, chunk_offsets, length, None if optical_depth_only else t0, step, quadrature, rays
         )
         # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
         points = ray_points(o + t0[:, None] * d, d, chunk_offsets, nodes, rays).reshape(-1, 3)
