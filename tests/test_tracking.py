@@ -523,6 +523,24 @@ def test_occupied_intervals_without_interval_index_on_a_full_occupancy(stop):
         occupied_intervals(*partly, interval_index=False)
 
 
+def test_nan_bounds_never_stop_a_ray_and_a_nan_majorant_is_occupied():
+    # A NaN lower bound makes the running optical depth NaN, which never reaches the stop:
+    # the C++ walk and its twin keep every later interval alike. A NaN majorant (where the
+    # footprint bound met the NaN) counts as occupied, never as empty.
+    grid, tracker, ray_args, args = opaque_cube_walk_args(torch.float64)
+    minorant = args[5].clone()
+    minorant.view(-1)[::3] = float("nan")
+    walk = (*args[:5], minorant, *args[6:], -math.log(1e-5))
+    got = occupied_intervals(*walk)
+    want = occupied_intervals_torch(*walk)
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    assert int(got[2][-1]) > int(occupied_intervals(*args, -math.log(1e-5))[2][-1])
+    density = torch.zeros(8, 8, 8, dtype=torch.float64)
+    density[0, 0, 0] = float("nan")
+    nan_grid = tv.MajorantGrid(tv.DenseGrid(density, BOUNDS, validate=False))
+    assert bool(nan_grid.occupancy[0, 0, 0]) and not bool(nan_grid.occupancy[-1, -1, -1])
+
+
 @needs_extension
 def test_occupied_intervals_opcheck():
     grid = sparse_grid(torch.float64)

@@ -269,7 +269,9 @@ def occupied_intervals_torch(
         keep = (k < n_per_ray[sl, None]) & occupancy.reshape(-1)[flat]
         bound = torch.where(keep, minorant.reshape(-1)[flat].double() * delta.double(), 0.0)
         before = torch.cumsum(bound, dim=1) - bound  # lower bound of τ before each interval
-        keep &= before < stop_optical_depth
+        # Kept up to the first interval whose bound before it reaches the stop (as the C++ walk,
+        # which returns there: a NaN bound later on, never >= the stop, keeps nothing after it).
+        keep &= torch.cumsum(before >= stop_optical_depth, dim=1) == 0
         rows, cols = torch.nonzero(keep, as_tuple=True)
         ray_parts.append(rows + lo)
         interval_parts.append(cols)

@@ -78,7 +78,7 @@ class MajorantGrid:
         """Rebuild every bound from the grid's current values (call after changing the density)."""
         density = grid.density.detach()
         self.majorant, self.minorant = footprint_bounds(density, self.cell_size)
-        occupied = self.majorant > self.threshold
+        occupied = ~(self.majorant <= self.threshold)  # (NaN counts as occupied: never skipped)
         all_occupied = bool(occupied.all())
         # Emission can only add cells where the density leaves some empty (none in dense media).
         # The majorant is above the threshold where some fine value of the footprint is, so
