@@ -24,6 +24,24 @@
 namespace torchvol {
 namespace {
 
+// Rows first .. last (each of length n) of two row-major blocks folded into one row each:
+// out_max = their max, out_min = their min, the first row copied and the others folded in
+// order with a > m ? a : m (and <), both bounds in one sweep, which vectorises.
+template <typename scalar_t>
+void fold_rows(const scalar_t* in_max, const scalar_t* in_min, int64_t first, int64_t last, int64_t n,
+               scalar_t* __restrict__ out_max, scalar_t* __restrict__ out_min) {
+  std::copy(in_max + first * n, in_max + (first + 1) * n, out_max);
+  std::copy(in_min + first * n, in_min + (first + 1) * n, out_min);
+  for (int64_t row = first + 1; row <= last; ++row) {
+    const scalar_t* __restrict__ a = in_max + row * n;
+    const scalar_t* __restrict__ b = in_min + row * n;
+    for (int64_t i = 0; i < n; ++i) {
+      out_max[i] = a[i] > out_max[i] ? a[i] : out_max[i];
+      out_min[i] = b[i] < out_min[i] ? b[i] : out_min[i];
+    }
+  }
+}
+
 // One coarse z-slab at a time, per thread: the slab's planes folded into one (max and min
 // per (y, x)), its rows folded per coarse y, then each row's runs per coarse x; the same
 // comparisons, in the same order, as reducing the whole volume along D, then H, then W,
@@ -41,31 +59,14 @@ void footprint_slabs(const scalar_t* volume, int64_t D, int64_t H, int64_t W, in
         row_max(new scalar_t[W]), row_min(new scalar_t[W]);
     for (int64_t cz = begin; cz < end; ++cz) {
       const auto [z0, z1] = span(cz, D);
-      scalar_t* __restrict__ pmx = plane_max.get();
-      scalar_t* __restrict__ pmn = plane_min.get();
-      std::copy(volume + z0 * plane, volume + (z0 + 1) * plane, pmx);
-      std::copy(volume + z0 * plane, volume + (z0 + 1) * plane, pmn);
-      for (int64_t z = z0 + 1; z <= z1; ++z) {
-        const scalar_t* __restrict__ a = volume + z * plane;
-        for (int64_t i = 0; i < plane; ++i) {  // one sweep for both bounds; vectorises
-          pmx[i] = a[i] > pmx[i] ? a[i] : pmx[i];
-          pmn[i] = a[i] < pmn[i] ? a[i] : pmn[i];
-        }
-      }
+      scalar_t* pmx = plane_max.get();
+      scalar_t* pmn = plane_min.get();
+      fold_rows(volume, volume, z0, z1, plane, pmx, pmn);  // the slab's planes
       for (int64_t cy = 0; cy < Hc; ++cy) {
         const auto [y0, y1] = span(cy, H);
-        scalar_t* __restrict__ rmx = row_max.get();
-        scalar_t* __restrict__ rmn = row_min.get();
-        std::copy(pmx + y0 * W, pmx + (y0 + 1) * W, rmx);
-        std::copy(pmn + y0 * W, pmn + (y0 + 1) * W, rmn);
-        for (int64_t y = y0 + 1; y <= y1; ++y) {
-          const scalar_t* __restrict__ a = pmx + y * W;
-          const scalar_t* __restrict__ b = pmn + y * W;
-          for (int64_t x = 0; x < W; ++x) {
-            rmx[x] = a[x] > rmx[x] ? a[x] : rmx[x];
-            rmn[x] = b[x] < rmn[x] ? b[x] : rmn[x];
-          }
-        }
+        scalar_t* rmx = row_max.get();
+        scalar_t* rmn = row_min.get();
+        fold_rows(pmx, pmn, y0, y1, W, rmx, rmn);  // that plane's rows of coarse row cy
         scalar_t* omx = out_max + (cz * Hc + cy) * Wc;
         scalar_t* omn = out_min + (cz * Hc + cy) * Wc;
         for (int64_t cx = 0; cx < Wc; ++cx) {
