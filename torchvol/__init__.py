@@ -15,8 +15,9 @@ from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
 from .quadrature import QUADRATURES
 from .rays import Rays, rays_from_pinhole
 from .render import DEFAULT_MAX_SAMPLES, DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render
-from .tracking import MajorantGrid
+from .tracking import MajorantGrid, OccupancyGrid
 from .transmittance import ESTIMATORS, transmittance
+from . import ops, skipped  # noqa: F401  (tv.ops, tv.skipped)
 
 __all__ = [
     "Rays",
@@ -39,6 +40,7 @@ __all__ = [
     "DEFAULT_MAX_SAMPLES",
     "DEFAULT_STOP_TRANSMITTANCE",
     "MajorantGrid",
+    "OccupancyGrid",
     "has_extension",
     "look_at",
     "orbit_cameras",

@@ -45,6 +45,7 @@ from .rays import Rays
 from .lights import Light
 from .phase import PhaseFunction
 from .scattering import SHADOW_MODES, InScattering
+from .skipped import SkippedIntervals
 from .tracking import MajorantGrid
 
 __all__ = [
@@ -275,7 +276,7 @@ def place_intervals(
                 checked = True
         majorant = MajorantGrid(grid)
     else:
-        majorant.check_compatible(grid)
+        majorant.ensure_current(grid)
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
     grid_lo, inv_cell = majorant.lo, 1.0 / majorant.cell
@@ -366,6 +367,18 @@ def integrate_rays(
     emission_mode = getattr(grid, "emission_mode", "source")
     n_rays = origins.shape[0]
     budget = max(1, max_samples // nodes_per_interval)  # intervals per chunk
+    # Skipped intervals still have derivatives (torchvol.skipped): restored in the backward
+    # unless the march keeps every ray's first intervals (nothing empty was dropped then) or
+    # the caller's occupancy treats its empty cells as empty by name.
+    skipped = None
+    exact_skipping = majorant is None or majorant.skips_exactly
+    if interval_index is not None and isinstance(grid, DenseGrid) and exact_skipping:
+        emission_mode_of = getattr(grid, "emission_mode", "source")
+        if any(SkippedIntervals.fields_needing_grad(grid, emission_mode_of)):
+            skipped = SkippedIntervals(
+                grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
+                stop_transmittance, emission_mode_of, scatter, max_samples, optical_depth_only,
+            )
     emitted, optical_depth, depth = [], [], []
     r0 = 0
     while True:
@@ -393,6 +406,8 @@ def integrate_rays(
         density = interval_means(density.reshape(nodes.shape))
         if emission_values is not None:
             emission_values = interval_means(emission_values.reshape(*nodes.shape, emission_values.shape[-1]))
+        if skipped is not None:
+            skipped.add_chunk(density, lengths, midpoints, emission_values, chunk_offsets)
         if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
             optical_depth.append(segmented_sum(density * lengths, chunk_offsets))
         else:
@@ -407,13 +422,23 @@ def integrate_rays(
             break
     if order is not None:
         inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
-        back = lambda parts: torch.cat(parts)[inverse]  # noqa: E731
+        back = lambda values: values[inverse]  # noqa: E731
     else:
-        back = torch.cat
+        back = lambda values: values  # noqa: E731
+    optical_depth = torch.cat(optical_depth)
     if optical_depth_only:
+        if skipped is not None:
+            optical_depth = optical_depth + skipped.outputs(optical_depth, None)[1]
         return None, back(optical_depth), None
-    emitted = None if emitted[0] is None else back(emitted)
-    return emitted, back(optical_depth), back(depth)
+    emitted = None if emitted[0] is None else torch.cat(emitted)
+    depth = torch.cat(depth)
+    if skipped is not None:
+        extra_emitted, extra_tau, extra_depth = skipped.outputs(
+            optical_depth, None if emitted is None else emitted.shape[1]
+        )
+        emitted = None if emitted is None else emitted + extra_emitted
+        optical_depth, depth = optical_depth + extra_tau, depth + extra_depth
+    return (None if emitted is None else back(emitted)), back(optical_depth), back(depth)
 
 
 def _grid_bytes(grid: DenseGrid) -> int:
@@ -510,14 +535,24 @@ def render(
             with fewer, skipping costs more than it saves and every step is marched; so it
             is, without a given ``majorant``, for marches of fewer samples than
             ``SMALL_MARCH_SAMPLES_PER_CELL`` = 1/8 of the grid's cells).
-            Values do not change; gradients do not either, except that grid values
-            of 0 inside empty cells get none (see :class:`MajorantGrid`).
+            Neither values nor gradients change: the skipped intervals' derivatives
+            (not 0: raising a zero density dims what lies behind) are restored in the
+            backward without looking anything up (:mod:`torchvol.skipped`), so a grid of
+            zeros gets the full march's gradient. Skipping that drops gradients is an
+            opt-in by name: pass an :class:`OccupancyGrid` as ``majorant``.
         stop_transmittance: stop a ray once a lower bound of its transmittance is
-            below this (0 never stops); the radiance error is at most this times
-            the radiance that could arrive from behind the stop. Default
-            :data:`DEFAULT_STOP_TRANSMITTANCE`. Applies to shadow rays too.
-        majorant: a :class:`MajorantGrid` of ``grid`` to reuse (e.g. rebuilt every N
-            training steps); by default one is built for each call (a pooling
+            below this ε (0 never stops); the radiance error is at most ε times
+            the radiance that could arrive from behind the stop, the transmittance
+            error at most ε. Gradients are bounded alike: per ray of length ℓ in the
+            box and per channel, the L1 norm over grid values of the error of ∂L/∂σ is
+            at most 2 ε ℓ (L_bg + ℓ max L_s + max ∂L_s/∂σ), of ∂L/∂L_e at most ε ℓ, of
+            ∂T/∂σ at most 2 ε ℓ (docs/physics.md; ``tests/test_skipped.py`` checks it).
+            Default :data:`DEFAULT_STOP_TRANSMITTANCE`. Applies to shadow rays too.
+        majorant: a :class:`MajorantGrid` of ``grid`` to reuse across renders of an
+            unchanged grid (it is rebuilt here if the grid's density or emission changed
+            since: a new tensor, or the same one modified in place); or an
+            :class:`OccupancyGrid` the training loop owns (its empty cells are treated as
+            empty and get no gradient). By default one is built for each call (a pooling
             pass over the density, small next to the march).
         shadow: how shadow transmittance is computed, one of ``"auto"``, ``"exact"``,
             ``"volume"`` (see :mod:`torchvol.scattering`).

@@ -10,18 +10,24 @@ same idea). A cell is occupied where the majorant is above ``threshold``, or
 where emission is non-zero in ``"source"`` mode (emission there needs no density).
 
 The grids are derived state: :meth:`MajorantGrid.update` rebuilds them in place
-(two pooling ops over the density grid); a training loop can call
-:meth:`MajorantGrid.maybe_update` every step and have it rebuild every N steps.
+(two pooling ops over the density grid), and the renderer rebuilds a
+``MajorantGrid`` it is given whenever the grid's density or emission changed since
+(:meth:`MajorantGrid.ensure_current`: the tensors' identity and version counters),
+so stale bounds are never used. :class:`OccupancyGrid` is the opt-in for
+training-time skipping: an occupancy the training loop owns and refreshes
+(:meth:`MajorantGrid.maybe_update` every step rebuilds it every N steps), whose
+empty cells are treated as empty and get no gradient.
 """
 import math
-from typing import Tuple
+import weakref
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
 
 from .ops import footprint_bounds, occupied_voxels, window_reduce
 
-__all__ = ["MajorantGrid", "footprint_max", "footprint_min"]
+__all__ = ["MajorantGrid", "OccupancyGrid", "footprint_max", "footprint_min"]
 
 
 def footprint_max(volume: Tensor, cell_size: int) -> Tensor:
@@ -43,7 +49,8 @@ class MajorantGrid:
             grid gets a 64³ coarse grid) skips tightly: the interval walk costs the
             same at any coarse resolution, only the pooling pass grows.
         threshold: cells whose density majorant is <= this are empty (0: only
-            cells where the density is exactly 0; skipping is then exact).
+            cells where the density is exactly 0; skipping is then exact in values and
+            gradients; above 0, cells at or below it are treated as empty and get no gradient).
         update_every: :meth:`maybe_update` rebuilds every this many calls.
 
     Attributes:
@@ -69,6 +76,7 @@ class MajorantGrid:
             raise ValueError(f"update_every must be an int >= 1, got {update_every!r}")
         self.cell_size = cell_size
         self.threshold = float(threshold)
+        self._built_from = None  # (weak references to, and versions of) the tensors bounded
         self.update_every = update_every
         self._calls = 0
         self.update(grid)
@@ -76,6 +84,7 @@ class MajorantGrid:
     @torch.no_grad()
     def update(self, grid) -> "MajorantGrid":
         """Rebuild every bound from the grid's current values (call after changing the density)."""
+        self._built_from = _fingerprint(grid)
         density = grid.density.detach()
         self.majorant, self.minorant = footprint_bounds(density, self.cell_size)
         occupied = ~(self.majorant <= self.threshold)  # (NaN counts as occupied: never skipped)
@@ -119,6 +128,34 @@ class MajorantGrid:
     def occupied_fraction(self) -> float:
         """Fraction of coarse cells that are occupied (reads the data)."""
         return float(self.occupancy.float().mean())
+
+    @property
+    def skips_exactly(self) -> bool:
+        """Whether skipping with this grid is exact in values and gradients: threshold 0 (only
+        exactly-zero cells are empty), bounds kept current (see :meth:`ensure_current`)."""
+        return self.threshold == 0
+
+    def is_current(self, grid) -> bool:
+        """Whether this was built from ``grid``'s present density and emission: the same tensors,
+        not modified in place since (their version counters). Reads no data."""
+        if self._built_from is None:
+            return False
+        for (ref, version), tensor in zip(self._built_from, _fields(grid)):
+            if (ref is None) != (tensor is None):
+                return False
+            if tensor is not None and (ref() is not tensor or version != _version(tensor)):
+                return False
+        return True
+
+    def ensure_current(self, grid) -> "MajorantGrid":
+        """Check that this fits ``grid`` (:meth:`check_compatible`) and rebuild it (:meth:`update`)
+        if the grid's density or emission changed since it was built — a new tensor, or the
+        same one modified in place (an optimizer step): stale bounds are never used. The
+        renderer calls this on every use."""
+        self.check_compatible(grid)
+        if not self.is_current(grid):
+            self.update(grid)
+        return self
 
     def check_compatible(self, grid) -> None:
         """ValueError if this was built for a grid of another resolution or box."""
@@ -185,3 +222,64 @@ class MajorantGrid:
         self.pooled("occupancy", step, margin)
         span = self._span(step, margin)
         return self._pooled[("occupancy", span)][3]
+
+
+def _fields(grid) -> tuple:
+    """The tensors a majorant grid is derived from: density and emission (or None)."""
+    return grid.density, getattr(grid, "emission", None)
+
+
+def _version(tensor: Tensor) -> Optional[int]:
+    """The in-place version counter (inference tensors have none: they cannot change later)."""
+    return None if tensor.is_inference() else tensor._version
+
+
+def _fingerprint(grid) -> tuple:
+    """(weak reference, version) of each of the grid's fields, for :meth:`MajorantGrid.is_current`
+    (a weak reference: a freed tensor's address may be reused by a new one)."""
+    return tuple((None, None) if t is None else (weakref.ref(t), _version(t)) for t in _fields(grid))
+
+
+class OccupancyGrid(MajorantGrid):
+    """An occupancy the training loop owns: training-time skipping, by name (nerfacc style).
+
+    **Cells marked empty are treated as empty and get no gradient.** The grid is
+    built from the density at construction and at every :meth:`update` (or every
+    ``update_every``-th :meth:`maybe_update`): cells whose density majorant is at or
+    below ``threshold`` are empty until the next update, whatever the density does
+    meanwhile. The renderer never rebuilds it (a :class:`MajorantGrid` it rebuilds
+    when the density changed) and adds no gradient for what it skips, so matter can
+    only grow where the occupancy says there may be some: refresh it as the fit goes
+    (e.g. every 16 steps), with a small threshold. With an occupancy grid a ray does
+    not stop early (early termination needs bounds of the current density).
+
+    Args:
+        grid: the :class:`~torchvol.DenseGrid` to derive the occupancy from.
+        threshold: cells whose density majorant is <= this are empty (default 0.01).
+        cell_size, update_every: as :class:`MajorantGrid`.
+
+    Example:
+        >>> from torchvol import DenseGrid
+        >>> density = torch.zeros(8, 8, 8); density[2:4, 2:4, 2:4] = 1.0
+        >>> occupancy = OccupancyGrid(DenseGrid(density, [[0.0, 0, 0], [1, 1, 1]]), threshold=0.01)
+        >>> int(occupancy.occupancy.sum()), occupancy.skips_exactly
+        (8, False)
+    """
+
+    def __init__(self, grid, threshold: float = 0.01, cell_size: int = 2, update_every: int = 16):
+        super().__init__(grid, cell_size=cell_size, threshold=threshold, update_every=update_every)
+
+    @torch.no_grad()
+    def update(self, grid) -> "OccupancyGrid":
+        super().update(grid)
+        self.minorant = torch.zeros_like(self.minorant)  # no stops from bounds of an older density
+        return self
+
+    @property
+    def skips_exactly(self) -> bool:
+        return False
+
+    def ensure_current(self, grid) -> "OccupancyGrid":
+        """Only :meth:`check_compatible`: the training loop decides when to update."""
+        self.check_compatible(grid)
+        return self

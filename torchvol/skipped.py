@@ -1,0 +1,326 @@
+"""Exact gradients of the intervals that empty-space skipping drops.
+
+Skipping drops the intervals whose every quadrature node lies where density and
+emission are exactly 0 (docs/physics.md, "Skipping"). Their values are 0, so the
+radiance does not change, but their derivatives are not: raising σ there dims
+everything behind, raising L_e adds light. For interval k of a ray (length δ_k,
+midpoint distance t_k) at σ = 0 and L = 0, the exact per-interval integral of
+:mod:`torchvol.quadrature` gives, to first order (docs/physics.md, eq. G1–G4):
+
+    ∂τ / ∂σ_k   = δ_k
+    ∂E / ∂σ_k   = δ_k (T_k u_k − B_k)       (per channel)
+    ∂D / ∂σ_k   = δ_k (T_k t_k − D_k)
+    ∂E / ∂L_e,k = δ_k T_k                   (``"source"`` mode)
+
+where τ, E, D are the ray's optical depth, emitted radiance and depth sum,
+T_k the transmittance before k, B_k and D_k the emitted radiance and the depth
+sum of what lies behind k, and u_k = ∂L̄/∂σ (the colour in ``"color"`` mode, the
+in-scattered ρ Σ p E T_light with lights; 0 otherwise). T_k, B_k and D_k are
+the same over a whole empty stretch: nothing between its ends changes them. A
+node's share of σ̄ is 1 / nodes per interval, and each node's derivative reaches
+the grid through the trilinear weights of its lookup.
+
+:class:`SkippedIntervals` does this without any lookup in the forward pass (only
+color mode and scattering, which need u_k, look up the colour / in-scattering at
+the skipped nodes, and only in the backward): its forward returns zeros that the
+renderer adds to its outputs; its backward enumerates the skipped intervals in
+chunks, forms the derivatives above from the kept intervals' scans and the
+incoming gradients, and scatters them to the grid (the adjoint of the trilinear
+lookup). The gradients are then those of the full march, to rounding.
+
+Early termination drops a ray's intervals behind its stop, which are not empty:
+they are left out (their gradient, like their value, is bounded by
+``stop_transmittance``; see :func:`torchvol.render`). A ray whose transmittance
+stays above ``stop_transmittance`` cannot have stopped (the walk's bound is below
+its optical depth), so its trailing empty intervals are restored too.
+"""
+import math
+from typing import Callable, List, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from ._ext import has_extension
+from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
+from .quadrature import exprel_neg, interval_nodes
+
+__all__ = ["SkippedIntervals", "splat"]
+
+
+def splat(values: Tensor, points: Tensor, like: Tensor, origin: Tensor, scale: Tensor) -> Tensor:
+    """The adjoint of the trilinear lookup with respect to the volume: ``Σ_p values[p] w_p``.
+
+    Args:
+        values: `(P, C)` per-point values (a gradient with respect to the lookup's output).
+        points: `(P, 3)` lookup positions (see :func:`torchvol.ops.trilinear_torch`).
+        like: a `(D, H, W, C)` volume of the shape (and layout) of the result; not read.
+        origin, scale: `(3,)` the index map of the lookup.
+
+    Returns:
+        `(D, H, W, C)`: what ``trilinear(volume, points, ...)``'s backward gives the volume.
+    """
+    if has_extension() and points.device.type == "cpu" and like.dtype in (torch.float32, torch.float64):
+        return torch.ops.torchvol.trilinear_backward(
+            values.to(like.dtype).contiguous(), like, points.to(like.dtype).contiguous(), origin, scale, True, False
+        )[0]
+    with torch.enable_grad():
+        volume = torch.zeros(like.shape, dtype=like.dtype, device=like.device, requires_grad=True)
+        looked_up = trilinear_torch(volume, points.to(like.dtype), origin, scale)
+        return torch.autograd.grad(looked_up, volume, values.to(like.dtype))[0]
+
+
+class _Chunk:
+    """What the backward needs of one forward chunk's kept intervals (views, no copies)."""
+
+    __slots__ = ("density", "length", "midpoint", "source", "offsets")
+
+    def __init__(self, density, length, midpoint, source, offsets):
+        self.density, self.length, self.midpoint, self.source, self.offsets = density, length, midpoint, source, offsets
+
+
+class SkippedIntervals:
+    """The derivatives of one march's skipped intervals (see the module docstring).
+
+    Built by :func:`~torchvol.render.integrate_rays` before its chunk loop; each
+    chunk's kept intervals are recorded with :meth:`add_chunk`; :meth:`outputs`
+    returns the zeros whose backward is those derivatives.
+
+    Args:
+        grid: the :class:`~torchvol.DenseGrid` (its density, emission and index map).
+        origins, directions: `(R, 3)` the rays as marched (after any reordering).
+        t_near, path_length: `(R,)` box entry and length in the box.
+        interval_index, offsets: the kept intervals, packed (see ``occupied_intervals``).
+        step, quadrature: the march's step and rule.
+        stop_transmittance: the early-termination threshold (0: none).
+        emission_mode: the grid's.
+        scatter: the in-scattering callback of the render, or None.
+        max_samples: the backward enumerates at most about this many skipped nodes at once.
+    """
+
+    def __init__(self, grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
+                 stop_transmittance, emission_mode, scatter, max_samples, optical_depth_only):
+        self.grid = grid
+        self.rays = tuple(t.detach() for t in (origins, directions, t_near, path_length))
+        self.interval_index, self.offsets = interval_index, offsets
+        self.step, self.quadrature = step, quadrature
+        self.stop_transmittance = stop_transmittance
+        self.emission_mode = emission_mode
+        self.scatter = scatter
+        self.max_samples = max_samples
+        self.optical_depth_only = optical_depth_only
+        self.chunks: List[_Chunk] = []
+
+    @staticmethod
+    def fields_needing_grad(grid, emission_mode: str) -> Tuple[bool, bool]:
+        """(density, emission): which grid tensors would get a skipped interval's gradient."""
+        if not torch.is_grad_enabled():
+            return False, False
+        emission = getattr(grid, "emission", None)
+        return (bool(grid.density.requires_grad),
+                emission is not None and emission_mode == "source" and bool(emission.requires_grad))
+
+    def add_chunk(self, density: Tensor, length: Tensor, midpoint: Optional[Tensor], source: Optional[Tensor],
+                  offsets: Tensor) -> None:
+        """Record a chunk's kept intervals: σ̄ `(M,)`, δ `(M,)`, midpoint distance `(M,)` or None,
+        source L̄ `(M, C)` or None, local ``offsets`` `(R_chunk + 1,)`."""
+        detach = lambda t: None if t is None else t.detach()  # noqa: E731
+        self.chunks.append(_Chunk(detach(density), detach(length), detach(midpoint), detach(source), offsets))
+
+    def outputs(self, optical_depth: Tensor, channels: Optional[int]) -> Tuple[Optional[Tensor], Tensor, Tensor]:
+        """Zeros (emitted `(R, C)` or None, optical depth `(R,)`, depth `(R,)`) to add to the
+        march's outputs: their backward carries the skipped intervals' gradients."""
+        density = self.grid.density
+        emission = self.grid.emission if self.grid.emission is not None else density.new_zeros(0)
+        self.optical_depth = optical_depth.detach()
+        self.channels = channels
+        emitted, tau, depth = _SkippedGradient.apply(self, density, emission)
+        return (None if channels is None else emitted), tau, depth
+
+    # ---------------------------------------------------------------- backward
+
+    def _behind(self) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
+        """Per-ray-extended constants: entry j of ray r at ``offsets[r] + r + j`` holds, for the
+        stretch just before kept interval j (j = count: after the last one), the optical depth
+        before it `(M + R,)`, the emitted radiance `(M + R, C)` and depth sum `(M + R,)` behind it."""
+        tau_parts, emitted_parts, depth_parts = [], [], []
+        for chunk in self.chunks:
+            offsets = chunk.offsets
+            n_rays = offsets.shape[0] - 1
+            tau = chunk.density * chunk.length
+            before = segmented_cumsum(tau, offsets)
+            total = segmented_sum(tau, offsets)
+            ids = segment_ids(offsets, tau.shape[0])
+            kept_slot = torch.arange(tau.shape[0], device=tau.device) + ids
+            end_slot = offsets[1:] + torch.arange(n_rays, device=tau.device)
+            extended = tau.new_empty(tau.shape[0] + n_rays)
+            extended[kept_slot], extended[end_slot] = before, total
+            tau_parts.append(extended)
+            if self.optical_depth_only:
+                continue
+            transmittance_before = torch.exp(-before)
+            weights = transmittance_before * -torch.expm1(-tau)
+
+            def behind(values: Tensor) -> Tensor:  # Σ_{i >= j} within the ray, extended with 0
+                inclusive = segmented_cumsum(values, offsets, reverse=True) + values
+                out = values.new_zeros(values.shape[0] + n_rays)
+                out[kept_slot] = inclusive
+                return out
+
+            depth_parts.append(behind(weights * chunk.midpoint))
+            if chunk.source is not None:
+                if self.emission_mode == "color":
+                    per_interval = weights[:, None] * chunk.source
+                else:
+                    per_interval = (transmittance_before * chunk.length * exprel_neg(tau))[:, None] * chunk.source
+                emitted_parts.append(torch.stack([behind(c) for c in per_interval.unbind(1)], dim=1))
+        cat = lambda parts: torch.cat(parts) if parts else None  # noqa: E731
+        return cat(tau_parts), cat(emitted_parts), cat(depth_parts)
+
+    def _ghost_counts(self) -> Tensor:
+        """`(R,)` how many of each ray's first intervals hold its skipped ones: all of them, or,
+        for a ray that may have stopped (T <= stop_transmittance), those before its last kept one."""
+        _, _, _, path_length = self.rays
+        n_full = torch.ceil(path_length / self.step).to(torch.int64).clamp_min(0)
+        counts = self.offsets[1:] - self.offsets[:-1]
+        last = torch.where(counts > 0, self.interval_index[(self.offsets[1:] - 1).clamp_min(0)] + 1, 0) \
+            if self.interval_index.numel() else torch.zeros_like(counts)
+        n_full = torch.maximum(n_full, last)
+        if self.stop_transmittance > 0:
+            dark = self.optical_depth >= -math.log(self.stop_transmittance)
+            n_full = torch.where(dark, last, n_full)
+        return n_full
+
+    def backward(self, grad_emitted: Optional[Tensor], grad_tau: Tensor, grad_depth: Tensor,
+                 want_density: bool, want_emission: bool) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+        origins, directions, t_near, path_length = self.rays
+        grid, device = self.grid, origins.device
+        from .grid import _index_map  # (grid imports nothing from here; late to keep the module order)
+
+        origin, scale = _index_map(grid.bounds, grid.density.shape)
+        density_like = grid.density.detach()[..., None]
+        emission_like = grid.emission.detach().permute(1, 2, 3, 0) if want_emission else None
+        grad_density = torch.zeros_like(grid.density) if want_density else None
+        grad_emission = torch.zeros_like(grid.emission) if want_emission else None
+        tau_ext, emitted_ext, depth_ext = self._behind()
+        if grad_emitted is not None and emitted_ext is None:
+            grad_emitted = None  # nothing emitted anywhere: B = 0 and no channels
+        nodes_per_interval = 2 if self.quadrature == "trapezoid" else 1
+        needs_u = (not self.optical_depth_only) and grad_emitted is not None and (
+            self.scatter is not None or (self.emission_mode == "color" and grid.emission is not None))
+        sample = grid.sampler(emission=True) if needs_u and self.emission_mode == "color" else None
+
+        n_ghost = self._ghost_counts()
+        counts = self.offsets[1:] - self.offsets[:-1]
+        n_rays = n_ghost.shape[0]
+        ghost_offsets = torch.cat([n_ghost.new_zeros(1), torch.cumsum(n_ghost, 0)])
+        ghost_host = ghost_offsets.cpu()
+        budget = max(1, self.max_samples // nodes_per_interval)
+        r0 = 0
+        while r0 < n_rays:
+            r1 = int(torch.searchsorted(ghost_host, ghost_host[r0] + budget, right=True)) - 1
+            r1 = min(max(r1, r0 + 1), n_rays)
+            lo, hi = int(ghost_host[r0]), int(ghost_host[r1])
+            if hi > lo:
+                self._backward_rays(r0, r1, lo, hi, ghost_offsets, counts, tau_ext, emitted_ext, depth_ext,
+                                    grad_emitted, grad_tau, grad_depth, nodes_per_interval, sample,
+                                    needs_u, origin, scale, density_like, emission_like, grad_density, grad_emission)
+            r0 = r1
+        return grad_density, grad_emission
+
+    def _backward_rays(self, r0, r1, lo, hi, ghost_offsets, counts, tau_ext, emitted_ext, depth_ext, grad_emitted,
+                       grad_tau, grad_depth, nodes_per_interval, sample, needs_u, origin, scale, density_like,
+                       emission_like, grad_density, grad_emission):
+        """Add the gradients of the skipped intervals of rays ``r0:r1`` (positions ``lo:hi``
+        of the ghost enumeration) to ``grad_density`` / ``grad_emission`` in place."""
+        origins, directions, t_near, path_length = self.rays
+        device = origins.device
+        n = r1 - r0
+        local = ghost_offsets[r0:r1 + 1] - lo
+        kept_lo, kept_hi = int(self.offsets[r0]), int(self.offsets[r1])
+        # Mark each ray's kept intervals among its first n_ghost ones; the rest are skipped.
+        kept = torch.zeros(hi - lo, dtype=torch.bool, device=device)
+        kept_rays = segment_ids(self.offsets[r0:r1 + 1] - kept_lo, kept_hi - kept_lo)
+        kept_k = self.interval_index[kept_lo:kept_hi]
+        inside = kept_k < (local[1:] - local[:-1])[kept_rays]
+        kept[(local[:-1][kept_rays] + kept_k)[inside]] = True
+        rank = torch.cumsum(kept, 0)  # kept intervals up to each position (inclusive)
+        position = torch.nonzero(~kept).reshape(-1)
+        if position.numel() == 0:
+            return
+        ray = torch.searchsorted(local[1:], position, right=True)  # local ray of each skipped interval
+        k = position - local[:-1][ray]
+        # Kept intervals of the same ray before it: its stretch's slot in the extended arrays.
+        ray_kept_start = self.offsets[r0:r1] - kept_lo
+        kept_before = rank[position] - ray_kept_start[ray]
+        slot = self.offsets[r0:r1][ray] + (ray + r0) + kept_before
+        skipped_counts = torch.bincount(ray, minlength=n)
+        offsets = torch.cat([skipped_counts.new_zeros(1), torch.cumsum(skipped_counts, 0)])
+        length, nodes, midpoint = interval_nodes(
+            k, offsets, path_length[r0:r1], None if self.optical_depth_only else t_near[r0:r1], self.step,
+            self.quadrature, ray,
+        )
+        o, d = origins[r0:r1], directions[r0:r1]
+        points = ray_points(o + t_near[r0:r1, None] * d, d, offsets, nodes, ray).reshape(-1, 3)
+        global_ray = ray + r0
+        # ∂/∂σ̄_k (eq. G1–G3), then each node's share.
+        coefficient = grad_tau[global_ray].to(length.dtype)
+        transmittance = None
+        if not self.optical_depth_only:
+            transmittance = torch.exp(-tau_ext[slot])
+            coefficient = coefficient + grad_depth[global_ray] * (transmittance * midpoint - depth_ext[slot])
+            if grad_emitted is not None:
+                g = grad_emitted[global_ray]  # (S, C)
+                coefficient = coefficient - (g * emitted_ext[slot]).sum(-1)
+        coefficient = (coefficient * length)[:, None].expand(-1, nodes_per_interval)
+        if needs_u:
+            u = self._source_slope(points, nodes.shape, d, ray, sample)  # (S, K, C) ∂L̄/∂σ per node
+            share = (g[:, None, :] * u).sum(-1) * (transmittance * length)[:, None]
+            coefficient = coefficient + share
+        if grad_density is not None:
+            values = (coefficient / nodes_per_interval).reshape(-1, 1)
+            grad_density += splat(values, points, density_like, origin, scale)[..., 0]
+        if grad_emission is not None and grad_emitted is not None:
+            per_interval = grad_emitted[global_ray] * (transmittance * length / nodes_per_interval)[:, None]
+            values = per_interval.repeat_interleave(nodes_per_interval, dim=0)
+            grad_emission += splat(values, points, emission_like, origin, scale).permute(3, 0, 1, 2)
+
+    def _source_slope(self, points: Tensor, node_shape, directions: Tensor, ray: Tensor,
+                      sample: Optional[Callable]) -> Tensor:
+        """∂L̄/∂σ at each node of the skipped intervals, `(S, K, C)`: the in-scattered radiance
+        (per node in ``"source"`` mode, where L̄ = mean(L_e + σ S)), plus the colour, both as
+        interval means in ``"color"`` mode (L̄ = c̄ + S̄ there, and σ̄ multiplies it)."""
+        n_intervals, n_nodes = node_shape
+        slope = None
+        if self.scatter is not None:
+            ray_of_point = ray if n_nodes == 1 else ray.repeat_interleave(n_nodes)
+            slope = self.scatter(points, directions, ray_of_point).reshape(n_intervals, n_nodes, -1)
+        if self.emission_mode == "color":
+            if sample is not None:
+                colour = sample(points)[1].reshape(n_intervals, n_nodes, -1)
+                slope = colour if slope is None else slope + colour
+            slope = slope.mean(dim=1, keepdim=True).expand(-1, n_nodes, -1)
+        return slope
+
+
+class _SkippedGradient(torch.autograd.Function):
+    """Zeros forward; the skipped intervals' derivatives backward (see :class:`SkippedIntervals`)."""
+
+    @staticmethod
+    def forward(ctx, plan: SkippedIntervals, density: Tensor, emission: Tensor):
+        ctx.plan = plan
+        n_rays = plan.rays[0].shape[0]
+        zeros = density.new_zeros(n_rays)
+        return density.new_zeros(n_rays, plan.channels or 1), zeros, zeros.clone()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_emitted, grad_tau, grad_depth):
+        plan = ctx.plan
+        want_density, want_emission = ctx.needs_input_grad[1], ctx.needs_input_grad[2]
+        if plan.channels is None:
+            grad_emitted = None
+        grad_density, grad_emission = plan.backward(
+            grad_emitted, grad_tau, grad_depth, want_density,
+            want_emission and plan.grid.emission is not None and plan.emission_mode == "source",
+        )
+        return None, grad_density, grad_emission
