@@ -176,113 +176,155 @@ class SkippedIntervals:
         cat = lambda parts: torch.cat(parts) if parts else None  # noqa: E731
         return cat(tau_parts), cat(emitted_parts), cat(depth_parts)
 
-    def _ghost_counts(self) -> Tensor:
-        """`(R,)` how many of each ray's first intervals hold its skipped ones: all of them, or,
-        for a ray that may have stopped (T <= stop_transmittance), those before its last kept one."""
+    def _stretches(self) -> Tuple[Tensor, Tensor, Tensor]:
+        """The empty stretches, one per slot of the extended layout (see :meth:`_behind`): the
+        stretch before kept interval j of ray r and, at the ray's end slot, the one after its
+        last kept interval. Returns their first interval index `(M + R,)`, their length in
+        intervals `(M + R,)` (0 where kept intervals touch) and the ray of each slot `(M + R,)`.
+
+        A ray's trailing stretch ends where its path does — unless the ray may have stopped
+        (T <= stop_transmittance: then what follows its last kept interval lies behind the
+        stop, which is dropped, not empty; a ray with T above it cannot have stopped)."""
         _, _, _, path_length = self.rays
-        n_full = torch.ceil(path_length / self.step).to(torch.int64).clamp_min(0)
-        counts = self.offsets[1:] - self.offsets[:-1]
-        last = torch.where(counts > 0, self.interval_index[(self.offsets[1:] - 1).clamp_min(0)] + 1, 0) \
-            if self.interval_index.numel() else torch.zeros_like(counts)
-        n_full = torch.maximum(n_full, last)
+        offsets, kept_k = self.offsets, self.interval_index
+        n_rays, n_kept = offsets.shape[0] - 1, kept_k.shape[0]
+        device = offsets.device
+        counts = offsets[1:] - offsets[:-1]
+        kept_ray = segment_ids(offsets, n_kept)
+        position = torch.arange(n_kept, device=device)
+        first_of_ray = position == offsets[:-1][kept_ray]
+        previous = torch.where(first_of_ray, -1, kept_k[(position - 1).clamp_min(0)])
+        last = torch.where(counts > 0, kept_k[(offsets[1:] - 1).clamp(0, max(n_kept - 1, 0))], -1) \
+            if n_kept else torch.full_like(counts, -1)
+        n_full = torch.maximum(torch.ceil(path_length / self.step).to(torch.int64).clamp_min(0), last + 1)
         if self.stop_transmittance > 0:
             dark = self.optical_depth >= -math.log(self.stop_transmittance)
-            n_full = torch.where(dark, last, n_full)
-        return n_full
+            n_full = torch.where(dark, last + 1, n_full)
+        ray_range = torch.arange(n_rays, device=device)
+        kept_slot, end_slot = position + kept_ray, offsets[1:] + ray_range
+        start = torch.empty(n_kept + n_rays, dtype=torch.int64, device=device)
+        size = torch.empty_like(start)
+        ray = torch.empty_like(start)
+        start[kept_slot], size[kept_slot], ray[kept_slot] = previous + 1, kept_k - previous - 1, kept_ray
+        start[end_slot], size[end_slot], ray[end_slot] = last + 1, n_full - last - 1, ray_range
+        return start, size, ray
 
     def backward(self, grad_emitted: Optional[Tensor], grad_tau: Tensor, grad_depth: Tensor,
                  want_density: bool, want_emission: bool) -> Tuple[Optional[Tensor], Optional[Tensor]]:
         origins, directions, t_near, path_length = self.rays
-        grid, device = self.grid, origins.device
+        grid = self.grid
         from .grid import _index_map  # (grid imports nothing from here; late to keep the module order)
 
         origin, scale = _index_map(grid.bounds, grid.density.shape)
-        density_like = grid.density.detach()[..., None]
-        emission_like = grid.emission.detach().permute(1, 2, 3, 0) if want_emission else None
-        grad_density = torch.zeros_like(grid.density) if want_density else None
-        grad_emission = torch.zeros_like(grid.emission) if want_emission else None
         tau_ext, emitted_ext, depth_ext = self._behind()
+        # (The gradients of a sum arrive expanded, stride 0, where gathers are ~50x slower.)
+        grad_tau, grad_depth = grad_tau.contiguous(), grad_depth.contiguous()
+        grad_emitted = None if grad_emitted is None else grad_emitted.contiguous()
         if grad_emitted is not None and emitted_ext is None:
             grad_emitted = None  # nothing emitted anywhere: B = 0 and no channels
+        start, size, slot_ray = self._stretches()
+        # Per stretch: ∂/∂σ̄_k = δ_k (A + G t_k) (eq. G1–G3), ∂/∂L̄_k = δ_k T g_E (eq. G4).
+        along = grad_tau.to(tau_ext.dtype)[slot_ray]
+        slope, transmittance = None, None
+        if not self.optical_depth_only:
+            transmittance = torch.exp(-tau_ext)
+            g_depth = grad_depth.to(tau_ext.dtype)[slot_ray]
+            along = along - g_depth * depth_ext
+            slope = g_depth * transmittance
+            if grad_emitted is not None:
+                along = along - (grad_emitted.to(tau_ext.dtype)[slot_ray] * emitted_ext).sum(-1)
         nodes_per_interval = 2 if self.quadrature == "trapezoid" else 1
-        needs_u = (not self.optical_depth_only) and grad_emitted is not None and (
+        needs_u = grad_emitted is not None and (
             self.scatter is not None or (self.emission_mode == "color" and grid.emission is not None))
-        sample = grid.sampler(emission=True) if needs_u and self.emission_mode == "color" else None
-
-        n_ghost = self._ghost_counts()
-        counts = self.offsets[1:] - self.offsets[:-1]
-        n_rays = n_ghost.shape[0]
-        ghost_offsets = torch.cat([n_ghost.new_zeros(1), torch.cumsum(n_ghost, 0)])
-        ghost_host = ghost_offsets.cpu()
-        budget = max(1, self.max_samples // nodes_per_interval)
+        state = dict(
+            origin=origin, scale=scale, along=along, slope=slope, transmittance=transmittance, start=start,
+            size=size, grad_emitted=grad_emitted, nodes_per_interval=nodes_per_interval, needs_u=needs_u,
+            sample=grid.sampler(emission=True) if needs_u and self.emission_mode == "color" else None,
+            density_like=grid.density.detach()[..., None],
+            emission_like=grid.emission.detach().permute(1, 2, 3, 0) if want_emission else None,
+            grad_density=torch.zeros_like(grid.density) if want_density else None,  # (where nothing is skipped)
+            grad_emission=torch.zeros_like(grid.emission) if want_emission else None,
+        )
+        # Chunks of whole rays with at most about max_samples skipped nodes each.
+        n_rays = origins.shape[0]
+        # (Ray r's slots are offsets[r] + r ... offsets[r + 1] + r: the running sum at its first slot.)
+        running = torch.cat([size.new_zeros(1), torch.cumsum(size, 0)])
+        ends = running[self.offsets + torch.arange(n_rays + 1, device=size.device)].cpu()
+        # (A skipped node holds ~70 bytes here against the forward's ~100 per sample with autograd:
+        # chunks of twice as many nodes take about the forward's memory, and pay half as many
+        # zero-filled gradient volumes.)
+        budget = max(1, 2 * self.max_samples // nodes_per_interval)
         r0 = 0
         while r0 < n_rays:
-            r1 = int(torch.searchsorted(ghost_host, ghost_host[r0] + budget, right=True)) - 1
+            r1 = int(torch.searchsorted(ends, ends[r0] + budget, right=True)) - 1
             r1 = min(max(r1, r0 + 1), n_rays)
-            lo, hi = int(ghost_host[r0]), int(ghost_host[r1])
-            if hi > lo:
-                self._backward_rays(r0, r1, lo, hi, ghost_offsets, counts, tau_ext, emitted_ext, depth_ext,
-                                    grad_emitted, grad_tau, grad_depth, nodes_per_interval, sample,
-                                    needs_u, origin, scale, density_like, emission_like, grad_density, grad_emission)
+            if ends[r1] > ends[r0]:
+                self._backward_rays(r0, r1, state)
             r0 = r1
+        scattered = state.get("scattered")  # (D, H, W, 1 + C): density's column, then emission's
+        grad_density, grad_emission = state["grad_density"], state["grad_emission"]
+        if scattered is not None:
+            c = 0
+            if grad_density is not None:
+                grad_density = scattered[..., 0]
+                c = 1
+            if grad_emission is not None and scattered.shape[3] > c:
+                grad_emission = scattered[..., c:].permute(3, 0, 1, 2)
         return grad_density, grad_emission
 
-    def _backward_rays(self, r0, r1, lo, hi, ghost_offsets, counts, tau_ext, emitted_ext, depth_ext, grad_emitted,
-                       grad_tau, grad_depth, nodes_per_interval, sample, needs_u, origin, scale, density_like,
-                       emission_like, grad_density, grad_emission):
-        """Add the gradients of the skipped intervals of rays ``r0:r1`` (positions ``lo:hi``
-        of the ghost enumeration) to ``grad_density`` / ``grad_emission`` in place."""
+    def _backward_rays(self, r0: int, r1: int, state: dict) -> None:
+        """Add the gradients of the skipped intervals of rays ``r0:r1`` to the gradient volumes."""
         origins, directions, t_near, path_length = self.rays
         device = origins.device
-        n = r1 - r0
-        local = ghost_offsets[r0:r1 + 1] - lo
-        kept_lo, kept_hi = int(self.offsets[r0]), int(self.offsets[r1])
-        # Mark each ray's kept intervals among its first n_ghost ones; the rest are skipped.
-        kept = torch.zeros(hi - lo, dtype=torch.bool, device=device)
-        kept_rays = segment_ids(self.offsets[r0:r1 + 1] - kept_lo, kept_hi - kept_lo)
-        kept_k = self.interval_index[kept_lo:kept_hi]
-        inside = kept_k < (local[1:] - local[:-1])[kept_rays]
-        kept[(local[:-1][kept_rays] + kept_k)[inside]] = True
-        rank = torch.cumsum(kept, 0)  # kept intervals up to each position (inclusive)
-        position = torch.nonzero(~kept).reshape(-1)
-        if position.numel() == 0:
-            return
-        ray = torch.searchsorted(local[1:], position, right=True)  # local ray of each skipped interval
-        k = position - local[:-1][ray]
-        # Kept intervals of the same ray before it: its stretch's slot in the extended arrays.
-        ray_kept_start = self.offsets[r0:r1] - kept_lo
-        kept_before = rank[position] - ray_kept_start[ray]
-        slot = self.offsets[r0:r1][ray] + (ray + r0) + kept_before
-        skipped_counts = torch.bincount(ray, minlength=n)
-        offsets = torch.cat([skipped_counts.new_zeros(1), torch.cumsum(skipped_counts, 0)])
+        n_nodes = state["nodes_per_interval"]
+        s0, s1 = int(self.offsets[r0]) + r0, int(self.offsets[r1]) + r1  # the rays' stretch slots
+        size = state["size"][s0:s1]
+        n_skipped = int(size.sum())
+        slot = torch.repeat_interleave(torch.arange(s0, s1, device=device), size, output_size=n_skipped)
+        running = torch.cat([size.new_zeros(1), torch.cumsum(size, 0)])
+        # k = the stretch's first interval + the row's place in it (one gather of their difference).
+        shift = (running[:-1] - state["start"][s0:s1]).index_select(0, slot - s0)
+        k = torch.arange(n_skipped, device=device) - shift
+        # Skipped intervals per ray: the sizes of its stretches (count + 1 slots each).
+        ray_slots = (self.offsets[r0:r1 + 1] - self.offsets[r0]) + torch.arange(r1 - r0 + 1, device=device)
+        offsets = running.index_select(0, ray_slots)
+        ray = segment_ids(offsets, n_skipped) if not has_extension() or device.type != "cpu" or state["needs_u"] \
+            else None
         length, nodes, midpoint = interval_nodes(
             k, offsets, path_length[r0:r1], None if self.optical_depth_only else t_near[r0:r1], self.step,
             self.quadrature, ray,
         )
         o, d = origins[r0:r1], directions[r0:r1]
         points = ray_points(o + t_near[r0:r1, None] * d, d, offsets, nodes, ray).reshape(-1, 3)
-        global_ray = ray + r0
-        # ∂/∂σ̄_k (eq. G1–G3), then each node's share.
-        coefficient = grad_tau[global_ray].to(length.dtype)
-        transmittance = None
-        if not self.optical_depth_only:
-            transmittance = torch.exp(-tau_ext[slot])
-            coefficient = coefficient + grad_depth[global_ray] * (transmittance * midpoint - depth_ext[slot])
-            if grad_emitted is not None:
-                g = grad_emitted[global_ray]  # (S, C)
-                coefficient = coefficient - (g * emitted_ext[slot]).sum(-1)
-        coefficient = (coefficient * length)[:, None].expand(-1, nodes_per_interval)
-        if needs_u:
-            u = self._source_slope(points, nodes.shape, d, ray, sample)  # (S, K, C) ∂L̄/∂σ per node
-            share = (g[:, None, :] * u).sum(-1) * (transmittance * length)[:, None]
-            coefficient = coefficient + share
-        if grad_density is not None:
-            values = (coefficient / nodes_per_interval).reshape(-1, 1)
-            grad_density += splat(values, points, density_like, origin, scale)[..., 0]
-        if grad_emission is not None and grad_emitted is not None:
-            per_interval = grad_emitted[global_ray] * (transmittance * length / nodes_per_interval)[:, None]
-            values = per_interval.repeat_interleave(nodes_per_interval, dim=0)
-            grad_emission += splat(values, points, emission_like, origin, scale).permute(3, 0, 1, 2)
+        coefficient = state["along"].index_select(0, slot)
+        if state["slope"] is not None:
+            coefficient = torch.addcmul(coefficient, state["slope"].index_select(0, slot), midpoint)
+        coefficient = coefficient * length
+        grad_emitted = state["grad_emitted"]
+        columns = []  # per-node values to scatter: density's, then emission's channels
+        if state["grad_density"] is not None:
+            per_node = coefficient[:, None].expand(-1, n_nodes)
+            if state["needs_u"]:
+                u = self._source_slope(points, nodes.shape, d, ray, state["sample"])  # (S, K, C) ∂L̄/∂σ per node
+                g = grad_emitted.index_select(0, ray + r0)
+                share = (g[:, None, :] * u).sum(-1) * (state["transmittance"].index_select(0, slot) * length)[:, None]
+                per_node = per_node + share
+            columns.append((per_node / n_nodes).reshape(-1, 1))
+        if state["grad_emission"] is not None and grad_emitted is not None:
+            ray_of = ray if ray is not None else segment_ids(offsets, n_skipped)
+            weight = state["transmittance"].index_select(0, slot) * length / n_nodes
+            per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
+            columns.append(per_interval.repeat_interleave(n_nodes, dim=0) if n_nodes > 1 else per_interval)
+        if not columns:
+            return
+        # One scatter for all fields (a (D, H, W, 1 + C) gradient: the lookup's stacked layout).
+        values = torch.cat(columns, dim=1) if len(columns) > 1 else columns[0]
+        like = state.get("like")
+        if like is None or like.shape[3] != values.shape[1]:  # (its values are not read)
+            like = state["like"] = values.new_empty((*state["density_like"].shape[:3], values.shape[1]))
+        scattered = splat(values, points, like, state["origin"], state["scale"])
+        total = state.get("scattered")
+        state["scattered"] = scattered if total is None else total.add_(scattered)
 
     def _source_slope(self, points: Tensor, node_shape, directions: Tensor, ray: Tensor,
                       sample: Optional[Callable]) -> Tensor:
