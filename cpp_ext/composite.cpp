@@ -71,7 +71,9 @@ inline float exp_neg_float(float x) {
   const int bits = (127 - n) << 23;  // 2^-n
   float scale;
   std::memcpy(&scale, &bits, sizeof scale);
-  const float keep = x < big ? 1.0f : 0.0f;
+  // 0 past the clamp; NaN stays NaN (x itself: a select, so the loop still vectorises),
+  // as in torch.exp and the float64 path.
+  const float keep = x < big ? 1.0f : (x >= big ? 0.0f : x);
   return p * scale * keep;
 }
 

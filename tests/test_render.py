@@ -60,7 +60,7 @@ def test_emission_integral_with_background_exact(dtype, emission_mode):
     out = tv.render(grid, rays, step_size=0.07, background=background)
     transmittance = torch.exp(-sigma * length)[:, None]
     source = torch.tensor(emission, dtype=torch.float64)
-    # seed eq. 二.9 with constant σ, L_e:  L = T L_bg + L_e (1 - T) / σ;  colour model: L_e = σ c.
+    # docs/physics.md (3) with constant σ, L_e:  L = T L_bg + L_e (1 - T) / σ;  colour model: L_e = σ c.
     emitted = source * (1 - transmittance) / (sigma if emission_mode == "source" else 1.0)
     expected = transmittance * background.double() + emitted
     assert out.radiance.shape == (2000, 2)
@@ -258,13 +258,26 @@ def test_gradcheck_density_emission_background(quadrature, emission_mode):
     assert torch.autograd.gradcheck(radiance, (density, emission, background))
 
 
-def test_gradients_reach_the_ray_origins():
-    rays, _ = ray_batch(5, seed=13, dtype=torch.float64, spread=1.0)
-    origins = rays.origins.clone().requires_grad_()
-    grid = smooth_grid(torch.float64)
-    out = tv.render(grid, tv.Rays(origins, rays.directions), 0.05, background=1.0)
-    out.radiance.sum().backward()
-    assert torch.isfinite(origins.grad).all() and origins.grad.abs().sum() > 0
+@pytest.mark.parametrize("quadrature", tv.QUADRATURES)
+def test_gradcheck_ray_origins_and_directions(quadrature):
+    # Density and emission are non-zero on the box faces, so moving a ray's box entry or exit
+    # changes the answer: the boundary terms must be in the gradient (finite differences see
+    # them). Rays from outside, from inside the box, one parallel to an axis, one that misses (none
+    # through a cell centre or a face at a node, where the trilinear field has a kink).
+    grid = smooth_grid(torch.float64, n=6, emission=True)
+    origins = torch.tensor([[0.1, 0.05, -2.0], [-1.7, 0.1, 0.2], [0.27, -0.1, 0.4], [0.2, 0.1, -3.0],
+                            [3.0, 3.0, 3.0]], dtype=torch.float64, requires_grad=True)
+    directions = torch.tensor([[0.1, 0.05, 1.0], [1.0, -0.1, 0.15], [0.3, 0.9, -0.2], [0.0, 0.0, 1.0],
+                               [1.0, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+
+    def outputs(o, d):
+        out = tv.render(grid, tv.Rays(o, d), 0.17, background=[0.3, 0.6], quadrature=quadrature)
+        return out.radiance, out.transmittance, out.depth
+
+    assert torch.autograd.gradcheck(outputs, (origins, directions))
+    # The missing ray gets no gradient; the others do, including where only the entry moves.
+    outputs(origins, directions)[0].sum().backward()
+    assert float(origins.grad[4].abs().max()) == 0 and bool((origins.grad[:4].abs().sum(-1) > 0).all())
 
 
 def test_training_loop_loss_falls():
@@ -360,3 +373,47 @@ def test_a_batch_that_misses_the_box_still_backpropagates():
     out = tv.render(grid, tv.Rays(torch.tensor([[5.0, 5, 5]]), torch.tensor([[1.0, 0, 0]])), 0.1, background=1.0)
     out.radiance.sum().backward()
     assert density.grad is not None and float(density.grad.abs().sum()) == 0
+
+
+# --------------------------------------------------------------------------- NaN
+
+
+@pytest.mark.parametrize("field", ["density", "emission", "background"])
+def test_nan_is_refused_where_validated(field):
+    density = torch.full((4, 4, 4), 0.5)
+    emission = torch.ones(1, 4, 4, 4)
+    rays = tv.Rays(torch.tensor([[0.0, 0.0, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]]))
+    if field == "background":
+        grid = tv.DenseGrid(density, BOUNDS, emission=emission)
+        with pytest.raises(ValueError, match=r"background must be finite, got 1 NaN/inf entries"):
+            tv.render(grid, rays, 0.1, background=[float("nan")])
+        return
+    (density if field == "density" else emission).view(-1)[5] = float("nan")
+    with pytest.raises(ValueError, match=f"{field} must be (finite|non-negative and not NaN), got 1"):
+        tv.DenseGrid(density, BOUNDS, emission=emission)
+
+
+@pytest.mark.parametrize("twin", [False, True], ids=["extension", "twins"])
+@pytest.mark.parametrize("field", ["density", "emission", "background"])
+def test_nan_propagates_where_not_validated(dtype, field, twin, monkeypatch):
+    # A NaN that gets past validation reaches the radiance of the rays that cross it, in float32
+    # compositing (the C++ exponentials) as in the twins and float64; other rays are untouched.
+    if twin:
+        monkeypatch.setattr(tv._ext, "_LOADED", False)
+    density = torch.full((8, 8, 8), 0.5, dtype=dtype)
+    emission = torch.ones(1, 8, 8, 8, dtype=dtype)
+    background = torch.tensor([[1.0], [1.0]], dtype=dtype)
+    if field == "density":
+        density[3:5, 3:5, 3:5] = float("nan")
+    elif field == "emission":
+        emission[:, 3:5, 3:5, 3:5] = float("nan")
+    else:
+        background[0] = float("nan")
+    grid = tv.DenseGrid(density, [[-1.0, -1, -1], [1, 1, 1]], emission=emission, validate=False)
+    rays = tv.Rays(torch.tensor([[0.0, 0, -3], [0.9, 0.9, -3]], dtype=dtype),
+                   torch.tensor([[0.0, 0, 1], [0, 0, 1]], dtype=dtype))
+    out = tv.render(grid, rays, 0.1, background=background, validate=False)
+    assert bool(torch.isnan(out.radiance[0]).all())
+    assert bool(torch.isfinite(out.radiance[1]).all())
+    if field == "density":
+        assert bool(torch.isnan(out.transmittance[0]))

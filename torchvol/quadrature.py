@@ -6,7 +6,7 @@ flat array, ray r's intervals at ``offsets[r]:offsets[r + 1]`` in order along
 the ray, ``ray_index`` naming each interval's ray. Per-ray scans are segmented
 (``torchvol.ops.segmented_cumsum``), never one scan across rays.
 
-The integral (seed eq. 二.9/二.10, DESIGN.md §1) over a ray inside the box:
+The integral (docs/physics.md (3)) over a ray inside the box:
 
     L = T(0, d) L_bg + ∫_0^d T(0, s) L_e(s) ds,    T(a, b) = exp(-∫_a^b σ_t).
 
@@ -71,7 +71,7 @@ def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float, 
 
     Interval k is ``[k step, min((k + 1) step, L)]`` from the box entry. Its length
     is taken as ``L - k step`` directly, so float32 does not lose a short last
-    step to large t values (DESIGN.md §6).
+    step to large t values (docs/design.md §5).
 
     Args:
         interval_index: k per interval `(M,)`, int64.
@@ -134,10 +134,16 @@ def interval_nodes(
     rule: str,
     segment_ids: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
-    """Lengths, lookup nodes and midpoint distances of packed intervals (no gradient: they
-    are placement): the C++ op on CPU, one pass; :func:`interval_nodes_torch` elsewhere."""
+    """Lengths, lookup nodes and midpoint distances of packed intervals: the C++ op on CPU, one
+    pass, without gradient; :func:`interval_nodes_torch` elsewhere, and where ``path_length`` or
+    ``t_near`` carry gradients (rays that do: the interval placement itself is not differentiated,
+    but the last interval ends at the box exit and every node moves with the entry)."""
     if rule not in QUADRATURES:
         raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
+    if torch.is_grad_enabled() and (path_length.requires_grad or (t_near is not None and t_near.requires_grad)):
+        # Rays that carry gradients: the last interval's length and every midpoint distance
+        # move with the box entry and exit (the twin is differentiable in both).
+        return interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids)
     path_length = path_length.detach()
     t_near = None if t_near is None else t_near.detach()
     if has_extension() and path_length.device.type == "cpu" and path_length.dtype in (torch.float32, torch.float64):
@@ -196,7 +202,7 @@ def composite(
     """Integrate piecewise-constant σ̄ (and L̄) exactly over each interval and sum along rays.
 
     Transmittance is exp of the exclusive per-ray cumulative optical depth, scanned
-    and summed in float64 (DESIGN.md §6): never a product of (1 - α).
+    and summed in float64 (docs/design.md §5): never a product of (1 - α).
 
     Args:
         density: σ̄ per interval `(M,)`.
@@ -207,7 +213,7 @@ def composite(
             the source is σ̄·c with c = emission.
     """
     tau = density * length  # optical depth of each interval
-    # Both scans accumulate in float64 inside (DESIGN.md §6) and round once.
+    # Both scans accumulate in float64 inside (docs/design.md §5) and round once.
     before = segmented_cumsum(tau, offsets)
     transmittance_before = torch.exp(-before)
     optical_depth = segmented_sum(tau, offsets)

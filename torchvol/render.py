@@ -1,6 +1,6 @@
 """``render`` / ``VolumeRenderer``: rays through a medium, to radiance and transmittance.
 
-The pipeline, one call per arrow of DESIGN.md §4:
+The pipeline, one call per arrow of docs/design.md §3:
 
     clip rays to the box -> keep the intervals that touch occupied cells, up to
     early termination -> look up fields -> integrate -> add background
@@ -26,10 +26,11 @@ from typing import Callable, NamedTuple, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor, nn
 
-from ._checks import as_floating_tensor, check_positive_number, check_same_float_dtype
+from ._checks import as_floating_tensor, check_finite, check_positive_number, check_same_float_dtype
 from ._ext import has_extension
 from .grid import DenseGrid
 from .ops import (
+    box_crossing_with_gradient,
     footprint_bounds,
     occupied_intervals,
     optical_depth_reaches,
@@ -93,12 +94,17 @@ class RenderOutput(NamedTuple):
         return -torch.expm1(-self.optical_depth)
 
 
-def _background(background, batch_shape: torch.Size, like: Tensor, channels: Optional[int]) -> Optional[Tensor]:
-    """Background radiance (a number, `(C,)` or `(..., C)`) broadcast to `(R, C)`, or None."""
+def _background(
+    background, batch_shape: torch.Size, like: Tensor, channels: Optional[int], validate: bool = True
+) -> Optional[Tensor]:
+    """Background radiance (a number, `(C,)` or `(..., C)`) broadcast to `(R, C)`, or None;
+    ValueError for NaN / inf entries where ``validate``."""
     if background is None:
         return None
     background = as_floating_tensor("background", background, like=like)
     check_same_float_dtype(("rays", "background"), (like, background))
+    if validate:
+        check_finite("background", background)
     background = background.reshape(1) if background.dim() == 0 else background
     n_channels = channels if channels is not None else background.shape[-1]
     try:
@@ -229,6 +235,7 @@ def place_intervals(
     """
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = grid.bounds.detach()
+    origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
 
     def prefixes(placed):  # (every ray keeps its first intervals: no interval_index)
         return placed[0], None, placed[2]
@@ -341,6 +348,9 @@ def integrate_rays(
         miss the box get zeros without any sample.
     """
     t_near, t_far = ray_box_intersect(origins, directions, grid.bounds) if clipped is None else clipped
+    if torch.is_grad_enabled() and (origins.requires_grad or directions.requires_grad):
+        # Moving a ray moves where it enters and leaves the box: those terms too (docs/physics.md).
+        t_near, t_far = box_crossing_with_gradient(origins, directions, grid.bounds, t_near, t_far)
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     path_length = (t_far - t_near).clamp_min(0.0)
@@ -395,7 +405,7 @@ def integrate_rays(
         lengths, nodes, midpoints = interval_nodes(
             chunk_index, chunk_offsets, length, None if optical_depth_only else t0, step, quadrature, rays
         )
-        # Positions relative to the box entry (DESIGN.md §6): entry + s * direction.
+        # Positions relative to the box entry (docs/design.md §5): entry + s * direction.
         points = ray_points(o + t0[:, None] * d, d, chunk_offsets, nodes, rays).reshape(-1, 3)
         density, emission_values = sample(points)
         if scatter is not None:
@@ -461,6 +471,7 @@ def _coherent_order(
     close everywhere), or None where consecutive rays already are (judged on the first
     ``_SORT_CHECK_RAYS``; see ``SORT_RAYS_MEAN_GAP``). Rays that miss go last."""
     bounds = bounds.detach()
+    origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
     n = _SORT_CHECK_RAYS
     head = ray_end_points(origins[:n].detach(), directions[:n].detach(), t_near[:n], path_length[:n], bounds)
     head = head[path_length[:n] > 0]
@@ -503,10 +514,11 @@ def render(
     shadow: str = "auto",
     shadow_step: Optional[float] = None,
     light_volume_spacing: Optional[float] = None,
+    validate: bool = True,
 ) -> RenderOutput:
     """Render rays through a medium: absorption, emission, single scattering and background.
 
-    Solves (seed eq. 二.9/二.10 and 二.18 with the incident light from the lights)
+    Solves (docs/physics.md (3)–(5), with the incident light from the lights)
     ``L = T(0, d) L_bg + ∫_0^d T(0, s) L_s(s) ds``, ``L_s = L_e + σ_s Σ p E T_light``,
     with the rays clipped to the grid's box. Single scattering is computed only
     when there are lights and the albedo is non-zero; otherwise none of its cost
@@ -560,6 +572,10 @@ def render(
         light_volume_spacing: lattice spacing of light transmittance volumes, world
             units (default: the grid's smallest cell, or 1/64 of the box's smallest
             side if finer, but not below the shadow step).
+        validate: check that ``background`` is finite (reads it); pass ``False`` in
+            validated hot loops. Non-finite values that get past validation (here or with
+            ``DenseGrid(..., validate=False)``) propagate: a NaN density or emission makes
+            the radiance of every ray that crosses it NaN, never a silent 0.
 
     Returns:
         :class:`RenderOutput` with radiance `(..., C)` (C from emission, albedo,
@@ -583,7 +599,7 @@ def render(
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     scattering = bool(lights) and isinstance(grid, DenseGrid) and grid.scatters
     channels = _scene_channels(grid, lights, scattering)
-    background = _background(background, batch, rays.origins, channels)
+    background = _background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
     scatter, clipped = None, None
     if scattering:
