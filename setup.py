@@ -70,7 +70,9 @@ setup(
     extras_require={
         "examples": ["kornia", "imageio"],
         "test": ["pytest", "kornia", "imageio"],
-        "mitsuba": ["mitsuba"],  # independent reference renderer for the single-scattering tests
+        # Independent reference renderer for the single-scattering tests, pinned: the tests rely on
+        # its scalar_rgb variant and its sampler's seeding (tests/mitsuba_reference.py).
+        "mitsuba": ["mitsuba==3.9.1"],
         "bench": ["kornia", "imageio", "matplotlib"],
     },
     ext_modules=ext_modules,

@@ -1,9 +1,29 @@
+import os
+
 import numpy as np
 import pytest
 import torch
 
 DTYPES = [torch.float32, torch.float64]
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+#: Set by .ci/run: a missing extension or Mitsuba then fails the run instead of skipping tests.
+REQUIRE_EXTENSION = os.environ.get("TORCHVOL_REQUIRE_EXTENSION", "0") == "1"
+REQUIRE_MITSUBA = os.environ.get("TORCHVOL_REQUIRE_MITSUBA", "0") == "1"
+
+
+def skip_module_unless_mitsuba():
+    """Skip the calling test module where Mitsuba 3 (``scalar_rgb``) is unavailable — or fail it,
+    where ``TORCHVOL_REQUIRE_MITSUBA=1`` says it must be there."""
+    import mitsuba_reference
+
+    if mitsuba_reference.available():
+        return
+    reason = f"mitsuba 3 with the scalar_rgb variant is not importable ({mitsuba_reference.import_error()})"
+    if REQUIRE_MITSUBA:
+        pytest.fail(f"TORCHVOL_REQUIRE_MITSUBA=1 but {reason}", pytrace=False)
+    pytest.skip(reason, allow_module_level=True)
+
 
 # Tolerances for comparisons against float64 closed forms, per dtype.
 RTOL = {torch.float32: 2e-5, torch.float64: 1e-11}

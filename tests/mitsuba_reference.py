@@ -86,13 +86,23 @@ _VARIANT = "scalar_rgb"
 _mi = None
 
 
+_IMPORT_ERROR = None
+
+
 def available() -> bool:
     """True when mitsuba is importable and the ``scalar_rgb`` variant can be set."""
+    global _IMPORT_ERROR
     try:
         _mitsuba()
-    except Exception:  # ImportError, or a wheel without the scalar_rgb variant
+    except Exception as error:  # ImportError, or a wheel without the scalar_rgb variant
+        _IMPORT_ERROR = f"{type(error).__name__}: {error}"
         return False
     return True
+
+
+def import_error() -> str:
+    """Why :func:`available` said False (empty if it did not)."""
+    return _IMPORT_ERROR or ""
 
 
 def _mitsuba():

@@ -1,18 +1,17 @@
 """Self-checks of the Mitsuba 3 single-scattering reference harness (tests/mitsuba_reference.py).
 
 These check the harness's conventions against independent numpy code; they do not involve
-torchvol.  Skipped when mitsuba is not installed.  Sizes are tiny (a few x 10^5 samples).
+torchvol.  Skipped when mitsuba is not installed (failed under TORCHVOL_REQUIRE_MITSUBA=1, as in CI).  Sizes are tiny (a few x 10^5 samples).
 """
 
 import numpy as np
 import pytest
 
-mi = pytest.importorskip("mitsuba")
+from conftest import skip_module_unless_mitsuba
 
+skip_module_unless_mitsuba()
+import mitsuba as mi  # noqa: E402
 import mitsuba_reference as mr  # noqa: E402
-
-if not mr.available():  # pragma: no cover
-    pytest.skip("mitsuba scalar_rgb variant unavailable", allow_module_level=True)
 
 BOUNDS = np.array([[-1.0, -0.5, -0.75], [1.0, 0.5, 1.25]])
 

@@ -1,6 +1,7 @@
 """torchvol's single scattering against Mitsuba 3 (volpath, max_depth=2), an independent renderer.
 
-Optional: skipped where Mitsuba is not installed (``pip install mitsuba``).
+Optional: skipped where Mitsuba is not installed (``pip install -e ".[mitsuba]"``); CI sets
+TORCHVOL_REQUIRE_MITSUBA=1, under which a missing Mitsuba fails instead.
 Both render the same pixels: torchvol averages its radiance over 8x8 rays per
 pixel taken from Mitsuba's own sensor, Mitsuba averages random film positions
 in the pixel (box filter). The Monte Carlo noise of Mitsuba's image is
@@ -13,9 +14,10 @@ import torch
 
 import torchvol as tv
 
-mitsuba_reference = pytest.importorskip("mitsuba_reference")
-if not mitsuba_reference.available():
-    pytest.skip("mitsuba is not installed", allow_module_level=True)
+from conftest import skip_module_unless_mitsuba
+
+skip_module_unless_mitsuba()
+import mitsuba_reference  # noqa: E402
 
 BOUNDS = [[-1.0, -0.8, -0.6], [1.0, 0.8, 1.0]]
 CAMERA = {"origin": (0.5, -4.0, 1.6), "target": (0.0, 0.0, 0.2), "up": (0.0, 0.0, 1.0), "fov": 40.0, "width": 12, "height": 10}

@@ -800,18 +800,30 @@ def test_segmented_cumsum_is_per_segment_not_global():
 
 
 @needs_extension
-def test_render_with_and_without_extension_agree():
+def test_render_with_and_without_extension_agree(monkeypatch):
+    # Every module asks torchvol._ext.has_extension(), which reads _LOADED: patching that one flag
+    # sends render, quadrature and ops to the twins (spied on here: they must really be reached).
+    import torchvol._ext as ext
     import torchvol.ops as ops
+    import torchvol.quadrature as quadrature
 
     grid = sparse_grid(torch.float64, emission=True)
     rays = hard_rays(torch.float64, n=300)
     with_ext = tv.render(grid, rays, 0.02, background=0.2)
-    original = ops.has_extension
-    try:
-        ops.has_extension = lambda: False
-        without = tv.render(grid, rays, 0.02, background=0.2)
-    finally:
-        ops.has_extension = original
+    reached = set()
+
+    def spy(module, name):
+        original = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *a, **k: reached.add(name) or original(*a, **k))
+
+    for module, name in ((ops, "occupied_intervals_torch"), (ops, "trilinear_torch"),
+                         (ops, "ray_box_intersect_torch"), (quadrature, "composite_rays_torch"),
+                         (quadrature, "interval_nodes_torch")):
+        spy(module, name)
+    monkeypatch.setattr(ext, "_LOADED", False)
+    without = tv.render(grid, rays, 0.02, background=0.2)
+    assert reached == {"occupied_intervals_torch", "trilinear_torch", "ray_box_intersect_torch",
+                       "composite_rays_torch", "interval_nodes_torch"}
     for a, b in zip(with_ext, without):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
