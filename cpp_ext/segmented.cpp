@@ -1,4 +1,4 @@
-// Segmented (per-ray) work over packed samples: exclusive scans and sums (DESIGN.md §6:
+// Segmented (per-ray) work over packed samples: exclusive scans and sums (docs/design.md §5:
 // one scan per ray, never one float32 cumsum across rays; accumulated in double),
 // broadcasts, sample positions and the intervals' geometry.
 #include <ATen/ATen.h>
@@ -153,7 +153,7 @@ at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, 
 // Geometry of packed intervals (torchvol/quadrature.py's interval_geometry and the
 // midpoint distances render needs, in one pass): interval k of ray r (path length L_r)
 // is [k step, min((k + 1) step, L_r)] from the box entry, its length min(max(L_r - k step,
-// 0), step) taken directly (DESIGN.md §6); nodes are the midpoint, the start ("left") or
+// 0), step) taken directly (docs/design.md §5); nodes are the midpoint, the start ("left") or
 // both ends ("trapezoid"); midpoint[m] = (t_near[r] + start) + length / 2 where t_near is
 // given. The same float operations as the torch twin, in the same order.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::optional<at::Tensor>& interval_index,

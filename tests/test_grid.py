@@ -9,7 +9,7 @@ BOUNDS = [[-1.0, -0.5, 0.0], [1.0, 1.5, 3.0]]
 
 
 def trilinear_reference(volume: np.ndarray, bounds, points: np.ndarray) -> np.ndarray:
-    """Cell-centred trilinear with border clamp inside the box and 0 outside (DESIGN.md §2), in numpy."""
+    """Cell-centred trilinear with border clamp inside the box and 0 outside (docs/design.md §1), in numpy."""
     lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
     D, H, W = volume.shape
     size = np.array([W, H, D])
@@ -150,3 +150,34 @@ def test_render_works_with_subclasses_overriding_sampler():
     out = tv.render(grid, rays, 0.1)
     plain = tv.render(tv.DenseGrid(density, bounds, emission=emission), rays, 0.1)
     assert grid.calls == 1 and torch.allclose(out.radiance, plain.radiance)
+
+
+# --------------------------------------------------------------------------- save / load
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_save_load_round_trip(tmp_path, dtype):
+    g = torch.Generator().manual_seed(0)
+    grid = tv.DenseGrid(torch.rand(3, 4, 5, generator=g, dtype=dtype), [[-1.0, -2, -3], [1, 2, 3]],
+                        emission=torch.rand(2, 3, 4, 5, generator=g, dtype=dtype),
+                        albedo=torch.rand(2, 3, 4, 5, generator=g, dtype=dtype) * 0.9, emission_mode="color")
+    path = tmp_path / "grid.npz"
+    grid.save(path)
+    again = tv.DenseGrid.load(path)
+    for name in ("density", "bounds", "emission", "albedo"):
+        a, b = getattr(again, name), getattr(grid, name)
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    assert again.emission_mode == "color"
+    assert list(tmp_path.iterdir()) == [path]  # no temporary left behind
+    trainable = tv.DenseGrid.load(path, requires_grad=True)
+    assert {name for name, _ in trainable.named_parameters()} == {"density", "emission", "albedo"}
+    minimal = tv.DenseGrid(torch.ones(2, 2, 2), [[0.0, 0, 0], [1, 1, 1]], albedo=0.5)
+    minimal.save(tmp_path / "minimal.npz")
+    loaded = tv.DenseGrid.load(tmp_path / "minimal.npz")
+    assert loaded.emission is None and float(loaded.albedo) == 0.5
+
+
+def test_load_refuses_other_files(tmp_path):
+    np.savez(tmp_path / "other.npz", density=np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match=r"other.npz is not a torchvol grid: it has no 'format' array"):
+        tv.DenseGrid.load(tmp_path / "other.npz")

@@ -1,6 +1,6 @@
 """torchvol: differentiable volume rendering of the radiative transfer equation in PyTorch.
 
-Public contract (DESIGN.md §3)::
+Public contract (docs/design.md §2)::
 
     rays = tv.Rays(origins, directions)
     grid = tv.DenseGrid(density, bounds, emission=None, albedo=None)

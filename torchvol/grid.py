@@ -1,13 +1,16 @@
 """``DenseGrid``: density, emission and albedo on a cell-centred grid in a box.
 
-Convention (DESIGN.md §2, that of Mitsuba 3's ``gridvolume``): ``density[k, j, i]``
+Convention (docs/design.md §1, that of Mitsuba 3's ``gridvolume``): ``density[k, j, i]``
 is the value at the centre of cell (i, j, k) of ``bounds``, x along the last axis;
 trilinear between centres; inside the box, positions past the outer centres take
 the border cell's value; outside the box every field is 0. This is
 ``F.grid_sample(..., align_corners=False, padding_mode="border")`` inside the box.
 """
+import os
+import tempfile
 from typing import Callable, NamedTuple, Optional, Tuple, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -24,7 +27,7 @@ from .ops import trilinear
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
 
 #: How ``emission`` enters the transfer equation:
-#: ``"source"``: L_e is a source per unit length (seed eq. 二.7/二.9), the default;
+#: ``"source"``: L_e is a source per unit length (docs/physics.md (3)), the default;
 #: ``"color"``: the source is σ_t·c with c = emission (NeRF / PyTorch3D "colour").
 EMISSION_MODES = ("source", "color")
 
@@ -38,6 +41,9 @@ class Fields(NamedTuple):
     emission: Optional[Tensor]
     albedo: Optional[Tensor]
 
+
+#: Version of the ``.npz`` layout written by :meth:`DenseGrid.save`.
+_FORMAT_VERSION = 1
 
 #: A render with emission stacks density and emission channels-last (one copy of the
 #: grid) when it looks up at least this many points per grid cell; below, it reads both
@@ -62,7 +68,7 @@ class DenseGrid(nn.Module):
         albedo: single-scattering albedo ρ = σ_s / σ_t in [0, 1]: a number, `(C,)` or
             `(C, D, H, W)`; None for a purely absorbing medium.
         emission_mode: ``"source"`` (default): ``emission`` is L_e, radiance emitted per
-            unit length (seed eq. 二.7); ``"color"``: the source is σ_t·c with
+            unit length (docs/physics.md (3)); ``"color"``: the source is σ_t·c with
             c = ``emission`` (NeRF / PyTorch3D).
         validate: check values (finite, non-negative, bounds min < max), which reads the data; pass
             ``False`` when building a grid from known-good tensors every training step.
@@ -153,6 +159,79 @@ class DenseGrid(nn.Module):
             f"albedo={'none' if self.albedo is None else tuple(self.albedo.shape)}, "
             f"bounds={self.bounds.tolist()}, dtype={self.density.dtype}"
         )
+
+    def save(self, path: Union[str, "os.PathLike"]) -> None:
+        """Write the grid to ``path`` as an ``.npz`` (numpy arrays; no pickled objects).
+
+        Holds ``density`` `(D, H, W)`, ``bounds`` `(2, 3)`, ``emission`` `(C, D, H, W)` and
+        ``albedo`` where present, ``emission_mode`` and a format version. Written
+        atomically (a temporary file in the same folder, then renamed), so a reader never
+        sees half a file. ``torch.save(grid)`` does not round-trip under ``torch.load``'s
+        ``weights_only`` default; this does, with :meth:`load`.
+
+        Example:
+            >>> import tempfile, os
+            >>> grid = DenseGrid(torch.rand(4, 5, 6), [[-1.0, -1, -1], [1, 1, 1]], emission=torch.rand(3, 4, 5, 6))
+            >>> path = os.path.join(tempfile.mkdtemp(), "grid.npz")
+            >>> grid.save(path)
+            >>> again = DenseGrid.load(path)
+            >>> torch.equal(again.density, grid.density), torch.equal(again.emission, grid.emission)
+            (True, True)
+        """
+        arrays = {
+            "format": np.array(_FORMAT_VERSION),
+            "density": self.density.detach().cpu().numpy(),
+            "bounds": self.bounds.detach().cpu().numpy(),
+            "emission_mode": np.array(self.emission_mode),
+        }
+        for name in ("emission", "albedo"):
+            value = getattr(self, name)
+            if value is not None:
+                arrays[name] = value.detach().cpu().numpy()
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        handle, temporary = tempfile.mkstemp(dir=folder, prefix=".grid-", suffix=".npz.tmp")
+        try:
+            with os.fdopen(handle, "wb") as file:
+                np.savez(file, **arrays)
+            os.replace(temporary, path)
+        except BaseException:
+            if os.path.exists(temporary):
+                os.remove(temporary)
+            raise
+
+    @classmethod
+    def load(cls, path: Union[str, "os.PathLike"], device: Union[str, torch.device, None] = None,
+             requires_grad: bool = False) -> "DenseGrid":
+        """Read a grid written by :meth:`save` (validated like any new grid).
+
+        Args:
+            path: the ``.npz`` file.
+            device: where to put the tensors (default: CPU).
+            requires_grad: make density (and emission, albedo grids) ``nn.Parameter`` s, to fit
+                them further.
+
+        Raises:
+            ValueError: the file is not a torchvol grid (names the missing array) or of a newer format.
+        """
+        with np.load(os.fspath(path), allow_pickle=False) as data:
+            names = set(data.files)
+            for required in ("format", "density", "bounds", "emission_mode"):
+                if required not in names:
+                    raise ValueError(f"{os.fspath(path)} is not a torchvol grid: it has no {required!r} array "
+                                     f"(arrays: {sorted(names)})")
+            version = int(data["format"])
+            if version > _FORMAT_VERSION:
+                raise ValueError(f"{os.fspath(path)} is format {version}; this torchvol reads up to {_FORMAT_VERSION}")
+            tensors = {name: torch.from_numpy(data[name].copy()).to(device) for name in
+                       ("density", "bounds", "emission", "albedo") if name in names}
+            emission_mode = str(data["emission_mode"])
+        if requires_grad:
+            for name in ("density", "emission", "albedo"):
+                if name in tensors and (name != "albedo" or tensors[name].dim() == 4):
+                    tensors[name] = nn.Parameter(tensors[name])
+        return cls(tensors["density"], tensors["bounds"], emission=tensors.get("emission"),
+                   albedo=tensors.get("albedo"), emission_mode=emission_mode)
 
     def sampler(self, emission: bool = True, expected_points: Optional[int] = None) -> Sampler:
         """A function ``points -> (density, emission)`` for points known to lie in the box.

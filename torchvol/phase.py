@@ -1,7 +1,7 @@
-"""Phase functions p(cos θ), normalised over the sphere (seed eq. 二.15).
+"""Phase functions p(cos θ), normalised over the sphere (docs/physics.md (6)).
 
 cos θ = dot(direction the light travels, direction towards the camera), so
-cos θ = 1 is forward scattering (DESIGN.md §1). Each is an ``nn.Module`` whose
+cos θ = 1 is forward scattering (docs/physics.md). Each is an ``nn.Module`` whose
 parameter (g) may be a tensor with gradients.
 """
 import math

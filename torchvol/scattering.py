@@ -1,4 +1,4 @@
-"""Single scattering: the in-scattered source from the lights (seed eq. 二.18, DESIGN.md §1).
+"""Single scattering: the in-scattered source from the lights (docs/physics.md (4)–(5)).
 
     L_s(x, ω) = L_e(x) + σ_s(x) Σ_lights p(cos θ) E_light(x) T_light(x)
 

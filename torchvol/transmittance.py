@@ -1,4 +1,4 @@
-"""``transmittance``: T = exp(-∫ σ_t) along rays through the whole volume (seed eq. 二.4–二.6).
+"""``transmittance``: T = exp(-∫ σ_t) along rays through the whole volume (docs/physics.md (1)–(2)).
 
 Estimators:
 
