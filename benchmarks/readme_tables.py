@@ -78,7 +78,6 @@ pairs, ~95 % interval; *extra placement* is the only work that differs, timed al
 
 {pairs}
 
-{goals}
 
 On the dense scene nothing can be skipped and no ray can stop, and render finds that out before
 it builds a MajorantGrid ({dense_build} ms, not paid here) or searches for stops (~3 ms): skipping
@@ -87,8 +86,8 @@ forward pass), early termination from a bound of each ray's optical depth on an 
 footprint maxima (a pass over the grid and a short walk per ray: {extra_et[0]} ms with the
 defaults, {extra_et[1]}); then it marches every step, which is the full march's work. Whole renders
 of the same work vary by more than that from run to run here, so the pairs' intervals reach 1×,
-but the check is not free: the strict "never slower" goal is not met with early termination on
-(see the issue note).
+but the check is not free. (Each benchmark's goals and whether they are met are listed in
+`benchmarks/results/`.)
 
 Transmittance estimators on a 64³ medium, 4096 rays (RMSE against float64 quadrature at step 2/8192):
 
@@ -101,9 +100,8 @@ to 1 % extrapolated from its measured noise ∝ 1/√spp):
 
 {summary}
 
-The goal of reaching 1 % RMSE 10× sooner than the plain march is not met: the camera march
-alone, which any shadow method must pay, is already a large part of torchvol's time at 1 % (the
-"ceiling" above is the plain march's time over it); see the issue note.
+The camera march alone, which any shadow method must pay, is already a large part of torchvol's
+time at 1 % (the "ceiling" above is the plain march's time over it).
 
 '''
 open('README.md', 'w').write(readme[:start] + new + readme[end:])
