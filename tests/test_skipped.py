@@ -122,7 +122,8 @@ def test_gradients_equal_the_full_march(quadrature, mode, zero):
 @pytest.mark.parametrize("shadow", ["exact", "volume"])
 @pytest.mark.parametrize("mode", ["source", "color"])
 def test_gradients_with_lights_equal_the_full_march(shadow, mode):
-    # Lights, phase and albedo all carry gradients; skipping acts on camera and shadow rays.
+    # Lights, phase and albedo all carry gradients; skipping and early termination act on camera
+    # and shadow rays, on a grid that is mostly empty.
     density, emission = blob_fields(dense_color=(mode == "color"))
     albedo = torch.full((2, 16, 16, 16), 0.6, dtype=torch.float64, requires_grad=True)
     irradiance = torch.tensor([1.0, 0.5], dtype=torch.float64, requires_grad=True)
@@ -137,6 +138,9 @@ def test_gradients_with_lights_equal_the_full_march(shadow, mode):
         return tv.render(grid, rays, 0.05, lights=lights, phase=tv.HenyeyGreenstein(g), background=0.3,
                          shadow=shadow, light_volume_spacing=0.1, **kw)
 
+    with torch.no_grad():  # values: skipping and early termination (defaults) change none
+        for a, b in zip(render(), render(**FULL_MARCH)):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
     ours = gradients(leaves, render)
     full = gradients(leaves, render, **FULL_MARCH)
     assert_same_gradients(ours, full)

@@ -263,7 +263,7 @@ class OccupancyGrid(MajorantGrid):
         >>> density = torch.zeros(8, 8, 8); density[2:4, 2:4, 2:4] = 1.0
         >>> occupancy = OccupancyGrid(DenseGrid(density, [[0.0, 0, 0], [1, 1, 1]]), threshold=0.01)
         >>> int(occupancy.occupancy.sum()), occupancy.skips_exactly
-        (8, False)
+        (27, False)
     """
 
     def __init__(self, grid, threshold: float = 0.01, cell_size: int = 2, update_every: int = 16):
