@@ -94,7 +94,8 @@ class SkippedIntervals:
         stop_transmittance: the early-termination threshold (0: none).
         emission_mode: the grid's.
         scatter: the in-scattering callback of the render, or None.
-        max_samples: the backward enumerates at most about this many skipped nodes at once.
+        max_samples: the backward enumerates about twice this many skipped nodes at once at most
+            (a skipped node holds less than a kept sample: see :meth:`backward`).
     """
 
     def __init__(self, grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
