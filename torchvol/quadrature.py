@@ -43,6 +43,7 @@ __all__ = [
     "interval_nodes",
     "interval_nodes_torch",
     "interval_means",
+    "interval_emission",
     "composite",
     "composite_rays",
     "composite_rays_torch",
@@ -220,12 +221,19 @@ def composite(
     weights = transmittance_before * -torch.expm1(-tau)
     emitted = None
     if emission is not None:
-        if emission_mode == "color":
-            per_interval = weights[:, None] * emission
-        else:  # T_k L̄ δ (1 - e^{-τ}) / τ, finite as τ -> 0
-            per_interval = (transmittance_before * length * exprel_neg(tau))[:, None] * emission
+        per_interval = interval_emission(transmittance_before, weights, tau, length, emission, emission_mode)
         emitted = segmented_sum(per_interval, offsets)
     return Composite(emitted, optical_depth, transmittance_before, weights)
+
+
+def interval_emission(transmittance_before: Tensor, weights: Tensor, tau: Tensor, length: Tensor,
+                      emission: Tensor, emission_mode: str = "source") -> Tensor:
+    """Each interval's emitted radiance seen from the ray origin, `(M, C)` (docs/physics.md (9), (10)):
+    T_k L̄_k δ_k (1 - e^{-τ_k}) / τ_k (``"source"``, finite as τ -> 0) or w_k c̄_k (``"color"``),
+    from T before each interval, the weights w `(M,)`, τ `(M,)`, δ `(M,)` and L̄ or c̄ `(M, C)`."""
+    if emission_mode == "color":
+        return weights[:, None] * emission
+    return (transmittance_before * length * exprel_neg(tau))[:, None] * emission
 
 
 def composite_rays_torch(

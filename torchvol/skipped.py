@@ -42,7 +42,8 @@ from torch import Tensor
 
 from ._ext import has_extension
 from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
-from .quadrature import exprel_neg, interval_nodes
+from .grid import _index_map
+from .quadrature import interval_emission, interval_nodes
 
 __all__ = ["SkippedIntervals", "splat"]
 
@@ -169,10 +170,8 @@ class SkippedIntervals:
 
             depth_parts.append(behind(weights * chunk.midpoint))
             if chunk.source is not None:
-                if self.emission_mode == "color":
-                    per_interval = weights[:, None] * chunk.source
-                else:
-                    per_interval = (transmittance_before * chunk.length * exprel_neg(tau))[:, None] * chunk.source
+                per_interval = interval_emission(transmittance_before, weights, tau, chunk.length, chunk.source,
+                                                 self.emission_mode)
                 emitted_parts.append(torch.stack([behind(c) for c in per_interval.unbind(1)], dim=1))
         cat = lambda parts: torch.cat(parts) if parts else None  # noqa: E731
         return cat(tau_parts), cat(emitted_parts), cat(depth_parts)
@@ -214,8 +213,6 @@ class SkippedIntervals:
                  want_density: bool, want_emission: bool) -> Tuple[Optional[Tensor], Optional[Tensor]]:
         origins, directions, t_near, path_length = self.rays
         grid = self.grid
-        from .grid import _index_map  # (grid imports nothing from here; late to keep the module order)
-
         origin, scale = _index_map(grid.bounds, grid.density.shape)
         tau_ext, emitted_ext, depth_ext = self._behind()
         # (The gradients of a sum arrive expanded, stride 0, where gathers are ~50x slower.)
@@ -241,10 +238,8 @@ class SkippedIntervals:
             origin=origin, scale=scale, along=along, slope=slope, transmittance=transmittance, start=start,
             size=size, grad_emitted=grad_emitted, nodes_per_interval=nodes_per_interval, needs_u=needs_u,
             sample=grid.sampler(emission=True) if needs_u and self.emission_mode == "color" else None,
-            density_like=grid.density.detach()[..., None],
-            emission_like=grid.emission.detach().permute(1, 2, 3, 0) if want_emission else None,
-            grad_density=torch.zeros_like(grid.density) if want_density else None,  # (where nothing is skipped)
-            grad_emission=torch.zeros_like(grid.emission) if want_emission else None,
+            volume_shape=tuple(grid.density.shape),
+            want_density=want_density, want_emission=want_emission,
         )
         # Chunks of whole rays with at most about max_samples skipped nodes each.
         n_rays = origins.shape[0]
@@ -262,14 +257,15 @@ class SkippedIntervals:
             if ends[r1] > ends[r0]:
                 self._backward_rays(r0, r1, state)
             r0 = r1
-        scattered = state.get("scattered")  # (D, H, W, 1 + C): density's column, then emission's
-        grad_density, grad_emission = state["grad_density"], state["grad_emission"]
+        # (D, H, W, 1 + C): density's column, then emission's; None where nothing was skipped.
+        scattered = state.get("scattered")
+        grad_density = grad_emission = None
         if scattered is not None:
             c = 0
-            if grad_density is not None:
+            if want_density:
                 grad_density = scattered[..., 0]
                 c = 1
-            if grad_emission is not None and scattered.shape[3] > c:
+            if want_emission and scattered.shape[3] > c:
                 grad_emission = scattered[..., c:].permute(3, 0, 1, 2)
         return grad_density, grad_emission
 
@@ -303,7 +299,7 @@ class SkippedIntervals:
         coefficient = coefficient * length
         grad_emitted = state["grad_emitted"]
         columns = []  # per-node values to scatter: density's, then emission's channels
-        if state["grad_density"] is not None:
+        if state["want_density"]:
             per_node = coefficient[:, None].expand(-1, n_nodes)
             if state["needs_u"]:
                 u = self._source_slope(points, nodes.shape, d, ray, state["sample"])  # (S, K, C) ∂L̄/∂σ per node
@@ -311,7 +307,7 @@ class SkippedIntervals:
                 share = (g[:, None, :] * u).sum(-1) * (state["transmittance"].index_select(0, slot) * length)[:, None]
                 per_node = per_node + share
             columns.append((per_node / n_nodes).reshape(-1, 1))
-        if state["grad_emission"] is not None and grad_emitted is not None:
+        if state["want_emission"] and grad_emitted is not None:
             ray_of = ray if ray is not None else segment_ids(offsets, n_skipped)
             weight = state["transmittance"].index_select(0, slot) * length / n_nodes
             per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
@@ -322,7 +318,7 @@ class SkippedIntervals:
         values = torch.cat(columns, dim=1) if len(columns) > 1 else columns[0]
         like = state.get("like")
         if like is None or like.shape[3] != values.shape[1]:  # (its values are not read)
-            like = state["like"] = values.new_empty((*state["density_like"].shape[:3], values.shape[1]))
+            like = state["like"] = values.new_empty((*state["volume_shape"], values.shape[1]))
         scattered = splat(values, points, like, state["origin"], state["scale"])
         total = state.get("scattered")
         state["scattered"] = scattered if total is None else total.add_(scattered)
