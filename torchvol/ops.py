@@ -20,7 +20,6 @@ from torch import Tensor
 from ._ext import has_extension
 
 __all__ = [
-    "box_crossing_with_gradient",
     "ray_box_intersect",
     "ray_box_intersect_torch",
     "ray_end_points",
@@ -69,11 +68,13 @@ def ray_box_intersect_torch(origins: Tensor, directions: Tensor, bounds: Tensor)
     Returns:
         `(t_near, t_far)`, each `(N,)`: the ray is inside the box for t in
         `[t_near, t_far]`; `t_near >= 0` (rays starting inside begin at 0); both
-        are 0 for rays that miss.
+        are 0 for rays that miss. Differentiable with respect to origins and directions:
+        each is (plane − o_a) / ω_a of the face the ray crosses (0 for a start inside or a miss).
     """
     lo, hi = bounds[0], bounds[1]
-    parallel = directions == 0
-    inv = 1.0 / directions  # +-inf on parallel axes, replaced below
+    parallel = directions.detach() == 0
+    # Parallel axes divide by 1 (their slab is decided below): no inf, so no NaN in the backward.
+    inv = 1.0 / torch.where(parallel, torch.ones_like(directions), directions)
     ta, tb = (lo - origins) * inv, (hi - origins) * inv
     t0, t1 = torch.minimum(ta, tb), torch.maximum(ta, tb)
     # Parallel to a slab: inside it for every t, or never (avoids 0 * inf = NaN).
@@ -113,37 +114,6 @@ def ray_box_intersect(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tu
     if has_extension() and origins.device.type == "cpu":
         return torch.ops.torchvol.ray_box_intersect(origins, directions, bounds)
     return ray_box_intersect_torch(origins, directions, bounds)
-
-
-def box_crossing_with_gradient(origins: Tensor, directions: Tensor, bounds: Tensor, t_near: Tensor,
-                               t_far: Tensor) -> Tuple[Tensor, Tensor]:
-    """``(t_near, t_far)`` of :func:`ray_box_intersect` with their gradients with respect to the
-    rays: each is ``(plane - o_a) / ω_a`` on the face where the ray enters (leaves) the box, so
-    moving a ray moves its end points (the boundary terms of the integral over the box). The
-    values stay the given ones (bitwise); a ray that starts inside has t_near = 0, a ray that
-    misses has both 0, without gradient. No NaN reaches the backward: axes parallel to a face
-    divide by 1 and are never the face chosen.
-
-    Args:
-        origins, directions: `(N, 3)`, differentiable.
-        bounds: `(2, 3)` (not differentiated).
-        t_near, t_far: `(N,)` from :func:`ray_box_intersect` of the same rays.
-    """
-    lo, hi = bounds.detach()[0], bounds.detach()[1]
-    parallel = directions.detach() == 0
-    safe = torch.where(parallel, torch.ones_like(directions), directions)
-    ta, tb = (lo - origins) / safe, (hi - origins) / safe
-    inf = torch.full_like(ta, float("inf"))
-    t0 = torch.where(parallel, -inf, torch.minimum(ta, tb))
-    t1 = torch.where(parallel, inf, torch.maximum(ta, tb))
-    entering = t0.detach().argmax(dim=-1, keepdim=True)
-    leaving = t1.detach().argmin(dim=-1, keepdim=True)
-    near, far = t0.gather(1, entering)[:, 0], t1.gather(1, leaving)[:, 0]
-    hit = t_far > t_near
-    zero = torch.zeros_like(near)
-    near = torch.where(hit & (t_near > 0), near - near.detach(), zero) + t_near
-    far = torch.where(hit, far - far.detach(), zero) + t_far
-    return near, far
 
 
 # --------------------------------------------------------------------------

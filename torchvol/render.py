@@ -30,11 +30,11 @@ from ._checks import as_floating_tensor, check_finite, check_positive_number, ch
 from ._ext import has_extension
 from .grid import DenseGrid
 from .ops import (
-    box_crossing_with_gradient,
     footprint_bounds,
     occupied_intervals,
     optical_depth_reaches,
     ray_box_intersect,
+    ray_box_intersect_torch,
     ray_end_points,
     ray_order_keys,
     ray_points,
@@ -349,8 +349,10 @@ def integrate_rays(
     """
     t_near, t_far = ray_box_intersect(origins, directions, grid.bounds) if clipped is None else clipped
     if torch.is_grad_enabled() and (origins.requires_grad or directions.requires_grad):
-        # Moving a ray moves where it enters and leaves the box: those terms too (docs/physics.md).
-        t_near, t_far = box_crossing_with_gradient(origins, directions, grid.bounds, t_near, t_far)
+        # Moving a ray moves where it enters and leaves the box: those terms too. The op's values,
+        # the differentiable twin's gradients (its slab test divides by 1 on parallel axes).
+        near, far = ray_box_intersect_torch(origins, directions, grid.bounds.detach())
+        t_near, t_far = t_near + (near - near.detach()), t_far + (far - far.detach())
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     path_length = (t_far - t_near).clamp_min(0.0)
@@ -383,11 +385,10 @@ def integrate_rays(
     skipped = None
     exact_skipping = majorant is None or majorant.skips_exactly
     if interval_index is not None and isinstance(grid, DenseGrid) and exact_skipping:
-        emission_mode_of = getattr(grid, "emission_mode", "source")
-        if any(SkippedIntervals.fields_needing_grad(grid, emission_mode_of)):
+        if any(SkippedIntervals.fields_needing_grad(grid, emission_mode)):
             skipped = SkippedIntervals(
                 grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
-                stop_transmittance, emission_mode_of, scatter, max_samples, optical_depth_only,
+                stop_transmittance, emission_mode, scatter, max_samples, optical_depth_only,
             )
     emitted, optical_depth, depth = [], [], []
     r0 = 0
@@ -473,7 +474,7 @@ def _coherent_order(
     bounds = bounds.detach()
     origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
     n = _SORT_CHECK_RAYS
-    head = ray_end_points(origins[:n].detach(), directions[:n].detach(), t_near[:n], path_length[:n], bounds)
+    head = ray_end_points(origins[:n], directions[:n], t_near[:n], path_length[:n], bounds)
     head = head[path_length[:n] > 0]
     if head.shape[0] < 2 or float((head[1:] - head[:-1]).abs().mean()) <= SORT_RAYS_MEAN_GAP:
         return None
