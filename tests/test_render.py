@@ -1,4 +1,5 @@
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -417,3 +418,65 @@ def test_nan_propagates_where_not_validated(dtype, field, twin, monkeypatch):
     assert bool(torch.isfinite(out.radiance[1]).all())
     if field == "density":
         assert bool(torch.isnan(out.transmittance[0]))
+
+
+# --------------------------------------------------------------------------- backward memory
+
+
+def _saved_bytes(fn):
+    """Bytes of the tensors autograd keeps for the backward while ``fn()`` runs (outside
+    checkpointed regions, whose tensors are recomputed instead of kept)."""
+    total = [0]
+
+    def pack(tensor):
+        total[0] += tensor.numel() * tensor.element_size()
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        out = fn()
+    return out, total[0]
+
+
+@pytest.mark.parametrize("lights", [False, True], ids=["emission", "lights"])
+def test_recomputed_chunks_give_the_same_gradients(monkeypatch, lights):
+    # Many chunks (max_samples 500), skipping, early termination, shadows: the backward that
+    # marches each chunk again equals the one that kept every chunk's intermediates.
+    render_module = sys.modules["torchvol.render"]
+
+    monkeypatch.setattr(render_module, "SMALL_MARCH_SAMPLES_PER_CELL", 0.0)
+    density = torch.zeros(12, 12, 12, dtype=torch.float64)
+    density[3:8, 2:9, 4:10] = torch.rand(5, 7, 6, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 3
+    emission = (density[None] * 0.4).clone().requires_grad_()
+    density.requires_grad_()
+    grid = tv.DenseGrid(density, BOUNDS, emission=emission, albedo=0.6 if lights else None)
+    rays, _ = ray_batch(200, seed=5, dtype=torch.float64, spread=2.0)
+    light = [tv.DirectionalLight([0.2, -0.3, -1.0], 1.5)] if lights else []
+
+    def grads(recompute):
+        monkeypatch.setattr(render_module, "RECOMPUTE_CHUNKS_IN_BACKWARD", recompute)
+        out = tv.render(grid, rays, 0.05, lights=light, background=0.4, max_samples=500, shadow="exact")
+        loss = out.radiance.sum() + out.transmittance.sum() + 0.1 * out.depth.sum()
+        return (out.radiance.detach(),) + torch.autograd.grad(loss, (density, emission))
+
+    for a, b in zip(grads(True), grads(False)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_backward_keeps_per_ray_state_only(monkeypatch):
+    # What autograd keeps for the backward does not grow with the samples per ray once a march
+    # has several chunks: halving the step doubles the samples, not the saved bytes.
+    render_module = sys.modules["torchvol.render"]
+
+    grid = smooth_grid(torch.float32, n=16, emission=True)
+    density = grid.density.requires_grad_()
+    rays, _ = ray_batch(400, seed=6, dtype=torch.float32, spread=2.0)
+
+    def saved(step, recompute):
+        monkeypatch.setattr(render_module, "RECOMPUTE_CHUNKS_IN_BACKWARD", recompute)
+        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=2000, background=1.0))[1]
+
+    coarse, fine = saved(0.02, True), saved(0.01, True)
+    assert fine < 1.1 * coarse
+    kept_coarse, kept_fine = saved(0.02, False), saved(0.01, False)
+    assert kept_fine > 1.8 * kept_coarse and kept_coarse > 5 * coarse
+    assert density.requires_grad

@@ -25,6 +25,7 @@ from typing import Callable, NamedTuple, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from ._checks import as_floating_tensor, check_finite, check_positive_number, check_same_float_dtype
 from ._ext import has_extension
@@ -66,6 +67,12 @@ __all__ = [
 #: afresh and the kernel zero-fills every page of it on first touch), smaller ones the
 #: dense volume gradient every chunk's backward zeroes and autograd adds up.
 DEFAULT_MAX_SAMPLES = 1 << 20
+
+#: Whether a march of several chunks recomputes each chunk in the backward (torch.utils.checkpoint)
+#: instead of keeping every chunk's sample intermediates: backward memory then stays that of one
+#: chunk plus per-ray state, like the forward's, for ~30 % more fwd+bwd time at 256² rays
+#: (benchmarks/bench_memory.py measures both). Tests switch it off to compare.
+RECOMPUTE_CHUNKS_IN_BACKWARD = True
 
 #: Default early-termination threshold on the transmittance (0 disables it).
 DEFAULT_STOP_TRANSMITTANCE = 1e-5
@@ -379,28 +386,20 @@ def integrate_rays(
     emission_mode = getattr(grid, "emission_mode", "source")
     n_rays = origins.shape[0]
     budget = max(1, max_samples // nodes_per_interval)  # intervals per chunk
+
     # Skipped intervals still have derivatives (torchvol.skipped): restored in the backward
     # unless the march keeps every ray's first intervals (nothing empty was dropped then) or
     # the caller's occupancy treats its empty cells as empty by name.
-    skipped = None
     exact_skipping = majorant is None or majorant.skips_exactly
-    if interval_index is not None and isinstance(grid, DenseGrid) and exact_skipping:
-        if any(SkippedIntervals.fields_needing_grad(grid, emission_mode)):
-            skipped = SkippedIntervals(
-                grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
-                stop_transmittance, emission_mode, scatter, max_samples, optical_depth_only,
-            )
-    emitted, optical_depth, depth = [], [], []
-    r0 = 0
-    while True:
-        # The longest run of whole rays whose intervals fit the budget (at least one ray).
-        r1 = int(torch.searchsorted(offsets_host, offsets_host[r0] + budget, right=True)) - 1
-        r1 = min(max(r1, r0 + 1), n_rays)
+    restore_skipped = (interval_index is not None and isinstance(grid, DenseGrid) and exact_skipping
+                       and any(SkippedIntervals.fields_needing_grad(grid, emission_mode)))
+
+    def march(r0: int, r1: int) -> Tuple[Optional[Tensor], Tensor, Optional[Tensor]]:
+        """(emitted `(R', C)` or None, optical depth `(R',)`, depth `(R',)` or None) of rays r0:r1."""
         lo, hi = int(offsets_host[r0]), int(offsets_host[r1])
         chunk_offsets = offsets[r0 : r1 + 1] - lo
         rays = segment_ids(chunk_offsets, hi - lo) if need_ray_ids else None
-        ray_slice = slice(r0, r1)
-        o, d, t0, length = origins[ray_slice], directions[ray_slice], t_near[ray_slice], path_length[ray_slice]
+        o, d, t0, length = origins[r0:r1], directions[r0:r1], t_near[r0:r1], path_length[r0:r1]
         # Lengths, nodes and (for the depth) midpoint distances of the chunk's intervals.
         chunk_index = None if interval_index is None else interval_index[lo:hi]  # None: each ray's first
         lengths, nodes, midpoints = interval_nodes(
@@ -417,39 +416,50 @@ def integrate_rays(
         density = interval_means(density.reshape(nodes.shape))
         if emission_values is not None:
             emission_values = interval_means(emission_values.reshape(*nodes.shape, emission_values.shape[-1]))
-        if skipped is not None:
-            skipped.add_chunk(density, lengths, midpoints, emission_values, chunk_offsets)
         if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
-            optical_depth.append(segmented_sum(density * lengths, chunk_offsets))
+            chunk_emitted, chunk_depth = None, None
+            chunk_optical_depth = segmented_sum(density * lengths, chunk_offsets)
         else:
             chunk_emitted, chunk_optical_depth, chunk_depth = composite_rays(
                 density, lengths, midpoints, chunk_offsets, emission_values, emission_mode
             )
-            emitted.append(chunk_emitted)
-            optical_depth.append(chunk_optical_depth)
-            depth.append(chunk_depth)
+        if restore_skipped:
+            plan = SkippedIntervals(
+                grid, o, d, t0, length, chunk_index, chunk_offsets, step, quadrature, stop_transmittance,
+                emission_mode, scatter, max_samples, optical_depth_only,
+            )
+            extra_emitted, extra_tau, extra_depth = plan.outputs(
+                density, lengths, midpoints, None if optical_depth_only else emission_values, chunk_optical_depth
+            )
+            chunk_optical_depth = chunk_optical_depth + extra_tau
+            if not optical_depth_only:
+                chunk_depth = chunk_depth + extra_depth
+                chunk_emitted = None if chunk_emitted is None else chunk_emitted + extra_emitted
+        return chunk_emitted, chunk_optical_depth, chunk_depth
+
+    # Chunks: the longest runs of whole rays whose intervals fit the budget (at least one ray each).
+    chunks = []
+    r0 = 0
+    while True:
+        r1 = int(torch.searchsorted(offsets_host, offsets_host[r0] + budget, right=True)) - 1
+        r1 = min(max(r1, r0 + 1), n_rays)
+        chunks.append((r0, r1))
         r0 = r1
         if r0 >= n_rays:
             break
+    # With several chunks and a backward to come, each chunk is marched again in the backward
+    # instead of keeping its samples' intermediates until then: memory stays that of one chunk
+    # (plus per-ray outputs) whatever the number of rays (benchmarks/bench_memory.py).
+    recompute = torch.is_grad_enabled() and len(chunks) > 1 and RECOMPUTE_CHUNKS_IN_BACKWARD
+    parts = [checkpoint(march, r0, r1, use_reentrant=False) if recompute else march(r0, r1) for r0, r1 in chunks]
     if order is not None:
         inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
-        back = lambda values: values[inverse]  # noqa: E731
+        back = lambda values: torch.cat(values)[inverse]  # noqa: E731
     else:
-        back = lambda values: values  # noqa: E731
-    optical_depth = torch.cat(optical_depth)
-    if optical_depth_only:
-        if skipped is not None:
-            optical_depth = optical_depth + skipped.outputs(optical_depth, None)[1]
-        return None, back(optical_depth), None
-    emitted = None if emitted[0] is None else torch.cat(emitted)
-    depth = torch.cat(depth)
-    if skipped is not None:
-        extra_emitted, extra_tau, extra_depth = skipped.outputs(
-            optical_depth, None if emitted is None else emitted.shape[1]
-        )
-        emitted = None if emitted is None else emitted + extra_emitted
-        optical_depth, depth = optical_depth + extra_tau, depth + extra_depth
-    return (None if emitted is None else back(emitted)), back(optical_depth), back(depth)
+        back = torch.cat
+    emitted, optical_depth, depth = zip(*parts)
+    return (None if emitted[0] is None else back(emitted)), back(optical_depth), \
+        (None if depth[0] is None else back(depth))
 
 
 def _grid_bytes(grid: DenseGrid) -> int:

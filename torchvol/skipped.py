@@ -35,7 +35,7 @@ stays above ``stop_transmittance`` cannot have stopped (the walk's bound is belo
 its optical depth), so its trailing empty intervals are restored too.
 """
 import math
-from typing import Callable, List, Optional, Tuple
+from typing import Callable, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -70,33 +70,38 @@ def splat(values: Tensor, points: Tensor, like: Tensor, origin: Tensor, scale: T
         return torch.autograd.grad(looked_up, volume, values.to(like.dtype))[0]
 
 
-class _Chunk:
-    """What the backward needs of one forward chunk's kept intervals (views, no copies)."""
+class _Kept(NamedTuple):
+    """A chunk's kept intervals as the backward needs them: σ̄ `(M,)`, δ `(M,)`, midpoint distance
+    `(M,)` or None, source L̄ `(M, C)` or None, and the rays' optical depth `(R,)`."""
 
-    __slots__ = ("density", "length", "midpoint", "source", "offsets")
-
-    def __init__(self, density, length, midpoint, source, offsets):
-        self.density, self.length, self.midpoint, self.source, self.offsets = density, length, midpoint, source, offsets
+    density: Tensor
+    length: Tensor
+    midpoint: Optional[Tensor]
+    source: Optional[Tensor]
+    optical_depth: Tensor
 
 
 class SkippedIntervals:
-    """The derivatives of one march's skipped intervals (see the module docstring).
+    """The derivatives of the skipped intervals of one chunk of a march (see the module docstring).
 
-    Built by :func:`~torchvol.render.integrate_rays` before its chunk loop; each
-    chunk's kept intervals are recorded with :meth:`add_chunk`; :meth:`outputs`
-    returns the zeros whose backward is those derivatives.
+    Built by :func:`~torchvol.render.integrate_rays` for each chunk of rays whose kept
+    intervals it looks up; :meth:`outputs` takes those kept intervals and returns the
+    zeros whose backward is the skipped intervals' derivatives. The kept intervals are
+    saved for the backward as autograd saves tensors (``save_for_backward``), so a chunk
+    recomputed in the backward (``torch.utils.checkpoint``) holds none of them meanwhile.
 
     Args:
         grid: the :class:`~torchvol.DenseGrid` (its density, emission and index map).
-        origins, directions: `(R, 3)` the rays as marched (after any reordering).
+        origins, directions: `(R, 3)` the chunk's rays as marched (after any reordering).
         t_near, path_length: `(R,)` box entry and length in the box.
-        interval_index, offsets: the kept intervals, packed (see ``occupied_intervals``).
+        interval_index, offsets: the chunk's kept intervals, packed (see ``occupied_intervals``).
         step, quadrature: the march's step and rule.
         stop_transmittance: the early-termination threshold (0: none).
         emission_mode: the grid's.
         scatter: the in-scattering callback of the render, or None.
         max_samples: the backward enumerates about twice this many skipped nodes at once at most
             (a skipped node holds less than a kept sample: see :meth:`backward`).
+        optical_depth_only: the march computes the optical depth alone (shadow rays).
     """
 
     def __init__(self, grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
@@ -110,7 +115,6 @@ class SkippedIntervals:
         self.scatter = scatter
         self.max_samples = max_samples
         self.optical_depth_only = optical_depth_only
-        self.chunks: List[_Chunk] = []
 
     @staticmethod
     def fields_needing_grad(grid, emission_mode: str) -> Tuple[bool, bool]:
@@ -121,62 +125,56 @@ class SkippedIntervals:
         return (bool(grid.density.requires_grad),
                 emission is not None and emission_mode == "source" and bool(emission.requires_grad))
 
-    def add_chunk(self, density: Tensor, length: Tensor, midpoint: Optional[Tensor], source: Optional[Tensor],
-                  offsets: Tensor) -> None:
-        """Record a chunk's kept intervals: σ̄ `(M,)`, δ `(M,)`, midpoint distance `(M,)` or None,
-        source L̄ `(M, C)` or None, local ``offsets`` `(R_chunk + 1,)`."""
-        detach = lambda t: None if t is None else t.detach()  # noqa: E731
-        self.chunks.append(_Chunk(detach(density), detach(length), detach(midpoint), detach(source), offsets))
-
-    def outputs(self, optical_depth: Tensor, channels: Optional[int]) -> Tuple[Optional[Tensor], Tensor, Tensor]:
-        """Zeros (emitted `(R, C)` or None, optical depth `(R,)`, depth `(R,)`) to add to the
-        march's outputs: their backward carries the skipped intervals' gradients."""
-        density = self.grid.density
-        emission = self.grid.emission if self.grid.emission is not None else density.new_zeros(0)
-        self.optical_depth = optical_depth.detach()
-        self.channels = channels
-        emitted, tau, depth = _SkippedGradient.apply(self, density, emission)
-        return (None if channels is None else emitted), tau, depth
+    def outputs(self, density: Tensor, length: Tensor, midpoint: Optional[Tensor], source: Optional[Tensor],
+                optical_depth: Tensor) -> Tuple[Optional[Tensor], Tensor, Tensor]:
+        """Zeros (emitted `(R, C)` or None, optical depth `(R,)`, depth `(R,)`) to add to the chunk's
+        outputs, from its kept intervals (σ̄, δ, midpoint distance or None, source L̄ or None)
+        and their optical depth per ray: the zeros' backward carries the skipped intervals'
+        gradients."""
+        grid_density = self.grid.density
+        grid_emission = self.grid.emission if self.grid.emission is not None else grid_density.new_zeros(0)
+        self.channels = None if source is None else source.shape[1]
+        self.present = (True, True, midpoint is not None, source is not None, True)
+        none = grid_density.new_zeros(0)  # (stands for an absent tensor among the saved ones)
+        kept = [t.detach() if t is not None else none for t in (density, length, midpoint, source, optical_depth)]
+        emitted, tau, depth = _SkippedGradient.apply(self, grid_density, grid_emission, *kept)
+        return (None if self.channels is None else emitted), tau, depth
 
     # ---------------------------------------------------------------- backward
 
-    def _behind(self) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
+    def _behind(self, kept: _Kept) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
         """Per-ray-extended constants: entry j of ray r at ``offsets[r] + r + j`` holds, for the
         stretch just before kept interval j (j = count: after the last one), the optical depth
         before it `(M + R,)`, the emitted radiance `(M + R, C)` and depth sum `(M + R,)` behind it."""
-        tau_parts, emitted_parts, depth_parts = [], [], []
-        for chunk in self.chunks:
-            offsets = chunk.offsets
-            n_rays = offsets.shape[0] - 1
-            tau = chunk.density * chunk.length
-            before = segmented_cumsum(tau, offsets)
-            total = segmented_sum(tau, offsets)
-            ids = segment_ids(offsets, tau.shape[0])
-            kept_slot = torch.arange(tau.shape[0], device=tau.device) + ids
-            end_slot = offsets[1:] + torch.arange(n_rays, device=tau.device)
-            extended = tau.new_empty(tau.shape[0] + n_rays)
-            extended[kept_slot], extended[end_slot] = before, total
-            tau_parts.append(extended)
-            if self.optical_depth_only:
-                continue
-            transmittance_before = torch.exp(-before)
-            weights = transmittance_before * -torch.expm1(-tau)
+        offsets = self.offsets
+        n_rays = offsets.shape[0] - 1
+        tau = kept.density * kept.length
+        before = segmented_cumsum(tau, offsets)
+        ids = segment_ids(offsets, tau.shape[0])
+        kept_slot = torch.arange(tau.shape[0], device=tau.device) + ids
+        end_slot = offsets[1:] + torch.arange(n_rays, device=tau.device)
+        tau_ext = tau.new_empty(tau.shape[0] + n_rays)
+        tau_ext[kept_slot], tau_ext[end_slot] = before, segmented_sum(tau, offsets)
+        if self.optical_depth_only:
+            return tau_ext, None, None
+        transmittance_before = torch.exp(-before)
+        weights = transmittance_before * -torch.expm1(-tau)
 
-            def behind(values: Tensor) -> Tensor:  # Σ_{i >= j} within the ray, extended with 0
-                inclusive = segmented_cumsum(values, offsets, reverse=True) + values
-                out = values.new_zeros(values.shape[0] + n_rays)
-                out[kept_slot] = inclusive
-                return out
+        def behind(values: Tensor) -> Tensor:  # Σ_{i >= j} within the ray, extended with 0
+            inclusive = segmented_cumsum(values, offsets, reverse=True) + values
+            out = values.new_zeros(values.shape[0] + n_rays)
+            out[kept_slot] = inclusive
+            return out
 
-            depth_parts.append(behind(weights * chunk.midpoint))
-            if chunk.source is not None:
-                per_interval = interval_emission(transmittance_before, weights, tau, chunk.length, chunk.source,
-                                                 self.emission_mode)
-                emitted_parts.append(torch.stack([behind(c) for c in per_interval.unbind(1)], dim=1))
-        cat = lambda parts: torch.cat(parts) if parts else None  # noqa: E731
-        return cat(tau_parts), cat(emitted_parts), cat(depth_parts)
+        depth_ext = behind(weights * kept.midpoint)
+        emitted_ext = None
+        if kept.source is not None:
+            per_interval = interval_emission(transmittance_before, weights, tau, kept.length, kept.source,
+                                             self.emission_mode)
+            emitted_ext = torch.stack([behind(c) for c in per_interval.unbind(1)], dim=1)
+        return tau_ext, emitted_ext, depth_ext
 
-    def _stretches(self) -> Tuple[Tensor, Tensor, Tensor]:
+    def _stretches(self, optical_depth: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         """The empty stretches, one per slot of the extended layout (see :meth:`_behind`): the
         stretch before kept interval j of ray r and, at the ray's end slot, the one after its
         last kept interval. Returns their first interval index `(M + R,)`, their length in
@@ -198,7 +196,7 @@ class SkippedIntervals:
             if n_kept else torch.full_like(counts, -1)
         n_full = torch.maximum(torch.ceil(path_length / self.step).to(torch.int64).clamp_min(0), last + 1)
         if self.stop_transmittance > 0:
-            dark = self.optical_depth >= -math.log(self.stop_transmittance)
+            dark = optical_depth >= -math.log(self.stop_transmittance)
             n_full = torch.where(dark, last + 1, n_full)
         ray_range = torch.arange(n_rays, device=device)
         kept_slot, end_slot = position + kept_ray, offsets[1:] + ray_range
@@ -209,18 +207,18 @@ class SkippedIntervals:
         start[end_slot], size[end_slot], ray[end_slot] = last + 1, n_full - last - 1, ray_range
         return start, size, ray
 
-    def backward(self, grad_emitted: Optional[Tensor], grad_tau: Tensor, grad_depth: Tensor,
+    def backward(self, kept: _Kept, grad_emitted: Optional[Tensor], grad_tau: Tensor, grad_depth: Tensor,
                  want_density: bool, want_emission: bool) -> Tuple[Optional[Tensor], Optional[Tensor]]:
         origins, directions, t_near, path_length = self.rays
         grid = self.grid
         origin, scale = _index_map(grid.bounds, grid.density.shape)
-        tau_ext, emitted_ext, depth_ext = self._behind()
+        tau_ext, emitted_ext, depth_ext = self._behind(kept)
         # (The gradients of a sum arrive expanded, stride 0, where gathers are ~50x slower.)
         grad_tau, grad_depth = grad_tau.contiguous(), grad_depth.contiguous()
         grad_emitted = None if grad_emitted is None else grad_emitted.contiguous()
         if grad_emitted is not None and emitted_ext is None:
             grad_emitted = None  # nothing emitted anywhere: B = 0 and no channels
-        start, size, slot_ray = self._stretches()
+        start, size, slot_ray = self._stretches(kept.optical_depth)
         # Per stretch: ∂/∂σ̄_k = δ_k (A + G t_k) (eq. G1–G3), ∂/∂L̄_k = δ_k T g_E (eq. G4).
         along = grad_tau.to(tau_ext.dtype)[slot_ray]
         slope, transmittance = None, None
@@ -345,8 +343,9 @@ class _SkippedGradient(torch.autograd.Function):
     """Zeros forward; the skipped intervals' derivatives backward (see :class:`SkippedIntervals`)."""
 
     @staticmethod
-    def forward(ctx, plan: SkippedIntervals, density: Tensor, emission: Tensor):
+    def forward(ctx, plan: SkippedIntervals, density: Tensor, emission: Tensor, *kept: Tensor):
         ctx.plan = plan
+        ctx.save_for_backward(*kept)
         n_rays = plan.rays[0].shape[0]
         zeros = density.new_zeros(n_rays)
         return density.new_zeros(n_rays, plan.channels or 1), zeros, zeros.clone()
@@ -355,11 +354,13 @@ class _SkippedGradient(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_emitted, grad_tau, grad_depth):
         plan = ctx.plan
+        saved = ctx.saved_tensors  # (once: a recomputed chunk unpacks each saved tensor once)
+        kept = _Kept(*(t if present else None for t, present in zip(saved, plan.present)))
         want_density, want_emission = ctx.needs_input_grad[1], ctx.needs_input_grad[2]
         if plan.channels is None:
             grad_emitted = None
         grad_density, grad_emission = plan.backward(
-            grad_emitted, grad_tau, grad_depth, want_density,
+            kept, grad_emitted, grad_tau, grad_depth, want_density,
             want_emission and plan.grid.emission is not None and plan.emission_mode == "source",
         )
-        return None, grad_density, grad_emission
+        return (None, grad_density, grad_emission) + (None,) * len(saved)
