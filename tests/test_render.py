@@ -464,7 +464,7 @@ def test_recomputed_chunks_give_the_same_gradients(monkeypatch, lights):
 
 def test_backward_keeps_per_ray_state_only(monkeypatch):
     # What autograd keeps for the backward does not grow with the samples per ray once a march
-    # has several chunks: halving the step doubles the samples, not the saved bytes.
+    # has several chunks: halving the step doubles the samples (and chunks), not the saved bytes.
     render_module = sys.modules["torchvol.render"]
 
     grid = smooth_grid(torch.float32, n=16, emission=True)
@@ -473,10 +473,11 @@ def test_backward_keeps_per_ray_state_only(monkeypatch):
 
     def saved(step, recompute):
         monkeypatch.setattr(render_module, "RECOMPUTE_CHUNKS_IN_BACKWARD", recompute)
-        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=2000, background=1.0))[1]
+        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=1000, background=1.0))[1]
 
+    # (Recomputing keeps the last chunk, whose backward runs first: at most max_samples samples.)
     coarse, fine = saved(0.02, True), saved(0.01, True)
     assert fine < 1.1 * coarse
     kept_coarse, kept_fine = saved(0.02, False), saved(0.01, False)
-    assert kept_fine > 1.8 * kept_coarse and kept_coarse > 5 * coarse
+    assert kept_fine > 1.8 * kept_coarse and kept_fine > 5 * fine
     assert density.requires_grad

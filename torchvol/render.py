@@ -14,7 +14,8 @@ behind a point where a lower bound of the transmittance is below
 point (background plus emission), and the transmittance error at most
 ``stop_transmittance``. Rays that miss the box get no samples and T = 1.
 Samples are processed in chunks of at most ``max_samples`` field lookups, so
-batches larger than memory allows at once work. A batch of rays in no coherent
+batches larger than memory allows at once work, in the backward too (each chunk is
+recomputed there, ``RECOMPUTE_CHUNKS_IN_BACKWARD``). A batch of rays in no coherent
 order (a random training batch) is marched in one, for the cache's sake, and its
 results are put back in the caller's order (``SORT_RAYS_MEAN_GAP``).
 """
@@ -448,10 +449,12 @@ def integrate_rays(
         if r0 >= n_rays:
             break
     # With several chunks and a backward to come, each chunk is marched again in the backward
-    # instead of keeping its samples' intermediates until then: memory stays that of one chunk
-    # (plus per-ray outputs) whatever the number of rays (benchmarks/bench_memory.py).
+    # instead of keeping its samples' intermediates until then: memory stays that of two chunks
+    # (plus per-ray outputs) whatever the number of rays (benchmarks/bench_memory.py). The last
+    # chunk is kept: its backward runs first, so recomputing it would save nothing.
     recompute = torch.is_grad_enabled() and len(chunks) > 1 and RECOMPUTE_CHUNKS_IN_BACKWARD
-    parts = [checkpoint(march, r0, r1, use_reentrant=False) if recompute else march(r0, r1) for r0, r1 in chunks]
+    parts = [checkpoint(march, r0, r1, use_reentrant=False) if recompute and i < len(chunks) - 1 else march(r0, r1)
+             for i, (r0, r1) in enumerate(chunks)]
     if order is not None:
         inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
         back = lambda values: torch.cat(values)[inverse]  # noqa: E731
@@ -552,7 +555,11 @@ def render(
         quadrature: ``"midpoint"`` (default), ``"trapezoid"`` or ``"left"``
             (see :mod:`torchvol.quadrature`).
         max_samples: at most this many field lookups per chunk of rays; lower it
-            to save memory. Default :data:`DEFAULT_MAX_SAMPLES`.
+            to save memory. It bounds the backward's memory too: a march of several
+            chunks marches each again in the backward (``RECOMPUTE_CHUNKS_IN_BACKWARD``)
+            instead of keeping every chunk's intermediates, so forward+backward memory is
+            two chunks' plus per-ray state at any number of rays. Default
+            :data:`DEFAULT_MAX_SAMPLES`.
         skip_empty: drop the intervals in coarse cells where the field is exactly 0
             (when at least ``SKIP_MIN_EMPTY_FRACTION`` = 10 % of the cells are empty;
             with fewer, skipping costs more than it saves and every step is marched; so it
