@@ -26,8 +26,18 @@ except ImportError:  # torch missing from the build environment
     )
 
 
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
 class OptionalBuildExtension(BuildExtension):
     """Builds ``torchvol._C`` when it can; warns and goes on without it when it cannot."""
+
+    def finalize_options(self):
+        super().finalize_options()
+        # Object files in one folder of the checkout: pip's editable installs otherwise compile in
+        # a fresh temporary folder each time, so a second `pip install -e` (the README's test
+        # command after its fit command) rebuilt every file; ninja now recompiles only what changed.
+        self.build_temp = os.path.join(HERE, "build", f"temp-{sys.implementation.cache_tag}")
 
     def run(self):
         try:
