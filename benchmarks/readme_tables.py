@@ -26,7 +26,10 @@ order_table = table_after(q, 'Observed convergence order')
 ray_order_table = table_after(q, 'Ray order (midpoint')
 sparse = table_after(t, '### sparse')
 dense = table_after(t, '### dense')
-goals = t[t.index('**Goals**'):].split('\n## ')[0].strip()
+m = open('benchmarks/results/memory.md').read()
+memory_commit = re.search(r"git ([0-9a-f]{7})", m).group(1)
+memory_table = table_after(m, 'Peak RSS')
+memory_pairs = m[m.index('Time of recomputing'):].split('\n')[0]
 summary = s[s.index('## Summary'):].split('\n## ')[0].replace('## Summary', '').strip()
 est = table_after(t, '## 3. Transmittance estimators')
 dense_build = re.findall(r"build: ([0-9.]+) \(", t)[1]
@@ -62,10 +65,21 @@ reorders incoherent batches and puts the results back, bitwise the same radiance
 
 {ray_order_table}
 
+**Memory: forward and forward+backward against image size** (`bench_memory.py`, git {memory_commit};
+the quadrature scene at step 2/256, early termination off; peak RSS over the built scene, a fresh
+process each). With more than one chunk of `max_samples` lookups, the backward marches each chunk
+again instead of keeping every chunk's intermediates (*recompute*, the default); *keep* is the
+old behaviour, run up to 512² only:
+
+{memory_table}
+
+{memory_pairs}
+
 **Empty-space skipping and early termination** (`bench_tracking.py`; 128³ grids, 256×256 rays,
 step 2/256; differences against the full march; *walk* is the interval placement alone):
 
-Sparse scene (2.3 % of coarse cells occupied):
+Sparse scene (2.3 % of coarse cells occupied; forward+backward restores every skipped node's
+gradient, which costs a scatter per skipped node, as a kept one's does):
 
 {sparse}
 

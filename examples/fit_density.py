@@ -12,7 +12,7 @@ Every sixth view is held out of training; at the end the fitted grid renders
 those views and the script reports their mean PSNR next to that of the grid it
 started from.
 
-Run it from the repository root (16-52 s on one core of this project's CPU machine, by its load)::
+Run it from the repository root (16-56 s on one core of this project's CPU machine, by its load)::
 
     python examples/fit_density.py
     python examples/fit_density.py --steps 3000 --grid 64 --out /tmp/fit   # longer, finer
