@@ -473,11 +473,26 @@ def test_backward_keeps_per_ray_state_only(monkeypatch):
 
     def saved(step, recompute):
         monkeypatch.setattr(render_module, "RECOMPUTE_CHUNKS_IN_BACKWARD", recompute)
-        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=1000, background=1.0))[1]
+        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=400, background=1.0))[1]
 
-    # (Recomputing keeps the last chunk, whose backward runs first: at most max_samples samples.)
+    # (Recomputing keeps the first and the last chunk: at most 2 max_samples samples.)
     coarse, fine = saved(0.02, True), saved(0.01, True)
     assert fine < 1.1 * coarse
     kept_coarse, kept_fine = saved(0.02, False), saved(0.01, False)
     assert kept_fine > 1.8 * kept_coarse and kept_fine > 5 * fine
     assert density.requires_grad
+
+
+def test_no_recompute_without_a_graph(monkeypatch):
+    # Grad mode on but nothing requiring grad: no graph, so no chunk is checkpointed (the first
+    # checkpoint in a process costs seconds of imports, and its hooks cost every chunk).
+    render_module = sys.modules["torchvol.render"]
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("checkpoint used without a graph")
+
+    monkeypatch.setattr(render_module, "checkpoint", refuse)
+    grid = smooth_grid(torch.float32, n=16, emission=True)
+    rays, _ = ray_batch(400, seed=6, dtype=torch.float32, spread=2.0)
+    out = tv.render(grid, rays, 0.02, max_samples=1000, background=1.0)
+    assert out.radiance.grad_fn is None

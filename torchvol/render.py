@@ -449,12 +449,15 @@ def integrate_rays(
         if r0 >= n_rays:
             break
     # With several chunks and a backward to come, each chunk is marched again in the backward
-    # instead of keeping its samples' intermediates until then: memory stays that of two chunks
-    # (plus per-ray outputs) whatever the number of rays (benchmarks/bench_memory.py). The last
-    # chunk is kept: its backward runs first, so recomputing it would save nothing.
-    recompute = torch.is_grad_enabled() and len(chunks) > 1 and RECOMPUTE_CHUNKS_IN_BACKWARD
-    parts = [checkpoint(march, r0, r1, use_reentrant=False) if recompute and i < len(chunks) - 1 else march(r0, r1)
-             for i, (r0, r1) in enumerate(chunks)]
+    # instead of keeping its samples' intermediates until then: memory stays that of a few chunks
+    # (plus per-ray outputs) whatever the number of rays (benchmarks/bench_memory.py). The first
+    # chunk is marched plainly and tells whether there is a graph at all (nothing may require
+    # grad); the last is kept too: its backward runs first, so recomputing it would save nothing.
+    parts = []
+    for i, (r0, r1) in enumerate(chunks):
+        recompute = (RECOMPUTE_CHUNKS_IN_BACKWARD and 0 < i < len(chunks) - 1 and torch.is_grad_enabled()
+                     and parts[0][1].requires_grad)
+        parts.append(checkpoint(march, r0, r1, use_reentrant=False) if recompute else march(r0, r1))
     if order is not None:
         inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
         back = lambda values: torch.cat(values)[inverse]  # noqa: E731
@@ -557,8 +560,9 @@ def render(
         max_samples: at most this many field lookups per chunk of rays; lower it
             to save memory. It bounds the backward's memory too: a march of several
             chunks marches each again in the backward (``RECOMPUTE_CHUNKS_IN_BACKWARD``)
-            instead of keeping every chunk's intermediates, so forward+backward memory is
-            two chunks' plus per-ray state at any number of rays. Default
+            instead of keeping every chunk's intermediates (all but the first and the last),
+            so forward+backward memory is three chunks' plus per-ray state at any number of
+            rays. Default
             :data:`DEFAULT_MAX_SAMPLES`.
         skip_empty: drop the intervals in coarse cells where the field is exactly 0
             (when at least ``SKIP_MIN_EMPTY_FRACTION`` = 10 % of the cells are empty;
