@@ -348,3 +348,19 @@ def test_bad_scattering_arguments_raise(kwargs, error, message):
     grid = tv.DenseGrid(torch.ones(2, 2, 2), BOX, albedo=torch.full((3,), 0.5))
     with pytest.raises(error, match=message):
         tv.render(grid, tv.Rays(torch.zeros(2, 3), torch.ones(2, 3)), 0.1, **kwargs)
+
+
+def test_albedo_of_zeros_being_fitted_gets_its_gradient():
+    """An albedo grid of exactly 0 that requires grad must still scatter in the render (value 0,
+    gradient not): raising it would brighten the pixel. Skipping single scattering because no
+    albedo is non-zero would zero that gradient, and a fit from albedo 0 would never move."""
+    density = torch.full((4, 4, 4), 1.0, dtype=torch.float64)
+    albedo = torch.zeros(1, 4, 4, 4, dtype=torch.float64, requires_grad=True)
+    grid = tv.DenseGrid(density, [[-1.0, -1, -1], [1, 1, 1]], albedo=albedo)
+    rays = tv.Rays(torch.tensor([[0.0, 0.0, -3.0]], dtype=torch.float64),
+                   torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64))
+    light = tv.DirectionalLight([1.0, 0.0, 0.0], 1.0)
+    out = tv.render(grid, rays, 0.1, lights=[light])
+    assert float(out.radiance.detach().abs().max()) == 0.0
+    out.radiance.sum().backward()
+    assert float(albedo.grad.sum()) > 0.0

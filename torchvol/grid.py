@@ -6,8 +6,8 @@ trilinear between centres; inside the box, positions past the outer centres take
 the border cell's value; outside the box every field is 0. This is
 ``F.grid_sample(..., align_corners=False, padding_mode="border")`` inside the box.
 """
+import json
 import os
-import tempfile
 from typing import Callable, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
@@ -22,6 +22,7 @@ from ._checks import (
     check_same_float_dtype,
     check_shape,
 )
+from ._io import atomic_open
 from .ops import trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
@@ -160,45 +161,54 @@ class DenseGrid(nn.Module):
             f"bounds={self.bounds.tolist()}, dtype={self.density.dtype}"
         )
 
-    def save(self, path: Union[str, "os.PathLike"]) -> None:
+    def save(self, path: Union[str, "os.PathLike"], metadata: Optional[dict] = None) -> None:
         """Write the grid to ``path`` as an ``.npz`` (numpy arrays; no pickled objects).
 
         Holds ``density`` `(D, H, W)`, ``bounds`` `(2, 3)`, ``emission`` `(C, D, H, W)` and
-        ``albedo`` where present, ``emission_mode`` and a format version. Written
-        atomically (a temporary file in the same folder, then renamed), so a reader never
-        sees half a file. ``torch.save(grid)`` does not round-trip under ``torch.load``'s
-        ``weights_only`` default; this does, with :meth:`load`.
+        ``albedo`` where present, ``emission_mode``, the torchvol version and a format
+        version, and ``metadata`` (anything JSON can hold, e.g. the physics a fit used;
+        read back by :meth:`load_metadata`). Written atomically (a temporary file in the
+        same folder, then renamed), so a reader never sees half a file. ``torch.save(grid)``
+        does not round-trip under ``torch.load``'s ``weights_only`` default; this does,
+        with :meth:`load`.
 
         Example:
             >>> import tempfile, os
             >>> grid = DenseGrid(torch.rand(4, 5, 6), [[-1.0, -1, -1], [1, 1, 1]], emission=torch.rand(3, 4, 5, 6))
             >>> path = os.path.join(tempfile.mkdtemp(), "grid.npz")
-            >>> grid.save(path)
+            >>> grid.save(path, metadata={"model": "emission"})
             >>> again = DenseGrid.load(path)
             >>> torch.equal(again.density, grid.density), torch.equal(again.emission, grid.emission)
             (True, True)
+            >>> DenseGrid.load_metadata(path)["model"]
+            'emission'
         """
+        from . import __version__
+
         arrays = {
             "format": np.array(_FORMAT_VERSION),
             "density": self.density.detach().cpu().numpy(),
             "bounds": self.bounds.detach().cpu().numpy(),
             "emission_mode": np.array(self.emission_mode),
+            "torchvol_version": np.array(__version__),
+            "metadata": np.array(json.dumps(metadata if metadata is not None else {})),
         }
         for name in ("emission", "albedo"):
             value = getattr(self, name)
             if value is not None:
                 arrays[name] = value.detach().cpu().numpy()
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        handle, temporary = tempfile.mkstemp(dir=folder, prefix=".grid-", suffix=".npz.tmp")
-        try:
-            with os.fdopen(handle, "wb") as file:
-                np.savez(file, **arrays)
-            os.replace(temporary, path)
-        except BaseException:
-            if os.path.exists(temporary):
-                os.remove(temporary)
-            raise
+        with atomic_open(path) as file:
+            np.savez(file, **arrays)
+
+    @staticmethod
+    def load_metadata(path: Union[str, "os.PathLike"]) -> dict:
+        """The ``metadata`` dict a :meth:`save` stored in ``path`` (``{}`` if none), with
+        ``"torchvol_version"`` added when the file records it."""
+        with np.load(os.fspath(path), allow_pickle=False) as data:
+            metadata = json.loads(str(data["metadata"])) if "metadata" in data.files else {}
+            if "torchvol_version" in data.files:
+                metadata["torchvol_version"] = str(data["torchvol_version"])
+        return metadata
 
     @classmethod
     def load(cls, path: Union[str, "os.PathLike"], device: Union[str, torch.device, None] = None,
@@ -288,8 +298,11 @@ class DenseGrid(nn.Module):
 
     @property
     def scatters(self) -> bool:
-        """Whether any albedo is non-zero (reads the data): only then do lights matter."""
-        return self.albedo is not None and bool((self.albedo.detach() != 0).any())
+        """Whether lights matter: an albedo that is non-zero somewhere (reads the data) or
+        requires grad (an albedo of zeros being fitted still gets its gradient)."""
+        if self.albedo is None:
+            return False
+        return self.albedo.requires_grad or bool((self.albedo.detach() != 0).any())
 
     def lookup(self, points: Tensor) -> Fields:
         """Fields at arbitrary points; 0 outside the box.
