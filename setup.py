@@ -56,6 +56,8 @@ class OptionalBuildExtension(BuildExtension):
 # build it silently runs serially (torch's thread count would not apply to our ops).
 OPENMP = ["-fopenmp"] if sys.platform.startswith("linux") and torch.backends.openmp.is_available() else []
 
+FIT = ["kornia", "imageio", "tqdm", "matplotlib"]
+
 build_extension = os.environ.get("TORCHVOL_BUILD_EXTENSION", "1") != "0"
 ext_modules = []
 if build_extension:
@@ -78,13 +80,16 @@ setup(
     python_requires=">=3.9",
     install_requires=["torch>=2.4", "numpy"],
     extras_require={
-        "examples": ["kornia", "imageio"],
-        "test": ["pytest", "kornia", "imageio"],
+        # `torchvol fit / render / demo-data`: image files, SSIM, the progress bar, curves.png.
+        "fit": FIT,
+        "examples": FIT,
+        "test": ["pytest"] + FIT,
         # Independent reference renderer for the single-scattering tests, pinned: the tests rely on
         # its scalar_rgb variant and its sampler's seeding (tests/mitsuba_reference.py).
         "mitsuba": ["mitsuba==3.9.1"],
-        "bench": ["kornia", "imageio", "matplotlib"],
+        "bench": FIT,
     },
+    entry_points={"console_scripts": ["torchvol = torchvol.cli:main"]},
     ext_modules=ext_modules,
     cmdclass={"build_ext": OptionalBuildExtension.with_options(use_ninja=True)},
     zip_safe=False,

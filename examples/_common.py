@@ -4,7 +4,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Dict, List, Tuple
+from typing import Callable, Dict, List
 
 import imageio.v2 as imageio
 import kornia
@@ -12,18 +12,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-import torchvol as tv
+from torchvol.demo import ring_cameras  # noqa: F401  (the examples' camera ring)
+from torchvol.fitting import total_variation_3d  # noqa: F401  (a 3-D TV prior)
 
 #: Frames in the turntable GIFs.
 TURNTABLE_FRAMES = 24
 #: Density the fitted grids start from: thin, so the first images are faint.
 INIT_DENSITY = 0.05
-
-
-def ring_cameras(n_views: int, resolution: int, phase: float = 0.0) -> Tuple[Tensor, Tensor]:
-    """Intrinsics `(V, 3, 3)` and camera-to-world `(V, 4, 4)` of cameras evenly spaced on a ring of
-    radius 3 at height 0.6, framing a sphere of radius 0.95 (see :func:`torchvol.orbit_cameras`)."""
-    return tv.orbit_cameras(n_views, resolution, radius=3.0, height=0.6, framed_radius=0.95, phase=phase)
 
 
 def initial_raw_density(size: int, device) -> nn.Parameter:
@@ -66,15 +61,6 @@ class ProgressBar:
     def close(self) -> None:
         sys.stderr.write("\n")
         sys.stderr.flush()
-
-
-def total_variation_3d(volume: Tensor) -> Tensor:
-    """Mean absolute difference between neighbouring cells along the three axes (kornia's TV is 2D only)."""
-    return (
-        (volume[1:] - volume[:-1]).abs().mean()
-        + (volume[:, 1:] - volume[:, :-1]).abs().mean()
-        + (volume[:, :, 1:] - volume[:, :, :-1]).abs().mean()
-    )
 
 
 def psnr_per_view(images: Tensor, targets: Tensor) -> List[float]:

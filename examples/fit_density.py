@@ -25,7 +25,6 @@ It writes to ``--out`` (default ``outputs/fit_density``):
 * ``turntable_compare.gif``: the same orbit, ground truth left, fitted right.
 """
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchvol as tv
+from torchvol.demo import procedural_density
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
 from _common import (  # noqa: E402
@@ -60,40 +60,7 @@ HOLDOUT_EVERY = 6
 
 
 # --------------------------------------------------------------------------- the scene
-
-
-def procedural_density(size: int) -> Tensor:
-    """A `(size, size, size)` density on the cells of ``BOUNDS``: three blobs and a tilted torus.
-
-    Everything is smooth and fades out well inside the box, so a coarser fitted
-    grid can represent it and nothing is cut off at the faces. Peaks are 3 to 8
-    per unit length, so transmittances through it span about 0.05 to 1.
-    """
-    centres = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2.0 - 1.0  # cell centres in [-1, 1]
-    z, y, x = torch.meshgrid(centres, centres, centres, indexing="ij")  # density[k, j, i]: x on the last axis
-    points = torch.stack([x, y, z], dim=-1)
-
-    density = torch.zeros(size, size, size)
-    blobs = (  # (centre, standard deviation, peak density)
-        ((0.30, 0.25, 0.15), 0.14, 5.0),
-        ((-0.35, -0.30, -0.15), 0.20, 3.5),
-        ((0.05, -0.40, 0.40), 0.09, 7.0),
-    )
-    for centre, sigma, peak in blobs:
-        r2 = (points - torch.tensor(centre)).square().sum(dim=-1)
-        density += peak * torch.exp(-0.5 * r2 / sigma**2)
-
-    # A torus of major radius 0.6 in the plane tilted 30 degrees about x: density
-    # falls off as a Gaussian of the distance to its core circle.
-    tilt = math.radians(30.0)
-    rotate_x = torch.tensor(
-        [[1.0, 0.0, 0.0], [0.0, math.cos(tilt), -math.sin(tilt)], [0.0, math.sin(tilt), math.cos(tilt)]]
-    )
-    local = points @ rotate_x  # world -> torus frame (row vectors, so this applies the inverse rotation)
-    in_plane = torch.linalg.vector_norm(local[..., :2], dim=-1)
-    ring_distance = torch.sqrt((in_plane - 0.6).square() + local[..., 2].square())
-    density += 3.0 * torch.exp(-0.5 * (ring_distance / 0.06).square())
-    return density
+# The procedural volume is the built-in demo's (torchvol.demo): three blobs and a tilted torus.
 
 
 @torch.no_grad()

@@ -1,0 +1,89 @@
+"""The ``torchvol`` command line: help, demo-data, render, bad data before any fitting."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import torchvol as tv
+from torchvol.cli import main
+
+pytest.importorskip("imageio")
+pytest.importorskip("tqdm")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_fit_help_explains_every_option(capsys):
+    """Every option of ``torchvol fit`` has a help text (argparse prints 'None' help as nothing)."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", "--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--out", "--resolution", "--steps", "--max-seconds", "--batch-rays", "--lr", "--tv-weight",
+                   "--seed", "--device", "--threads", "--resume", "--eval-every", "--checkpoint-every"):
+        assert option in text, option
+    parser_actions = __import__("torchvol.cli", fromlist=["build_parser"]).build_parser()._subparsers._group_actions[0]
+    for action in parser_actions.choices["fit"]._actions:
+        assert action.help, action.dest
+
+
+def test_python_m_torchvol_is_the_command():
+    """``python -m torchvol`` runs the same parser as the console script."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    result = subprocess.run([sys.executable, "-m", "torchvol", "--help"], capture_output=True, text=True, env=env)
+    assert result.returncode == 0 and "fit" in result.stdout and "demo-data" in result.stdout
+    script = shutil.which("torchvol", path=str(Path(sys.executable).parent))
+    if script is not None:  # installed with pip: the console script too
+        result = subprocess.run([script, "--help"], capture_output=True, text=True, env=env)
+        assert result.returncode == 0 and "demo-data" in result.stdout
+
+
+def test_demo_data_writes_a_dataset_the_loader_reads(tmp_path, capsys):
+    from torchvol.dataset import load_dataset
+
+    assert main(["demo-data", str(tmp_path), "--views", "6", "--image-size", "16", "--truth-resolution", "16"]) == 0
+    transforms = json.loads((tmp_path / "transforms_train.json").read_text())
+    assert transforms["torchvol"]["model"] == "absorption" and len(transforms["frames"]) == 5
+    dataset = load_dataset(tmp_path)
+    assert dataset.train.pixels.shape == (5, 16, 16, 3) and dataset.heldout_split == "test"
+
+
+def test_render_writes_a_png_per_view_and_a_turntable(tmp_path):
+    """``torchvol render`` uses the physics stored in grid.npz: an absorbing grid renders over its
+    coloured background (a pixel that misses the box is the background exactly)."""
+    from torchvol.dataset import physics_from_json
+    from torchvol.demo import procedural_density, write_demo_dataset
+
+    import imageio.v2 as imageio
+
+    write_demo_dataset(tmp_path / "data", views=12, image_size=16, truth_resolution=16)
+    physics = physics_from_json({"model": "absorption", "background": [1.0, 0.5, 0.25],
+                                 "bounds": [[-1, -1, -1], [1, 1, 1]]}, channels=3)
+    grid = tv.DenseGrid(procedural_density(16), physics.bounds)
+    grid.save(tmp_path / "grid.npz", metadata={"physics": physics.to_json()})
+    assert main(["render", str(tmp_path / "grid.npz"), "--cameras", str(tmp_path / "data" / "transforms_test.json"),
+                 "--out", str(tmp_path / "out"), "--threads", "1"]) == 0
+    view = imageio.imread(tmp_path / "out" / "view_000.png")
+    assert view.shape == (16, 16, 3)
+    assert tuple(view[0, 0]) == (255, 128, 64)  # a corner ray misses the box: the background
+    assert (tmp_path / "out" / "turntable.gif").stat().st_size > 0
+    assert (tmp_path / "out" / "view_001.png").exists()
+
+
+def test_bad_data_fails_before_fitting(tmp_path):
+    """A dataset error is reported as one line naming the file, with a non-zero exit, and nothing is written."""
+    (tmp_path / "data").mkdir()
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--quiet"])
+    assert "transforms_train.json" in str(exit_.value.code)
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_option_is_named(tmp_path):
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", "--steps", "0", "--out", str(tmp_path)])
+    assert "--steps must be an integer >= 1" in str(exit_.value.code)

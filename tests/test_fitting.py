@@ -1,0 +1,248 @@
+"""`torchvol fit`: fitting from an all-zero grid, the schedule, outputs, checkpoints, resume, processes."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torchvol as tv
+from torchvol.dataset import load_dataset
+from torchvol.demo import write_demo_dataset
+from torchvol.fitting import (
+    CHECKPOINT_NAME, FitConfig, Fitter, fit, grid_shape, level_resolutions, level_starts, load_checkpoint,
+    save_checkpoint,
+)
+
+pytest.importorskip("kornia")
+pytest.importorskip("imageio")
+pytest.importorskip("tqdm")
+pytest.importorskip("matplotlib")
+
+ROOT = Path(__file__).resolve().parents[1]
+#: A fit small enough for tests: 24² images of 8 views, 16³ at the end.
+TINY = ["--resolution", "16", "--start-resolution", "8", "--batch-rays", "512", "--threads", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    """The built-in demo at 24² pixels and 8 views (two of them test views)."""
+    folder = tmp_path_factory.mktemp("demo")
+    write_demo_dataset(folder, views=12, image_size=24, truth_resolution=32)
+    return folder
+
+
+def run_command(*args, check=True, **kwargs) -> subprocess.CompletedProcess:
+    """``python -m torchvol ARGS`` in a fresh process (the command a user types)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    result = subprocess.run([sys.executable, "-m", "torchvol", *map(str, args)], capture_output=True, text=True,
+                            env=env, **kwargs)
+    if check and result.returncode != 0:
+        raise AssertionError(f"torchvol {' '.join(map(str, args))} failed:\n{result.stdout}\n{result.stderr}")
+    return result
+
+
+def test_schedule_levels_and_shapes():
+    """Coarse to fine doubles up to the final size, the coarse levels share the first half of the
+    steps, and a non-cubic box gets cells as near to cubes as whole numbers allow."""
+    assert level_resolutions(16, 64) == [16, 32, 64]
+    assert level_resolutions(16, 16) == [16]
+    assert level_resolutions(32, 16) == [16]
+    assert level_starts(3, 1000) == [0, 250, 500]
+    assert level_starts(1, 1000) == [0]
+    assert grid_shape(torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), 24) == (24, 24, 24)
+    assert grid_shape(torch.tensor([[0.0, 0, 0], [3, 1.5, 1]]), 30) == (10, 15, 30)
+
+
+def test_config_rejects_bad_settings():
+    with pytest.raises(ValueError, match="steps must be an integer >= 1"):
+        FitConfig(steps=0).check()
+    with pytest.raises(ValueError, match="lr must be > 0"):
+        FitConfig(lr=-1.0).check()
+    with pytest.raises(ValueError, match="max_seconds must be > 0"):
+        FitConfig(max_seconds=0.0).check()
+
+
+def test_fit_from_all_zero_grid_writes_every_output(demo, tmp_path):
+    """From exactly zero density (every coarse cell empty: skipping acts everywhere) the fit must
+    move: the gradient through skipped stretches is the full march's. Checks every output."""
+    dataset = load_dataset(demo)
+    config = FitConfig(resolution=16, start_resolution=8, steps=80, batch_rays=1024, eval_every=40,
+                       checkpoint_every=40)
+    fitter = Fitter(dataset, config, torch.device("cpu"))
+    assert float(fitter.fields["density"].detach().abs().max()) == 0.0
+    initial = fitter.evaluate()["psnr"]
+    metrics = fit(dataset, config, tmp_path, progress=False)
+    final = metrics["final"]["psnr"]
+    assert final > initial + 8.0, (initial, final)
+    assert 0.0 < metrics["final"]["ssim"] <= 1.0
+    for name in ("grid.npz", "grid.vol", "metrics.json", "curves.png", "heldout.png", "turntable.gif", CHECKPOINT_NAME):
+        assert (tmp_path / name).stat().st_size > 0, name
+    grid = tv.DenseGrid.load(tmp_path / "grid.npz")
+    assert grid.density.shape == (16, 16, 16) and float(grid.density.min()) >= 0.0
+    metadata = tv.DenseGrid.load_metadata(tmp_path / "grid.npz")
+    assert metadata["physics"]["model"] == "absorption" and metadata["torchvol_version"] == tv.__version__
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert [e["step"] for e in written["evaluations"]] == [40, 80]
+    assert written["steps"] == 80 and not written["stopped_by_time"]
+    assert not list(tmp_path.glob(".*.tmp")), "a temporary file was left behind"
+
+
+def test_upsampling_carries_the_optimiser_state(demo):
+    """At a level change the fields and Adam's moments are resampled, not reset: a field that is
+    constant stays that constant, and the moments keep their step count."""
+    dataset = load_dataset(demo)
+    fitter = Fitter(dataset, FitConfig(resolution=16, start_resolution=8, steps=4, batch_rays=256), torch.device("cpu"))
+    fitter.train_step()
+    fitter.train_step()
+    assert fitter.fields["density"].shape == (8, 8, 8)
+    moments = fitter.optimizer.state[fitter.fields["density"]]["exp_avg_sq"].clone()
+    fitter.train_step()  # step 2 starts the second level (starts [0, 2])
+    density = fitter.fields["density"]
+    assert density.shape == (16, 16, 16)
+    state = fitter.optimizer.state[density]
+    assert int(state["step"]) == 3
+    assert torch.allclose(state["exp_avg_sq"].mean(), moments.mean() * 0.999, rtol=0.3)
+
+
+def test_max_seconds_stops_and_writes_outputs(demo, tmp_path):
+    dataset = load_dataset(demo)
+    config = FitConfig(resolution=16, start_resolution=8, steps=100000, batch_rays=256, max_seconds=1.0,
+                       eval_every=0, checkpoint_every=0)
+    metrics = fit(dataset, config, tmp_path, progress=False)
+    assert metrics["stopped_by_time"] and 0 < metrics["steps"] < 100000
+    assert 1.0 <= metrics["fitting_seconds"] < 5.0
+    assert tv.DenseGrid.load(tmp_path / "grid.npz").density.shape == (16, 16, 16)  # final size even if stopped early
+    assert (tmp_path / "turntable.gif").exists() and (tmp_path / "heldout.png").exists()
+
+
+@pytest.mark.parametrize("model", ["emission", "single_scattering"])
+def test_other_models_fit_from_zero(tmp_path, model):
+    """Emission (density + RGB emission from zero) and single scattering (density from zero, with a
+    fitted albedo) fit images rendered by torchvol from a known grid."""
+    from torchvol.dataset import physics_from_json, write_dataset
+    from torchvol.demo import procedural_density, ring_cameras
+
+    density = procedural_density(16)
+    physics_json = {"bounds": [[-1, -1, -1], [1, 1, 1]], "model": model}
+    if model == "emission":
+        emission = torch.stack([density * 0.2, density.flip(0) * 0.1, torch.full_like(density, 0.05)])
+        truth = tv.DenseGrid(density, physics_json["bounds"], emission=emission)
+    else:
+        physics_json.update(fit_albedo=True, lights=[{"type": "directional", "direction": [0.3, 0.2, -1],
+                                                      "irradiance": 2.0}], phase={"type": "henyey_greenstein", "g": 0.3})
+        truth = tv.DenseGrid(density, physics_json["bounds"], albedo=0.7)
+    physics = physics_from_json(physics_json, channels=3 if model == "emission" else 1)
+    K, poses = ring_cameras(8, 20)
+    rays = tv.rays_from_pinhole(K, poses, 20, 20)
+    images = tv.fitting.render_views(truth, physics, rays, 0.03).clamp(0, 1)
+    folder = tmp_path / "data"
+    write_dataset(folder, {"train": (K[1:], poses[1:], images[1:]), "test": (K[:1], poses[:1], images[:1])}, physics)
+    dataset = load_dataset(folder)
+    assert dataset.physics.model == model
+    config = FitConfig(resolution=16, start_resolution=8, steps=60, batch_rays=1024, eval_every=0,
+                       checkpoint_every=0)
+    fitter = Fitter(dataset, config, torch.device("cpu"))
+    initial = fitter.evaluate()["psnr"]
+    metrics = fit(dataset, config, tmp_path / "out", progress=False)
+    assert metrics["final"]["psnr"] > initial + 3.0, (initial, metrics["final"]["psnr"])
+    grid = tv.DenseGrid.load(tmp_path / "out" / "grid.npz")
+    if model == "emission":
+        assert grid.emission.shape == (3, 16, 16, 16) and float(grid.emission.max()) > 0
+    else:
+        assert grid.albedo.shape == (1, 16, 16, 16)
+        assert 0.0 <= float(grid.albedo.min()) and float(grid.albedo.max()) <= 1.0
+
+
+def grid_of(folder: Path) -> np.ndarray:
+    with np.load(folder / "grid.npz") as data:
+        return data["density"]
+
+
+def test_resume_after_sigkill_matches_an_uninterrupted_fit(demo, tmp_path):
+    """A fit killed with SIGKILL after a checkpoint and resumed with --resume ends with the same grid,
+    bitwise (one thread, CPU), as a fit that was never stopped: everything that decides a step
+    (fields, Adam state, the batch generator, the step, the schedule) is in the checkpoint."""
+    args = ["fit", demo, *TINY, "--steps", "60", "--checkpoint-every", "10", "--eval-every", "0"]
+    run_command(*args, "--out", tmp_path / "whole")
+
+    out = tmp_path / "killed"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    process = subprocess.Popen([sys.executable, "-m", "torchvol", *map(str, args), "--out", str(out)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    checkpoint, deadline = out / CHECKPOINT_NAME, time.time() + 120
+    while time.time() < deadline and process.poll() is None:
+        if checkpoint.exists() and load_checkpoint(checkpoint)["step"] >= 20:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None, "the fit ended before it could be killed: make it longer"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    killed_at = load_checkpoint(checkpoint)["step"]
+    assert 20 <= killed_at < 60 and not (out / "grid.npz").exists()
+
+    result = run_command(*args, "--out", out, "--resume")
+    assert "60 steps" in result.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["resumed_from_step"] == killed_at
+    assert np.array_equal(grid_of(out), grid_of(tmp_path / "whole"))
+
+
+def test_a_kill_during_a_checkpoint_write_leaves_a_readable_checkpoint(tmp_path):
+    """SIGKILL at random moments of a process that rewrites a 40 MB checkpoint in a loop: the
+    checkpoint file is always the last complete one (written to a temporary, then renamed). The
+    temporaries a kill leaves behind show that kills did land in the middle of writes."""
+    path = tmp_path / CHECKPOINT_NAME
+    save_checkpoint(path, {"step": -1, "fields": {"density": torch.full((1,), -1.0)}})
+    writer = (
+        "import sys, torch\n"
+        "from torchvol.fitting import save_checkpoint\n"
+        "step = 0\n"
+        "while True:\n"
+        "    save_checkpoint(sys.argv[1], {'step': step, 'fields': {'density': torch.full((10_000_000,), float(step))}})\n"
+        "    step += 1\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    generator = np.random.default_rng(0)
+    steps = []
+    for attempt in range(5):
+        process = subprocess.Popen([sys.executable, "-c", writer, str(path)], env=env)
+        time.sleep(2.0 + generator.uniform(0.0, 0.5))
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        state = load_checkpoint(path)
+        assert float(state["fields"]["density"][-1]) == state["step"]
+        assert state["fields"]["density"].numel() in (1, 10_000_000)
+        steps.append(state["step"])
+    assert max(steps) >= 0, "the writer never finished a checkpoint: the test proves nothing"
+    assert list(tmp_path.glob(f".{CHECKPOINT_NAME}.*.tmp")), "no kill landed during a write"
+
+
+def test_resume_refuses_a_checkpoint_of_other_settings(demo, tmp_path):
+    run_command("fit", demo, *TINY, "--steps", "4", "--eval-every", "0", "--out", tmp_path)
+    result = run_command("fit", demo, *TINY, "--steps", "4", "--lr", "0.01", "--resume", "--out", tmp_path,
+                         check=False)
+    assert result.returncode != 0 and "lr 0.2 (now 0.01)" in result.stderr
+
+
+def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path):
+    """torchrun with 2 gloo processes, each rendering half of every global batch, ends with the grid
+    of one process with the same global batch (the summed gradient is the same up to the order
+    of the sums), and only rank 0 writes."""
+    args = ["fit", demo, *TINY, "--steps", "20", "--eval-every", "0", "--checkpoint-every", "0"]
+    run_command(*args, "--out", tmp_path / "one")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "torchvol",
+         *map(str, args), "--out", str(tmp_path / "two")], capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 process(es)" in result.stdout
+    one, two = grid_of(tmp_path / "one"), grid_of(tmp_path / "two")
+    assert np.abs(one - two).max() <= 1e-4 * np.abs(one).max(), np.abs(one - two).max()
+    assert json.loads((tmp_path / "two" / "metrics.json").read_text())["processes"] == 2

@@ -1,0 +1,7 @@
+"""``python -m torchvol``: the ``torchvol`` command (:mod:`torchvol.cli`)."""
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

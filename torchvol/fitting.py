@@ -1,0 +1,545 @@
+"""Fitting a dense grid to multi-view images: what ``torchvol fit`` runs.
+
+The fitted fields are the physical ones — density σ_t ≥ 0, emission ≥ 0 and (with
+``fit_albedo``) albedo in [0, 1] — kept in their ranges by projection after each Adam
+step (values are clamped back into range), so a fit starts from an all-zero grid:
+with the exact-gradient skipping of :func:`torchvol.render`, a zero density still gets
+the derivative of every pixel behind it, and the projection never leaves a cell stuck
+(a raw-parameter clamp or ReLU would zero its gradient once it went negative).
+
+Schedule: coarse to fine. The grid starts at ``start_resolution`` cells along the box's
+longest side and doubles until ``resolution``; the first half of the steps is shared
+evenly by the coarse levels, the second half is the final level's. At each level change
+the fields and Adam's moments are upsampled trilinearly (cell-centred, the grid's own
+convention), so the optimiser's state carries over. The render step is ``cell_step``
+cells of the current level. The learning rate decays exponentially by ``lr_decay`` over
+the run. Loss: the mean squared pixel error of a batch of ``batch_rays`` rays drawn
+uniformly from all training views, plus ``tv_weight`` times a 3-D total variation of the
+fields and ``sparsity_weight`` times the mean density. Skipping structures are rebuilt
+from the current density at every render (:func:`torchvol.render`'s default), so they are
+never stale.
+
+Everything a fit needs to continue is in its checkpoint (:func:`save_checkpoint`):
+fields, Adam state, the batch generator's state, the step and the fitting time; a fit
+resumed from it takes the very same steps as one that was never stopped (bitwise on CPU
+with the same thread count).
+"""
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ._io import atomic_open
+from .dataset import Dataset, Physics, Views
+from .distributed import ProcessGroup
+from .grid import DenseGrid
+from .rays import Rays
+from .render import render
+
+__all__ = [
+    "FitConfig", "Fitter", "total_variation_3d", "level_resolutions", "grid_shape", "render_views",
+    "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
+]
+
+#: File name of the checkpoint in the output folder.
+CHECKPOINT_NAME = "checkpoint.pt"
+_CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class FitConfig:
+    """Settings of a fit (the options of ``torchvol fit``; defaults are the command's)."""
+
+    resolution: int = 64  #: final cells along the box's longest side
+    steps: int = 1500  #: optimiser steps in all
+    max_seconds: Optional[float] = None  #: stop after this much fitting time, then write every output
+    batch_rays: int = 4096  #: rays per step, over all processes
+    lr: float = 0.2  #: initial Adam learning rate, in units of the fields
+    lr_decay: float = 0.05  #: learning rate at the last step / ``lr``
+    tv_weight: float = 1e-4  #: weight of the 3-D total variation of the fields
+    sparsity_weight: float = 0.0  #: weight of the mean density
+    start_resolution: int = 16  #: cells along the longest side at the first level
+    cell_step: float = 0.5  #: render step in cells of the current level
+    init_density: float = 0.0  #: the constant density the fit starts from
+    eval_every: int = 500  #: held-out evaluation every this many steps (0: at the end only)
+    checkpoint_every: int = 250  #: checkpoint every this many steps (0: at the end only)
+    holdout_every: int = 8  #: without a test / val split, every n-th training view is held out
+    seed: int = 0
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming the first setting out of range."""
+        positive = ("resolution", "steps", "batch_rays", "start_resolution")
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("lr", "lr_decay", "cell_step"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("tv_weight", "sparsity_weight", "init_density", "eval_every", "checkpoint_every"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.holdout_every < 2:
+            raise ValueError(f"holdout_every must be >= 2, got {self.holdout_every!r}")
+        if self.max_seconds is not None and not self.max_seconds > 0:
+            raise ValueError(f"max_seconds must be > 0, got {self.max_seconds!r}")
+
+
+def total_variation_3d(volume: Tensor) -> Tensor:
+    """Mean absolute difference between neighbouring cells along the last three axes of
+    `(..., D, H, W)` (kornia's total variation is 2-D only).
+
+    Example:
+        >>> total_variation_3d(torch.arange(8.0).reshape(2, 2, 2))
+        tensor(7.)
+    """
+    return (
+        (volume[..., 1:, :, :] - volume[..., :-1, :, :]).abs().mean()
+        + (volume[..., :, 1:, :] - volume[..., :, :-1, :]).abs().mean()
+        + (volume[..., :, :, 1:] - volume[..., :, :, :-1]).abs().mean()
+    )
+
+
+def level_resolutions(start: int, final: int) -> List[int]:
+    """Cells along the longest side per level: ``start`` doubled until ``final``.
+
+    Example:
+        >>> level_resolutions(16, 100)
+        [16, 32, 64, 100]
+    """
+    levels = [min(start, final)]
+    while levels[-1] * 2 < final:
+        levels.append(levels[-1] * 2)
+    if levels[-1] != final:
+        levels.append(final)
+    return levels
+
+
+def level_starts(n_levels: int, steps: int) -> List[int]:
+    """The step at which each level begins: the coarse levels share the first half evenly."""
+    if n_levels == 1:
+        return [0]
+    return [round(0.5 * steps * level / (n_levels - 1)) for level in range(n_levels)]
+
+
+def grid_shape(bounds: Tensor, resolution: int) -> Tuple[int, int, int]:
+    """`(D, H, W)` with ``resolution`` cells along the longest side of ``bounds`` `(2, 3)` and
+    the other sides in proportion (cells as near to cubes as whole numbers allow).
+
+    Example:
+        >>> grid_shape(torch.tensor([[0.0, 0, 0], [2, 1, 0.5]]), 32)
+        (8, 16, 32)
+    """
+    extent = (bounds[1] - bounds[0]).tolist()
+    longest = max(extent)
+    nx, ny, nz = (max(1, round(resolution * e / longest)) for e in extent)
+    return nz, ny, nx
+
+
+def _upsample(volume: Tensor, shape: Sequence[int]) -> Tensor:
+    """`(D, H, W)` or `(C, D, H, W)` resampled trilinearly to ``shape`` (cell-centred)."""
+    batched = volume.dim() == 4
+    x = volume if batched else volume[None]
+    x = F.interpolate(x[None], size=tuple(shape), mode="trilinear", align_corners=False)[0]
+    return x if batched else x[0]
+
+
+@torch.no_grad()
+def render_views(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tensor:
+    """Images `(..., C)` of ``grid`` along ``rays`` `(...)` with the physics of a dataset, no graph."""
+    return _render(grid, physics, rays, step)
+
+
+def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tensor:
+    lights = physics.lights if physics.model == "single_scattering" else ()
+    return render(grid, rays, step, lights=lights, phase=physics.phase, background=physics.background,
+                  validate=False).radiance
+
+
+class Fitter:
+    """A fit in progress: its fields, optimiser, batch generator and log.
+
+    Args:
+        dataset: what to fit (:func:`torchvol.dataset.load_dataset`).
+        config: the settings.
+        device: where the fields live and the renders run.
+        group: the processes sharing the fit (:mod:`torchvol.distributed`).
+    """
+
+    def __init__(self, dataset: Dataset, config: FitConfig, device: torch.device,
+                 group: Optional[ProcessGroup] = None):
+        config.check()
+        self.config, self.device = config, device
+        self.group = group or ProcessGroup()
+        if config.batch_rays < self.group.world:
+            raise ValueError(f"batch_rays ({config.batch_rays}) must be at least the number of processes "
+                             f"({self.group.world})")
+        self.physics = physics = dataset.physics
+        self.bounds = physics.bounds.to(device)
+        self.background = physics.background.to(device)
+        self.channels = dataset.channels
+        self.train, self.heldout = _split(dataset, config.holdout_every)
+        self.train_rays = self.train.rays.reshape(-1).to(device)
+        self.train_pixels = self.train.pixels.reshape(-1, self.channels).to(device)
+        self.levels = level_resolutions(config.start_resolution, config.resolution)
+        self.starts = level_starts(len(self.levels), config.steps)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.step = 0
+        self.seconds = 0.0  # fitting time so far (evaluations and writes excluded)
+        self.history: List[Dict[str, float]] = []  # (step, seconds, loss) every few steps
+        self.evaluations: List[Dict[str, object]] = []
+        self.fields = self._initial_fields(grid_shape(self.bounds, self.levels[0]))
+        self.optimizer = torch.optim.Adam(list(self.fields.values()), lr=config.lr)
+
+    # ------------------------------------------------------------------ the fields
+
+    def _initial_fields(self, shape: Tuple[int, int, int]) -> Dict[str, Tensor]:
+        physics, device = self.physics, self.device
+        fields = {"density": torch.full(shape, float(self.config.init_density), device=device)}
+        if physics.model == "emission":
+            fields["emission"] = torch.zeros((self.channels, *shape), device=device)
+        if physics.model == "single_scattering" and physics.fit_albedo:
+            fields["albedo"] = torch.full((self.channels, *shape), 0.5, device=device)
+        return {name: value.requires_grad_() for name, value in fields.items()}
+
+    @property
+    def level(self) -> int:
+        """The level the next step runs at."""
+        return max(i for i, start in enumerate(self.starts) if start <= self.step)
+
+    @property
+    def step_size(self) -> float:
+        """Render step of the current fields: ``cell_step`` of their smallest cell."""
+        shape = self.fields["density"].shape  # (D, H, W)
+        cells = (self.bounds[1] - self.bounds[0]).cpu() / torch.tensor(shape[::-1], dtype=torch.float32)
+        return self.config.cell_step * float(cells.min())
+
+    def grid(self) -> DenseGrid:
+        """The fields as a grid (sharing their tensors: gradients reach them)."""
+        fields, physics = self.fields, self.physics
+        albedo = fields.get("albedo", physics.albedo.to(self.device) if physics.albedo is not None else None)
+        if physics.model != "single_scattering":
+            albedo = None
+        return DenseGrid(fields["density"], self.bounds, emission=fields.get("emission"), albedo=albedo,
+                         emission_mode=physics.emission_mode, validate=False)
+
+    def _resize(self, shape: Tuple[int, int, int]) -> None:
+        """Upsample the fields and Adam's moments to ``shape`` `(D, H, W)`."""
+        old_state = {name: self.optimizer.state.get(p, {}) for name, p in self.fields.items()}
+        with torch.no_grad():
+            self.fields = {name: _upsample(p.detach(), shape).requires_grad_() for name, p in self.fields.items()}
+        self.optimizer = torch.optim.Adam(list(self.fields.values()), lr=self.config.lr)
+        for name, p in self.fields.items():
+            state = old_state[name]
+            if state:
+                self.optimizer.state[p] = {
+                    "step": state["step"].clone(),
+                    "exp_avg": _upsample(state["exp_avg"], shape),
+                    "exp_avg_sq": _upsample(state["exp_avg_sq"], shape).clamp_min(0.0),
+                }
+        self._project()
+
+    @torch.no_grad()
+    def _project(self) -> None:
+        for name, p in self.fields.items():
+            if name == "albedo":
+                p.clamp_(0.0, 1.0)
+            else:
+                p.clamp_(min=0.0)
+
+    # ------------------------------------------------------------------ training
+
+    def train_step(self) -> float:
+        """One optimiser step; returns the batch's mean squared error (over all ranks)."""
+        config, group = self.config, self.group
+        shape = grid_shape(self.bounds, self.levels[self.level])
+        if tuple(self.fields["density"].shape) != shape:
+            self._resize(shape)
+        lr = config.lr * config.lr_decay ** (self.step / config.steps)
+        for param_group in self.optimizer.param_groups:
+            param_group["lr"] = lr
+        index = torch.randint(self.train_pixels.shape[0], (config.batch_rays,), generator=self.generator)
+        index = group.slice(index).to(self.device)
+        grid = self.grid()
+        predicted = _render(grid, self.physics, self.train_rays[index], self.step_size)
+        # Summed over this rank's rays, divided by the global count: the all-reduced gradient is
+        # that of the mean over the global batch.
+        squared_error = (predicted - self.train_pixels[index]).square().sum() / (config.batch_rays * self.channels)
+        loss = squared_error
+        if group.is_writer:  # the priors once, not once per rank
+            for name, value in self.fields.items():
+                if config.tv_weight > 0 and name != "albedo":
+                    loss = loss + config.tv_weight * total_variation_3d(value)
+            if config.sparsity_weight > 0:
+                loss = loss + config.sparsity_weight * self.fields["density"].mean()
+        self.optimizer.zero_grad(set_to_none=False)
+        loss.backward()
+        group.sum_gradients(self.fields.values())
+        self.optimizer.step()
+        self._project()
+        self.step += 1
+        return float(group.sum(squared_error.detach().reshape(1)))
+
+    # ------------------------------------------------------------------ evaluation
+
+    def final_grid(self) -> DenseGrid:
+        """The fitted grid at the final resolution (upsampled if the fit stopped at a coarser level)."""
+        shape = grid_shape(self.bounds, self.config.resolution)
+        with torch.no_grad():
+            fields = {name: p.detach() if tuple(p.shape[-3:]) == shape else _upsample(p.detach(), shape)
+                      for name, p in self.fields.items()}
+        physics = self.physics
+        albedo = fields.get("albedo", physics.albedo if physics.albedo is not None else None)
+        if physics.model != "single_scattering":
+            albedo = None
+        elif albedo is not None:
+            albedo = albedo.to(self.device)
+        return DenseGrid(fields["density"], self.bounds, emission=fields.get("emission"), albedo=albedo,
+                         emission_mode=physics.emission_mode)
+
+    @torch.no_grad()
+    def evaluate(self, grid: Optional[DenseGrid] = None) -> Dict[str, object]:
+        """PSNR and SSIM of the held-out views (PSNR only for held-out rays without images)."""
+        import kornia
+
+        grid = self.grid() if grid is None else grid
+        views = self.heldout
+        predicted = render_views(grid, self.physics, views.rays.to(self.device), self.step_size)
+        target = views.pixels.to(self.device)
+        peak = max(1.0, float(target.max()))
+        result: Dict[str, object] = {"step": self.step, "seconds": round(self.seconds, 3)}
+        if views.K is not None:  # (V, H, W, C) images
+            per_view = [float(kornia.metrics.psnr(p, t, peak)) for p, t in zip(predicted, target)]
+            to_bchw = lambda images: images.permute(0, 3, 1, 2) / peak  # noqa: E731
+            ssim = kornia.metrics.ssim(to_bchw(predicted), to_bchw(target), window_size=11).mean(dim=(1, 2, 3))
+            result.update(psnr=sum(per_view) / len(per_view), ssim=float(ssim.mean()), psnr_per_view=per_view)
+        else:
+            result.update(psnr=float(kornia.metrics.psnr(predicted, target, peak)), ssim=None)
+        return result
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state(self) -> dict:
+        """Everything :meth:`restore` needs, as tensors, numbers, strings, lists and dicts."""
+        return {
+            "format": _CHECKPOINT_FORMAT,
+            "config": asdict(self.config),
+            "step": self.step,
+            "seconds": self.seconds,
+            "fields": {name: p.detach().cpu() for name, p in self.fields.items()},
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "history": self.history,
+            "evaluations": self.evaluations,
+        }
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state` (of a fit with the same settings)."""
+        if state.get("format") != _CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {state.get('format')!r}; this torchvol reads {_CHECKPOINT_FORMAT}")
+        mine = asdict(self.config)
+        differ = [name for name in mine if name not in ("max_seconds", "eval_every", "checkpoint_every")
+                  and state["config"].get(name) != mine[name]]
+        if differ:
+            details = ", ".join(f"{name} {state['config'].get(name)!r} (now {mine[name]!r})" for name in differ)
+            raise ValueError(f"the checkpoint was written by a fit with other settings: {details}")
+        self.step, self.seconds = int(state["step"]), float(state["seconds"])
+        self.fields = {name: value.to(self.device).requires_grad_() for name, value in state["fields"].items()}
+        self.optimizer = torch.optim.Adam(list(self.fields.values()), lr=self.config.lr)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.history, self.evaluations = list(state["history"]), list(state["evaluations"])
+
+
+def save_checkpoint(path: "os.PathLike", state: dict) -> None:
+    """Write ``state`` (:meth:`Fitter.state`) atomically: a kill mid-write leaves the old checkpoint."""
+    with atomic_open(path) as file:
+        torch.save(state, file)
+
+
+def load_checkpoint(path: "os.PathLike") -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint` (``weights_only``: no code is unpickled)."""
+    return torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+
+
+def _split(dataset: Dataset, holdout_every: int) -> Tuple[Views, Views]:
+    """(training views, held-out views): the held-out split, else every n-th training view."""
+    if dataset.heldout is not None:
+        return dataset.train, dataset.heldout
+    train = dataset.train
+    count = train.pixels.shape[0]
+    if train.K is None:  # rays: every n-th ray
+        keep = torch.arange(count) % holdout_every != 0
+    else:
+        if count < 2:
+            raise ValueError(f"{dataset.source}: one training view and no test or val split: nothing to hold out")
+        keep = torch.arange(count) % holdout_every != 0
+    return _select(train, keep), _select(train, ~keep)
+
+
+def _select(views: Views, mask: Tensor) -> Views:
+    names = [name for name, kept in zip(views.names, mask.tolist()) if kept] if len(views.names) == len(mask) \
+        else list(views.names)
+    return Views(
+        rays=views.rays[mask], pixels=views.pixels[mask],
+        K=None if views.K is None else views.K[mask],
+        cam_to_world=None if views.cam_to_world is None else views.cam_to_world[mask],
+        names=names,
+    )
+
+
+@dataclass
+class Clock:
+    """Fitting time: counts only between :meth:`start` and :meth:`stop`."""
+
+    seconds: float = 0.0
+    _since: Optional[float] = field(default=None, repr=False)
+
+    def start(self) -> None:
+        self._since = time.perf_counter()
+
+    def stop(self) -> float:
+        if self._since is not None:
+            self.seconds += time.perf_counter() - self._since
+            self._since = None
+        return self.seconds
+
+
+def psnr_from_mse(mse: float, peak: float = 1.0) -> float:
+    """PSNR in dB of a mean squared error (inf for 0)."""
+    return math.inf if mse <= 0 else 10.0 * math.log10(peak * peak / mse)
+
+
+def fit(
+    dataset: Dataset,
+    config: FitConfig,
+    out: "os.PathLike",
+    device: "str | torch.device" = "cpu",
+    resume: bool = False,
+    group: Optional[ProcessGroup] = None,
+    progress: bool = True,
+) -> Dict[str, object]:
+    """Fit a grid to ``dataset`` and write every output to ``out`` (rank 0); returns the metrics.
+
+    Writes ``grid.npz`` (:meth:`DenseGrid.save`, with the physics and the settings),
+    ``grid.vol`` (Mitsuba 3 gridvolume: the density), ``metrics.json``, ``curves.png``,
+    ``heldout.png`` (held-out views with images), ``turntable.gif`` and ``checkpoint.pt``
+    (every ``checkpoint_every`` steps and at the end). With ``resume`` and a checkpoint in
+    ``out``, the fit continues from it (and must have the same settings, ``max_seconds``,
+    ``eval_every`` and ``checkpoint_every`` aside). The fit stops after ``config.steps``
+    steps or, with ``max_seconds``, once that much fitting time has passed; either way
+    all outputs are written as at a normal end.
+    """
+    from pathlib import Path
+
+    from tqdm.auto import tqdm
+
+    from . import __version__
+    from .distributed import process_group
+
+    device = torch.device(device)
+    group = group or process_group(device)
+    out = Path(out)
+    if group.is_writer:
+        out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    fitter = Fitter(dataset, config, device, group)
+    checkpoint = out / CHECKPOINT_NAME
+    resumed_from = None
+    if resume and checkpoint.exists():
+        fitter.restore(load_checkpoint(checkpoint))
+        resumed_from = fitter.step
+    bar = tqdm(total=config.steps, initial=fitter.step, disable=not (progress and group.is_writer),
+               desc="fit", unit="step", dynamic_ncols=True, mininterval=0.5)
+    evaluate_now = lambda: group.is_writer and fitter.heldout is not None  # noqa: E731
+    stopped_by_time = False
+    while fitter.step < config.steps:
+        started = time.perf_counter()
+        mse = fitter.train_step()
+        elapsed = time.perf_counter() - started
+        fitter.seconds += elapsed
+        step = fitter.step
+        if step % 10 == 0 or step == config.steps or step == 1:
+            fitter.history.append({"step": step, "seconds": round(fitter.seconds, 4), "loss": mse})
+        bar.update(1)
+        bar.set_postfix(loss=f"{mse:.3g}", psnr=f"{psnr_from_mse(mse):.2f}",
+                        rays_s=f"{config.batch_rays / max(elapsed, 1e-9):.3g}", res=fitter.levels[fitter.level])
+        if config.max_seconds is not None:
+            over = torch.tensor([float(group.is_writer and fitter.seconds >= config.max_seconds)])
+            stopped_by_time = bool(group.sum(over) > 0)  # rank 0's clock decides for all
+        last = stopped_by_time or step == config.steps
+        if config.eval_every and step % config.eval_every == 0 and not last and evaluate_now():
+            fitter.evaluations.append(fitter.evaluate())
+            bar.write(f"step {step}: held-out PSNR {fitter.evaluations[-1]['psnr']:.2f} dB")
+        if config.checkpoint_every and step % config.checkpoint_every == 0 and not last and group.is_writer:
+            save_checkpoint(checkpoint, fitter.state())
+        if stopped_by_time:
+            break
+    bar.close()
+    if not group.is_writer:
+        return {}
+
+    grid = fitter.final_grid()
+    final = fitter.evaluate(grid) if fitter.heldout is not None else {"step": fitter.step, "psnr": None}
+    if not fitter.evaluations or fitter.evaluations[-1]["step"] != fitter.step:
+        fitter.evaluations.append(final)
+    save_checkpoint(checkpoint, fitter.state())
+    physics = dataset.physics.to_json()
+    grid.save(out / "grid.npz", metadata={"physics": physics, "config": asdict(config), "steps": fitter.step,
+                                          "dataset": str(dataset.source)})
+    from .export import write_grid_vol
+
+    write_grid_vol(out / "grid.vol", grid)
+    written = _write_images(fitter, grid, out)
+    metrics = {
+        "torchvol_version": __version__,
+        "dataset": str(dataset.source),
+        "heldout_split": dataset.heldout_split,
+        "model": dataset.physics.model,
+        "channels": fitter.channels,
+        "grid_shape": list(grid.density.shape),
+        "steps": fitter.step,
+        "stopped_by_time": stopped_by_time,
+        "resumed_from_step": resumed_from,
+        "fitting_seconds": round(fitter.seconds, 3),
+        "processes": group.world,
+        "final": {key: value for key, value in final.items() if key != "psnr_per_view"},
+        "final_psnr_per_view": final.get("psnr_per_view"),
+        "evaluations": [{key: value for key, value in e.items() if key != "psnr_per_view"}
+                        for e in fitter.evaluations],
+        "history": fitter.history,
+        "config": asdict(config),
+        "outputs": sorted(["grid.npz", "grid.vol", "metrics.json", "curves.png", CHECKPOINT_NAME] + written),
+    }
+    from .outputs import write_curves, write_metrics
+
+    write_curves(out / "curves.png", fitter.history, fitter.evaluations)
+    write_metrics(out / "metrics.json", metrics)
+    return metrics
+
+
+def _write_images(fitter: Fitter, grid: DenseGrid, out) -> List[str]:
+    """heldout.png (held-out views with images) and turntable.gif; returns the names written."""
+    from .outputs import to_uint8, turntable_cameras, write_gif, write_heldout
+    from .rays import rays_from_pinhole
+
+    written = []
+    physics, step = fitter.physics, fitter.step_size
+    heldout = fitter.heldout
+    if heldout is not None and heldout.K is not None:
+        fitted = render_views(grid, physics, heldout.rays.to(fitter.device), step)
+        write_heldout(out / "heldout.png", heldout.pixels, fitted.cpu())
+        written.append("heldout.png")
+    train = fitter.train
+    size = tuple(train.pixels.shape[1:3]) if train.K is not None else None
+    K, poses, h, w = turntable_cameras(physics.bounds, train.cam_to_world, train.K, size)
+    rays = rays_from_pinhole(K.to(fitter.device), poses.to(fitter.device), h, w)
+    frames = render_views(grid, physics, rays, step).cpu()
+    write_gif(out / "turntable.gif", to_uint8(frames))
+    written.append("turntable.gif")
+    return written
