@@ -47,8 +47,8 @@ git {commit}; each script prints its table and writes it, with plots, to `benchm
 (where the scene, the reference and the timing protocol are spelled out). Times are medians of
 rounds over all configurations; speed-ups are ratios within one run (the dense tracking scene's
 also in back-to-back pairs, which this shared machine's noise calls for). Reproduce with
-`.venv/bin/python benchmarks/bench_quadrature.py` (or `bench_tracking.py`, `bench_scattering.py`;
-about two minutes each).
+`.venv/bin/python benchmarks/bench_quadrature.py` (or `bench_tracking.py`, `bench_scattering.py`,
+`bench_memory.py`; a few minutes each).
 
 **Quadrature: time against error** (`bench_quadrature.py`; 128³ heterogeneous density + 3-channel
 emission, 256×256 rays, float32, error against a float64 reference at step 2/4096; early
@@ -73,7 +73,9 @@ old behaviour, run up to 512² only:
 
 {memory_table}
 
-{memory_pairs}
+{memory_pairs} What still grows with the image is per-ray state (a few hundred bytes a ray),
+not samples. The first recomputing backward in a process also imports torch's compiler stack
+(about 3 s, once).
 
 **Empty-space skipping and early termination** (`bench_tracking.py`; 128³ grids, 256×256 rays,
 step 2/256; differences against the full march; *walk* is the interval placement alone):
@@ -82,6 +84,11 @@ Sparse scene (2.3 % of coarse cells occupied; forward+backward restores every sk
 gradient, which costs a scatter per skipped node, as a kept one's does):
 
 {sparse}
+
+Forward: several times faster than the full march. Forward + backward: about the full march's
+time, since the backward of a skipped node costs a scatter, as a kept one's does (the gradients
+are the full march's). Training-time skipping that is fast in the backward too is the
+`tv.OccupancyGrid` opt-in (its empty cells get no gradient).
 
 Dense scene (every cell occupied, no ray dark enough to stop):
 
