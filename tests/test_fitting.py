@@ -94,8 +94,9 @@ def test_fit_from_all_zero_grid_writes_every_output(demo, tmp_path):
 
 
 def test_upsampling_carries_the_optimiser_state(demo):
-    """At a level change the fields and Adam's moments are resampled, not reset: a field that is
-    constant stays that constant, and the moments keep their step count."""
+    """At a level change the fields and Adam's moments are resampled, not reset: the moments keep
+    their step count and are rescaled to the finer cells (a fine cell collects 1/8 of its coarse
+    cell's gradient: without the rescaling the coarse second moment throttles the fine level)."""
     dataset = load_dataset(demo)
     fitter = Fitter(dataset, FitConfig(resolution=16, start_resolution=8, steps=4, batch_rays=256), torch.device("cpu"))
     fitter.train_step()
@@ -107,7 +108,20 @@ def test_upsampling_carries_the_optimiser_state(demo):
     assert density.shape == (16, 16, 16)
     state = fitter.optimizer.state[density]
     assert int(state["step"]) == 3
-    assert torch.allclose(state["exp_avg_sq"].mean(), moments.mean() * 0.999, rtol=0.3)
+    assert torch.allclose(state["exp_avg_sq"].mean(), moments.mean() / 64, rtol=0.3)
+
+
+def test_softplus_parametrisation_fits_from_a_constant(demo, tmp_path):
+    """The softplus choice starts from density 0.05 (it cannot start at 0) and fits too."""
+    dataset = load_dataset(demo)
+    config = FitConfig(resolution=16, start_resolution=8, steps=60, batch_rays=1024, eval_every=0,
+                       checkpoint_every=0, parametrisation="softplus", lr=0.3, lr_decay=0.1)
+    fitter = Fitter(dataset, config, torch.device("cpu"))
+    assert torch.allclose(fitter.grid().density, torch.tensor(0.05))
+    initial = fitter.evaluate()["psnr"]
+    assert fit(dataset, config, tmp_path, progress=False)["final"]["psnr"] > initial + 8.0
+    with pytest.raises(ValueError, match="init_density must be > 0 with softplus"):
+        FitConfig(parametrisation="softplus", init_density=0.0).check()
 
 
 def test_max_seconds_stops_and_writes_outputs(demo, tmp_path):
@@ -145,8 +159,9 @@ def test_other_models_fit_from_zero(tmp_path, model):
     write_dataset(folder, {"train": (K[1:], poses[1:], images[1:]), "test": (K[:1], poses[:1], images[:1])}, physics)
     dataset = load_dataset(folder)
     assert dataset.physics.model == model
+    # These dim images (peak 0.07) want smaller steps than the demo's default lr of 1 per step.
     config = FitConfig(resolution=16, start_resolution=8, steps=60, batch_rays=1024, eval_every=0,
-                       checkpoint_every=0)
+                       checkpoint_every=0, lr=1.0 if model == "emission" else 0.3)
     fitter = Fitter(dataset, config, torch.device("cpu"))
     initial = fitter.evaluate()["psnr"]
     metrics = fit(dataset, config, tmp_path / "out", progress=False)
@@ -227,7 +242,7 @@ def test_resume_refuses_a_checkpoint_of_other_settings(demo, tmp_path):
     run_command("fit", demo, *TINY, "--steps", "4", "--eval-every", "0", "--out", tmp_path)
     result = run_command("fit", demo, *TINY, "--steps", "4", "--lr", "0.01", "--resume", "--out", tmp_path,
                          check=False)
-    assert result.returncode != 0 and "lr 0.2 (now 0.01)" in result.stderr
+    assert result.returncode != 0 and "lr 1.0 (now 0.01)" in result.stderr
 
 
 def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path):

@@ -51,10 +51,18 @@ def _fit_parser(commands) -> None:
     parser.add_argument("--lr", type=float, default=defaults.lr, help="initial Adam learning rate (units of the fields)")
     parser.add_argument("--lr-decay", type=float, default=defaults.lr_decay,
                         help="learning rate at the last step, as a fraction of --lr (exponential decay)")
+    parser.add_argument("--field-lr-scale", type=float, default=defaults.field_lr_scale,
+                        help="learning rate of emission and albedo, as a fraction of the density's")
     parser.add_argument("--tv-weight", type=float, default=defaults.tv_weight,
                         help="weight of the 3-D total-variation prior on density and emission")
     parser.add_argument("--sparsity-weight", type=float, default=defaults.sparsity_weight,
                         help="weight of the mean density (an L1 prior: empty space stays empty)")
+    parser.add_argument("--parametrisation", choices=["projected", "softplus"], default=defaults.parametrisation,
+                        help="softplus: density = softplus(raw), emission too, albedo = sigmoid(raw) (multiplicative "
+                             "steps near 0); projected: the fields themselves, clamped into range after each step "
+                             "(starts from an all-zero grid)")
+    parser.add_argument("--init-density", type=float, default=None,
+                        help="the constant density the fit starts from (default 0.05 with softplus, 0 projected)")
     parser.add_argument("--cell-step", type=float, default=defaults.cell_step,
                         help="render step, in cells of the current level")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the ray batches")
@@ -158,8 +166,11 @@ def _run_fit(args: argparse.Namespace) -> int:
             print(f"{dataset.source}: {dataset.physics.model} model, {dataset.channels} channel(s), "
                   f"{train.shape[0]} training {'views' if dataset.train.K is not None else 'rays'}, held out: "
                   f"{dataset.heldout_split}; {group.world} process(es)", flush=True)
-        metrics = fit(dataset, config, args.out, device=device, resume=args.resume, group=group,
-                      progress=not args.quiet)
+        try:
+            metrics = fit(dataset, config, args.out, device=device, resume=args.resume, group=group,
+                          progress=not args.quiet)
+        except ValueError as error:  # settings that do not fit the data or the checkpoint
+            raise SystemExit(f"torchvol fit: {error}")
     group.close()
     if metrics:
         final = metrics["final"]

@@ -1,23 +1,32 @@
 """Fitting a dense grid to multi-view images: what ``torchvol fit`` runs.
 
-The fitted fields are the physical ones — density σ_t ≥ 0, emission ≥ 0 and (with
-``fit_albedo``) albedo in [0, 1] — kept in their ranges by projection after each Adam
-step (values are clamped back into range), so a fit starts from an all-zero grid:
-with the exact-gradient skipping of :func:`torchvol.render`, a zero density still gets
-the derivative of every pixel behind it, and the projection never leaves a cell stuck
-(a raw-parameter clamp or ReLU would zero its gradient once it went negative).
+Parametrisation (``parametrisation``). ``"projected"``, the default: the fitted tensors are
+the physical fields — density σ_t ≥ 0, emission ≥ 0 and (with ``fit_albedo``) albedo in
+[0, 1] — kept in range by projection after each Adam step (clamped back into range), so
+a fit starts from an all-zero grid: with the exact-gradient skipping of
+:func:`torchvol.render`, a zero density still gets the derivative of every pixel behind
+it, and the projection never leaves a cell stuck (a clamp or ReLU of raw parameters
+zeroes its gradient once it went negative). Zero stays exactly zero where the data
+want nothing, so skipping keeps paying off during the fit. ``"softplus"``: density and
+emission are ``softplus(raw)``, albedo ``sigmoid(raw)``, from a small constant (density
+0.05): steps near 0 are multiplicative. On the built-in demo (1000 steps, one run) the
+projected fit reached 55.2 dB held-out, the softplus one 52.8 dB (at its best lr, 0.3).
 
 Schedule: coarse to fine. The grid starts at ``start_resolution`` cells along the box's
 longest side and doubles until ``resolution``; the first half of the steps is shared
 evenly by the coarse levels, the second half is the final level's. At each level change
 the fields and Adam's moments are upsampled trilinearly (cell-centred, the grid's own
-convention), so the optimiser's state carries over. The render step is ``cell_step``
-cells of the current level. The learning rate decays exponentially by ``lr_decay`` over
-the run. Loss: the mean squared pixel error of a batch of ``batch_rays`` rays drawn
-uniformly from all training views, plus ``tv_weight`` times a 3-D total variation of the
-fields and ``sparsity_weight`` times the mean density. Skipping structures are rebuilt
-from the current density at every render (:func:`torchvol.render`'s default), so they are
-never stale.
+convention), the moments rescaled to the finer cells (a fine cell collects about 1/r of
+its coarse cell's gradient, r = cells per coarse cell: the first moment is divided by r,
+the second by r²; carried over unscaled, the coarse second moment throttled the fine
+level's steps by ~1/r for the ~1/(1 − β₂) steps Adam remembers, and the final level
+learned nothing). The render step is ``cell_step`` cells of the current level. The
+learning rate decays exponentially by ``lr_decay`` over the run (emission and albedo
+steps are ``field_lr_scale`` of the density's). Loss: the mean squared pixel error of a
+batch of ``batch_rays`` rays drawn uniformly from all training views, plus ``tv_weight``
+times a 3-D total variation of the fields and ``sparsity_weight`` times the mean
+density. Skipping structures are rebuilt from the current density at every render
+(:func:`torchvol.render`'s default), so they are never stale.
 
 Everything a fit needs to continue is in its checkpoint (:func:`save_checkpoint`):
 fields, Adam state, the batch generator's state, the step and the fitting time; a fit
@@ -46,6 +55,11 @@ __all__ = [
     "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
 ]
 
+#: How the fitted fields are parametrised (see the module docstring).
+PARAMETRISATIONS = ("projected", "softplus")
+#: Emission and albedo the fit starts from.
+START_EMISSION, START_ALBEDO = 0.01, 0.5
+
 #: File name of the checkpoint in the output folder.
 CHECKPOINT_NAME = "checkpoint.pt"
 _CHECKPOINT_FORMAT = 1
@@ -56,16 +70,18 @@ class FitConfig:
     """Settings of a fit (the options of ``torchvol fit``; defaults are the command's)."""
 
     resolution: int = 64  #: final cells along the box's longest side
-    steps: int = 1500  #: optimiser steps in all
+    steps: int = 1000  #: optimiser steps in all
     max_seconds: Optional[float] = None  #: stop after this much fitting time, then write every output
     batch_rays: int = 4096  #: rays per step, over all processes
-    lr: float = 0.2  #: initial Adam learning rate, in units of the fields
-    lr_decay: float = 0.05  #: learning rate at the last step / ``lr``
+    lr: float = 1.0  #: initial Adam learning rate, in units of the fields
+    lr_decay: float = 0.01  #: learning rate at the last step / ``lr``
+    field_lr_scale: float = 0.1  #: learning rate of emission and albedo / that of density
     tv_weight: float = 1e-4  #: weight of the 3-D total variation of the fields
     sparsity_weight: float = 0.0  #: weight of the mean density
     start_resolution: int = 16  #: cells along the longest side at the first level
     cell_step: float = 0.5  #: render step in cells of the current level
-    init_density: float = 0.0  #: the constant density the fit starts from
+    parametrisation: str = "projected"  #: "projected" or "softplus" (see the module)
+    init_density: Optional[float] = None  #: the constant density the fit starts from (None: 0 projected, 0.05 softplus)
     eval_every: int = 500  #: held-out evaluation every this many steps (0: at the end only)
     checkpoint_every: int = 250  #: checkpoint every this many steps (0: at the end only)
     holdout_every: int = 8  #: without a test / val split, every n-th training view is held out
@@ -78,16 +94,30 @@ class FitConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("lr", "lr_decay", "cell_step"):
+        for name in ("lr", "lr_decay", "cell_step", "field_lr_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("tv_weight", "sparsity_weight", "init_density", "eval_every", "checkpoint_every"):
+        for name in ("tv_weight", "sparsity_weight", "eval_every", "checkpoint_every"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.holdout_every < 2:
             raise ValueError(f"holdout_every must be >= 2, got {self.holdout_every!r}")
         if self.max_seconds is not None and not self.max_seconds > 0:
             raise ValueError(f"max_seconds must be > 0, got {self.max_seconds!r}")
+        if self.parametrisation not in PARAMETRISATIONS:
+            raise ValueError(f"parametrisation must be one of {PARAMETRISATIONS}, got {self.parametrisation!r}")
+        if self.init_density is not None:
+            low_ok = self.init_density > 0 if self.parametrisation == "softplus" else self.init_density >= 0
+            if not low_ok:
+                raise ValueError(f"init_density must be {'> 0 with softplus' if self.parametrisation == 'softplus' else '>= 0'}"
+                                 f", got {self.init_density!r}")
+
+    @property
+    def start_density(self) -> float:
+        """The density the fit starts from (``init_density``, or the parametrisation's default)."""
+        if self.init_density is not None:
+            return float(self.init_density)
+        return 0.05 if self.parametrisation == "softplus" else 0.0
 
 
 def total_variation_3d(volume: Tensor) -> Tensor:
@@ -194,18 +224,53 @@ class Fitter:
         self.history: List[Dict[str, float]] = []  # (step, seconds, loss) every few steps
         self.evaluations: List[Dict[str, object]] = []
         self.fields = self._initial_fields(grid_shape(self.bounds, self.levels[0]))
-        self.optimizer = torch.optim.Adam(list(self.fields.values()), lr=config.lr)
+        self.optimizer = self._optimizer()
 
     # ------------------------------------------------------------------ the fields
 
     def _initial_fields(self, shape: Tuple[int, int, int]) -> Dict[str, Tensor]:
+        """The parameters (raw under softplus) of the starting fields."""
         physics, device = self.physics, self.device
-        fields = {"density": torch.full(shape, float(self.config.init_density), device=device)}
+        projected = self.config.parametrisation == "projected"
+        values = {"density": (shape, self.config.start_density)}
         if physics.model == "emission":
-            fields["emission"] = torch.zeros((self.channels, *shape), device=device)
+            values["emission"] = ((self.channels, *shape), 0.0 if projected else START_EMISSION)
         if physics.model == "single_scattering" and physics.fit_albedo:
-            fields["albedo"] = torch.full((self.channels, *shape), 0.5, device=device)
+            start = physics.albedo if physics.albedo is not None else START_ALBEDO
+            values["albedo"] = ((self.channels, *shape), start)
+        fields = {}
+        for name, (size, value) in values.items():
+            value = torch.as_tensor(value, dtype=torch.float32).reshape(-1, *([1] * 3)) if name == "albedo" \
+                else torch.tensor(float(value))
+            fields[name] = self._raw(name, value.to(device).expand(size).clone())
         return {name: value.requires_grad_() for name, value in fields.items()}
+
+    def _raw(self, name: str, value: Tensor) -> Tensor:
+        """The parameter of a physical field value (the inverse of :meth:`_physical`)."""
+        if self.config.parametrisation == "projected":
+            return value
+        if name == "albedo":
+            return torch.logit(value.clamp(1e-4, 1 - 1e-4))
+        value = value.clamp_min(1e-6)
+        return value + torch.log(-torch.expm1(-value))  # softplus⁻¹, stable for large values
+
+    def _physical(self, name: str, raw: Tensor) -> Tensor:
+        """The physical field of a parameter: softplus (sigmoid for albedo), or itself when projected."""
+        if self.config.parametrisation == "projected":
+            return raw
+        return torch.sigmoid(raw) if name == "albedo" else F.softplus(raw)
+
+    def physical_fields(self, fields: Optional[Dict[str, Tensor]] = None) -> Dict[str, Tensor]:
+        """The physical fields (density, emission, albedo) of the parameters (differentiable)."""
+        fields = self.fields if fields is None else fields
+        return {name: self._physical(name, raw) for name, raw in fields.items()}
+
+    def _optimizer(self) -> torch.optim.Adam:
+        """Adam with one parameter group per field; emission and albedo steps are scaled by
+        ``field_lr_scale`` (their values are smaller than a density's)."""
+        groups = [{"params": [p], "name": name, "scale": 1.0 if name == "density" else self.config.field_lr_scale}
+                  for name, p in self.fields.items()]
+        return torch.optim.Adam(groups, lr=self.config.lr)
 
     @property
     def level(self) -> int:
@@ -219,9 +284,9 @@ class Fitter:
         cells = (self.bounds[1] - self.bounds[0]).cpu() / torch.tensor(shape[::-1], dtype=torch.float32)
         return self.config.cell_step * float(cells.min())
 
-    def grid(self) -> DenseGrid:
-        """The fields as a grid (sharing their tensors: gradients reach them)."""
-        fields, physics = self.fields, self.physics
+    def grid(self, fields: Optional[Dict[str, Tensor]] = None) -> DenseGrid:
+        """The physical fields as a grid (differentiable: gradients reach the parameters)."""
+        fields, physics = self.physical_fields() if fields is None else fields, self.physics
         albedo = fields.get("albedo", physics.albedo.to(self.device) if physics.albedo is not None else None)
         if physics.model != "single_scattering":
             albedo = None
@@ -231,21 +296,27 @@ class Fitter:
     def _resize(self, shape: Tuple[int, int, int]) -> None:
         """Upsample the fields and Adam's moments to ``shape`` `(D, H, W)`."""
         old_state = {name: self.optimizer.state.get(p, {}) for name, p in self.fields.items()}
+        # A fine cell collects about 1/ratio of its coarse cell's gradient (ratio = cells per old
+        # cell): the moments are rescaled to that, else the second moment of the coarse level keeps
+        # the fine level's steps ~1/ratio too small for the ~1/(1 - beta2) steps it remembers.
+        ratio = math.prod(shape) / self.fields["density"].numel()
         with torch.no_grad():
             self.fields = {name: _upsample(p.detach(), shape).requires_grad_() for name, p in self.fields.items()}
-        self.optimizer = torch.optim.Adam(list(self.fields.values()), lr=self.config.lr)
+        self.optimizer = self._optimizer()
         for name, p in self.fields.items():
             state = old_state[name]
             if state:
                 self.optimizer.state[p] = {
                     "step": state["step"].clone(),
-                    "exp_avg": _upsample(state["exp_avg"], shape),
-                    "exp_avg_sq": _upsample(state["exp_avg_sq"], shape).clamp_min(0.0),
+                    "exp_avg": _upsample(state["exp_avg"], shape) / ratio,
+                    "exp_avg_sq": _upsample(state["exp_avg_sq"], shape).clamp_min(0.0) / ratio**2,
                 }
         self._project()
 
     @torch.no_grad()
     def _project(self) -> None:
+        if self.config.parametrisation != "projected":
+            return
         for name, p in self.fields.items():
             if name == "albedo":
                 p.clamp_(0.0, 1.0)
@@ -262,21 +333,22 @@ class Fitter:
             self._resize(shape)
         lr = config.lr * config.lr_decay ** (self.step / config.steps)
         for param_group in self.optimizer.param_groups:
-            param_group["lr"] = lr
+            param_group["lr"] = lr * param_group["scale"]
         index = torch.randint(self.train_pixels.shape[0], (config.batch_rays,), generator=self.generator)
         index = group.slice(index).to(self.device)
-        grid = self.grid()
+        physical = self.physical_fields()
+        grid = self.grid(physical)
         predicted = _render(grid, self.physics, self.train_rays[index], self.step_size)
         # Summed over this rank's rays, divided by the global count: the all-reduced gradient is
         # that of the mean over the global batch.
         squared_error = (predicted - self.train_pixels[index]).square().sum() / (config.batch_rays * self.channels)
         loss = squared_error
         if group.is_writer:  # the priors once, not once per rank
-            for name, value in self.fields.items():
+            for name, value in physical.items():
                 if config.tv_weight > 0 and name != "albedo":
                     loss = loss + config.tv_weight * total_variation_3d(value)
             if config.sparsity_weight > 0:
-                loss = loss + config.sparsity_weight * self.fields["density"].mean()
+                loss = loss + config.sparsity_weight * physical["density"].mean()
         self.optimizer.zero_grad(set_to_none=False)
         loss.backward()
         group.sum_gradients(self.fields.values())
@@ -291,16 +363,12 @@ class Fitter:
         """The fitted grid at the final resolution (upsampled if the fit stopped at a coarser level)."""
         shape = grid_shape(self.bounds, self.config.resolution)
         with torch.no_grad():
-            fields = {name: p.detach() if tuple(p.shape[-3:]) == shape else _upsample(p.detach(), shape)
-                      for name, p in self.fields.items()}
-        physics = self.physics
-        albedo = fields.get("albedo", physics.albedo if physics.albedo is not None else None)
-        if physics.model != "single_scattering":
-            albedo = None
-        elif albedo is not None:
-            albedo = albedo.to(self.device)
-        return DenseGrid(fields["density"], self.bounds, emission=fields.get("emission"), albedo=albedo,
-                         emission_mode=physics.emission_mode)
+            raw = {name: p.detach() if tuple(p.shape[-3:]) == shape else _upsample(p.detach(), shape)
+                   for name, p in self.fields.items()}
+            fields = self.physical_fields(raw)
+        grid = self.grid(fields)
+        return DenseGrid(grid.density, grid.bounds, emission=grid.emission, albedo=grid.albedo,
+                         emission_mode=grid.emission_mode)  # validated
 
     @torch.no_grad()
     def evaluate(self, grid: Optional[DenseGrid] = None) -> Dict[str, object]:
@@ -350,7 +418,7 @@ class Fitter:
             raise ValueError(f"the checkpoint was written by a fit with other settings: {details}")
         self.step, self.seconds = int(state["step"]), float(state["seconds"])
         self.fields = {name: value.to(self.device).requires_grad_() for name, value in state["fields"].items()}
-        self.optimizer = torch.optim.Adam(list(self.fields.values()), lr=self.config.lr)
+        self.optimizer = self._optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.history, self.evaluations = list(state["history"]), list(state["evaluations"])

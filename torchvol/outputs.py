@@ -58,7 +58,7 @@ def write_heldout(path: "os.PathLike", truth: Tensor, fitted: Tensor) -> None:
     """One PNG: the held-out images `(V, H, W, C)` in a row, the fit's below them (one peak for both)."""
     peak = max(1.0, float(truth.max()))
     strip = torch.cat([torch.cat(list(truth), dim=1), torch.cat(list(fitted), dim=1)], dim=0)
-    write_image(path, to_uint8(strip, peak))
+    write_image(path, to_uint8(strip, peak, min_size=2 * 192))  # each row about 192 pixels high
 
 
 def write_metrics(path: "os.PathLike", metrics: Dict[str, object]) -> None:
