@@ -30,6 +30,12 @@ m = open('benchmarks/results/memory.md').read()
 memory_commit = re.search(r"git ([0-9a-f]{7})", m).group(1)
 memory_table = table_after(m, 'Peak RSS')
 memory_pairs = m[m.index('Time of recomputing'):].split('\n')[0]
+f = open('benchmarks/results/fit.md').read()
+fit_commit = re.search(r"git ([0-9a-f]{7})", f).group(1)
+fit_table = table_after(f, '- plain loop (frozen)')
+fit_reach = f[f.index('torchvol fit reaches'):].split('\n')[0]
+a = open('benchmarks/results/allreduce.md').read()
+allreduce_table = table_after(a, '- 2 processes')
 summary = s[s.index('## Summary'):].split('\n## ')[0].replace('## Summary', '').strip()
 est = table_after(t, '## 3. Transmittance estimators')
 dense_build = re.findall(r"build: ([0-9.]+) \(", t)[1]
@@ -42,13 +48,29 @@ start = readme.index('## Benchmarks')
 end = readme.index('## Layout')
 new = f'''## Benchmarks
 
-Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), all at
-git {commit}; each script prints its table and writes it, with plots, to `benchmarks/results/`
+Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), the
+renderer's tables all at git {commit}; each script prints its table and writes it, with plots, to `benchmarks/results/`
 (where the scene, the reference and the timing protocol are spelled out). Times are medians of
 rounds over all configurations; speed-ups are ratios within one run (the dense tracking scene's
 also in back-to-back pairs, which this shared machine's noise calls for). Reproduce with
 `.venv/bin/python benchmarks/bench_quadrature.py` (or `bench_tracking.py`, `bench_scattering.py`,
-`bench_memory.py`; a few minutes each).
+`bench_memory.py`, `bench_fit.py`, `bench_allreduce.py`; a few minutes each).
+
+**Fitting the built-in demo** (`bench_fit.py`, git {fit_commit}, one thread: `torchvol fit`'s
+defaults from an all-zero grid against a frozen plain loop — a softplus grid at the final 64³,
+Adam at lr 0.3 decaying 10×, TV 1e-4, as `examples/fit_density.py` writes it — on the same data,
+batch of 4096 rays and 1000-step schedule; held-out PSNR on the 4 test views):
+
+{fit_table}
+
+{fit_reach}
+
+![Held-out PSNR against fitting time](benchmarks/results/fit.png)
+
+**Gradient all-reduce of a multi-process fit** (`bench_allreduce.py`: gloo, 2 processes on
+this machine, one flat float32 `all_reduce` per step):
+
+{allreduce_table}
 
 **Quadrature: time against error** (`bench_quadrature.py`; 128³ heterogeneous density + 3-channel
 emission, 256×256 rays, float32, error against a float64 reference at step 2/4096; early

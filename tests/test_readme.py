@@ -18,6 +18,6 @@ def test_usage_example_runs_and_trains():
 
 def test_ci_runs_the_readme_test_command():
     commands = re.search(r"```bash\n(.*?)```", README, re.S).group(1).strip().splitlines()
-    assert len(commands) == 2 and "fit_density.py" in commands[0] and "pytest" in commands[1]
+    assert len(commands) == 2 and "torchvol fit" in commands[0] and "pytest" in commands[1]
     ci = (ROOT / ".ci" / "run").read_text()
     assert commands[1] in ci.splitlines()
