@@ -87,6 +87,10 @@ def test_fit_from_all_zero_grid_writes_every_output(demo, tmp_path):
     assert grid.density.shape == (16, 16, 16) and float(grid.density.min()) >= 0.0
     metadata = tv.DenseGrid.load_metadata(tmp_path / "grid.npz")
     assert metadata["physics"]["model"] == "absorption" and metadata["torchvol_version"] == tv.__version__
+    from torchvol.export import read_mitsuba_vol
+
+    volume, box = read_mitsuba_vol(tmp_path / "grid.vol")  # what Mitsuba reads (tests/test_export.py)
+    assert np.array_equal(volume[0], grid.density.numpy()) and np.array_equal(box, grid.bounds.numpy())
     written = json.loads((tmp_path / "metrics.json").read_text())
     assert [e["step"] for e in written["evaluations"]] == [40, 80]
     assert written["steps"] == 80 and not written["stopped_by_time"]
@@ -135,18 +139,23 @@ def test_max_seconds_stops_and_writes_outputs(demo, tmp_path):
     assert (tmp_path / "turntable.gif").exists() and (tmp_path / "heldout.png").exists()
 
 
-@pytest.mark.parametrize("model", ["emission", "single_scattering"])
+@pytest.mark.parametrize("model", ["emission", "emission_color", "single_scattering"])
 def test_other_models_fit_from_zero(tmp_path, model):
-    """Emission (density + RGB emission from zero) and single scattering (density from zero, with a
-    fitted albedo) fit images rendered by torchvol from a known grid."""
+    """Emission (density + RGB emission from zero, both emission modes) and single scattering
+    (density from zero, with a fitted albedo) fit images rendered by torchvol from a known grid."""
+    emission_mode = "color" if model == "emission_color" else "source"
+    model = "emission" if model == "emission_color" else model
     from torchvol.dataset import physics_from_json, write_dataset
     from torchvol.demo import procedural_density, ring_cameras
 
     density = procedural_density(16)
     physics_json = {"bounds": [[-1, -1, -1], [1, 1, 1]], "model": model}
     if model == "emission":
+        physics_json["emission_mode"] = emission_mode
         emission = torch.stack([density * 0.2, density.flip(0) * 0.1, torch.full_like(density, 0.05)])
-        truth = tv.DenseGrid(density, physics_json["bounds"], emission=emission)
+        if emission_mode == "color":
+            emission = emission / emission.max()  # a colour in [0, 1]
+        truth = tv.DenseGrid(density, physics_json["bounds"], emission=emission, emission_mode=emission_mode)
     else:
         physics_json.update(fit_albedo=True, lights=[{"type": "directional", "direction": [0.3, 0.2, -1],
                                                       "irradiance": 2.0}], phase={"type": "henyey_greenstein", "g": 0.3})
@@ -169,6 +178,7 @@ def test_other_models_fit_from_zero(tmp_path, model):
     grid = tv.DenseGrid.load(tmp_path / "out" / "grid.npz")
     if model == "emission":
         assert grid.emission.shape == (3, 16, 16, 16) and float(grid.emission.max()) > 0
+        assert grid.emission_mode == emission_mode
     else:
         assert grid.albedo.shape == (1, 16, 16, 16)
         assert 0.0 <= float(grid.albedo.min()) and float(grid.albedo.max()) <= 1.0

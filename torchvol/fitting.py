@@ -57,8 +57,8 @@ __all__ = [
 
 #: How the fitted fields are parametrised (see the module docstring).
 PARAMETRISATIONS = ("projected", "softplus")
-#: Emission and albedo the fit starts from.
-START_EMISSION, START_ALBEDO = 0.01, 0.5
+#: Emission (softplus), colour (emission_mode "color") and albedo the fit starts from.
+START_EMISSION, START_COLOR, START_ALBEDO = 0.01, 0.5, 0.5
 
 #: File name of the checkpoint in the output folder.
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -234,7 +234,10 @@ class Fitter:
         projected = self.config.parametrisation == "projected"
         values = {"density": (shape, self.config.start_density)}
         if physics.model == "emission":
-            values["emission"] = ((self.channels, *shape), 0.0 if projected else START_EMISSION)
+            # A colour (emission_mode "color": source σ_t·c) starts grey: from σ = c = 0 neither
+            # would get a gradient (each one's derivative is proportional to the other).
+            start = START_COLOR if physics.emission_mode == "color" else 0.0 if projected else START_EMISSION
+            values["emission"] = ((self.channels, *shape), start)
         if physics.model == "single_scattering" and physics.fit_albedo:
             start = physics.albedo if physics.albedo is not None else START_ALBEDO
             values["albedo"] = ((self.channels, *shape), start)
