@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 import torchvol as tv
 from torchvol.cli import main
@@ -74,6 +75,29 @@ def test_render_writes_a_png_per_view_and_a_turntable(tmp_path):
     assert (tmp_path / "out" / "view_001.png").exists()
 
 
+@pytest.mark.parametrize("model", ["emission", "fitted_albedo"])
+def test_render_reads_the_channels_of_any_fitted_grid(tmp_path, model):
+    """``torchvol render`` of an emission grid (C from emission) and of a grid with a fitted albedo
+    field (C from the albedo's first axis, not its size)."""
+    from torchvol.dataset import physics_from_json
+    from torchvol.demo import procedural_density, write_demo_dataset
+
+    write_demo_dataset(tmp_path / "data", views=12, image_size=8, truth_resolution=8)
+    density = procedural_density(8)
+    if model == "emission":
+        physics = physics_from_json({"model": "emission", "bounds": [[-1, -1, -1], [1, 1, 1]]}, channels=3)
+        grid = tv.DenseGrid(density, physics.bounds, emission=density.expand(3, 8, 8, 8) * 0.1)
+    else:
+        physics = physics_from_json({"model": "single_scattering", "bounds": [[-1, -1, -1], [1, 1, 1]],
+                                     "fit_albedo": True, "lights": [{"type": "directional", "direction": [0, 0, -1]}]},
+                                    channels=3)
+        grid = tv.DenseGrid(density, physics.bounds, albedo=torch.full((3, 8, 8, 8), 0.5))
+    grid.save(tmp_path / "grid.npz", metadata={"physics": physics.to_json()})
+    assert main(["render", str(tmp_path / "grid.npz"), "--cameras", str(tmp_path / "data" / "transforms_test.json"),
+                 "--out", str(tmp_path / "out"), "--threads", "1"]) == 0
+    assert (tmp_path / "out" / "view_001.png").exists() and (tmp_path / "out" / "turntable.gif").exists()
+
+
 def test_bad_data_fails_before_fitting(tmp_path):
     """A dataset error is reported as one line naming the file, with a non-zero exit, and nothing is written."""
     (tmp_path / "data").mkdir()
@@ -81,6 +105,19 @@ def test_bad_data_fails_before_fitting(tmp_path):
         main(["fit", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--quiet"])
     assert "transforms_train.json" in str(exit_.value.code)
     assert not (tmp_path / "out").exists()
+
+
+def test_quiet_prints_no_progress(tmp_path, capsys):
+    from torchvol.demo import write_demo_dataset
+
+    write_demo_dataset(tmp_path / "data", views=12, image_size=8, truth_resolution=8)
+    assert main(["fit", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--quiet", "--steps", "4",
+                 "--eval-every", "2", "--resolution", "8", "--start-resolution", "8", "--batch-rays", "64"]) == 0
+    captured = capsys.readouterr()
+    assert "held-out PSNR" in captured.out and "step 2" not in captured.out + captured.err and "fit:" not in captured.err
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", str(tmp_path / "data"), "--out", str(tmp_path / "data" / "transforms_train.json")])
+    assert "is a file, not a folder" in str(exit_.value.code)
 
 
 def test_bad_option_is_named(tmp_path):

@@ -1,6 +1,7 @@
 """`torchvol fit`: fitting from an all-zero grid, the schedule, outputs, checkpoints, resume, processes."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -62,8 +63,12 @@ def test_schedule_levels_and_shapes():
 def test_config_rejects_bad_settings():
     with pytest.raises(ValueError, match="steps must be an integer >= 1"):
         FitConfig(steps=0).check()
-    with pytest.raises(ValueError, match="lr must be > 0"):
+    with pytest.raises(ValueError, match="lr must be finite and > 0"):
         FitConfig(lr=-1.0).check()
+    with pytest.raises(ValueError, match="lr must be finite and > 0"):
+        FitConfig(lr=float("inf")).check()
+    with pytest.raises(ValueError, match="tv_weight must be finite and >= 0"):
+        FitConfig(tv_weight=float("nan")).check()
     with pytest.raises(ValueError, match="max_seconds must be > 0"):
         FitConfig(max_seconds=0.0).check()
 
@@ -235,9 +240,11 @@ def test_a_kill_during_a_checkpoint_write_leaves_a_readable_checkpoint(tmp_path)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     generator = np.random.default_rng(0)
     steps = []
-    for attempt in range(5):
+    for attempt in range(12):  # until a kill landed mid-write after a completed write (a loaded machine is slow)
+        if steps and max(steps) >= 0 and list(tmp_path.glob(f".{CHECKPOINT_NAME}.*.tmp")) and attempt >= 4:
+            break
         process = subprocess.Popen([sys.executable, "-c", writer, str(path)], env=env)
-        time.sleep(2.0 + generator.uniform(0.0, 0.5))
+        time.sleep(2.0 + generator.uniform(0.0, 1.5))
         process.send_signal(signal.SIGKILL)
         process.wait()
         state = load_checkpoint(path)
@@ -253,6 +260,52 @@ def test_resume_refuses_a_checkpoint_of_other_settings(demo, tmp_path):
     result = run_command("fit", demo, *TINY, "--steps", "4", "--lr", "0.01", "--resume", "--out", tmp_path,
                          check=False)
     assert result.returncode != 0 and "lr 1.0 (now 0.01)" in result.stderr
+
+
+def test_resume_refuses_other_data_and_unreadable_checkpoints(demo, tmp_path):
+    """A checkpoint of a fit to other data (here: the same images over another background) is
+    refused, naming what differs; a file that is not a checkpoint is one line, not a traceback."""
+    run_command("fit", demo, *TINY, "--steps", "4", "--eval-every", "0", "--out", tmp_path)
+    transforms = json.loads((demo / "transforms_train.json").read_text())
+    other = tmp_path / "other"
+    shutil.copytree(demo, other)
+    transforms["torchvol"]["background"] = [0.5, 0.5, 0.5]
+    (other / "transforms_train.json").write_text(json.dumps(transforms))
+    result = run_command("fit", other, *TINY, "--steps", "4", "--resume", "--out", tmp_path, check=False)
+    assert result.returncode != 0 and "fit of other data" in result.stderr
+    (tmp_path / CHECKPOINT_NAME).write_bytes(b"not a checkpoint")
+    result = run_command("fit", demo, *TINY, "--steps", "4", "--resume", "--out", tmp_path, check=False)
+    assert result.returncode != 0 and "not a readable torchvol checkpoint" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_rays_dataset_with_five_channels_writes_every_output(tmp_path):
+    """An .npz of rays (no cameras) with C = 5: held-out rays are every 8th, the turntable frames
+    the box, and images of five channels are shown as grey; the settings are checked at the end."""
+    generator = torch.Generator().manual_seed(0)
+    origins = torch.randn(400, 3, generator=generator) * 0.2 + torch.tensor([0.0, 0.0, -3.0])
+    directions = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(400, 3, generator=generator), dim=1)
+    pixels = torch.rand(400, 5, generator=generator) * 0.5
+    np.savez(tmp_path / "rays.npz", origins=origins.numpy(), directions=directions.numpy(), pixels=pixels.numpy())
+    (tmp_path / "rays.json").write_text(json.dumps({"model": "emission", "bounds": [[-1, -1, -1], [1, 1, 1]]}))
+    dataset = load_dataset(tmp_path / "rays.npz")
+    config = FitConfig(resolution=8, start_resolution=8, steps=5, batch_rays=64, eval_every=0, checkpoint_every=0)
+    metrics = fit(dataset, config, tmp_path / "out", progress=False)
+    assert metrics["heldout_split"] == "none" and metrics["final"]["ssim"] is None
+    assert (tmp_path / "out" / "turntable.gif").stat().st_size > 0 and not (tmp_path / "out" / "heldout.png").exists()
+
+
+def test_a_non_finite_loss_stops_the_fit_with_a_message(demo, monkeypatch):
+    """A loss that is NaN (here a render patched to return NaN) stops the fit at that step with a
+    FloatingPointError saying what to change, instead of writing NaN grids and checkpoints."""
+    import torchvol.fitting as fitting
+
+    fitter = Fitter(load_dataset(demo), FitConfig(resolution=8, start_resolution=8, steps=3, batch_rays=64),
+                    torch.device("cpu"))
+    monkeypatch.setattr(fitting, "_render", lambda grid, physics, rays, step: torch.full(
+        (rays.shape[0], 3), float("nan")) + 0 * grid.density.sum())
+    with pytest.raises(FloatingPointError, match="the loss became nan at step 1: lower --lr"):
+        fitter.train_step()
 
 
 def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path):

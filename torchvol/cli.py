@@ -145,6 +145,8 @@ def _run_fit(args: argparse.Namespace) -> int:
         config.check()
     except ValueError as error:
         raise SystemExit(f"torchvol fit: --{str(error).replace('_', '-')}")
+    if args.out.exists() and not args.out.is_dir():
+        raise SystemExit(f"torchvol fit: --out {args.out} is a file, not a folder")
     device = torch.device(args.device)
     if device.type == "cuda" and "LOCAL_RANK" in os.environ:
         device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
@@ -169,7 +171,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         try:
             metrics = fit(dataset, config, args.out, device=device, resume=args.resume, group=group,
                           progress=not args.quiet)
-        except ValueError as error:  # settings that do not fit the data or the checkpoint
+        except (ValueError, FloatingPointError) as error:  # settings that do not fit the data or checkpoint
             raise SystemExit(f"torchvol fit: {error}")
     group.close()
     if metrics:
@@ -197,17 +199,19 @@ def _run_render(args: argparse.Namespace) -> int:
         metadata = DenseGrid.load_metadata(args.grid)
     except (OSError, ValueError, KeyError) as error:
         raise SystemExit(f"torchvol render: {args.grid}: {error}")
-    channels = grid.channels or (grid.albedo.reshape(-1).shape[0] if grid.albedo is not None else None)
     physics_json = metadata.get("physics")
-    if channels is None:
-        background = (physics_json or {}).get("background", 1.0)
+    background = (physics_json or {}).get("background", 1.0)
+    if grid.channels is not None:
+        channels = grid.channels
+    elif grid.albedo is not None and grid.albedo.dim() >= 1:
+        channels = grid.albedo.shape[0]  # (C,) or (C, D, H, W)
+    else:
         channels = len(background) if isinstance(background, list) else 1
     try:
         physics = physics_from_json(physics_json or {"model": "absorption"}, channels, where=str(args.grid))
         K, poses, height, width = load_cameras(args.cameras)
     except DatasetError as error:
         raise SystemExit(f"torchvol render: {error}")
-    physics.background = physics.background.to(device)
     step = args.step if args.step is not None else 0.5 * float(grid.cell_size.min())
     args.out.mkdir(parents=True, exist_ok=True)
     rays = rays_from_pinhole(K.to(device), poses.to(device), height, width)

@@ -91,6 +91,9 @@ def demo_splits(
     """
     if views < 2:
         raise ValueError(f"views must be at least 2 (one test view, one training view), got {views}")
+    for name, value in (("image_size", image_size), ("truth_resolution", truth_resolution)):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
     grid = DenseGrid(procedural_density(truth_resolution), DEMO_BOUNDS)
     K, cam_to_world = ring_cameras(views, image_size)
     rays = rays_from_pinhole(K, cam_to_world, image_size, image_size)

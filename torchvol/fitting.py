@@ -31,7 +31,7 @@ density. Skipping structures are rebuilt from the current density at every rende
 Everything a fit needs to continue is in its checkpoint (:func:`save_checkpoint`):
 fields, Adam state, the batch generator's state, the step and the fitting time; a fit
 resumed from it takes the very same steps as one that was never stopped (bitwise on CPU
-with the same thread count).
+with one thread, tested; with more threads sums may be reordered, to float rounding).
 """
 import math
 import os
@@ -95,11 +95,11 @@ class FitConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         for name in ("lr", "lr_decay", "cell_step", "field_lr_scale"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
         for name in ("tv_weight", "sparsity_weight", "eval_every", "checkpoint_every"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if self.holdout_every < 2:
             raise ValueError(f"holdout_every must be >= 2, got {self.holdout_every!r}")
         if self.max_seconds is not None and not self.max_seconds > 0:
@@ -186,8 +186,11 @@ def render_views(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> 
 
 
 def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tensor:
-    lights = physics.lights if physics.model == "single_scattering" else ()
-    return render(grid, rays, step, lights=lights, phase=physics.phase, background=physics.background,
+    device = rays.device
+    # Lights and phase are modules: .to moves them in place, once; the background is a copy (C,) per call.
+    lights = [light.to(device) for light in physics.lights] if physics.model == "single_scattering" else []
+    phase = physics.phase.to(device) if physics.phase is not None else None
+    return render(grid, rays, step, lights=lights, phase=phase, background=physics.background.to(device),
                   validate=False).radiance
 
 
@@ -214,8 +217,14 @@ class Fitter:
         self.background = physics.background.to(device)
         self.channels = dataset.channels
         self.train, self.heldout = _split(dataset, config.holdout_every)
+        if self.train.pixels.numel() == 0:
+            raise ValueError(f"{dataset.source}: no training rays are left after holding out every "
+                             f"{config.holdout_every}-th")
         self.train_rays = self.train.rays.reshape(-1).to(device)
         self.train_pixels = self.train.pixels.reshape(-1, self.channels).to(device)
+        #: What a checkpoint must have been fitted to: the rays, channels and physics.
+        self.data_signature = {"training_rays": int(self.train_pixels.shape[0]), "channels": self.channels,
+                               "physics": physics.to_json()}
         self.levels = level_resolutions(config.start_resolution, config.resolution)
         self.starts = level_starts(len(self.levels), config.steps)
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -358,7 +367,10 @@ class Fitter:
         self.optimizer.step()
         self._project()
         self.step += 1
-        return float(group.sum(squared_error.detach().reshape(1)))
+        mse = float(group.sum(squared_error.detach().reshape(1)))  # the same number on every rank
+        if not math.isfinite(mse):
+            raise FloatingPointError(f"the loss became {mse} at step {self.step}: lower --lr (now {config.lr})")
+        return mse
 
     # ------------------------------------------------------------------ evaluation
 
@@ -379,18 +391,27 @@ class Fitter:
         import kornia
 
         grid = self.grid() if grid is None else grid
+        step = self.config.cell_step * float(grid.cell_size.min())
         views = self.heldout
-        predicted = render_views(grid, self.physics, views.rays.to(self.device), self.step_size)
-        target = views.pixels.to(self.device)
-        peak = max(1.0, float(target.max()))
+        peak = max(1.0, float(views.pixels.max()))
         result: Dict[str, object] = {"step": self.step, "seconds": round(self.seconds, 3)}
-        if views.K is not None:  # (V, H, W, C) images
-            per_view = [float(kornia.metrics.psnr(p, t, peak)) for p, t in zip(predicted, target)]
-            to_bchw = lambda images: images.permute(0, 3, 1, 2) / peak  # noqa: E731
-            ssim = kornia.metrics.ssim(to_bchw(predicted), to_bchw(target), window_size=11).mean(dim=(1, 2, 3))
-            result.update(psnr=sum(per_view) / len(per_view), ssim=float(ssim.mean()), psnr_per_view=per_view)
-        else:
-            result.update(psnr=float(kornia.metrics.psnr(predicted, target, peak)), ssim=None)
+        if views.K is not None:  # (V, H, W, C) images, one view at a time (memory: one image)
+            per_view, ssim = [], []
+            for rays, target in zip(views.rays, views.pixels):
+                predicted = render_views(grid, self.physics, rays.to(self.device), step)
+                target = target.to(self.device)
+                per_view.append(float(kornia.metrics.psnr(predicted, target, peak)))
+                to_bchw = lambda image: image.permute(2, 0, 1)[None] / peak  # noqa: E731
+                ssim.append(float(kornia.metrics.ssim(to_bchw(predicted), to_bchw(target), window_size=11).mean()))
+            result.update(psnr=sum(per_view) / len(per_view), ssim=sum(ssim) / len(ssim), psnr_per_view=per_view)
+        else:  # rays: in chunks, the squared error summed
+            total, count = 0.0, 0
+            for start in range(0, views.pixels.shape[0], 1 << 16):
+                rays, target = views.rays[start:start + (1 << 16)], views.pixels[start:start + (1 << 16)]
+                predicted = render_views(grid, self.physics, rays.to(self.device), step)
+                total += float((predicted - target.to(self.device)).square().sum())
+                count += target.numel()
+            result.update(psnr=psnr_from_mse(total / max(count, 1), peak), ssim=None)
         return result
 
     # ------------------------------------------------------------------ checkpoints
@@ -407,6 +428,7 @@ class Fitter:
             "generator": self.generator.get_state(),
             "history": self.history,
             "evaluations": self.evaluations,
+            "data": self.data_signature,
         }
 
     def restore(self, state: dict) -> None:
@@ -419,6 +441,9 @@ class Fitter:
         if differ:
             details = ", ".join(f"{name} {state['config'].get(name)!r} (now {mine[name]!r})" for name in differ)
             raise ValueError(f"the checkpoint was written by a fit with other settings: {details}")
+        if state.get("data") != self.data_signature:
+            raise ValueError(f"the checkpoint was written by a fit of other data: {state.get('data')} "
+                             f"(now {self.data_signature})")
         self.step, self.seconds = int(state["step"]), float(state["seconds"])
         self.fields = {name: value.to(self.device).requires_grad_() for name, value in state["fields"].items()}
         self.optimizer = self._optimizer()
@@ -435,7 +460,11 @@ def save_checkpoint(path: "os.PathLike", state: dict) -> None:
 
 def load_checkpoint(path: "os.PathLike") -> dict:
     """Read a checkpoint written by :func:`save_checkpoint` (``weights_only``: no code is unpickled)."""
-    return torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    try:
+        return torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - a file that is not a checkpoint, whatever the reason
+        raise ValueError(f"{os.fspath(path)} is not a readable torchvol checkpoint ({type(error).__name__}: "
+                         f"{str(error).splitlines()[0] if str(error) else ''}); remove it to start afresh") from error
 
 
 def _split(dataset: Dataset, holdout_every: int) -> Tuple[Views, Views]:
@@ -525,11 +554,22 @@ def fit(
     if resume and checkpoint.exists():
         fitter.restore(load_checkpoint(checkpoint))
         resumed_from = fitter.step
+    if group.world > 1:  # every rank must continue from the same step (a file system they all see)
+        steps = group.sum(torch.tensor([float(fitter.step)], device=device))
+        if float(steps) != group.world * fitter.step:
+            raise ValueError(f"rank {group.rank} resumed at step {fitter.step}, the ranks together at "
+                             f"{float(steps) / group.world:g} on average: --out must be on a file system every "
+                             "process sees")
     bar = tqdm(total=config.steps, initial=fitter.step, disable=not (progress and group.is_writer),
                desc="fit", unit="step", dynamic_ncols=True, mininterval=0.5)
     evaluate_now = lambda: group.is_writer and fitter.heldout is not None  # noqa: E731
     stopped_by_time = False
     while fitter.step < config.steps:
+        if config.max_seconds is not None:  # before the step: a resumed fit that ran out of time takes none
+            over = torch.tensor([float(group.is_writer and fitter.seconds >= config.max_seconds)], device=device)
+            stopped_by_time = bool(group.sum(over) > 0)  # rank 0's clock decides for all
+            if stopped_by_time:
+                break
         started = time.perf_counter()
         mse = fitter.train_step()
         elapsed = time.perf_counter() - started
@@ -540,17 +580,13 @@ def fit(
         bar.update(1)
         bar.set_postfix(loss=f"{mse:.3g}", psnr=f"{psnr_from_mse(mse):.2f}",
                         rays_s=f"{config.batch_rays / max(elapsed, 1e-9):.3g}", res=fitter.levels[fitter.level])
-        if config.max_seconds is not None:
-            over = torch.tensor([float(group.is_writer and fitter.seconds >= config.max_seconds)])
-            stopped_by_time = bool(group.sum(over) > 0)  # rank 0's clock decides for all
-        last = stopped_by_time or step == config.steps
+        last = step == config.steps
         if config.eval_every and step % config.eval_every == 0 and not last and evaluate_now():
             fitter.evaluations.append(fitter.evaluate())
-            bar.write(f"step {step}: held-out PSNR {fitter.evaluations[-1]['psnr']:.2f} dB")
+            if progress:
+                bar.write(f"step {step}: held-out PSNR {fitter.evaluations[-1]['psnr']:.2f} dB")
         if config.checkpoint_every and step % config.checkpoint_every == 0 and not last and group.is_writer:
             save_checkpoint(checkpoint, fitter.state())
-        if stopped_by_time:
-            break
     bar.close()
     if not group.is_writer:
         return {}
@@ -596,21 +632,22 @@ def fit(
 
 def _write_images(fitter: Fitter, grid: DenseGrid, out) -> List[str]:
     """heldout.png (held-out views with images) and turntable.gif; returns the names written."""
-    from .outputs import to_uint8, turntable_cameras, write_gif, write_heldout
+    from .outputs import HELDOUT_MAX_VIEWS, to_uint8, turntable_cameras, write_gif, write_heldout
     from .rays import rays_from_pinhole
 
     written = []
-    physics, step = fitter.physics, fitter.step_size
+    physics, step = fitter.physics, fitter.config.cell_step * float(grid.cell_size.min())
     heldout = fitter.heldout
     if heldout is not None and heldout.K is not None:
-        fitted = render_views(grid, physics, heldout.rays.to(fitter.device), step)
-        write_heldout(out / "heldout.png", heldout.pixels, fitted.cpu())
+        shown = heldout.rays[:HELDOUT_MAX_VIEWS]
+        fitted = torch.stack([render_views(grid, physics, rays.to(fitter.device), step).cpu() for rays in shown])
+        write_heldout(out / "heldout.png", heldout.pixels[:HELDOUT_MAX_VIEWS], fitted)
         written.append("heldout.png")
     train = fitter.train
     size = tuple(train.pixels.shape[1:3]) if train.K is not None else None
     K, poses, h, w = turntable_cameras(physics.bounds, train.cam_to_world, train.K, size)
     rays = rays_from_pinhole(K.to(fitter.device), poses.to(fitter.device), h, w)
-    frames = render_views(grid, physics, rays, step).cpu()
+    frames = torch.stack([render_views(grid, physics, frame, step).cpu() for frame in rays])
     write_gif(out / "turntable.gif", to_uint8(frames))
     written.append("turntable.gif")
     return written

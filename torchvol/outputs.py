@@ -7,7 +7,7 @@ renderer's linear values, divided by the peak when it exceeds 1, written as 8-bi
 import json
 import math
 import os
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -23,18 +23,21 @@ __all__ = ["to_uint8", "write_image", "write_gif", "write_heldout", "write_metri
 #: Frames of a turntable GIF, and its frame rate.
 TURNTABLE_FRAMES = 24
 TURNTABLE_FPS = 12
+#: heldout.png shows at most this many views.
+HELDOUT_MAX_VIEWS = 8
 
 
 def to_uint8(images: Tensor, peak: Optional[float] = None, min_size: int = 192) -> np.ndarray:
-    """Linear images `(..., H, W, C)` (C = 1 or 3) to uint8 `(..., H', W', 3)`, values divided by
+    """Linear images `(..., H, W, C)` to uint8 `(..., H', W', 3)` (C other than 3: the channels'
+    mean as grey), values divided by
     ``peak`` (default: max(1, the images' max)) and clipped; images smaller than ``min_size``
     pixels are repeated (nearest) to about that size, so they are comfortable to look at."""
     images = images.detach().float().cpu()
     peak = peak if peak is not None else max(1.0, float(images.max()) if images.numel() else 1.0)
     scale = max(1, min_size // max(1, images.shape[-3]))
     images = images.repeat_interleave(scale, dim=-3).repeat_interleave(scale, dim=-2)
-    if images.shape[-1] == 1:
-        images = images.expand(*images.shape[:-1], 3)
+    if images.shape[-1] != 3:  # one channel, or a count no image format shows: their mean, as grey
+        images = images.mean(dim=-1, keepdim=True).expand(*images.shape[:-1], 3)
     return (images.div(peak).clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).numpy()
 
 
@@ -55,7 +58,9 @@ def write_gif(path: "os.PathLike", frames: np.ndarray, fps: int = TURNTABLE_FPS)
 
 
 def write_heldout(path: "os.PathLike", truth: Tensor, fitted: Tensor) -> None:
-    """One PNG: the held-out images `(V, H, W, C)` in a row, the fit's below them (one peak for both)."""
+    """One PNG: the held-out images `(V, H, W, C)` in a row (the first ``HELDOUT_MAX_VIEWS``), the
+    fit's below them (one peak for both)."""
+    truth, fitted = truth[:HELDOUT_MAX_VIEWS], fitted[:HELDOUT_MAX_VIEWS]
     peak = max(1.0, float(truth.max()))
     strip = torch.cat([torch.cat(list(truth), dim=1), torch.cat(list(fitted), dim=1)], dim=0)
     write_image(path, to_uint8(strip, peak, min_size=2 * 192))  # each row about 192 pixels high
@@ -79,12 +84,12 @@ def write_metrics(path: "os.PathLike", metrics: Dict[str, object]) -> None:
 
 def write_curves(path: "os.PathLike", history: List[Dict[str, float]], evaluations: List[Dict[str, object]]) -> None:
     """``curves.png``: training loss and held-out PSNR against fitting time (matplotlib, Agg)."""
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure  # not pyplot: a caller's backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, (loss_axis, psnr_axis) = plt.subplots(1, 2, figsize=(9, 3.4))
+    figure = Figure(figsize=(9, 3.4))
+    FigureCanvasAgg(figure)
+    loss_axis, psnr_axis = figure.subplots(1, 2)
     if history:
         loss_axis.semilogy([h["seconds"] for h in history], [max(h["loss"], 1e-12) for h in history])
     loss_axis.set(xlabel="fitting time (s)", ylabel="training MSE", title="loss")
@@ -97,7 +102,6 @@ def write_curves(path: "os.PathLike", history: List[Dict[str, float]], evaluatio
     figure.tight_layout()
     with atomic_open(path) as file:
         figure.savefig(file, format="png", dpi=100)
-    plt.close(figure)
 
 
 def turntable_cameras(
@@ -145,9 +149,3 @@ def _perpendicular(axis: Tensor) -> Tensor:
     if abs(float(axis @ trial)) > 0.9:
         trial = torch.tensor([0.0, 1.0, 0.0], dtype=axis.dtype)
     return F.normalize(torch.linalg.cross(axis, trial), dim=0)
-
-
-def batched(items: Sequence, size: int):
-    """Consecutive slices of ``items`` of at most ``size``."""
-    for start in range(0, len(items), size):
-        yield items[start:start + size]
