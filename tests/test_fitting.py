@@ -240,11 +240,14 @@ def test_a_kill_during_a_checkpoint_write_leaves_a_readable_checkpoint(tmp_path)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     generator = np.random.default_rng(0)
     steps = []
-    for attempt in range(12):  # until a kill landed mid-write after a completed write (a loaded machine is slow)
-        if steps and max(steps) >= 0 and list(tmp_path.glob(f".{CHECKPOINT_NAME}.*.tmp")) and attempt >= 4:
+    for attempt in range(12):  # at least 4 kills, and until one landed mid-write
+        if attempt >= 4 and list(tmp_path.glob(f".{CHECKPOINT_NAME}.*.tmp")):
             break
+        before, deadline = path.stat().st_mtime_ns, time.time() + 60
         process = subprocess.Popen([sys.executable, "-c", writer, str(path)], env=env)
-        time.sleep(2.0 + generator.uniform(0.0, 1.5))
+        while path.stat().st_mtime_ns == before and time.time() < deadline:  # until a write completed
+            time.sleep(0.01)
+        time.sleep(generator.uniform(0.0, 0.4))  # then a random moment of the following writes
         process.send_signal(signal.SIGKILL)
         process.wait()
         state = load_checkpoint(path)
