@@ -61,6 +61,7 @@ def rays(n=160, seed=1):
 
 
 def rel_err(a, b):
+    a, b = a.detach(), b.detach()
     return float(((a - b).abs() / b.abs().clamp_min(1e-300)).max())
 
 
