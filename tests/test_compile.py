@@ -7,7 +7,7 @@ graph and graph-break counts of every row of docs/compile.md's table are asserte
 cannot go stale silently.
 
 Tracing is slow (3-10 s per configuration on the project's 2-core machine): without the inductor
-test the file takes ~55 s; that test adds ~10 s with a warm inductor cache and ~30 s with a cold
+test the file takes ~46 s; that test adds ~9 s with a warm inductor cache and ~23 s with a cold
 one (it compiles C++ kernels). Deselect it with ``-k "not inductor"``.
 """
 from pathlib import Path
@@ -197,6 +197,7 @@ def test_compiled_training_loop_with_fresh_rays_is_bitwise_eager():
     got = train(torch.compile(step, backend=counter), counter)
     for name, a, b in zip(("losses", "density", "emission"), expected, got):
         assert torch.equal(a, b), f"{name}: max abs diff {(a - b).abs().max().item():.3e}"
+    assert counter.frame_count > graphs_of_first_step[0]  # the later batches did recompile
     if tv.has_extension():
         check_graph_count(graphs_of_first_step[0], scene, settings)
 
@@ -219,12 +220,14 @@ def test_graph_break_count_is_documented(scene, settings):
     )
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")  # inductor's import
 def test_compiled_step_matches_eager_with_inductor():
     """The default backend. Inductor generates C++ kernels for the glue between the torchvol ops
     (the loss, the background term, their backward) with its own evaluation order, vectorised
-    reductions and contractions, so float32 results differ from eager by a few ulps (measured:
-    <= 2e-7 relative). rtol 1e-5 is ~100 ulps: far above that rounding, far below any real
-    error (a wrong placement branch or a dropped gradient term is > 1e-3 relative)."""
+    reductions and contractions, so float32 results differ from eager by about an ulp (measured:
+    < 1e-7 of the largest value, loss and gradients). rtol 1e-5 (and atol 1e-5 of the largest
+    value, for entries near 0) is ~100 ulps: far above that rounding, far below any real error (a
+    wrong placement branch or a dropped gradient term is > 1e-3 relative)."""
     density, emission, origins, directions, lights, albedo, target = make_scene("dense")
     step = make_step(lights, albedo, target, SETTINGS["skip_empty=False, stop_transmittance=0"])
     expected = loss_and_grads(step, density, emission, origins, directions)
