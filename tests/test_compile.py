@@ -234,3 +234,18 @@ def test_compiled_step_matches_eager_with_inductor():
     got = loss_and_grads(torch.compile(step), density, emission, origins, directions)
     for name, a, b in zip(("loss", "density.grad", "emission.grad"), expected, got):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5 * a.abs().max().item(), msg=name)
+
+
+@pytest.mark.parametrize("settings", ["defaults", "skip_empty=False, stop_transmittance=0"])
+def test_dense_step_compiles_with_dynamic_output_shapes_captured(settings):
+    """With dynamo told to capture data-dependent output sizes (fewer graph breaks), the dense step
+    still compiles and stays bitwise eager. It failed while the fake kernel of occupied_intervals
+    asked for a dynamic size that none of its outputs used (PendingUnbackedSymbolNotFound)."""
+    density, emission, origins, directions, lights, albedo, target = make_scene("dense")
+    step = make_step(lights, albedo, target, SETTINGS[settings])
+    expected = loss_and_grads(step, density, emission, origins, directions)
+    torch._dynamo.reset()
+    with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=True, capture_scalar_outputs=True):
+        got = loss_and_grads(torch.compile(step, backend="aot_eager"), density, emission, origins, directions)
+    for name, a, b in zip(("loss", "density.grad", "emission.grad"), expected, got):
+        assert torch.equal(a, b), f"{name}: max abs diff {(a - b).abs().max().item():.3e}"

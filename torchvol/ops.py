@@ -637,7 +637,9 @@ if has_extension():
     def _occupied_intervals_fake(origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell,
                                  step, margin, stop_optical_depth, lookup_every=1, group_occupancy=None,
                                  ray_index=True, interval_index=True):
-        n_kept = torch.library.get_ctx().new_dynamic_size()
+        # A dynamic size only where an output has it: an unused one fails under
+        # capture_dynamic_output_shape_ops (PendingUnbackedSymbolNotFound).
+        n_kept = torch.library.get_ctx().new_dynamic_size() if (ray_index or interval_index) else 0
         rays = origins.new_empty(n_kept if ray_index else 0, dtype=torch.int64)
         intervals = origins.new_empty(n_kept if interval_index else 0, dtype=torch.int64)
         return rays, intervals, origins.new_empty(origins.shape[0] + 1, dtype=torch.int64)
