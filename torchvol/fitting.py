@@ -36,7 +36,7 @@ with one thread, tested; with more threads sums may be reordered, to float round
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -214,7 +214,7 @@ class Fitter:
                              f"({self.group.world})")
         self.physics = physics = dataset.physics
         self.bounds = physics.bounds.to(device)
-        self.background = physics.background.to(device)
+        self.extent = (physics.bounds[1] - physics.bounds[0]).tolist()  # (x, y, z), on the host: no sync per step
         self.channels = dataset.channels
         self.train, self.heldout = _split(dataset, config.holdout_every)
         if self.train.pixels.numel() == 0:
@@ -232,7 +232,8 @@ class Fitter:
         self.seconds = 0.0  # fitting time so far (evaluations and writes excluded)
         self.history: List[Dict[str, float]] = []  # (step, seconds, loss) every few steps
         self.evaluations: List[Dict[str, object]] = []
-        self.fields = self._initial_fields(grid_shape(self.bounds, self.levels[0]))
+        self.shapes = [grid_shape(physics.bounds, n) for n in self.levels]  # (D, H, W) per level, once
+        self.fields = self._initial_fields(self.shapes[0])
         self.optimizer = self._optimizer()
 
     # ------------------------------------------------------------------ the fields
@@ -293,8 +294,7 @@ class Fitter:
     def step_size(self) -> float:
         """Render step of the current fields: ``cell_step`` of their smallest cell."""
         shape = self.fields["density"].shape  # (D, H, W)
-        cells = (self.bounds[1] - self.bounds[0]).cpu() / torch.tensor(shape[::-1], dtype=torch.float32)
-        return self.config.cell_step * float(cells.min())
+        return self.config.cell_step * min(e / n for e, n in zip(self.extent, shape[::-1]))
 
     def grid(self, fields: Optional[Dict[str, Tensor]] = None) -> DenseGrid:
         """The physical fields as a grid (differentiable: gradients reach the parameters)."""
@@ -340,7 +340,7 @@ class Fitter:
     def train_step(self) -> float:
         """One optimiser step; returns the batch's mean squared error (over all ranks)."""
         config, group = self.config, self.group
-        shape = grid_shape(self.bounds, self.levels[self.level])
+        shape = self.shapes[self.level]
         if tuple(self.fields["density"].shape) != shape:
             self._resize(shape)
         lr = config.lr * config.lr_decay ** (self.step / config.steps)
@@ -376,7 +376,7 @@ class Fitter:
 
     def final_grid(self) -> DenseGrid:
         """The fitted grid at the final resolution (upsampled if the fit stopped at a coarser level)."""
-        shape = grid_shape(self.bounds, self.config.resolution)
+        shape = self.shapes[-1]  # the final level is --resolution
         with torch.no_grad():
             raw = {name: p.detach() if tuple(p.shape[-3:]) == shape else _upsample(p.detach(), shape)
                    for name, p in self.fields.items()}
@@ -472,13 +472,10 @@ def _split(dataset: Dataset, holdout_every: int) -> Tuple[Views, Views]:
     if dataset.heldout is not None:
         return dataset.train, dataset.heldout
     train = dataset.train
-    count = train.pixels.shape[0]
-    if train.K is None:  # rays: every n-th ray
-        keep = torch.arange(count) % holdout_every != 0
-    else:
-        if count < 2:
-            raise ValueError(f"{dataset.source}: one training view and no test or val split: nothing to hold out")
-        keep = torch.arange(count) % holdout_every != 0
+    count = train.pixels.shape[0]  # views, or rays of an .npz
+    if train.K is not None and count < 2:
+        raise ValueError(f"{dataset.source}: one training view and no test or val split: nothing to hold out")
+    keep = torch.arange(count) % holdout_every != 0
     return _select(train, keep), _select(train, ~keep)
 
 
@@ -491,23 +488,6 @@ def _select(views: Views, mask: Tensor) -> Views:
         cam_to_world=None if views.cam_to_world is None else views.cam_to_world[mask],
         names=names,
     )
-
-
-@dataclass
-class Clock:
-    """Fitting time: counts only between :meth:`start` and :meth:`stop`."""
-
-    seconds: float = 0.0
-    _since: Optional[float] = field(default=None, repr=False)
-
-    def start(self) -> None:
-        self._since = time.perf_counter()
-
-    def stop(self) -> float:
-        if self._since is not None:
-            self.seconds += time.perf_counter() - self._since
-            self._since = None
-        return self.seconds
 
 
 def psnr_from_mse(mse: float, peak: float = 1.0) -> float:
