@@ -134,11 +134,11 @@ def test_sampler_stacked_and_in_place_lookups_agree(dtype):
 
 
 def test_render_works_with_subclasses_overriding_sampler():
-    """A DenseGrid subclass with the older sampler(emission) signature still renders."""
+    """A DenseGrid subclass's own prepared lookups (the Medium protocol's sampler) are what render uses."""
 
     class Counting(tv.DenseGrid):
-        def sampler(self, emission=True):
-            inner = super().sampler(emission)
+        def sampler(self, emission=True, expected_points=None):
+            inner = super().sampler(emission, expected_points)
             self.calls = getattr(self, "calls", 0) + 1
             return inner
 

@@ -136,19 +136,16 @@ def test_measured_order_of_convergence_on_a_grid(quadrature, order):
 
 
 class AnalyticField:
-    """A smooth medium given as a function (the field protocol render accepts besides DenseGrid)."""
+    """A smooth medium given as a function (a tv.Medium that is no grid)."""
 
     bounds = torch.tensor(BOUNDS, dtype=torch.float64)
     channels = 1
     emission_mode = "source"
 
-    def sampler(self, emission=True):
-        def sample(points):
-            x, y, z = points.unbind(-1)
-            density = 2.0 + 1.5 * torch.sin(2 * x + 1) * torch.cos(1.5 * y) + 3 * torch.exp(-4 * (x * x + y * y + z * z))
-            return density, ((1.0 + 0.5 * torch.cos(3 * z + x))[:, None] if emission else None)
-
-        return sample
+    def sample(self, points, directions):
+        x, y, z = points.unbind(-1)
+        density = 2.0 + 1.5 * torch.sin(2 * x + 1) * torch.cos(1.5 * y) + 3 * torch.exp(-4 * (x * x + y * y + z * z))
+        return tv.Fields(density, (1.0 + 0.5 * torch.cos(3 * z + x))[:, None], None)
 
 
 @pytest.mark.parametrize("quadrature, order", [("midpoint", 2.0), ("trapezoid", 2.0), ("left", 1.0)])
@@ -191,9 +188,9 @@ def test_rays_in_any_order_give_the_same_answer(monkeypatch):
     # image order (bitwise: rays are independent), and so are the gradients.
     import sys
 
-    from torchvol.render import _coherent_order
+    from torchvol.march import coherent_order
 
-    monkeypatch.setattr(sys.modules["torchvol.render"], "SORT_RAYS_MIN_GRID_BYTES", 0)  # sort even this small grid
+    policy = tv.PlacementPolicy(sort_rays_min_grid_bytes=0)  # sort even this small grid
 
     K, poses = tv.orbit_cameras(n_views=2, resolution=24)
     image = tv.rays_from_pinhole(K.double(), poses.double(), 24, 24)
@@ -201,8 +198,8 @@ def test_rays_in_any_order_give_the_same_answer(monkeypatch):
     perm = torch.randperm(origins.shape[0], generator=torch.Generator().manual_seed(3))
     t_near, t_far = tv.ops.ray_box_intersect(origins, directions, torch.tensor(BOUNDS, dtype=torch.float64))
     length = (t_far - t_near).clamp_min(0)
-    assert _coherent_order(origins, directions, t_near, length, torch.tensor(BOUNDS)) is None  # kept as it is
-    order = _coherent_order(origins[perm], directions[perm], t_near[perm], length[perm], torch.tensor(BOUNDS))
+    assert coherent_order(origins, directions, t_near, length, torch.tensor(BOUNDS)) is None  # kept as it is
+    order = coherent_order(origins[perm], directions[perm], t_near[perm], length[perm], torch.tensor(BOUNDS))
     assert order is not None and torch.equal(torch.sort(order).values, torch.arange(len(perm)))
     density = smooth_grid(torch.float64, emission=True)
 
@@ -211,14 +208,15 @@ def test_rays_in_any_order_give_the_same_answer(monkeypatch):
     def run(o, d, w):
         o, d = o.clone().requires_grad_(), d.clone().requires_grad_()
         sigma, emission = density.density.clone().requires_grad_(), density.emission.clone().requires_grad_()
-        out = tv.render(tv.DenseGrid(sigma, BOUNDS, emission=emission), tv.Rays(o, d), 0.05, background=0.5)
+        out = tv.render(tv.DenseGrid(sigma, BOUNDS, emission=emission), tv.Rays(o, d), 0.05, background=0.5,
+                        policy=policy)
         ((out.radiance * w[:, None]).sum() + (out.depth * w).sum()).backward()
         return out, o.grad, d.grad, sigma.grad, emission.grad
 
-    render_module = sys.modules["torchvol.render"]
+    march_module = sys.modules["torchvol.march"]
     sorted_batches = []
-    monkeypatch.setattr(render_module, "_coherent_order",
-                        lambda *a: sorted_batches.append(_coherent_order(*a) is not None) or _coherent_order(*a))
+    monkeypatch.setattr(march_module, "coherent_order",
+                        lambda *a: sorted_batches.append(coherent_order(*a) is not None) or coherent_order(*a))
     straight = run(origins, directions, weights)
     mixed = run(origins[perm], directions[perm], weights[perm])
     assert sorted_batches == [False, True]  # the image as it is, the shuffled batch reordered
@@ -352,7 +350,7 @@ def test_transmittance_bad_estimator():
         (dict(background=torch.ones(5, 2)), ValueError, r"background must broadcast.*got \(5, 2\)"),
         (dict(background=torch.ones(2, dtype=torch.float64)), TypeError, "background has dtype torch.float64"),
         (dict(rays="rays"), TypeError, "rays must be a torchvol.Rays"),
-        (dict(grid=torch.ones(2, 2, 2)), TypeError, "grid must be a torchvol.DenseGrid"),
+        (dict(grid=torch.ones(2, 2, 2)), TypeError, "grid must be a torchvol medium"),
         (dict(rays=tv.Rays(torch.zeros(1, 3, dtype=torch.float64), torch.ones(1, 3, dtype=torch.float64))), TypeError, "rays.origins has dtype torch.float64"),
     ],
 )
@@ -441,9 +439,6 @@ def _saved_bytes(fn):
 def test_recomputed_chunks_give_the_same_gradients(monkeypatch, lights):
     # Many chunks (max_samples 500), skipping, early termination, shadows: the backward that
     # marches each chunk again equals the one that kept every chunk's intermediates.
-    render_module = sys.modules["torchvol.render"]
-
-    monkeypatch.setattr(render_module, "SMALL_MARCH_SAMPLES_PER_CELL", 0.0)
     density = torch.zeros(12, 12, 12, dtype=torch.float64)
     density[3:8, 2:9, 4:10] = torch.rand(5, 7, 6, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 3
     emission = (density[None] * 0.4).clone().requires_grad_()
@@ -453,8 +448,9 @@ def test_recomputed_chunks_give_the_same_gradients(monkeypatch, lights):
     light = [tv.DirectionalLight([0.2, -0.3, -1.0], 1.5)] if lights else []
 
     def grads(recompute):
-        monkeypatch.setattr(render_module, "RECOMPUTE_CHUNKS_IN_BACKWARD", recompute)
-        out = tv.render(grid, rays, 0.05, lights=light, background=0.4, max_samples=500, shadow="exact")
+        policy = tv.PlacementPolicy(small_march_samples_per_cell=0.0, recompute_chunks_in_backward=recompute)
+        out = tv.render(grid, rays, 0.05, lights=light, background=0.4, max_samples=500, shadow="exact",
+                        policy=policy)
         loss = out.radiance.sum() + out.transmittance.sum() + 0.1 * out.depth.sum()
         return (out.radiance.detach(),) + torch.autograd.grad(loss, (density, emission))
 
@@ -465,15 +461,13 @@ def test_recomputed_chunks_give_the_same_gradients(monkeypatch, lights):
 def test_backward_keeps_per_ray_state_only(monkeypatch):
     # What autograd keeps for the backward does not grow with the samples per ray once a march
     # has several chunks: halving the step doubles the samples (and chunks), not the saved bytes.
-    render_module = sys.modules["torchvol.render"]
-
     grid = smooth_grid(torch.float32, n=16, emission=True)
     density = grid.density.requires_grad_()
     rays, _ = ray_batch(400, seed=6, dtype=torch.float32, spread=2.0)
 
     def saved(step, recompute):
-        monkeypatch.setattr(render_module, "RECOMPUTE_CHUNKS_IN_BACKWARD", recompute)
-        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=400, background=1.0))[1]
+        policy = tv.PlacementPolicy(recompute_chunks_in_backward=recompute)
+        return _saved_bytes(lambda: tv.render(grid, rays, step, max_samples=400, background=1.0, policy=policy))[1]
 
     # (Recomputing keeps the first and the last chunk: at most 2 max_samples samples.)
     coarse, fine = saved(0.02, True), saved(0.01, True)
@@ -486,12 +480,10 @@ def test_backward_keeps_per_ray_state_only(monkeypatch):
 def test_no_recompute_without_a_graph(monkeypatch):
     # Grad mode on but nothing requiring grad: no graph, so no chunk is checkpointed (the first
     # checkpoint in a process costs seconds of imports, and its hooks cost every chunk).
-    render_module = sys.modules["torchvol.render"]
-
     def refuse(*args, **kwargs):
         raise AssertionError("checkpoint used without a graph")
 
-    monkeypatch.setattr(render_module, "checkpoint", refuse)
+    monkeypatch.setattr(sys.modules["torchvol.march"], "checkpoint", refuse)
     grid = smooth_grid(torch.float32, n=16, emission=True)
     rays, _ = ray_batch(400, seed=6, dtype=torch.float32, spread=2.0)
     out = tv.render(grid, rays, 0.02, max_samples=1000, background=1.0)

@@ -7,7 +7,6 @@ step), on grids with exactly-zero values, all-zero grids, every quadrature
 rule, both emission modes and with lights.
 """
 import math
-import sys
 
 import pytest
 import torch
@@ -18,10 +17,18 @@ BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 FULL_MARCH = dict(skip_empty=False, stop_transmittance=0.0)
 
 
-@pytest.fixture(autouse=True)
-def _never_the_small_march_shortcut(monkeypatch):
-    # Small test marches would otherwise march every step (no majorant grid): nothing skipped.
-    monkeypatch.setattr(sys.modules["torchvol.render"], "SMALL_MARCH_SAMPLES_PER_CELL", 0.0)
+#: Small test marches would otherwise march every step (no majorant grid): nothing skipped.
+ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0)
+
+
+def tracked_render(*args, **kwargs):
+    """``tv.render`` under ``ALWAYS_TRACK``."""
+    return tv.render(*args, policy=ALWAYS_TRACK, **kwargs)
+
+
+def tracked_transmittance(*args, **kwargs):
+    """``tv.transmittance`` under ``ALWAYS_TRACK``."""
+    return tv.transmittance(*args, policy=ALWAYS_TRACK, **kwargs)
 
 
 def blob_fields(n=16, zero=False, channels=2, seed=0, dense_color=False):
@@ -79,18 +86,18 @@ def test_zero_grid_fit_moves_from_zero():
     K, poses = tv.orbit_cameras(n_views=8, resolution=16)
     rays = tv.rays_from_pinhole(K, poses, 16, 16)
     with torch.no_grad():
-        target = tv.render(target_grid, rays, 0.05, background=1.0).radiance
+        target = tracked_render(target_grid, rays, 0.05, background=1.0).radiance
     density = torch.nn.Parameter(torch.zeros(n, n, n))
     optimizer = torch.optim.Adam([density], lr=0.2)
     losses = []
     for step in range(30):
-        out = tv.render(tv.DenseGrid(density, BOUNDS, validate=False), rays, 0.05, background=1.0)
+        out = tracked_render(tv.DenseGrid(density, BOUNDS, validate=False), rays, 0.05, background=1.0)
         loss = ((out.radiance - target) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
         if step == 0:
             assert float(density.grad.abs().max()) > 0
-            full = tv.render(tv.DenseGrid(density, BOUNDS, validate=False), rays, 0.05, background=1.0,
+            full = tracked_render(tv.DenseGrid(density, BOUNDS, validate=False), rays, 0.05, background=1.0,
                              **FULL_MARCH)
             reference = torch.autograd.grad(((full.radiance - target) ** 2).mean(), density)[0]
             torch.testing.assert_close(density.grad, reference, rtol=1e-5, atol=1e-9)
@@ -110,7 +117,7 @@ def test_gradients_equal_the_full_march(quadrature, mode, zero):
     rays = camera_rays()
 
     def render(**kw):
-        return tv.render(grid, rays, 0.05, background=[0.5, 0.2], quadrature=quadrature, **kw)
+        return tracked_render(grid, rays, 0.05, background=[0.5, 0.2], quadrature=quadrature, **kw)
 
     assert tv.MajorantGrid(grid).occupied_fraction < 0.5  # so that skipping acts
     ours = gradients([density, emission], render)
@@ -135,7 +142,7 @@ def test_gradients_with_lights_equal_the_full_march(shadow, mode):
 
     def render(**kw):
         lights = [tv.DirectionalLight([0.3, 0.2, -1.0], irradiance), tv.PointLight([0.2, 0.1, 2.5], intensity)]
-        return tv.render(grid, rays, 0.05, lights=lights, phase=tv.HenyeyGreenstein(g), background=0.3,
+        return tracked_render(grid, rays, 0.05, lights=lights, phase=tv.HenyeyGreenstein(g), background=0.3,
                          shadow=shadow, light_volume_spacing=0.1, **kw)
 
     with torch.no_grad():  # values: skipping and early termination (defaults) change none
@@ -151,8 +158,8 @@ def test_transmittance_gradients_equal_the_full_march():
     grid = tv.DenseGrid(density, BOUNDS)
     rays = camera_rays()
     weights = torch.linspace(0.1, 1, 150, dtype=torch.float64)
-    ours = torch.autograd.grad((tv.transmittance(grid, rays, step_size=0.05) * weights).sum(), density)[0]
-    full = torch.autograd.grad((tv.transmittance(grid, rays, step_size=0.05, skip_empty=False,
+    ours = torch.autograd.grad((tracked_transmittance(grid, rays, step_size=0.05) * weights).sum(), density)[0]
+    full = torch.autograd.grad((tracked_transmittance(grid, rays, step_size=0.05, skip_empty=False,
                                                  stop_transmittance=0.0) * weights).sum(), density)[0]
     assert_same_gradients([ours], [full])
 
@@ -168,7 +175,7 @@ def test_gradients_of_reordered_rays_equal_the_full_march():
     rays = tv.rays_from_pinhole(K.double(), poses.double(), 12, 12).reshape(-1)
     shuffled = torch.randperm(rays.shape[0], generator=torch.Generator().manual_seed(0))
     rays = tv.Rays(rays.origins[shuffled], rays.directions[shuffled])
-    render = lambda **kw: tv.render(grid, rays, 0.04, background=1.0, **kw)  # noqa: E731
+    render = lambda **kw: tracked_render(grid, rays, 0.04, background=1.0, **kw)  # noqa: E731
     assert_same_gradients(gradients([density], render), gradients([density], render, **FULL_MARCH))
 
 
@@ -190,7 +197,7 @@ def test_early_termination_gradient_error_is_bounded():
     path = (t_far - t_near).clamp_min(0)
     for what in ("radiance", "transmittance"):
         def render(**kw):
-            return tv.render(grid, rays, 0.05, background=background, **kw)
+            return tracked_render(grid, rays, 0.05, background=background, **kw)
 
         def grads(**kw):
             out = render(**kw)
@@ -220,13 +227,13 @@ def test_occupancy_grid_treats_its_empty_cells_as_empty():
     rays = camera_rays()
     occupancy = tv.OccupancyGrid(grid, threshold=0.01)
     assert not occupancy.skips_exactly
-    out = tv.render(grid, rays, 0.05, background=1.0, majorant=occupancy)
+    out = tracked_render(grid, rays, 0.05, background=1.0, majorant=occupancy)
     masked = density.detach().clone()
     cells = occupancy.occupancy.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
     # The same render of a density zeroed where the occupancy is empty, with skipping off: the same
     # values; and no gradient reaches an empty cell's interior.
     masked[~cells] = 0.0
-    reference = tv.render(tv.DenseGrid(masked, BOUNDS), rays, 0.05, background=1.0, **FULL_MARCH)
+    reference = tracked_render(tv.DenseGrid(masked, BOUNDS), rays, 0.05, background=1.0, **FULL_MARCH)
     torch.testing.assert_close(out.radiance, reference.radiance, rtol=1e-12, atol=1e-12)
     grad = torch.autograd.grad(out.radiance.sum(), density)[0]
     # Kept intervals may reach into the coarse cells next to occupied ones, and their lookups one
@@ -253,7 +260,7 @@ def test_stale_majorant_grid_is_rebuilt(change):
     grid = tv.DenseGrid(density, BOUNDS)
     rays = camera_rays()
     majorant = tv.MajorantGrid(grid)
-    tv.render(grid, rays, 0.05, majorant=majorant)
+    tracked_render(grid, rays, 0.05, majorant=majorant)
     assert majorant.is_current(grid)
     with torch.no_grad():
         if change == "grow":
@@ -264,9 +271,9 @@ def test_stale_majorant_grid_is_rebuilt(change):
         density = (density.detach() * 0 + 1.0).requires_grad_()  # everything occupied
         grid = tv.DenseGrid(density, BOUNDS)
     assert not majorant.is_current(grid)
-    out = tv.render(grid, rays, 0.05, majorant=majorant, background=1.0)
+    out = tracked_render(grid, rays, 0.05, majorant=majorant, background=1.0)
     assert majorant.is_current(grid)
-    full = tv.render(grid, rays, 0.05, background=1.0, **FULL_MARCH)
+    full = tracked_render(grid, rays, 0.05, background=1.0, **FULL_MARCH)
     torch.testing.assert_close(out.radiance, full.radiance, rtol=1e-12, atol=1e-12)
     assert_same_gradients(torch.autograd.grad(out.radiance.sum(), density),
                           torch.autograd.grad(full.radiance.sum(), density))

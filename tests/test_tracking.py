@@ -23,6 +23,7 @@ from torchvol.ops import (
     window_reduce_torch,
 )
 
+from torchvol import placement
 from torchvol.tracking import footprint_max
 
 from conftest import random_rays
@@ -30,11 +31,24 @@ from conftest import random_rays
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 
 
-@pytest.fixture(autouse=True)
-def _never_the_small_march_shortcut(monkeypatch):
-    # These tests are about the skipping and termination machinery: render must not skip it
-    # for marches too small to pay for a majorant grid (tested on its own below).
-    monkeypatch.setattr(sys.modules["torchvol.render"], "SMALL_MARCH_SAMPLES_PER_CELL", 0.0)
+#: These tests are about the skipping and termination machinery: render must not skip it
+#: for marches too small to pay for a majorant grid (tested on its own below).
+ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0)
+
+
+def tracked_render(*args, **kwargs):
+    """``tv.render`` under ``ALWAYS_TRACK``."""
+    return tv.render(*args, policy=ALWAYS_TRACK, **kwargs)
+
+
+def tracked_transmittance(*args, **kwargs):
+    """``tv.transmittance`` under ``ALWAYS_TRACK``."""
+    return tv.transmittance(*args, policy=ALWAYS_TRACK, **kwargs)
+
+
+def place_intervals(*args, **kwargs):
+    """``torchvol.placement.place_intervals`` under ``ALWAYS_TRACK``."""
+    return placement.place_intervals(*args, policy=ALWAYS_TRACK, **kwargs)
 BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 
@@ -112,7 +126,7 @@ def test_majorant_update_policy():
     assert [tracker.maybe_update(grid) for _ in range(3)] == [False, False, True]
     assert 0 < tracker.occupied_fraction < 0.2
     with pytest.raises(ValueError, match=r"majorant grid was built for resolution \(16, 16, 16\)"):
-        tv.render(tv.DenseGrid(torch.zeros(8, 8, 8), BOUNDS), hard_rays(torch.float32, 4), 0.1, majorant=tracker)
+        tracked_render(tv.DenseGrid(torch.zeros(8, 8, 8), BOUNDS), hard_rays(torch.float32, 4), 0.1, majorant=tracker)
     for kwargs, message in [(dict(cell_size=0), "cell_size must be an int >= 1"), (dict(threshold=-1.0), "threshold"),
                             (dict(update_every=0), "update_every")]:
         with pytest.raises(ValueError, match=message):
@@ -129,8 +143,8 @@ def test_skipping_gives_the_full_march_answer(make_grid, quadrature, step):
     dtype = torch.float64
     grid = make_grid(dtype)
     rays = hard_rays(dtype)
-    full = tv.render(grid, rays, step, background=[0.3, 0.7], quadrature=quadrature, skip_empty=False, stop_transmittance=0)
-    skip = tv.render(grid, rays, step, background=[0.3, 0.7], quadrature=quadrature, skip_empty=True, stop_transmittance=0)
+    full = tracked_render(grid, rays, step, background=[0.3, 0.7], quadrature=quadrature, skip_empty=False, stop_transmittance=0)
+    skip = tracked_render(grid, rays, step, background=[0.3, 0.7], quadrature=quadrature, skip_empty=True, stop_transmittance=0)
     for a, b in zip(full, skip):
         torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
 
@@ -152,7 +166,7 @@ def test_skipping_gradients_match_the_full_march():
     for skip in (False, True):
         density, emission = torch.relu(raw_density), torch.relu(raw_emission)
         grid = tv.DenseGrid(density, BOUNDS, emission=emission, validate=False)
-        out = tv.render(grid, rays, 0.03, background=0.5, skip_empty=skip, stop_transmittance=0)
+        out = tracked_render(grid, rays, 0.03, background=0.5, skip_empty=skip, stop_transmittance=0)
         loss = out.radiance.square().sum() + out.depth.sum()
         grads.append(torch.autograd.grad(loss, (raw_density, raw_emission, density, emission)))
     for a, b in zip(grads[0][:2], grads[1][:2]):  # parameters behind relu: exact everywhere
@@ -192,9 +206,9 @@ def test_early_termination_error_is_within_its_bound():
     emission = (2.0 + torch.cos(5 * y))[None]
     grid = tv.DenseGrid(density, BOUNDS, emission=emission)
     rays = hard_rays(dtype, n=800)
-    full = tv.render(grid, rays, 0.01, background=1.0, stop_transmittance=0)
+    full = tracked_render(grid, rays, 0.01, background=1.0, stop_transmittance=0)
     for eps in (1e-2, 1e-5):
-        stopped = tv.render(grid, rays, 0.01, background=1.0, stop_transmittance=eps)
+        stopped = tracked_render(grid, rays, 0.01, background=1.0, stop_transmittance=eps)
         # Behind the stop, at most background + (max emission / min density) can arrive.
         bound = eps * (1.0 + float(emission.max()) / float(density.min()))
         assert float((stopped.radiance - full.radiance).abs().max()) <= bound
@@ -224,18 +238,16 @@ def test_early_termination_does_less_work():
 
 
 def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
-    # Every coarse cell occupied: render finds the stop in blocks of STOP_SEARCH_BLOCK_CELLS
+    # Every coarse cell occupied: render finds the stop in blocks of stop_search_block_cells
     # coarse cells (here 16³ fine -> 8³ coarse cells of 0.25, 25 steps of 0.01 each), at or
     # after the per-interval walk's stop and at most one block later.
-    from torchvol.render import STOP_SEARCH_BLOCK_CELLS, place_intervals
-
     grid, tracker, ray_args, args = opaque_cube_walk_args()
     per_interval = occupied_intervals(*args, -math.log(1e-5))[2].diff()
-    ray_index, interval_index, offsets = place_intervals(grid, *ray_args, 0.01, True, 1e-5, tracker)
-    by_blocks = offsets.diff()
+    placed = place_intervals(grid, *ray_args, 0.01, True, 1e-5, tracker)
+    interval_index, by_blocks = placed.interval_index, placed.offsets.diff()
     t_near, t_far = ray_args[2], ray_args[2] + ray_args[3]
     full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
-    block = 25 * STOP_SEARCH_BLOCK_CELLS
+    block = 25 * ALWAYS_TRACK.stop_search_block_cells
     assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + block, full))
     assert int(by_blocks.sum()) < 0.5 * int(full.sum())
     # A prefix of each ray's march: no interval index is written (None, the offsets tell it).
@@ -256,7 +268,7 @@ def test_optical_depth_bound_walk_is_exact_and_bounds_the_optical_depth(dtype):
         cell = grid.cell_size * block
         walk = sample_collisions_torch(rays.origins, rays.directions, t_near, t_far, torch.zeros_like(bound), bound,
                                        grid.bounds[0], cell, 0)
-        exact = tv.render(grid, rays, 0.002, skip_empty=False, stop_transmittance=0).optical_depth
+        exact = tracked_render(grid, rays, 0.002, skip_empty=False, stop_transmittance=0).optical_depth
         assert bool((walk.control_optical_depth >= exact * (1 - 1e-9)).all()), block
         for threshold in (0.0, 0.5, float(exact[exact > 0].median()), float(exact.max()) * 1.2):
             args = [t.to(dtype) for t in (rays.origins, rays.directions, t_near, length, bound, grid.bounds[0], cell)]
@@ -289,58 +301,56 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
     # Density > 0 everywhere and every ray's optical depth far below the stop: render marches
     # every step without building a majorant grid (or searching with the one it is given), and
     # the answer is the full march's; so does skipping alone. A thick medium still stops.
-    from torchvol.render import place_intervals
-
-    render_module = sys.modules["torchvol.render"]
+    placement_module = sys.modules["torchvol.placement"]
     rays = hard_rays(torch.float64, n=300)
     thin = tv.DenseGrid(dense_grid(torch.float64).density * 0.2, BOUNDS)  # optical depths < 6, stop at 11.5
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, thin.bounds)
     args = (rays.origins, rays.directions, t_near, t_far - t_near, 0.01)
     full = place_intervals(thin, *args, False, 0.0, None)
-    assert full[1] is None  # the full march: each ray's first intervals, no index written
+    assert full.interval_index is None  # the full march: each ray's first intervals, no index written
     tracker = tv.MajorantGrid(thin) if majorant else None
     calls = []
-    real = render_module.occupied_intervals
-    monkeypatch.setattr(render_module, "occupied_intervals", lambda *a, **k: calls.append(k) or real(*a, **k))
+    real = placement_module.occupied_intervals
+    monkeypatch.setattr(placement_module, "occupied_intervals", lambda *a, **k: calls.append(k) or real(*a, **k))
     if not majorant:
-        monkeypatch.setattr(render_module, "MajorantGrid", None)  # building one would fail
+        monkeypatch.setattr(placement_module, "MajorantGrid", None)  # building one would fail
     for skip_empty, stop in ((True, 1e-5), (False, 1e-5), (True, 0.0)):
         calls.clear()
         placed = place_intervals(thin, *args, skip_empty, stop, tracker)
-        assert placed[1] is None and torch.equal(placed[0], full[0]) and torch.equal(placed[2], full[2])
+        assert placed.interval_index is None and torch.equal(placed.ray_index, full.ray_index)
+        assert torch.equal(placed.offsets, full.offsets)
         # One walk, the full march's (no lookup_every: no stop search).
         assert calls == [{"ray_index": True, "interval_index": False}]
-    monkeypatch.setattr(render_module, "occupied_intervals", real)
-    monkeypatch.setattr(render_module, "MajorantGrid", tv.MajorantGrid)
+    monkeypatch.setattr(placement_module, "occupied_intervals", real)
+    monkeypatch.setattr(placement_module, "MajorantGrid", tv.MajorantGrid)
     thick = tv.DenseGrid(thin.density * 40, BOUNDS)
     stopped = place_intervals(thick, *args, True, 1e-5, tv.MajorantGrid(thick) if majorant else None)
-    assert stopped[0].numel() < 0.7 * full[0].numel()
-    torch.testing.assert_close(tv.render(thin, rays, 0.01, background=1.0).radiance,
-                               tv.render(thin, rays, 0.01, background=1.0, stop_transmittance=0).radiance,
+    assert stopped.ray_index.numel() < 0.7 * full.ray_index.numel()
+    torch.testing.assert_close(tracked_render(thin, rays, 0.01, background=1.0).radiance,
+                               tracked_render(thin, rays, 0.01, background=1.0, stop_transmittance=0).radiance,
                                rtol=0, atol=0)
 
 
 def test_a_march_too_small_for_any_grid_builds_none(monkeypatch):
-    # Fewer samples than SMALL_MARCH_SAMPLES_PER_CELL of the grid's cells: render marches every
+    # Fewer samples than small_march_samples_per_cell of the grid's cells: render marches every
     # step without building a majorant grid or bounding the density, and the answer is the full
     # march's (which early termination could only have approximated); a larger batch does build.
-    render_module = sys.modules["torchvol.render"]
-    monkeypatch.setattr(render_module, "SMALL_MARCH_SAMPLES_PER_CELL", 1.0 / 8)
+    placement_module = sys.modules["torchvol.placement"]  # (the default policy: 1/8)
     grid = sparse_grid(torch.float64)
     cells = grid.density.numel()
     rays = hard_rays(torch.float64, n=4)
     step = 0.2
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
     assert float((t_far - t_near).sum()) / step < cells / 8  # the scene is small enough
-    built, real_bounds = [], render_module.footprint_bounds
-    monkeypatch.setattr(render_module, "MajorantGrid", lambda *a, **k: built.append(1) or tv.MajorantGrid(*a, **k))
-    monkeypatch.setattr(render_module, "footprint_bounds", None)  # bounding the density would fail
+    built, real_bounds = [], placement_module.footprint_bounds
+    monkeypatch.setattr(placement_module, "MajorantGrid", lambda *a, **k: built.append(1) or tv.MajorantGrid(*a, **k))
+    monkeypatch.setattr(placement_module, "footprint_bounds", None)  # bounding the density would fail
     small = tv.render(grid, rays, step, background=0.5)
     assert not built
     full = tv.render(grid, rays, step, background=0.5, skip_empty=False, stop_transmittance=0)
     for a, b in zip(small, full):
         assert torch.equal(a, b)
-    monkeypatch.setattr(render_module, "footprint_bounds", real_bounds)
+    monkeypatch.setattr(placement_module, "footprint_bounds", real_bounds)
     many = hard_rays(torch.float64, n=2000)
     tv.render(grid, many, 0.01, background=0.5)
     assert built
@@ -351,8 +361,6 @@ def test_stop_check_never_changes_the_placement(dtype):
     # Near the stop (max optical depth around -log(1e-5) = 11.5), placement with the pre-check
     # must equal the stop search's: whenever the check skips the search, the search would have
     # kept every interval (its bound is the density's maximum, the search's the minorant).
-    from torchvol.render import STOP_SEARCH_BLOCK_CELLS, place_intervals
-
     rays = hard_rays(dtype, n=400)
     base = dense_grid(torch.float64).density
     stopped = []
@@ -363,13 +371,13 @@ def test_stop_check_never_changes_the_placement(dtype):
         args = (rays.origins, rays.directions, t_near, t_far - t_near)
         checked = place_intervals(grid, *args, 0.01, True, 1e-5, None)
         margin = 1e-3 * float(tracker.cell.min())
-        per_block = max(1, int(STOP_SEARCH_BLOCK_CELLS * float(tracker.cell.min()) // 0.01))
+        per_block = max(1, int(ALWAYS_TRACK.stop_search_block_cells * float(tracker.cell.min()) // 0.01))
         searched = occupied_intervals(
             *args, torch.ones_like(tracker.occupancy), tracker.pooled("minorant", per_block * 0.01, margin), tracker.lo,
             1 / tracker.cell, 0.01, margin, -math.log(1e-5), lookup_every=per_block,
         )
         # (Both are prefixes of the march: the placement writes no interval index.)
-        assert checked[1] is None and torch.equal(checked[2], searched[2]), target
+        assert checked.interval_index is None and torch.equal(checked.offsets, searched[2]), target
         assert torch.equal(searched[1], torch.arange(len(searched[1])) - searched[2][:-1][searched[0]])
         full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
         stopped.append(bool((searched[2].diff() < full).any()))
@@ -383,9 +391,9 @@ def test_render_under_inference_mode():
     rays = hard_rays(torch.float32, n=100)
     light = [tv.DirectionalLight([0.2, 0.1, -1.0], 1.0)]
     with torch.no_grad():
-        expected = tv.render(grid, rays, 0.05, lights=light).radiance
+        expected = tracked_render(grid, rays, 0.05, lights=light).radiance
     with torch.inference_mode():
-        got = tv.render(grid, rays, 0.05, lights=light).radiance
+        got = tracked_render(grid, rays, 0.05, lights=light).radiance
         tracker = tv.MajorantGrid(grid)
         tracker.pooled("occupancy", 0.05, 1e-4)
         tracker.pooled("occupancy", 0.05, 1e-4)
@@ -393,8 +401,7 @@ def test_render_under_inference_mode():
 
 
 def test_render_skips_only_where_enough_cells_are_empty():
-    from torchvol.render import SKIP_MIN_EMPTY_FRACTION, place_intervals
-
+    SKIP_MIN_EMPTY_FRACTION = ALWAYS_TRACK.skip_min_empty_fraction
     rays = hard_rays(torch.float64, n=300)
     for empty_fraction in (0.03, 0.5):
         density = torch.ones(32, 32, 32, dtype=torch.float64)
@@ -404,8 +411,8 @@ def test_render_skips_only_where_enough_cells_are_empty():
         tracker = tv.MajorantGrid(grid)
         t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
         args = (rays.origins, rays.directions, t_near, t_far - t_near)
-        kept = place_intervals(grid, *args, 0.01, True, 0.0, tracker)[0].numel()
-        full = place_intervals(grid, *args, 0.01, False, 0.0, tracker)[0].numel()
+        kept = int(place_intervals(grid, *args, 0.01, True, 0.0, tracker).offsets[-1])
+        full = int(place_intervals(grid, *args, 0.01, False, 0.0, tracker).offsets[-1])
         pooled_empty = 1.0 - float(tracker.pooled("occupancy", 0.01, 1e-3 * float(tracker.cell.min())).float().mean())
         if pooled_empty < SKIP_MIN_EMPTY_FRACTION:
             assert kept == full  # too little to skip: the full march
@@ -413,8 +420,8 @@ def test_render_skips_only_where_enough_cells_are_empty():
             assert kept < full
         assert (pooled_empty < SKIP_MIN_EMPTY_FRACTION) == (empty_fraction < SKIP_MIN_EMPTY_FRACTION)
         # Either way the same values.
-        torch.testing.assert_close(tv.render(grid, rays, 0.01, background=1.0).radiance,
-                                   tv.render(grid, rays, 0.01, background=1.0, skip_empty=False).radiance,
+        torch.testing.assert_close(tracked_render(grid, rays, 0.01, background=1.0).radiance,
+                                   tracked_render(grid, rays, 0.01, background=1.0, skip_empty=False).radiance,
                                    rtol=1e-12, atol=1e-14)
 
 
@@ -809,7 +816,7 @@ def test_render_with_and_without_extension_agree(monkeypatch):
 
     grid = sparse_grid(torch.float64, emission=True)
     rays = hard_rays(torch.float64, n=300)
-    with_ext = tv.render(grid, rays, 0.02, background=0.2)
+    with_ext = tracked_render(grid, rays, 0.02, background=0.2)
     reached = set()
 
     def spy(module, name):
@@ -821,7 +828,7 @@ def test_render_with_and_without_extension_agree(monkeypatch):
                          (quadrature, "interval_nodes_torch")):
         spy(module, name)
     monkeypatch.setattr(ext, "_LOADED", False)
-    without = tv.render(grid, rays, 0.02, background=0.2)
+    without = tracked_render(grid, rays, 0.02, background=0.2)
     assert reached == {"occupied_intervals_torch", "trilinear_torch", "ray_box_intersect_torch",
                        "composite_rays_torch", "interval_nodes_torch"}
     for a, b in zip(with_ext, without):
@@ -834,19 +841,19 @@ def test_render_with_and_without_extension_agree(monkeypatch):
 def test_stress_empty_and_all_occupied_and_long_rays():
     rays = hard_rays(torch.float32, n=300)
     empty = tv.DenseGrid(torch.zeros(16, 16, 16), BOUNDS)
-    out = tv.render(empty, rays, 0.01, background=1.0)
+    out = tracked_render(empty, rays, 0.01, background=1.0)
     assert bool((out.transmittance == 1).all()) and bool((out.radiance == 1).all())
     full = tv.DenseGrid(torch.full((16, 16, 16), 0.3), BOUNDS)
-    a = tv.render(full, rays, 0.01, skip_empty=True)
-    b = tv.render(full, rays, 0.01, skip_empty=False, stop_transmittance=0)
+    a = tracked_render(full, rays, 0.01, skip_empty=True)
+    b = tracked_render(full, rays, 0.01, skip_empty=False, stop_transmittance=0)
     torch.testing.assert_close(a.transmittance, b.transmittance)
     # 10^5 intervals on one ray: a 1000-unit box at step 0.01, mostly empty.
     density = torch.zeros(4, 4, 64)
     density[:, :, 30] = 0.01
     long_grid = tv.DenseGrid(density, [[0.0, 0, 0], [1000.0, 1, 1]])
     long_ray = tv.Rays(torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]]))
-    skip = tv.transmittance(long_grid, long_ray, step_size=0.01)
-    march = tv.transmittance(long_grid, long_ray, step_size=0.01, skip_empty=False)
+    skip = tracked_transmittance(long_grid, long_ray, step_size=0.01)
+    march = tracked_transmittance(long_grid, long_ray, step_size=0.01, skip_empty=False)
     torch.testing.assert_close(skip, march, rtol=1e-6, atol=0)
     assert 0.5 < float(skip) < 1.0
 
@@ -855,9 +862,9 @@ def test_bad_tracking_arguments():
     grid = sparse_grid(torch.float32)
     rays = hard_rays(torch.float32, n=4)
     with pytest.raises(ValueError, match=r"stop_transmittance must be a number in \[0, 1\)"):
-        tv.render(grid, rays, 0.1, stop_transmittance=1.5)
+        tracked_render(grid, rays, 0.1, stop_transmittance=1.5)
     with pytest.raises(TypeError, match="majorant must be a torchvol.MajorantGrid"):
-        tv.render(grid, rays, 0.1, majorant="grid")
+        tracked_render(grid, rays, 0.1, majorant="grid")
 
 
 def test_stress_huge_batch_in_chunks():
@@ -868,7 +875,7 @@ def test_stress_huge_batch_in_chunks():
     directions = torch.nn.functional.normalize(torch.randn(n, 3, generator=generator), dim=-1)
     rays = tv.Rays(origins, directions, validate=False)
     grid = tv.DenseGrid(torch.full((4, 4, 4), 0.7), BOUNDS)
-    t = tv.transmittance(grid, rays, step_size=0.5, max_samples=1 << 18)
+    t = tracked_transmittance(grid, rays, step_size=0.5, max_samples=1 << 18)
     t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
     torch.testing.assert_close(t, torch.exp(-0.7 * (t_far - t_near)), rtol=1e-5, atol=1e-6)
     assert 0.2 < float((t == 1).float().mean()) < 0.9

@@ -3,27 +3,33 @@
 Public contract (docs/design.md §2)::
 
     rays = tv.Rays(origins, directions)
-    grid = tv.DenseGrid(density, bounds, emission=None, albedo=None)
+    grid = tv.DenseGrid(density, bounds, emission=None, albedo=None)   # or any tv.Medium
     out = tv.render(grid, rays, step_size=0.01, lights=(), phase=None, background=None)
     out.radiance, out.transmittance
 """
 from ._ext import has_extension
 from .cameras import look_at, orbit_cameras
-from .grid import DenseGrid, Fields
+from .grid import DenseGrid
+from .medium import FieldBounds, Fields, Medium
 from .lights import DirectionalLight, Light, PointLight
 from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
 from .quadrature import QUADRATURES
 from .rays import Rays, rays_from_pinhole
-from .render import DEFAULT_MAX_SAMPLES, DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render
+from .march import DEFAULT_MAX_SAMPLES
+from .placement import PlacementPolicy
+from .render import DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render
 from .tracking import MajorantGrid, OccupancyGrid
 from .transmittance import ESTIMATORS, transmittance
-from . import ops, skipped  # noqa: F401  (tv.ops, tv.skipped)
+from . import functional, ops, skipped  # noqa: F401  (tv.functional, tv.ops, tv.skipped)
 
 __all__ = [
     "Rays",
     "rays_from_pinhole",
     "DenseGrid",
+    "Medium",
     "Fields",
+    "FieldBounds",
+    "PlacementPolicy",
     "render",
     "VolumeRenderer",
     "RenderOutput",

@@ -8,7 +8,7 @@ the border cell's value; outside the box every field is 0. This is
 """
 import json
 import os
-from typing import Callable, NamedTuple, Optional, Tuple, Union
+from typing import Callable, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -23,7 +23,8 @@ from ._checks import (
     check_shape,
 )
 from ._io import atomic_open
-from .ops import trilinear
+from .medium import FieldBounds, Fields
+from .ops import footprint_bounds, occupied_voxels, trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
 
@@ -33,14 +34,6 @@ __all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
 EMISSION_MODES = ("source", "color")
 
 Sampler = Callable[[Tensor], Tuple[Tensor, Optional[Tensor]]]
-
-
-class Fields(NamedTuple):
-    """Fields looked up at points `(...)`: density `(...)`, emission and albedo `(..., C)` or None."""
-
-    density: Tensor
-    emission: Optional[Tensor]
-    albedo: Optional[Tensor]
 
 
 #: Version of the ``.npz`` layout written by :meth:`DenseGrid.save`.
@@ -56,6 +49,10 @@ STACK_MIN_POINTS_PER_CELL = 0.3
 
 class DenseGrid(nn.Module):
     """A participating medium on a dense grid: extinction, emission, albedo.
+
+    A :class:`~torchvol.Medium` with every optional member: prepared lookups
+    (:meth:`sampler`), coarse bounds (:meth:`bounds_grid`) and voxel fields
+    (:meth:`voxel_fields`, which make skipping exact in gradients too); not view-dependent.
 
     The module keeps the tensors it is given (no copy), so gradients flow back
     through them: ``DenseGrid(F.softplus(raw), bounds)`` built inside a training
@@ -138,6 +135,9 @@ class DenseGrid(nn.Module):
         else:
             self.register_buffer(name, value)
 
+    #: The fields do not depend on the direction of the rays (:class:`~torchvol.Medium`).
+    view_dependent = False
+
     @property
     def resolution(self) -> Tuple[int, int, int]:
         """`(D, H, W)`."""
@@ -153,6 +153,46 @@ class DenseGrid(nn.Module):
     def channels(self) -> Optional[int]:
         """C of ``emission``, or None without emission."""
         return None if self.emission is None else self.emission.shape[0]
+
+    @property
+    def albedo_channels(self) -> Optional[int]:
+        """C of a per-channel ``albedo`` (`(C,)` or `(C, D, H, W)`), or None (none, or a number)."""
+        return None if self.albedo is None or self.albedo.dim() == 0 else self.albedo.shape[0]
+
+    def voxel_fields(self) -> Tuple[Tensor, Optional[Tensor]]:
+        """(density `(D, H, W)`, emission `(C, D, H, W)` or None): the fields are their
+        cell-centred trilinear interpolation (:class:`~torchvol.Medium`)."""
+        return self.density, self.emission
+
+    def sample(self, points: Tensor, directions: Optional[Tensor] = None) -> Fields:
+        """Fields at points `(P, 3)` inside the box (the :class:`~torchvol.Medium` lookup;
+        ``directions`` are ignored): density `(P,)`, emission `(P, C)` or None, albedo `(P, C)`
+        or None. :meth:`lookup` takes points anywhere."""
+        density, emission = self.sampler()(points)
+        albedo = None if self.albedo is None else self.albedo_sampler()(points)
+        return Fields(density, emission, albedo)
+
+    @torch.no_grad()
+    def bounds_grid(self, cell_size: int = 2, threshold: float = 0.0) -> FieldBounds:
+        """Bounds of the trilinear density over coarse cells of ``cell_size`` voxels per axis.
+
+        The field in a coarse cell is a convex combination of the voxels of the cell's
+        *footprint* (its voxels plus one ring, border clamped), so their max / min bound it
+        exactly. A cell is occupied where the majorant is above ``threshold`` (NaN counts as
+        occupied), or where some voxel of the footprint emits in ``"source"`` mode.
+        """
+        density = self.density.detach()
+        majorant, minorant = footprint_bounds(density, cell_size)
+        occupied = ~(majorant <= threshold)
+        all_occupied = bool(occupied.all())
+        # Emission can only add cells where the density leaves some empty (none in dense media).
+        # The majorant is above the threshold where some voxel of the footprint is, so both come
+        # from one mask of the voxels, pooled like the majorant (any).
+        if self.emission is not None and self.emission_mode == "source" and not all_occupied:
+            voxels = occupied_voxels(density, self.emission.detach(), threshold)
+            occupied = footprint_bounds(voxels, cell_size)[0]
+            all_occupied = bool(occupied.all())
+        return FieldBounds(majorant, minorant, occupied, self.cell_size * cell_size, all_occupied)
 
     def extra_repr(self) -> str:
         return (

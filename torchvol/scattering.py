@@ -34,7 +34,7 @@ from typing import Callable, Optional, Sequence
 import torch
 from torch import Tensor
 
-from .grid import DenseGrid
+from .medium import Medium, albedo_sampler, field_sampler, finest_cell, view_dependent
 from .ops import ray_box_intersect, trilinear
 from .lights import DirectionalLight, Light, PointLight
 from .phase import Isotropic, PhaseFunction
@@ -79,12 +79,12 @@ class LightSpaceVolume:
         grid: the medium.
         light: a :class:`DirectionalLight` or a :class:`PointLight` it ``supports``.
         spacing: lattice spacing across the beam and along it, world units.
-        sample: the grid's density lookup ``points (P, 3) -> (density (P,), _)``;
+        sample: the medium's density lookup ``(points (P, 3), directions (P, 3)) -> (density (P,), _)``;
             None defers the march to :meth:`build` (``nodes`` is known before).
         max_samples: lookups per chunk of lattice rays.
     """
 
-    def __init__(self, grid: DenseGrid, light: Light, spacing: float, sample=None, max_samples: int = 1 << 22):
+    def __init__(self, grid: Medium, light: Light, spacing: float, sample=None, max_samples: int = 1 << 22):
         if not self.supports(grid, light):
             raise ValueError(
                 f"LightSpaceVolume: a point light must lie outside the box, which must fit a cone of half-angle "
@@ -175,7 +175,8 @@ class LightSpaceVolume:
             length = (hi - lo).clamp_min(0.0)
             rows, cols = torch.nonzero(length > 0, as_tuple=True)
             mid = 0.5 * (lo[rows, cols] + hi[rows, cols])
-            density, _ = sample(origins[sl].index_select(0, rows) + mid[:, None] * directions[sl].index_select(0, rows))
+            along = directions[sl].index_select(0, rows)
+            density, _ = sample(origins[sl].index_select(0, rows) + mid[:, None] * along, along)
             tau = torch.zeros(length.shape, dtype=torch.float64, device=device)
             tau = tau.index_put((rows, cols), (density * length[rows, cols]).double())
             cumulative = torch.cat([tau.new_zeros(tau.shape[0], 1), torch.cumsum(tau, dim=1)], dim=1)
@@ -222,7 +223,7 @@ class InScattering:
 
     def __init__(
         self,
-        grid: DenseGrid,
+        grid: Medium,
         lights: Sequence[Light],
         phase: Optional[PhaseFunction],
         shadow_optical_depth: Callable[[Tensor, Tensor, Tensor], Tensor],
@@ -235,18 +236,21 @@ class InScattering:
         self.lights = list(lights)
         self.phase = Isotropic() if phase is None else phase
         self.shadow_optical_depth = shadow_optical_depth
-        self.albedo = grid.albedo_sampler()
+        self.albedo = albedo_sampler(grid)
+        self.view_dependent = view_dependent(grid)
         extent = (grid.bounds[1] - grid.bounds[0]).detach()
         if volume_spacing is None:
-            # As fine as the grid (or 1/64 of the box for coarse grids), but no finer than the
-            # shadow step: below it the lattice costs more and the camera march dominates the error.
-            cell = extent / torch.tensor(grid.density.shape[::-1], dtype=extent.dtype, device=extent.device)
-            volume_spacing = max(shadow_step, min(float(cell.min()), float(extent.min()) / 64))
+            # As fine as the grid (or 1/64 of the box for coarse grids and media of no grid), but
+            # no finer than the shadow step: below it the lattice costs more and the camera march
+            # dominates the error.
+            cell = finest_cell(grid)
+            box = float(extent.min()) / 64
+            volume_spacing = max(shadow_step, box if cell is None else min(cell, box))
         # Lookups each way: exact shadows march a shadow ray per camera sample (about half the box
         # on average) through the full tracker; a lattice looks up at most its nodes, once.
         mean_shadow_length = 0.5 * float(extent.mean())
         exact_cost = camera_samples * (mean_shadow_length / shadow_step + 1)
-        sample = grid.sampler(emission=False)
+        sample = field_sampler(grid, emission=False)
         self.volumes = []
         for light in self.lights:
             volume = None
@@ -289,4 +293,5 @@ class InScattering:
                 tau = volume.optical_depth(points)
             term = (phase * torch.exp(-tau))[:, None] * irradiance
             total = term if total is None else total + term
-        return self.albedo(points) * total
+        view = ray_directions.index_select(0, ray_of_point) if self.view_dependent else None
+        return self.albedo(points, view) * total

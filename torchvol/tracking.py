@@ -1,4 +1,4 @@
-"""Coarse grids for tracking: occupancy, majorant and minorant of a ``DenseGrid``.
+"""Coarse grids for tracking: occupancy, majorant and minorant of a medium.
 
 A coarse cell covers ``cell_size`` fine cells per axis. Its majorant (minorant)
 is the maximum (minimum) of the trilinear density over the whole cell: the
@@ -25,7 +25,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops import footprint_bounds, occupied_voxels, window_reduce
+from .medium import field_sampler, has_bounds_grid, view_dependent, voxel_fields
+from .ops import footprint_bounds, window_reduce
 
 __all__ = ["MajorantGrid", "OccupancyGrid", "footprint_max", "footprint_min"]
 
@@ -83,26 +84,26 @@ class MajorantGrid:
 
     @torch.no_grad()
     def update(self, grid) -> "MajorantGrid":
-        """Rebuild every bound from the grid's current values (call after changing the density)."""
+        """Rebuild every bound from the medium's current values (call after changing the density)."""
+        if not has_bounds_grid(grid):
+            raise TypeError(
+                f"MajorantGrid needs a medium with bounds_grid(cell_size, threshold) (a DenseGrid has it); "
+                f"{type(grid).__name__} has none: pass an OccupancyGrid(medium, resolution=...) to skip for it"
+            )
         self._built_from = _fingerprint(grid)
-        density = grid.density.detach()
-        self.majorant, self.minorant = footprint_bounds(density, self.cell_size)
-        occupied = ~(self.majorant <= self.threshold)  # (NaN counts as occupied: never skipped)
-        all_occupied = bool(occupied.all())
-        # Emission can only add cells where the density leaves some empty (none in dense media).
-        # The majorant is above the threshold where some fine value of the footprint is, so
-        # both come from one mask of the fine cells, pooled like the majorant (any).
-        if grid.emission is not None and grid.emission_mode == "source" and not all_occupied:
-            voxels = occupied_voxels(density, grid.emission.detach(), self.threshold)
-            occupied = footprint_bounds(voxels, self.cell_size)[0]
-            all_occupied = bool(occupied.all())
-        self.occupancy = occupied
-        self.all_occupied = all_occupied  # nothing to skip anywhere
+        bounds = grid.bounds_grid(self.cell_size, self.threshold)
+        self._set(grid, bounds.majorant, bounds.minorant, bounds.occupancy, bounds.cell, bounds.all_occupied)
+        return self
+
+    def _set(self, grid, majorant: Tensor, minorant: Tensor, occupancy: Tensor, cell: Tensor,
+             all_occupied: Optional[bool] = None) -> None:
+        self.majorant, self.minorant, self.occupancy = majorant, minorant, occupancy
+        # Nothing to skip anywhere (a host read, unless the medium knew).
+        self.all_occupied = bool(occupancy.all()) if all_occupied is None else all_occupied
         self._pooled = {}  # interval-window poolings of these grids, by (what, span)
         self.lo = grid.bounds.detach()[0].clone()
-        self.cell = grid.cell_size * self.cell_size
-        self.resolution = tuple(density.shape)
-        return self
+        self.cell = cell
+        self.resolution = _layout(grid, majorant)
 
     def maybe_update(self, grid) -> bool:
         """Count a call and rebuild on every ``update_every``-th one; returns whether it rebuilt."""
@@ -119,8 +120,8 @@ class MajorantGrid:
         Costs one rebuild's pooling; 0 means every bound still holds.
         """
         self.check_compatible(grid)
-        density = grid.density.detach()
-        majorant, minorant = footprint_bounds(density, self.cell_size)
+        bounds = grid.bounds_grid(self.cell_size, self.threshold)
+        majorant, minorant = bounds.majorant, bounds.minorant
         above, below = majorant > self.majorant, minorant < self.minorant
         return int((above | below).sum())
 
@@ -138,9 +139,12 @@ class MajorantGrid:
     def is_current(self, grid) -> bool:
         """Whether this was built from ``grid``'s present density and emission: the same tensors,
         not modified in place since (their version counters). Reads no data."""
-        if self._built_from is None:
+        if not self._built_from:
             return False
-        for (ref, version), tensor in zip(self._built_from, _fields(grid)):
+        fields = _fields(grid)
+        if len(fields) != len(self._built_from):
+            return False
+        for (ref, version), tensor in zip(self._built_from, fields):
             if (ref is None) != (tensor is None):
                 return False
             if tensor is not None and (ref() is not tensor or version != _version(tensor)):
@@ -159,10 +163,11 @@ class MajorantGrid:
 
     def check_compatible(self, grid) -> None:
         """ValueError if this was built for a grid of another resolution or box."""
-        if tuple(grid.density.shape) != self.resolution or not torch.equal(grid.bounds.detach()[0], self.lo):
+        layout = _layout(grid, self.majorant)
+        if layout != self.resolution or not torch.equal(grid.bounds.detach()[0], self.lo):
             raise ValueError(
                 f"majorant grid was built for resolution {self.resolution} with corner {self.lo.tolist()}, "
-                f"got a grid of resolution {tuple(grid.density.shape)} with corner {grid.bounds[0].tolist()}"
+                f"got a grid of resolution {layout} with corner {grid.bounds[0].tolist()}"
             )
 
     def pooled(self, what: str, step: float, margin: float) -> Tensor:
@@ -225,8 +230,21 @@ class MajorantGrid:
 
 
 def _fields(grid) -> tuple:
-    """The tensors a majorant grid is derived from: density and emission (or None)."""
-    return grid.density, getattr(grid, "emission", None)
+    """The tensors a majorant grid is derived from: a voxel grid's density and emission (or
+    None); a module's parameters and buffers; else none (never current: rebuilt on each use)."""
+    fields = voxel_fields(grid)
+    if fields is not None:
+        return fields
+    if isinstance(grid, torch.nn.Module):
+        return tuple(grid.parameters()) + tuple(grid.buffers())
+    return ()
+
+
+def _layout(grid, majorant: Tensor) -> tuple:
+    """What a majorant grid must match besides the corner: a voxel grid's resolution, else the
+    coarse shape."""
+    fields = voxel_fields(grid)
+    return tuple(fields[0].shape) if fields is not None else tuple(majorant.shape)
 
 
 def _version(tensor: Tensor) -> Optional[int]:
@@ -253,10 +271,21 @@ class OccupancyGrid(MajorantGrid):
     (e.g. every 16 steps), with a small threshold. With an occupancy grid a ray does
     not stop early (early termination needs bounds of the current density).
 
+    A medium without :meth:`~torchvol.Medium.bounds_grid` (an MLP, a hash grid) gets an
+    *estimated* occupancy: its fields are looked up at ``samples_per_cell`` jittered
+    points in each of ``resolution`` cells per axis, and a cell is occupied where some
+    lookup has density above ``threshold`` (or, in ``"source"`` mode, emission above it
+    in absolute value). That is an estimate, not a bound: thin matter between the
+    points can be missed, which is the caller's trade (more points, a lower threshold).
+    Such a grid drives skipping only (the tracking estimators need true bounds).
+
     Args:
-        grid: the :class:`~torchvol.DenseGrid` to derive the occupancy from.
+        grid: the medium to derive the occupancy from.
         threshold: cells whose density majorant is <= this are empty (default 0.01).
-        cell_size, update_every: as :class:`MajorantGrid`.
+        cell_size, update_every: as :class:`MajorantGrid` (``cell_size`` for media with bounds).
+        resolution: coarse cells per axis of an estimated occupancy (an int or (x, y, z) counts).
+        samples_per_cell: lookups per cell of an estimated occupancy, at stratified random points.
+        seed: of those points (each update draws new ones).
 
     Example:
         >>> from torchvol import DenseGrid
@@ -266,14 +295,57 @@ class OccupancyGrid(MajorantGrid):
         (27, False)
     """
 
-    def __init__(self, grid, threshold: float = 0.01, cell_size: int = 2, update_every: int = 16):
+    def __init__(self, grid, threshold: float = 0.01, cell_size: int = 2, update_every: int = 16,
+                 resolution=32, samples_per_cell: int = 8, seed: int = 0):
+        counts = (resolution,) * 3 if isinstance(resolution, int) and not isinstance(resolution, bool) else resolution
+        if not (isinstance(counts, (tuple, list)) and len(counts) == 3
+                and all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in counts)):
+            raise ValueError(f"resolution must be an int >= 1 or three of them (x, y, z), got {resolution!r}")
+        if isinstance(samples_per_cell, bool) or not isinstance(samples_per_cell, int) or samples_per_cell < 1:
+            raise ValueError(f"samples_per_cell must be an int >= 1, got {samples_per_cell!r}")
+        self.estimate_resolution = tuple(counts)
+        self.samples_per_cell = samples_per_cell
+        self._generator = torch.Generator().manual_seed(seed)
         super().__init__(grid, cell_size=cell_size, threshold=threshold, update_every=update_every)
 
     @torch.no_grad()
     def update(self, grid) -> "OccupancyGrid":
+        """Rebuild the occupancy from the medium's current fields."""
+        self.estimated = not has_bounds_grid(grid)
+        if self.estimated:
+            self._built_from = _fingerprint(grid)
+            occupancy, cell = self._estimate(grid)
+            zeros = torch.zeros(occupancy.shape, dtype=grid.bounds.dtype, device=grid.bounds.device)
+            self._set(grid, zeros, zeros, occupancy, cell)
+            return self
         super().update(grid)
         self.minorant = torch.zeros_like(self.minorant)  # no stops from bounds of an older density
         return self
+
+    def _estimate(self, grid) -> Tuple[Tensor, Tensor]:
+        """(occupancy `(Dc, Hc, Wc)`, cell `(3,)`) from lookups at jittered points of each cell."""
+        bounds = grid.bounds.detach()
+        nx, ny, nz = self.estimate_resolution
+        counts = bounds.new_tensor([nx, ny, nz])
+        cell = (bounds[1] - bounds[0]) / counts
+        axes = [torch.arange(n, dtype=bounds.dtype, device=bounds.device) for n in (nz, ny, nx)]
+        corner = torch.stack(torch.meshgrid(*axes, indexing="ij")[::-1], dim=-1).reshape(-1, 1, 3)  # (x, y, z)
+        jitter = torch.rand((corner.shape[0], self.samples_per_cell, 3), generator=self._generator, dtype=bounds.dtype)
+        points = (bounds[0] + (corner + jitter.to(bounds.device)) * cell).reshape(-1, 3)
+        sample = field_sampler(grid, emission=grid.emission_mode == "source" and grid.channels is not None)
+        directions = None
+        if view_dependent(grid):  # density does not depend on it; any unit vector will do
+            directions = torch.zeros_like(points)
+            directions[:, 2] = 1.0
+        occupied = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        for lo in range(0, points.shape[0], 1 << 18):
+            hi = lo + (1 << 18)
+            density, emission = sample(points[lo:hi], None if directions is None else directions[lo:hi])
+            hit = ~(density.reshape(-1) <= self.threshold)
+            if emission is not None:
+                hit |= ~(emission.abs().amax(dim=-1) <= self.threshold)
+            occupied[lo:hi] = hit
+        return occupied.reshape(nz, ny, nx, -1).any(dim=-1), cell
 
     @property
     def skips_exactly(self) -> bool:

@@ -32,11 +32,13 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .grid import DenseGrid
+from .medium import Medium, field_sampler, has_bounds_grid, view_dependent
 from .ops import ray_box_intersect, sample_collisions
 from .random import ray_key, seed_from, uniform53
 from .rays import Rays
-from .render import DEFAULT_MAX_SAMPLES, check_grid_and_rays, check_march_settings, integrate_rays
+from .march import DEFAULT_MAX_SAMPLES, integrate_rays
+from .placement import DEFAULT_POLICY, PlacementPolicy
+from .render import check_grid_and_rays, check_march_settings
 from .tracking import MajorantGrid
 
 __all__ = ["transmittance", "ESTIMATORS"]
@@ -49,7 +51,7 @@ _MAJORANT_SLACK = 1e-5
 _ACCEPT_STREAM = 0x9E3779B9
 
 
-def _tracking_estimate(grid: DenseGrid, origins: Tensor, directions: Tensor, estimator: str,
+def _tracking_estimate(grid: Medium, origins: Tensor, directions: Tensor, estimator: str,
                        majorant: MajorantGrid, seed: int):
     """One tracking estimate per flat ray `(R,)`, and the number of density lookups per ray `(R,)`."""
     t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
@@ -62,7 +64,8 @@ def _tracking_estimate(grid: DenseGrid, origins: Tensor, directions: Tensor, est
     collisions = sample_collisions(origins, directions, t_near, t_far, rate, control, majorant.lo, majorant.cell, seed)
     n_rays = origins.shape[0]
     points = origins[collisions.ray_index] + collisions.t[:, None] * directions[collisions.ray_index]
-    density, _ = grid.sampler(emission=False)(points)
+    along = directions.index_select(0, collisions.ray_index) if view_dependent(grid) else None
+    density, _ = field_sampler(grid, emission=False)(points, along)
     residual = density - collisions.control
     if bool((residual.abs() > collisions.rate * (1 + _MAJORANT_SLACK) + _MAJORANT_SLACK).any()):
         bad = int((residual.abs() > collisions.rate * (1 + _MAJORANT_SLACK) + _MAJORANT_SLACK).sum())
@@ -88,7 +91,7 @@ def _tracking_estimate(grid: DenseGrid, origins: Tensor, directions: Tensor, est
 
 
 def transmittance(
-    grid: DenseGrid,
+    grid: Medium,
     rays: Rays,
     estimator: str = "quadrature",
     step_size: float = 0.01,
@@ -102,6 +105,7 @@ def transmittance(
     seed: Optional[int] = None,
     return_lookups: bool = False,
     check_majorant: bool = True,
+    policy: PlacementPolicy = DEFAULT_POLICY,
 ):
     """One transmittance estimate per ray, through the grid's box.
 
@@ -124,6 +128,7 @@ def transmittance(
             (costs about what building one costs). With False only the collision points are checked,
             so density that grew in a cell the majorant calls empty (no
             collisions there) goes unnoticed.
+        policy: the march's tuning constants (see :func:`~torchvol.render`).
 
     Returns:
         `(...)` estimates (in [0, 1] except for residual ratio tracking, whose
@@ -132,6 +137,7 @@ def transmittance(
         pair ``(estimate, lookups)``.
 
     Example:
+        >>> from torchvol import DenseGrid
         >>> grid = DenseGrid(torch.full((2, 2, 2), 0.5), [[0.0, 0, 0], [1, 1, 1]])
         >>> transmittance(grid, Rays(torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0, 0]])))
         tensor([0.6065])
@@ -142,18 +148,22 @@ def transmittance(
     check_grid_and_rays(grid, rays)
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant)
+    step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     if estimator == "quadrature":
         if return_lookups:
             raise ValueError("return_lookups is for the tracking estimators")
         _, optical_depth, _ = integrate_rays(
             grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant,
-            optical_depth_only=True,
+            optical_depth_only=True, policy=policy,
         )
         return torch.exp(-optical_depth).reshape(rays.shape)
-    if not isinstance(grid, DenseGrid) and majorant is None:
-        raise TypeError("tracking estimators need a DenseGrid (or a MajorantGrid passed as majorant)")
+    if majorant is None and not has_bounds_grid(grid):
+        raise TypeError(f"tracking estimators need bounds of the density: a medium with bounds_grid (a DenseGrid), "
+                        f"or a MajorantGrid passed as majorant; {type(grid).__name__} has neither")
+    if getattr(majorant, "estimated", False):
+        raise ValueError("tracking estimators need bounds of the density; an OccupancyGrid estimated by lookups "
+                         "is not one")
     if majorant is None:
         majorant = MajorantGrid(grid)
     elif check_majorant:

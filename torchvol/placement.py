@@ -1,0 +1,250 @@
+"""Where a march looks: the kept intervals of each ray, and the policy that picks the walk.
+
+Intervals are the fixed steps of a full march from each ray's box entry; skipping
+only drops intervals in coarse cells where the field is exactly 0 (the medium's
+:meth:`~torchvol.Medium.bounds_grid`), so the answer is that of marching every step.
+Early termination drops what lies behind a point where a lower bound of the
+transmittance is below ``stop_transmittance``. :class:`PlacementPolicy` holds the
+thresholds that choose between the walks; none changes a value beyond the documented
+error bounds, only the time it takes.
+"""
+import dataclasses
+import math
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+from ._ext import has_extension
+from .medium import has_bounds_grid, voxel_fields
+from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
+from .tracking import MajorantGrid
+
+__all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "place_intervals"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlacementPolicy:
+    """The tuning constants of a march (measured on CPU; see each field). Pass one as
+    ``render(..., policy=...)`` to change them; the defaults are :data:`DEFAULT_POLICY`.
+
+    Attributes:
+        skip_min_empty_fraction: empty-space skipping runs only where at least this fraction
+            of the (pooled) coarse cells is empty. The per-interval walk costs about a tenth
+            of what a kept interval costs downstream (bench_tracking.py: ~6 vs ~85 ns per
+            interval on 2 CPU cores), so with fewer empty cells the full march is faster,
+            and gives the same values.
+        skip_group_cells: the skipping walk passes empty stretches of about this many coarse
+            cells with one lookup (an occupancy pooled over groups of intervals); the kept
+            intervals are the same.
+        stop_search_block_cells: on fully occupied grids early termination searches each
+            ray's stop in blocks of about this many coarse cells (one minorant lookup per
+            block): the stop comes at most one block after the per-interval walk's. Larger
+            blocks make the search cheaper (~3 ms for 65536 rays on a 64³ coarse grid at 2,
+            ~1.5 at 4) but cost up to a block of extra samples (~85 ns each) on every ray
+            that does terminate.
+        stop_check_cells: before searching where rays stop, each ray's optical depth is
+            bounded from above on a grid of about this many cells along the longest axis (the
+            density's maximum over each cell's footprint): if no ray can reach the stop,
+            nothing can terminate early and every step is marched, without the search or
+            (when nothing can be skipped either) a majorant grid. At 8, a 128³ grid costs
+            ~0.5 ms to bound and ~1 ms per 65536 rays to walk (bench_tracking.py's dense
+            scene: bounds 9.9 against the stop's 11.5; 16.0 at 4).
+        small_march_samples_per_cell: without a given ``majorant``, no majorant grid is built
+            (nor the density bounded for the stop) when the march has fewer samples than
+            this fraction of a voxel grid's cells: pooling costs ~2-3 ns per cell, a sample
+            ~10-25 ns forward, so skipping every sample could not pay for the build (a 64³
+            grid: ~0.9 ms of a 2 ms render of 36 rays). Every step is marched then, which is
+            exact (early termination only ever drops error).
+        sort_rays_mean_gap: rays are reordered (and their results put back) when consecutive
+            rays' paths are on average farther apart than this fraction of the box (per
+            axis, entry and exit points): then lookups of consecutive rays share no cached
+            cells. Shuffled 256² camera rays through a 128³ grid with 3 emission channels
+            (bench_quadrature.py): forward 261 -> 155 ms, forward + backward 638 -> 424 ms;
+            rays in image order (~0.008 apart) are left as they are.
+        sort_rays_min_grid_bytes: ... and only for voxel grids of at least this many bytes
+            (density and emission): lookups into smaller ones hit the cache in any order
+            (one thread, 262144 lookups and their backward, random against sorted rays: 48³
+            1.08x, 64³ 1.26x, 96³ 1.35x, 128³ 1.71x faster sorted; sorting 4096 rays costs
+            ~0.8 ms, more than it saved at 48³ in examples/fit_density.py).
+        recompute_chunks_in_backward: whether a march of several chunks recomputes each
+            chunk in the backward (torch.utils.checkpoint) instead of keeping every chunk's
+            sample intermediates: backward memory then stays that of one chunk plus per-ray
+            state, like the forward's, for ~16 % more fwd+bwd time at 256² rays
+            (benchmarks/bench_memory.py measures both).
+    """
+
+    skip_min_empty_fraction: float = 0.1
+    skip_group_cells: int = 4
+    stop_search_block_cells: int = 2
+    stop_check_cells: int = 8
+    small_march_samples_per_cell: float = 1.0 / 8
+    sort_rays_mean_gap: float = 1.0 / 16
+    sort_rays_min_grid_bytes: int = 1 << 20
+    recompute_chunks_in_backward: bool = True
+
+
+#: The policy a march uses unless told otherwise.
+DEFAULT_POLICY = PlacementPolicy()
+
+
+class PackedIntervals(NamedTuple):
+    """The kept intervals of `R` rays, packed: ray r's at ``offsets[r]:offsets[r + 1]``, in order.
+
+    Interval k of ray r is ``[k step, min((k + 1) step, path_length[r])]`` from the ray's box
+    entry ``t_near[r]``: the fixed steps of a full march, of which placement keeps some.
+
+    Attributes:
+        offsets: `(R + 1,)` int64 per-ray starts; ``offsets[-1]`` = M intervals in all.
+        interval_index: `(M,)` int64 k of each kept interval, or None where every ray keeps
+            its first intervals (k = 0, 1, ...: a full march, or one stopped early).
+        t_near: `(R,)` box entry of each ray (distance along the ray), as given to placement
+            (with its gradient, where the rays carry one).
+        path_length: `(R,)` length of each ray in the box (0 for a miss), likewise.
+        step: the interval length.
+        ray_index: `(M,)` int64 ray of each interval where asked for, else None.
+    """
+
+    offsets: Tensor
+    interval_index: Optional[Tensor]
+    t_near: Tensor
+    path_length: Tensor
+    step: float
+    ray_index: Optional[Tensor] = None
+
+    def rays(self, r0: int, r1: int, lo: Optional[int] = None, hi: Optional[int] = None) -> "PackedIntervals":
+        """The intervals of rays ``r0:r1`` (offsets rebased to 0); ``lo, hi`` = ``offsets[r0], offsets[r1]``
+        where the caller has them on the host."""
+        lo = int(self.offsets[r0]) if lo is None else lo
+        hi = int(self.offsets[r1]) if hi is None else hi
+        return PackedIntervals(
+            self.offsets[r0 : r1 + 1] - lo,
+            None if self.interval_index is None else self.interval_index[lo:hi],
+            self.t_near[r0:r1], self.path_length[r0:r1], self.step,
+            None if self.ray_index is None else self.ray_index[lo:hi] - r0,
+        )
+
+
+def place_intervals(
+    medium,
+    origins: Tensor,
+    directions: Tensor,
+    t_near: Tensor,
+    path_length: Tensor,
+    step: float,
+    skip_empty: bool = True,
+    stop_transmittance: float = 0.0,
+    majorant: Optional[MajorantGrid] = None,
+    ray_index: bool = True,
+    policy: PlacementPolicy = DEFAULT_POLICY,
+) -> PackedIntervals:
+    """The kept intervals of flat rays `(R, 3)` with box entry ``t_near`` `(R,)` and length
+    ``path_length`` `(R,)` in the box (``ray_index`` is written only where asked for: the
+    offsets tell the same).
+
+    Chooses the walk: a full march when nothing can be skipped or stopped (or the
+    medium has no bounds and no ``majorant`` is given, or fewer than
+    ``skip_min_empty_fraction`` of the coarse cells are empty); the per-interval walk of
+    :func:`~torchvol.ops.occupied_intervals` over the pooled occupancy and minorant;
+    and, where every coarse cell is occupied and only early termination can act,
+    a walk in blocks of about ``stop_search_block_cells`` coarse cells that finds where each
+    ray stops (the minorant pooled over a block bounds each of its intervals, so the stop
+    comes at or after the per-interval walk's, within the same error bound), then a full
+    march up to there. Before that search (and, without a given ``majorant``, before
+    building one when the density is > 0 everywhere) a voxel grid's optical depth along
+    each ray is bounded from above on a grid of about ``stop_check_cells`` cells per axis:
+    if none can reach the stop, no ray would stop and the full march is the same answer,
+    without the search. The same grid's minimum tells, without a majorant grid, that the
+    density is > 0 everywhere (nothing to skip); without a stop, the density's own minimum
+    does (one pass, no bounds).
+    """
+    stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
+    bounds = medium.bounds.detach()
+    given = (t_near, path_length)  # (kept as they are, gradients included: interval lengths and nodes move with them)
+    origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
+
+    def packed(placed, prefixes: bool = False) -> PackedIntervals:
+        # (prefixes: every ray keeps its first intervals, interval_index not written)
+        return PackedIntervals(placed[2], None if prefixes else placed[1], *given, step,
+                               placed[0] if ray_index else None)
+
+    def full_march(length: Tensor) -> PackedIntervals:
+        occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
+        return packed(occupied_intervals(
+            origins, directions, t_near, length, occupancy, bounds.new_zeros(1, 1, 1), bounds[0],
+            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf, ray_index=ray_index, interval_index=False,
+        ), prefixes=True)
+
+    def stop_reachable(bound: Tensor, cell: Tensor) -> bool:
+        """Whether some ray's optical depth may reach the stop, with ``bound`` a majorant per cell."""
+        # (The threshold lowered by a margin for the walk's rounding.)
+        threshold = stop_optical_depth / (1.0 + 1e-4)
+        if not (has_extension() and origins.device.type == "cpu"):
+            # The torch twin's lockstep walk costs more than the search it could save: only
+            # the global maximum is checked (either way the answer is the same; this picks the path).
+            return path_length.numel() > 0 and float(path_length.max()) * float(bound.max()) >= threshold
+        reaches = optical_depth_reaches(origins, directions, t_near, path_length, bound, bounds[0], cell, threshold)
+        return bool(reaches.any())
+
+    if majorant is None and not has_bounds_grid(medium):
+        return full_march(path_length)
+    if not skip_empty and stop_optical_depth == math.inf:
+        return full_march(path_length)
+    checked = False  # whether stop_reachable has answered True
+    coarse = None  # (majorant per block, block size): the grid stop_reachable walks
+    if majorant is None:
+        voxels = voxel_fields(medium)
+        if voxels is not None:  # cheap bounds first: a pass over the density
+            density = voxels[0].detach()
+            if float(path_length.sum()) < step * policy.small_march_samples_per_cell * density.numel():
+                return full_march(path_length)  # too few samples for any grid to pay
+            if stop_optical_depth == math.inf:  # skipping alone (skip_empty: see above)
+                if float(density.min()) > 0:
+                    return full_march(path_length)  # density > 0 everywhere: nothing to skip
+            else:
+                # Before building a majorant grid, bounds on a much coarser one: if nothing can
+                # be skipped (density > 0 everywhere, or skipping off) and no ray can stop, the
+                # full march is the answer.
+                block = max(1, -(-max(density.shape) // policy.stop_check_cells))
+                bound, floor = footprint_bounds(density, block)
+                extent = bounds[1] - bounds[0]
+                cell = extent / bounds.new_tensor(density.shape[::-1]) * block
+                coarse = (bound, cell)
+                if not skip_empty or float(floor.min()) > 0:
+                    if not stop_reachable(*coarse):
+                        return full_march(path_length)
+                    checked = True
+        majorant = MajorantGrid(medium)
+    else:
+        majorant.ensure_current(medium)
+    # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
+    margin = 1e-3 * float(majorant.cell.min())
+    grid_lo, inv_cell = majorant.lo, 1.0 / majorant.cell
+    occupancy = None
+    if skip_empty and not majorant.all_occupied:
+        occupancy = majorant.pooled("occupancy", step, margin)
+        # (With a threshold > 0 skipping changes values, so it is not switched off.)
+        if (majorant.threshold == 0
+                and majorant.pooled_occupied_fraction(step, margin) > 1.0 - policy.skip_min_empty_fraction):
+            occupancy = None  # too little to skip: the walk would cost more than it saves
+    if occupancy is None:  # nothing (worth) skipping
+        if stop_optical_depth == math.inf:
+            return full_march(path_length)
+        if not checked and not stop_reachable(*(coarse or majorant.coarse_majorant(policy.stop_check_cells))):
+            return full_march(path_length)
+        per_block = max(1, int(policy.stop_search_block_cells * float(majorant.cell.min()) // step))
+        block = per_block * step
+        everywhere = torch.ones_like(majorant.occupancy)
+        return packed(occupied_intervals(
+            origins, directions, t_near, path_length, everywhere, majorant.pooled("minorant", block, margin), grid_lo,
+            inv_cell, step, margin, stop_optical_depth, lookup_every=per_block, ray_index=ray_index,
+            interval_index=False,
+        ), prefixes=True)
+    # Without a stop the minorant is not read: the unpooled one has the right shape.
+    minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
+    per_group = max(1, int(policy.skip_group_cells * float(majorant.cell.min()) // step))
+    groups = majorant.pooled_groups(step, margin, per_group) if per_group > 1 else None
+    return packed(occupied_intervals(
+        origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin,
+        stop_optical_depth, lookup_every=per_group, group_occupancy=groups, ray_index=ray_index,
+    ))
