@@ -179,7 +179,7 @@ def albedo_sampler(medium) -> Callable[[Tensor, Optional[Tensor]], Tensor]:
         value = medium.sample(points, directions).albedo
         if value is None:
             raise ValueError(f"{type(medium).__name__}.scatters is True but sample() returned no albedo")
-        return value.reshape(points.shape[0], -1)
+        return value if value.dim() == 2 else value.reshape(-1, 1)  # (P, C'); (P,) is one channel
 
     return albedo
 
