@@ -20,7 +20,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_quadrature import RESULTS, machine_info  # noqa: E402
+from harness import RESULTS, machine_info  # noqa: E402
 
 SIZES = (64, 128, 256)
 CHANNELS = (1, 4)

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torchvol as tv  # noqa: E402
-from bench_quadrature import RESULTS, machine_info, torchvol_source  # noqa: E402
+from harness import RESULTS, machine_info, torchvol_source  # noqa: E402
 from torchvol.dataset import load_dataset  # noqa: E402
 from torchvol.demo import write_demo_dataset  # noqa: E402
 from torchvol.fitting import FitConfig, Fitter, fit, grid_shape, render_views, total_variation_3d  # noqa: E402

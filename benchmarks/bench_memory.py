@@ -32,19 +32,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torchvol as tv  # noqa: E402
-from bench_quadrature import (  # noqa: E402
-    BOUNDS,
+from harness import (  # noqa: E402
     RESULTS,
     current_rss_kb,
     machine_info,
-    make_fields,
-    make_rays,
     malloc_trim,
+    median_ci,
     peak_rss_kb,
     reset_peak_rss,
     torchvol_source,
 )
-from bench_tracking import median_ci  # noqa: E402
+from scenes import BOUNDS, make_fields, make_rays  # noqa: E402
 
 render_module = sys.modules["torchvol.render"]
 STEP = 2.0 / 256

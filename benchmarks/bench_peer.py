@@ -44,7 +44,6 @@ Usage::
     python benchmarks/bench_peer.py --quick    # smoke run
 """
 import argparse
-import gc
 import shlex
 import sys
 import time
@@ -55,21 +54,8 @@ import torch
 import torchvol as tv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_quadrature import (  # noqa: E402
-    BOUNDS,
-    RESULTS,
-    current_rss_kb,
-    machine_info,
-    make_fields,
-    make_rays,
-    malloc_trim,
-    peak_rss_kb,
-    reset_peak_rss,
-    sync,
-    time_rounds,
-    torchvol_source,
-)
-from bench_tracking import sparse_fields  # noqa: E402
+from harness import RESULTS, machine_info, measured, time_rounds, torchvol_source  # noqa: E402
+from scenes import BOUNDS, make_fields, make_rays, sparse_fields  # noqa: E402
 import bench_scattering as scattering  # noqa: E402
 from peer import in_chunks, peer_render, peer_single_scattering  # noqa: E402
 
@@ -85,20 +71,6 @@ def step_label(step: float, box: float = 2.0) -> str:
 
 def fmt_ms(t) -> str:
     return f"{t * 1e3:.0f}" if t >= 0.0995 else f"{t * 1e3:.1f}"
-
-
-def measured(run, device):
-    """(result, seconds, peak MB above the RSS before) of one call."""
-    gc.collect()
-    malloc_trim()
-    base = current_rss_kb()
-    reset_peak_rss()
-    sync(device)
-    t0 = time.perf_counter()
-    out = run()
-    sync(device)
-    seconds = time.perf_counter() - t0
-    return out, seconds, max(0, peak_rss_kb() - base) / 1024
 
 
 # --------------------------------------------------------------------------- (a), (b)

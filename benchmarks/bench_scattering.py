@@ -100,7 +100,7 @@ import torch
 
 import torchvol as tv
 
-from bench_quadrature import CountingGrid, machine_info as _machine_info, sync, time_rounds  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from harness import CountingGrid, machine_info as _machine_info, sync, time_rounds  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"

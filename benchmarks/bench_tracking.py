@@ -1,8 +1,8 @@
 """Empty-space skipping, early termination and transmittance estimators: time against work and error.
 
-Three parts:
+Three parts (``--parts``, default all; ``--skip`` leaves some out):
 
-1. **Skipping at the same step, the same answer.** On a sparse scene (a few
+1. ``scenes``: **Skipping at the same step, the same answer.** On a sparse scene (a few
    compact blobs: a few % of the coarse cells occupied) and a dense one (the
    smooth medium of ``bench_quadrature.py``, density > 0 everywhere), both
    128³ with 3-channel emission, seen by one 256×256 pinhole camera at
@@ -23,19 +23,20 @@ Three parts:
    also timed alone. The dense configurations are also run in back-to-back
    pairs with the full march (median ratio and a ~95 % interval), with the
    extra placement each does timed alone: the dense goals are judged on those.
-2. **Occupancy sweep.** A textured ball of growing radius (1 % ... 100 % of the
+2. ``sweep``: **Occupancy sweep.** A textured ball of growing radius (1 % ... 100 % of the
    coarse cells occupied): forward time of skipping and of the full march,
    lookups per ray, interval-walk time.
-3. **Transmittance estimators.** A heterogeneous 64³ medium with empty regions,
+3. ``estimators``: **Transmittance estimators.** A heterogeneous 64³ medium with empty regions,
    a few thousand random rays through it; reference T by float64 quadrature at
    a very fine step. Quadrature at steps 2/16 ... 2/256, and ratio / residual
    ratio / delta tracking averaged over n = 1, 4, 16, 64 independent estimates
    per ray (the rays repeated n times in one call): time, RMSE, mean error,
    density lookups per ray.
 
-Timing follows ``bench_quadrature.py``: median (and min) of several repeats,
-taken in rounds over all configs of a part after a warm-up round, all ratios
-taken within one run. Writes
+Timing follows ``harness.py`` (as ``bench_quadrature.py`` does): median (and min)
+of several repeats, taken in rounds over all configs of a part after a warm-up
+round, all ratios taken within one run; the back-to-back pairs are
+``harness.paired`` with ``harness.median_ci``. Writes
 ``benchmarks/results/tracking.md``, ``tracking_estimators.png`` and
 ``tracking_occupancy.png`` (``--quick`` writes to a temporary directory
 unless ``--out-dir`` is given, so a smoke run leaves the results alone).
@@ -45,12 +46,10 @@ Usage::
     python benchmarks/bench_tracking.py            # full: 128³ grids, 256×256 rays (about 1.5 minutes on 2 idle cores)
     python benchmarks/bench_tracking.py --quick    # 32³ grids, 64×64 rays (< 1 minute)
     python benchmarks/bench_tracking.py --device cuda
+    python benchmarks/bench_tracking.py --quick --parts estimators   # part 3 alone
 """
 import argparse
 import math
-import os
-import shlex
-import statistics
 import sys
 import tempfile
 import time
@@ -59,11 +58,33 @@ from pathlib import Path
 import torch
 
 import torchvol as tv
+from harness import (
+    RESULTS,
+    CountingGrid,
+    apply_machine_options,
+    benchmark_parser,
+    command_line,
+    fmt_ms,
+    fmt_ms_min,
+    load_average,
+    machine_info,
+    markdown_table,
+    median_ci,
+    paired,
+    step_label,
+    sync,
+    time_rounds,
+    write_markdown,
+)
+from scenes import BACKGROUND, BOUNDS, cell_centres, fwd, fwd_bwd, hit_mask, make_fields, make_rays, sparse_fields
 from torchvol.ops import ray_box_intersect
 
-RESULTS = Path(__file__).resolve().parent / "results"
-BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
-BACKGROUND = 1.0
+PARTS = {
+    "scenes": "1. skipping and early termination at the same step, sparse and dense scenes (and the dense "
+              "back-to-back pairs)",
+    "sweep": "2. time against the occupied fraction (a ball of growing radius)",
+    "estimators": "3. transmittance estimators: time against error",
+}
 
 FULL = dict(skip_empty=False, stop_transmittance=0.0)
 SKIP = dict(skip_empty=True, stop_transmittance=0.0)
@@ -71,41 +92,12 @@ SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE
 
 
 # --------------------------------------------------------------------------- scenes
-# The dense scene and the camera are those of bench_quadrature.py (imported, so both stay the same).
-from bench_quadrature import CountingGrid, machine_info, make_fields, make_rays, sync, time_rounds  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
-
-
-def _centres(n: int, device):
-    c = (torch.arange(n, dtype=torch.float64, device=device) + 0.5) * (2.0 / n) - 1.0
-    z, y, x = torch.meshgrid(c, c, c, indexing="ij")  # field[k, j, i] is at (x_i, y_j, z_k)
-    return x, y, z
-
-
-def sparse_fields(n: int, device, n_blobs: int = 10, seed: int = 7) -> tuple:
-    """A few compact blobs (exactly 0 outside radius R in [0.08, 0.2]) of peak density 50–400 (some opaque), emission on the same support."""
-    x, y, z = _centres(n, device)
-    gen = torch.Generator().manual_seed(seed)
-
-    def uniform(lo, hi, *shape):
-        return (lo + (hi - lo) * torch.rand(*shape, generator=gen, dtype=torch.float64)).tolist()
-
-    density = torch.zeros_like(x)
-    emission = torch.zeros(3, *x.shape, dtype=torch.float64, device=device)
-    for (cx, cy, cz), radius, peak, colour in zip(
-        uniform(-0.7, 0.7, n_blobs, 3), uniform(0.08, 0.2, n_blobs), uniform(50.0, 400.0, n_blobs),
-        uniform(0.5, 5.0, n_blobs, 3),
-    ):
-        r2 = ((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / radius**2
-        bump = (1.0 - r2).clamp_min(0.0) ** 2  # C¹, compact support
-        density = density + peak * bump
-        for ch in range(3):
-            emission[ch] += colour[ch] * bump
-    return density.float().contiguous(), emission.float().contiguous()
+# The dense and sparse scenes and the camera are scenes.py's (shared with the other benchmarks).
 
 
 def ball_fields(n: int, radius: float, device) -> tuple:
     """A textured ball of the given radius (density ~1, exactly 0 outside), emission on the same support."""
-    x, y, z = _centres(n, device)
+    x, y, z = cell_centres(n, device)
     r = torch.sqrt(x**2 + y**2 + z**2)
     ramp = ((radius - r) / 0.05).clamp(0.0, 1.0)
     texture = 1.0 + 0.3 * torch.sin(3 * x + 0.2) * torch.cos(2 * y - 0.4) * torch.sin(2.5 * z + 0.9)
@@ -117,7 +109,7 @@ def ball_fields(n: int, radius: float, device) -> tuple:
 def estimator_density(n: int, device) -> torch.Tensor:
     """The smooth medium of ``make_fields`` at peak 3, zeroed smoothly in a ball and in a slab (float32)."""
     density, _ = make_fields(n, device)
-    x, y, z = _centres(n, device)
+    x, y, z = cell_centres(n, device)
 
     def smoothstep(t):
         t = t.clamp(0.0, 1.0)
@@ -138,24 +130,6 @@ def random_rays(n: int, device, dtype=torch.float32, seed: int = 11) -> tv.Rays:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def step_label(step: float, box: float = 2.0) -> str:
-    n = box / step
-    return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
-
-
-def fwd(grid, rays, step, **kw):
-    with torch.no_grad():
-        return tv.render(grid, rays, step, background=BACKGROUND, **kw)
-
-
-def fwd_bwd(density, emission, rays, step, **kw):
-    density.grad = emission.grad = None
-    grid = tv.DenseGrid(density, BOUNDS, emission=emission, validate=False)
-    out = tv.render(grid, rays, step, background=BACKGROUND, **kw)
-    out.radiance.sum().backward()
-    return out
 
 
 def lookups_per_hit_ray(grid, rays, step, hit_count, **kw):
@@ -191,19 +165,6 @@ def interval_walk(grid, rays, step, settings, majorant):
         print(f"  (interval walk not timed: {type(error).__name__}: {error})", file=sys.stderr)
         return None
     return run
-
-
-def hit_mask(rays, bounds):
-    t_near, t_far = ray_box_intersect(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), bounds)
-    return t_far > t_near, (t_far - t_near).clamp_min(0.0)
-
-
-def fmt_ms(t):
-    return "—" if t is None or not math.isfinite(t) else (f"{t * 1e3:.0f}" if t >= 0.0995 else f"{t * 1e3:.1f}")
-
-
-def fmt_ms_min(t, t_min):
-    return f"{fmt_ms(t)} ({fmt_ms(t_min)})"
 
 
 def fmt_e(x):
@@ -294,39 +255,6 @@ def bench_scenes(scenes, rays, step, device, repeats):
     return results
 
 
-def median_ci(values):
-    """Median of ``values`` and a distribution-free ~95 % confidence interval for it (order
-    statistics j and n + 1 - j with j the largest rank where P(Binomial(n, 1/2) < j) <= 2.5 %;
-    n >= 6 for that: below, the range of the values, which covers less)."""
-    v = sorted(values)
-    n = len(v)
-    below, j = 0, 0  # 2^n P(Binomial(n, 1/2) < j), in integers
-    while j < n and 40 * (below + math.comb(n, j)) <= 2 ** n:
-        below += math.comb(n, j)
-        j += 1
-    lo, hi = (v[j - 1], v[n - j]) if j >= 1 else (v[0], v[-1])
-    return statistics.median(v), lo, hi
-
-
-def paired(base, other, n, device):
-    """Per-pair time ratios base / other (and differences other - base, s) of n pairs run back to
-    back, which of the two goes first alternating: a slow spell of the machine then hits both
-    sides of a pair, which the rounds of ``time_rounds`` (minutes apart) cannot promise."""
-    base(), other()
-    ratios, differences = [], []
-    for i in range(n):
-        t = {}
-        for key, f in (((0, base), (1, other)) if i % 2 == 0 else ((1, other), (0, base))):
-            sync(device)
-            t0 = time.perf_counter()
-            f()
-            sync(device)
-            t[key] = time.perf_counter() - t0
-        ratios.append(t[0] / t[1])
-        differences.append(t[1] - t[0])
-    return ratios, differences
-
-
 def bench_dense_pairs(rows, device, n_fwd, n_bwd, n_placement):
     """Each dense configuration against the full march in back-to-back pairs: fwd and fwd+bwd time
     ratios (median, 95 % CI), and the extra placement time (the only work that differs)."""
@@ -335,10 +263,10 @@ def bench_dense_pairs(rows, device, n_fwd, n_bwd, n_placement):
     for r in rows[1:]:
         run = r["run"]
         res = dict(label=r["label"])
-        res["fwd"] = median_ci(paired(full["fwd"], run["fwd"], n_fwd, device)[0])
-        res["bwd"] = median_ci(paired(full["bwd"], run["bwd"], n_bwd, device)[0])
+        res["fwd"] = median_ci(paired(full["fwd"], run["fwd"], n_fwd, device).ratios)
+        res["bwd"] = median_ci(paired(full["bwd"], run["bwd"], n_bwd, device).ratios)
         if full["placement"] is not None and run["placement"] is not None:
-            res["placement"] = median_ci(paired(full["placement"], run["placement"], n_placement, device)[1])
+            res["placement"] = median_ci(paired(full["placement"], run["placement"], n_placement, device).differences)
         out.append(res)
         print(f"  paired, {r['label']:45s} fwd {res['fwd'][0]:.3f}x [{res['fwd'][1]:.3f}, {res['fwd'][2]:.3f}]  "
               f"fwd+bwd {res['bwd'][0]:.3f}x [{res['bwd'][1]:.3f}, {res['bwd'][2]:.3f}]", flush=True)
@@ -526,17 +454,208 @@ def plot_estimators(path, rows, ref_err, title):
 # --------------------------------------------------------------------------- main
 
 
+def part_scenes(cfg) -> list:
+    """Part 1, measured and written: markdown lines."""
+    n_grid, n_rays, step, device = cfg.n_grid, cfg.n_rays, cfg.step, cfg.device
+    rays = make_rays(n_rays, device)
+    scenes = [("sparse", *sparse_fields(n_grid, device)), ("dense", *make_fields(n_grid, device))]
+    scene_results = bench_scenes(scenes, rays, step, device, cfg.scene_repeats)
+    del scenes
+    n_pairs = cfg.pairs
+    dense_rows = {i["name"]: rows for i, rows in scene_results}.get("dense")
+    pairs = bench_dense_pairs(dense_rows, device, n_pairs, max(6, n_pairs // 2), 2 * n_pairs + 1) if dense_rows else []
+    for _, rows in scene_results:
+        for r in rows:
+            r.pop("run", None)
+    md = [
+        "## 1. Skipping and early termination at the same step",
+        "",
+        f"{n_grid}³ float32 grids in [-1, 1]³ with 3-channel emission ('source' mode), {n_rays}×{n_rays} pinhole "
+        f"rays from distance 3 (the camera of bench_quadrature.py), background {BACKGROUND}, midpoint rule, step "
+        f"{step_label(step)}, default max_samples. **sparse**: 10 compact blobs (radius 0.08–0.2, density exactly "
+        "0 outside, peak 50–400: the densest are opaque), emission on the same support; **dense**: the smooth medium of "
+        "bench_quadrature.py (density 0.8–10, > 0 everywhere, emission everywhere).",
+        "",
+        "Configurations: *full march* `skip_empty=False, stop_transmittance=0` (every step looked up); "
+        "*skipping* `skip_empty=True, stop_transmittance=0`; *skipping + early termination* the defaults "
+        f"(`stop_transmittance={tv.DEFAULT_STOP_TRANSMITTANCE:g}`, a MajorantGrid built inside each call); "
+        "*…, majorant reused* the same with a prebuilt `tv.MajorantGrid(grid)` passed as `majorant`.",
+        "",
+        "Differences are against the full march of the same run: radiance and transmittance over all rays; "
+        "gradients (density and emission) over the grid cells whose density or emission is non-zero (cells "
+        "holding 0 inside empty coarse cells lose their gradient by design, see `render(skip_empty=...)`), "
+        "relative to the largest gradient of the full march in brackets; Δrad/bound is the largest ratio of the "
+        "radiance difference to the early-termination bound stop × (background + ∫ L_e ds along the whole ray, "
+        "unattenuated) per ray and channel (must be ≤ 1). *walk* is the interval placement alone (ray-box clip "
+        "+ `occupied_intervals` with the pooled grids of a prebuilt MajorantGrid), part of every fwd time.",
+        "",
+    ]
+    for info_s, rows in scene_results:
+        full = rows[0]
+        md += [
+            f"### {info_s['name']}: occupied fraction {info_s['occupied']:.4f} "
+            f"({100 * info_s['occupied']:.1f} % of coarse cells)",
+            "",
+            f"{info_s['n_hit']} of {info_s['n_rays']} rays hit the box, mean path in the box {info_s['path']:.2f}; "
+            f"full-march T: min {info_s['T_min']:.1e}, {info_s['n_opaque']} rays below the default "
+            f"stop_transmittance {tv.DEFAULT_STOP_TRANSMITTANCE:g} (only those can terminate early); "
+            f"`tv.MajorantGrid(grid)` build: {fmt_ms_min(*info_s['t_build'])} ms.",
+            "",
+        ]
+        cells = []
+        for r in rows:
+            rel = r["d_grad"] / r["grad_scale"] if r["grad_scale"] > 0 else float("nan")
+            cells.append([r["label"], f"{r['lookups']:.1f}", fmt_ms_min(*r["t_fwd"]),
+                          f"{full['t_fwd'][0] / r['t_fwd'][0]:.2f}×", fmt_ms_min(*r["t_bwd"]),
+                          f"{full['t_bwd'][0] / r['t_bwd'][0]:.2f}×", fmt_ms(r["t_walk"][0]), f"{r['d_rad']:.1e}",
+                          f"{r['d_T']:.1e}", f"{r['d_grad']:.1e} ({fmt_e(rel)})", fmt_e(r["bound_ratio"])])
+        md += markdown_table(["configuration", "lookups/ray", "fwd ms", "fwd speed-up", "fwd+bwd ms",
+                              "fwd+bwd speed-up", "walk ms", "max abs Δ radiance", "max abs Δ T",
+                              "max abs Δ grad (rel.)", "Δrad/bound"], cells, "l" + "r" * 10)
+        md.append("")
+    if pairs:
+        full_fwd = dense_rows[0]["t_fwd"][0]
+        md += [
+            "### dense: each configuration against the full march, in back-to-back pairs",
+            "",
+            "The table above takes each configuration's median over rounds minutes apart, and on this shared "
+            "machine medians of identical work differ by a few %, more than the configurations here do. So each "
+            f"dense configuration is also run in {n_pairs} back-to-back pairs with the full march "
+            f"({max(6, n_pairs // 2)} with the backward), which one goes first alternating: the ratio is full march "
+            "/ configuration per pair, given as the median of the pairs with a distribution-free ~95 % confidence "
+            "interval (order statistics). *extra placement* is the only work that differs: the placement of the "
+            f"configuration (with its checks and, where it builds one, its MajorantGrid) minus the full march's, "
+            f"median of {2 * n_pairs + 1} pairs, and its share of the full-march forward ({fmt_ms(full_fwd)} ms).",
+            "",
+        ]
+        cells = []
+        for res in pairs:
+            extra = res.get("placement")
+            cells.append([res["label"], f"{res['fwd'][0]:.3f}× [{res['fwd'][1]:.3f}, {res['fwd'][2]:.3f}]",
+                          f"{res['bwd'][0]:.3f}× [{res['bwd'][1]:.3f}, {res['bwd'][2]:.3f}]"]
+                         + ([f"{extra[0] * 1e3:.2f} [{extra[1] * 1e3:.2f}, {extra[2] * 1e3:.2f}]",
+                             f"{100 * extra[0] / full_fwd:.1f} %"] if extra else ["—", "—"]))
+        md += markdown_table(["configuration", "fwd: full / config", "fwd+bwd: full / config", "extra placement ms",
+                              "share of the fwd"], cells, "lrrrr")
+        md.append("")
+    by_name = {i["name"]: rows for i, rows in scene_results}
+    goal = ["**Goals** (default settings, i.e. skipping + early termination with the MajorantGrid built per call, "
+            "against the full march; dense: from the back-to-back pairs, with their ~95 % interval):", ""]
+
+    def ratios(full, r, key):
+        return full[key][0] / r[key][0], full[key][1] / r[key][1]  # of medians, of mins
+
+    if "sparse" in by_name:
+        r, full = by_name["sparse"][2], by_name["sparse"][0]
+        for key, what in (("t_fwd", "fwd"), ("t_bwd", "fwd+bwd")):
+            med, best = ratios(full, r, key)
+            goal.append(f"- sparse, {what}: {med:.2f}× faster (of min times {best:.2f}×; goal ≥ 4×): "
+                        f"{'met' if med >= 4 else 'NOT met'}")
+    for res in pairs:
+        # Strictly "never slower" needs no extra work at all (the placement's interval reaching 0);
+        # whole-render pairs alone cannot show a difference below their own spread.
+        extra = res.get("placement")
+        free = extra is not None and extra[1] <= 0
+        for key, what in (("fwd", "fwd"), ("bwd", "fwd+bwd")):
+            med, lo, hi = res[key]
+            if hi < 1:
+                verdict = "NOT met (slower in the pairs)"
+            elif free:
+                verdict = "met"
+            elif extra is None:
+                verdict = "not measurably slower in the pairs (extra work not timed)"
+            else:
+                verdict = (f"NOT met strictly: not measurably slower in the pairs, but {extra[0] * 1e3:.2f} ms of "
+                           f"extra placement ({100 * extra[0] / full_fwd:.1f} % of the full-march forward)")
+            goal.append(f"- dense, {res['label']}, {what}: {med:.3f}× [{lo:.3f}, {hi:.3f}] (goal ≥ 1×, never "
+                        f"slower): {verdict}")
+    return md + goal + [""]
+
+
+def part_sweep(cfg) -> list:
+    """Part 2, measured, plotted and written: markdown lines."""
+    n_grid, n_rays, step, device = cfg.n_grid, cfg.n_rays, cfg.step, cfg.device
+    rays = make_rays(n_rays, device)
+    sweep = bench_sweep(n_grid, cfg.radii, rays, step, device, cfg.repeats)
+    md = [
+        "## 2. Time against the occupied fraction",
+        "",
+        f"A textured ball (density 0.7–1.3, exactly 0 outside radius r, emission on the same support) in the "
+        f"{n_grid}³ grid, same camera and step {step_label(step)}; forward times of the full march and of "
+        "skipping only (`stop_transmittance=0`: the medium is thin, nothing would terminate); *walk* as in "
+        "part 1. Plot: `tracking_occupancy.png`.",
+        "",
+    ]
+    n_hit = int(hit_mask(rays, torch.tensor(BOUNDS, device=device))[0].sum())
+    cells = []
+    for r in sweep:
+        per = {k: r[f"t_{k}"][0] / max(r[f"lookups_{k}"] * n_hit, 1e-9) * 1e9 for k in ("full", "skip")}
+        cells.append([f"{r['radius']:.2f}", f"{r['occupied']:.4f}", f"{r['lookups_full']:.1f}",
+                      f"{r['lookups_skip']:.1f}", fmt_ms_min(*r["t_full"]), fmt_ms_min(*r["t_skip"]),
+                      f"{r['t_full'][0] / r['t_skip'][0]:.2f}×", fmt_ms(r["walk_full"][0]), fmt_ms(r["walk_skip"][0]),
+                      f"{per['full']:.0f}", f"{per['skip']:.0f}", f"{r['d_rad']:.1e}"])
+    md += markdown_table(["ball radius", "occupied fraction", "lookups/ray full", "lookups/ray skipping",
+                          "fwd ms full", "fwd ms skipping", "speed-up", "walk ms full", "walk ms skipping",
+                          "ns/lookup full", "ns/lookup skipping", "max abs Δ radiance"], cells, "r" * 12)
+    md.append("")
+    plot_occupancy(cfg.out_dir / "tracking_occupancy.png", sweep,
+                   f"torchvol skipping: {n_grid}³ ball of growing radius, {n_rays}×{n_rays} rays, step "
+                   f"{step_label(step)}, float32, {device}, torch threads {cfg.threads}")
+    return md
+
+
+def part_estimators(cfg) -> list:
+    """Part 3, measured, plotted and written: markdown lines."""
+    est_info, est_rows = bench_estimators(cfg.n_est, cfg.n_est_rays, cfg.ref_div, cfg.quad_divs, cfg.counts,
+                                          cfg.device, cfg.repeats)
+    md = [
+        "## 3. Transmittance estimators: time against error",
+        "",
+        f"{est_info['n_grid']}³ float32 grid: the smooth medium of bench_quadrature.py at peak density 3, "
+        "smoothly zeroed inside a ball and a slab (occupied fraction "
+        f"{est_info['occupied']:.3f}); {est_info['n_rays']} random rays from distance 3 towards points of "
+        f"[-0.8, 0.8]³ (all hit the box; T mean {est_info['T_mean']:.3f}, min {est_info['T_min']:.1e}; "
+        f"τ mean {est_info['tau_mean']:.2f}, max {est_info['tau_max']:.2f}). Reference: "
+        f"`transmittance(..., 'quadrature')` in float64 at step {step_label(est_info['ref_step'])} "
+        f"({est_info['t_ref']:.1f} s with the check at twice the step), estimated RMS error "
+        f"{est_info['ref_err']:.1e}.",
+        "",
+        "All calls get a prebuilt `tv.MajorantGrid(grid)` (build "
+        f"{fmt_ms_min(*est_info['t_build'])} ms, not in the times below); tracking estimators run with "
+        f"`check_majorant=False` (the check, `majorant.violations(grid)`, costs {fmt_ms_min(*est_info['t_check'])} "
+        "ms per call otherwise). Quadrature: midpoint, skip_empty, no early termination (the defaults of "
+        "`transmittance`). Tracking, n samples: the rays repeated n times in one call (independent random "
+        "streams per ray index) and the n estimates averaged; time is that one call; lookups/ray are the "
+        "density lookups of all n estimates of a ray. Mean err is the mean of (estimate − reference) over the "
+        "rays ± 2 standard errors (≈ 0 for the unbiased tracking estimators; the quadrature's own bias). "
+        "Plot: `tracking_estimators.png`.",
+        "",
+    ]
+    md += markdown_table(
+        ["estimator", "setting", "lookups/ray", "time ms", "RMSE", "max abs err", "mean err ± 2 s.e."],
+        [[r["estimator"], r["setting"], f"{r['lookups']:.1f}", fmt_ms_min(*r["t"]), f"{r['rmse']:.2e}",
+          f"{r['max_err']:.1e}", f"{r['bias']:+.1e}" + ("" if r["n"] is None else f" ± {2 * r['se']:.1e}")]
+         for r in est_rows],
+        "ll" + "r" * 5)
+    md.append("")
+    plot_estimators(cfg.out_dir / "tracking_estimators.png", est_rows, est_info["ref_err"],
+                    f"torchvol transmittance estimators: {cfg.n_est}³ grid, {cfg.n_est_rays} rays, float32, "
+                    f"{cfg.device}, torch threads {cfg.threads}")
+    return md
+
+
+PART_FUNCTIONS = {"scenes": part_scenes, "sweep": part_sweep, "estimators": part_estimators}
+PLOTS = {"sweep": "tracking_occupancy.png", "estimators": "tracking_estimators.png"}
+
+
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="32³ grids, 64×64 rays: a smoke run in under a minute")
-    parser.add_argument("--device", default="cpu")
+    parser = benchmark_parser(__doc__, "32³ grids, 64×64 rays: a smoke run in under a minute", PARTS)
     parser.add_argument("--grid", type=int, help="grid resolution of parts 1 and 2 (default 128, quick 32)")
     parser.add_argument("--rays", type=int, help="image width = height of parts 1 and 2 (default 256, quick 64)")
     parser.add_argument("--step", type=int, default=256, help="step = 2/n for parts 1 and 2 (default 256)")
     parser.add_argument("--est-grid", type=int, help="grid resolution of part 3 (default 64, quick 32)")
     parser.add_argument("--est-rays", type=int, help="random rays of part 3 (default 4096, quick 512)")
     parser.add_argument("--ref-steps", type=int, help="part 3 reference step = 2/n (default 8192, quick 2048)")
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     parser.add_argument("--repeats", type=int,
                         help="timed rounds over all configs of a part, after one warm-up round (default 3, quick 5)")
     parser.add_argument("--scene-repeats", type=int,
@@ -546,244 +665,57 @@ def main():
     parser.add_argument("--pairs", type=int,
                         help="back-to-back pairs (full march, configuration) per dense configuration, forward; "
                              "half as many (at least 6) with the backward (default 21, quick 7)")
-    parser.add_argument("--skip", nargs="+", choices=["scenes", "sweep", "estimators"], default=[],
-                        help="parts to leave out")
+    parser.add_argument("--skip", nargs="+", choices=list(PARTS), default=[],
+                        help="parts to leave out (of --parts)")
     parser.add_argument("--out-dir", default=None,
                         help="where to write tracking.md and the plots (default benchmarks/results; quick: a temp dir)")
     args = parser.parse_args()
 
     t_start = time.perf_counter()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device, threads = apply_machine_options(args)
     quick = args.quick
-    n_grid = args.grid or (32 if quick else 128)
-    n_rays = args.rays or (64 if quick else 256)
-    step = 2.0 / args.step
-    n_est = args.est_grid or (32 if quick else 64)
-    n_est_rays = args.est_rays or (512 if quick else 4096)
-    ref_div = args.ref_steps or (2048 if quick else 8192)
-    repeats = args.repeats or (5 if quick else 3)
-    scene_repeats = args.scene_repeats or (5 if quick else 9)
-    radii = [0.25, 0.6, 1.0, 1.8] if quick else [0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8]
-    quad_divs = [16, 32, 64, 128, 256]
-    counts = [1, 4, 16, 64]
-    threads = torch.get_num_threads()
     out_dir = Path(args.out_dir) if args.out_dir else (
         Path(tempfile.gettempdir()) / "torchvol_bench_tracking_quick" if quick else RESULTS)
     out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = argparse.Namespace(
+        device=device, threads=threads, out_dir=out_dir,
+        n_grid=args.grid or (32 if quick else 128),
+        n_rays=args.rays or (64 if quick else 256),
+        step=2.0 / args.step,
+        n_est=args.est_grid or (32 if quick else 64),
+        n_est_rays=args.est_rays or (512 if quick else 4096),
+        ref_div=args.ref_steps or (2048 if quick else 8192),
+        repeats=args.repeats or (5 if quick else 3),
+        scene_repeats=args.scene_repeats or (5 if quick else 9),
+        pairs=args.pairs or (7 if quick else 21),
+        radii=[0.25, 0.6, 1.0, 1.8] if quick else [0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8],
+        quad_divs=[16, 32, 64, 128, 256],
+        counts=[1, 4, 16, 64],
+    )
+    parts = [p for p in PARTS if p in args.parts and p not in args.skip]
 
     info = machine_info(device, threads)
-    command = "python benchmarks/bench_tracking.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
     print("\n".join(info), flush=True)
 
     md = ["# Empty-space skipping, early termination, transmittance estimators", ""]
     md += [f"- {line}" for line in info]
     md += [
-        f"- reproduce: `{command}` (from the repository root)",
-        f"- times: median (min) in ms of {scene_repeats} repeats in part 1, {repeats} in parts 2 and 3, taken in "
-        "rounds over all configs of a part after a "
+        f"- reproduce: `{command_line()}` (from the repository root)",
+        f"- times: median (min) in ms of {cfg.scene_repeats} repeats in part 1, {cfg.repeats} in parts 2 and 3, "
+        "taken in rounds over all configs of a part after a "
         "warm-up round (the order alternating, so a slow spell of a shared machine spreads over all); speed-ups are "
         "ratios of medians of the same run; fwd under torch.no_grad, fwd+bwd = "
         "DenseGrid(density, emission leaves) + render + radiance.sum().backward()",
         "- lookups/ray: points passed to the grid sampler, per ray that hits the box",
         "",
     ]
-
-    # ---------------------------------------------------------------- part 1
-    scene_results = []
-    if "scenes" not in args.skip:
-        rays = make_rays(n_rays, device)
-        scenes = [("sparse", *sparse_fields(n_grid, device)), ("dense", *make_fields(n_grid, device))]
-        scene_results = bench_scenes(scenes, rays, step, device, scene_repeats)
-        del scenes
-        n_pairs = args.pairs or (7 if quick else 21)
-        dense_rows = {i["name"]: rows for i, rows in scene_results}.get("dense")
-        pairs = bench_dense_pairs(dense_rows, device, n_pairs, max(6, n_pairs // 2), 2 * n_pairs + 1) if dense_rows else []
-        for _, rows in scene_results:
-            for r in rows:
-                r.pop("run", None)
-        md += [
-            "## 1. Skipping and early termination at the same step",
-            "",
-            f"{n_grid}³ float32 grids in [-1, 1]³ with 3-channel emission ('source' mode), {n_rays}×{n_rays} pinhole "
-            f"rays from distance 3 (the camera of bench_quadrature.py), background {BACKGROUND}, midpoint rule, step "
-            f"{step_label(step)}, default max_samples. **sparse**: 10 compact blobs (radius 0.08–0.2, density exactly "
-            "0 outside, peak 50–400: the densest are opaque), emission on the same support; **dense**: the smooth medium of "
-            "bench_quadrature.py (density 0.8–10, > 0 everywhere, emission everywhere).",
-            "",
-            "Configurations: *full march* `skip_empty=False, stop_transmittance=0` (every step looked up); "
-            "*skipping* `skip_empty=True, stop_transmittance=0`; *skipping + early termination* the defaults "
-            f"(`stop_transmittance={tv.DEFAULT_STOP_TRANSMITTANCE:g}`, a MajorantGrid built inside each call); "
-            "*…, majorant reused* the same with a prebuilt `tv.MajorantGrid(grid)` passed as `majorant`.",
-            "",
-            "Differences are against the full march of the same run: radiance and transmittance over all rays; "
-            "gradients (density and emission) over the grid cells whose density or emission is non-zero (cells "
-            "holding 0 inside empty coarse cells lose their gradient by design, see `render(skip_empty=...)`), "
-            "relative to the largest gradient of the full march in brackets; Δrad/bound is the largest ratio of the "
-            "radiance difference to the early-termination bound stop × (background + ∫ L_e ds along the whole ray, "
-            "unattenuated) per ray and channel (must be ≤ 1). *walk* is the interval placement alone (ray-box clip "
-            "+ `occupied_intervals` with the pooled grids of a prebuilt MajorantGrid), part of every fwd time.",
-            "",
-        ]
-        for info_s, rows in scene_results:
-            full = rows[0]
-            md += [
-                f"### {info_s['name']}: occupied fraction {info_s['occupied']:.4f} "
-                f"({100 * info_s['occupied']:.1f} % of coarse cells)",
-                "",
-                f"{info_s['n_hit']} of {info_s['n_rays']} rays hit the box, mean path in the box {info_s['path']:.2f}; "
-                f"full-march T: min {info_s['T_min']:.1e}, {info_s['n_opaque']} rays below the default "
-                f"stop_transmittance {tv.DEFAULT_STOP_TRANSMITTANCE:g} (only those can terminate early); "
-                f"`tv.MajorantGrid(grid)` build: {fmt_ms_min(*info_s['t_build'])} ms.",
-                "",
-                "| configuration | lookups/ray | fwd ms | fwd speed-up | fwd+bwd ms | fwd+bwd speed-up | walk ms | "
-                "max abs Δ radiance | max abs Δ T | max abs Δ grad (rel.) | Δrad/bound |",
-                "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-            ]
-            for r in rows:
-                rel = r["d_grad"] / r["grad_scale"] if r["grad_scale"] > 0 else float("nan")
-                md.append(
-                    f"| {r['label']} | {r['lookups']:.1f} | {fmt_ms_min(*r['t_fwd'])} | "
-                    f"{full['t_fwd'][0] / r['t_fwd'][0]:.2f}× | {fmt_ms_min(*r['t_bwd'])} | "
-                    f"{full['t_bwd'][0] / r['t_bwd'][0]:.2f}× | {fmt_ms(r['t_walk'][0])} | {r['d_rad']:.1e} | "
-                    f"{r['d_T']:.1e} | {r['d_grad']:.1e} ({fmt_e(rel)}) | {fmt_e(r['bound_ratio'])} |"
-                )
-            md.append("")
-        if pairs:
-            full_fwd = dense_rows[0]["t_fwd"][0]
-            md += [
-                "### dense: each configuration against the full march, in back-to-back pairs",
-                "",
-                "The table above takes each configuration's median over rounds minutes apart, and on this shared "
-                "machine medians of identical work differ by a few %, more than the configurations here do. So each "
-                f"dense configuration is also run in {n_pairs} back-to-back pairs with the full march "
-                f"({max(6, n_pairs // 2)} with the backward), which one goes first alternating: the ratio is full march "
-                "/ configuration per pair, given as the median of the pairs with a distribution-free ~95 % confidence "
-                "interval (order statistics). *extra placement* is the only work that differs: the placement of the "
-                f"configuration (with its checks and, where it builds one, its MajorantGrid) minus the full march's, "
-                f"median of {2 * n_pairs + 1} pairs, and its share of the full-march forward ({fmt_ms(full_fwd)} ms).",
-                "",
-                "| configuration | fwd: full / config | fwd+bwd: full / config | extra placement ms | share of the fwd |",
-                "|---|---:|---:|---:|---:|",
-            ]
-            for res in pairs:
-                extra = res.get("placement")
-                extra_cells = (f"{extra[0] * 1e3:.2f} [{extra[1] * 1e3:.2f}, {extra[2] * 1e3:.2f}] | "
-                               f"{100 * extra[0] / full_fwd:.1f} %") if extra else "— | —"
-                md.append(f"| {res['label']} | {res['fwd'][0]:.3f}× [{res['fwd'][1]:.3f}, {res['fwd'][2]:.3f}] | "
-                          f"{res['bwd'][0]:.3f}× [{res['bwd'][1]:.3f}, {res['bwd'][2]:.3f}] | {extra_cells} |")
-            md.append("")
-        by_name = {i["name"]: rows for i, rows in scene_results}
-        goal = ["**Goals** (default settings, i.e. skipping + early termination with the MajorantGrid built per call, "
-                "against the full march; dense: from the back-to-back pairs, with their ~95 % interval):", ""]
-        def ratios(full, r, key):
-            return full[key][0] / r[key][0], full[key][1] / r[key][1]  # of medians, of mins
-
-        if "sparse" in by_name:
-            r, full = by_name["sparse"][2], by_name["sparse"][0]
-            for key, what in (("t_fwd", "fwd"), ("t_bwd", "fwd+bwd")):
-                med, best = ratios(full, r, key)
-                goal.append(f"- sparse, {what}: {med:.2f}× faster (of min times {best:.2f}×; goal ≥ 4×): "
-                            f"{'met' if med >= 4 else 'NOT met'}")
-        for res in pairs:
-            # Strictly "never slower" needs no extra work at all (the placement's interval reaching 0);
-            # whole-render pairs alone cannot show a difference below their own spread.
-            extra = res.get("placement")
-            free = extra is not None and extra[1] <= 0
-            for key, what in (("fwd", "fwd"), ("bwd", "fwd+bwd")):
-                med, lo, hi = res[key]
-                if hi < 1:
-                    verdict = "NOT met (slower in the pairs)"
-                elif free:
-                    verdict = "met"
-                elif extra is None:
-                    verdict = "not measurably slower in the pairs (extra work not timed)"
-                else:
-                    verdict = (f"NOT met strictly: not measurably slower in the pairs, but {extra[0] * 1e3:.2f} ms of "
-                               f"extra placement ({100 * extra[0] / full_fwd:.1f} % of the full-march forward)")
-                goal.append(f"- dense, {res['label']}, {what}: {med:.3f}× [{lo:.3f}, {hi:.3f}] (goal ≥ 1×, never "
-                            f"slower): {verdict}")
-        md += goal + [""]
-
-    # ---------------------------------------------------------------- part 2
-    sweep = []
-    if "sweep" not in args.skip:
-        rays = make_rays(n_rays, device)
-        sweep = bench_sweep(n_grid, radii, rays, step, device, repeats)
-        md += [
-            "## 2. Time against the occupied fraction",
-            "",
-            f"A textured ball (density 0.7–1.3, exactly 0 outside radius r, emission on the same support) in the "
-            f"{n_grid}³ grid, same camera and step {step_label(step)}; forward times of the full march and of "
-            "skipping only (`stop_transmittance=0`: the medium is thin, nothing would terminate); *walk* as in "
-            "part 1. Plot: `tracking_occupancy.png`.",
-            "",
-            "| ball radius | occupied fraction | lookups/ray full | lookups/ray skipping | fwd ms full | "
-            "fwd ms skipping | speed-up | walk ms full | walk ms skipping | ns/lookup full | ns/lookup skipping | "
-            "max abs Δ radiance |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        n_hit = int(hit_mask(rays, torch.tensor(BOUNDS, device=device))[0].sum())
-        for r in sweep:
-            per = {k: r[f"t_{k}"][0] / max(r[f"lookups_{k}"] * n_hit, 1e-9) * 1e9 for k in ("full", "skip")}
-            md.append(
-                f"| {r['radius']:.2f} | {r['occupied']:.4f} | {r['lookups_full']:.1f} | {r['lookups_skip']:.1f} | "
-                f"{fmt_ms_min(*r['t_full'])} | {fmt_ms_min(*r['t_skip'])} | {r['t_full'][0] / r['t_skip'][0]:.2f}× | "
-                f"{fmt_ms(r['walk_full'][0])} | {fmt_ms(r['walk_skip'][0])} | {per['full']:.0f} | {per['skip']:.0f} | "
-                f"{r['d_rad']:.1e} |"
-            )
-        md.append("")
-        plot_occupancy(out_dir / "tracking_occupancy.png", sweep,
-                       f"torchvol skipping: {n_grid}³ ball of growing radius, {n_rays}×{n_rays} rays, step "
-                       f"{step_label(step)}, float32, {device}, torch threads {threads}")
-
-    # ---------------------------------------------------------------- part 3
-    if "estimators" not in args.skip:
-        est_info, est_rows = bench_estimators(n_est, n_est_rays, ref_div, quad_divs, counts, device, repeats)
-        md += [
-            "## 3. Transmittance estimators: time against error",
-            "",
-            f"{est_info['n_grid']}³ float32 grid: the smooth medium of bench_quadrature.py at peak density 3, "
-            "smoothly zeroed inside a ball and a slab (occupied fraction "
-            f"{est_info['occupied']:.3f}); {est_info['n_rays']} random rays from distance 3 towards points of "
-            f"[-0.8, 0.8]³ (all hit the box; T mean {est_info['T_mean']:.3f}, min {est_info['T_min']:.1e}; "
-            f"τ mean {est_info['tau_mean']:.2f}, max {est_info['tau_max']:.2f}). Reference: "
-            f"`transmittance(..., 'quadrature')` in float64 at step {step_label(est_info['ref_step'])} "
-            f"({est_info['t_ref']:.1f} s with the check at twice the step), estimated RMS error "
-            f"{est_info['ref_err']:.1e}.",
-            "",
-            "All calls get a prebuilt `tv.MajorantGrid(grid)` (build "
-            f"{fmt_ms_min(*est_info['t_build'])} ms, not in the times below); tracking estimators run with "
-            f"`check_majorant=False` (the check, `majorant.violations(grid)`, costs {fmt_ms_min(*est_info['t_check'])} "
-            "ms per call otherwise). Quadrature: midpoint, skip_empty, no early termination (the defaults of "
-            "`transmittance`). Tracking, n samples: the rays repeated n times in one call (independent random "
-            "streams per ray index) and the n estimates averaged; time is that one call; lookups/ray are the "
-            "density lookups of all n estimates of a ray. Mean err is the mean of (estimate − reference) over the "
-            "rays ± 2 standard errors (≈ 0 for the unbiased tracking estimators; the quadrature's own bias). "
-            "Plot: `tracking_estimators.png`.",
-            "",
-            "| estimator | setting | lookups/ray | time ms | RMSE | max abs err | mean err ± 2 s.e. |",
-            "|---|---|---:|---:|---:|---:|---:|",
-        ]
-        for r in est_rows:
-            se = "" if r["n"] is None else f" ± {2 * r['se']:.1e}"
-            md.append(f"| {r['estimator']} | {r['setting']} | {r['lookups']:.1f} | {fmt_ms_min(*r['t'])} | "
-                      f"{r['rmse']:.2e} | {r['max_err']:.1e} | {r['bias']:+.1e}{se} |")
-        md.append("")
-        plot_estimators(out_dir / "tracking_estimators.png", est_rows, est_info["ref_err"],
-                        f"torchvol transmittance estimators: {n_est}³ grid, {n_est_rays} rays, float32, {device}, "
-                        f"torch threads {threads}")
+    for part in parts:
+        md += PART_FUNCTIONS[part](cfg)
 
     total = time.perf_counter() - t_start
-    md += [f"Total benchmark wall time {total:.0f} s; load average at end "
-           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}.", ""]
-    text = "\n".join(md)
-    (out_dir / "tracking.md").write_text(text)
-    print()
-    print(text)
-    print(f"wrote {out_dir / 'tracking.md'}" + ("" if "sweep" in args.skip else f", {out_dir / 'tracking_occupancy.png'}")
-          + ("" if "estimators" in args.skip else f", {out_dir / 'tracking_estimators.png'}"))
+    md += [f"Total benchmark wall time {total:.0f} s; load average at end {load_average()}.", ""]
+    write_markdown(out_dir / "tracking.md", md)
+    print(f"wrote {out_dir / 'tracking.md'}" + "".join(f", {out_dir / PLOTS[p]}" for p in parts if p in PLOTS))
     print(f"total wall time {total:.0f} s")
 
 
