@@ -820,6 +820,8 @@ def test_render_with_and_without_extension_agree(monkeypatch):
     reached = set()
 
     def spy(module, name):
+        # The wrapper looks its twin up in the module that defines both (a torchvol.ops.* file).
+        module = sys.modules[getattr(module, name).__module__]
         original = getattr(module, name)
         monkeypatch.setattr(module, name, lambda *a, **k: reached.add(name) or original(*a, **k))
 

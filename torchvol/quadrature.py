@@ -21,6 +21,11 @@ integrated *exactly*:
 So a homogeneous medium is integrated exactly at any step, and the local
 error of the symmetric rules is O(δ³): second order overall.
 
+The C++ ops that fuse these steps, ``interval_nodes`` (the nodes of packed intervals) and
+``composite_rays`` (compositing and the depth sum in one pass), live in
+:mod:`torchvol.ops.segmented` and :mod:`torchvol.ops.composite` with their torch twins,
+and are importable from here too.
+
 Rules (``QUADRATURES``):
     ``"midpoint"``: σ̄, L̄ at the interval midpoint (N lookups per ray), second order.
     ``"trapezoid"``: mean of the values at the interval ends (N + 1 lookups), second order.
@@ -28,13 +33,15 @@ Rules (``QUADRATURES``):
         classic ray-marching rule, kept as a baseline.
 """
 import math
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
 
-from ._ext import has_extension
-from .ops import segment_broadcast_torch, segment_ids as segment_ids_of, segmented_cumsum, segmented_sum
+# The fused ops over these steps are torchvol.ops' (with their twins, fake kernels and autograd
+# formulas), and this module's names too.
+from .ops.composite import composite_rays, composite_rays_torch
+from .ops.segmented import interval_nodes, interval_nodes_torch, segmented_cumsum, segmented_sum
 
 __all__ = [
     "QUADRATURES",
@@ -91,67 +98,6 @@ def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float, 
     else:
         raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
     return Intervals(start, length, nodes)
-
-
-def interval_nodes_torch(
-    interval_index: Optional[Tensor],
-    offsets: Tensor,
-    path_length: Tensor,
-    t_near: Optional[Tensor],
-    step: float,
-    rule: str,
-    segment_ids: Optional[Tensor] = None,
-) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
-    """Pure-torch twin of ``torch.ops.torchvol.interval_nodes``: :func:`interval_geometry` of
-    packed intervals and their midpoints' distance from the ray origin.
-
-    Args:
-        interval_index: k per interval `(M,)`, or None where each ray's intervals are its
-            first ones (k = m - offsets[r]); offsets: `(R + 1,)` per-ray starts.
-        path_length: `(R,)` each ray's length in the box; t_near: `(R,)` its box entry, or None.
-        step, rule: as :func:`interval_geometry`.
-        segment_ids: optional `(M,)` ray of each interval, to gather with (no host sync on GPUs).
-
-    Returns:
-        (length `(M,)`, nodes `(M, K)` from the box entry, midpoint `(M,)` = t_near + start +
-        length / 2, or None without ``t_near``).
-    """
-    if interval_index is None:
-        ids = segment_ids if segment_ids is not None else segment_ids_of(offsets)
-        interval_index = torch.arange(ids.shape[0], device=offsets.device) - offsets[:-1][ids]
-    intervals = interval_geometry(interval_index, segment_broadcast_torch(path_length, offsets, segment_ids), step, rule)
-    if t_near is None:
-        return intervals.length, intervals.nodes, None
-    midpoint = segment_broadcast_torch(t_near, offsets, segment_ids) + intervals.start + 0.5 * intervals.length
-    return intervals.length, intervals.nodes, midpoint
-
-
-def interval_nodes(
-    interval_index: Optional[Tensor],
-    offsets: Tensor,
-    path_length: Tensor,
-    t_near: Optional[Tensor],
-    step: float,
-    rule: str,
-    segment_ids: Optional[Tensor] = None,
-) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
-    """Lengths, lookup nodes and midpoint distances of packed intervals: the C++ op on CPU, one
-    pass, without gradient; :func:`interval_nodes_torch` elsewhere, and where ``path_length`` or
-    ``t_near`` carry gradients (rays that do: the interval placement itself is not differentiated,
-    but the last interval ends at the box exit and every node moves with the entry)."""
-    if rule not in QUADRATURES:
-        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
-    if torch.is_grad_enabled() and (path_length.requires_grad or (t_near is not None and t_near.requires_grad)):
-        # Rays that carry gradients: the last interval's length and every midpoint distance
-        # move with the box entry and exit (the twin is differentiable in both).
-        return interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids)
-    path_length = path_length.detach()
-    t_near = None if t_near is None else t_near.detach()
-    if has_extension() and path_length.device.type == "cpu" and path_length.dtype in (torch.float32, torch.float64):
-        length, nodes, midpoint = torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near,
-                                                                    float(step), rule)
-        return length, nodes, (None if t_near is None else midpoint)
-    return interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids)
 
 
 def interval_means(values: Tensor) -> Tensor:
@@ -234,47 +180,3 @@ def interval_emission(transmittance_before: Tensor, weights: Tensor, tau: Tensor
     if emission_mode == "color":
         return weights[:, None] * emission
     return (transmittance_before * length * exprel_neg(tau))[:, None] * emission
-
-
-def composite_rays_torch(
-    density: Tensor,
-    length: Tensor,
-    midpoint: Tensor,
-    offsets: Tensor,
-    emission: Optional[Tensor] = None,
-    emission_mode: str = "source",
-) -> Tuple[Optional[Tensor], Tensor, Tensor]:
-    """Pure-torch twin of ``torch.ops.torchvol.composite_rays``: :func:`composite` and the depth sum.
-
-    Returns:
-        (emitted `(R, C)` or None, optical_depth `(R,)`, depth `(R,)` = Σ_k w_k m_k with
-        ``midpoint`` m_k `(M,)` the distance of interval k's midpoint).
-    """
-    result = composite(density, length, offsets, emission, emission_mode)
-    return result.emitted, result.optical_depth, segmented_sum(result.weights * midpoint, offsets)
-
-
-def composite_rays(
-    density: Tensor,
-    length: Tensor,
-    midpoint: Tensor,
-    offsets: Tensor,
-    emission: Optional[Tensor] = None,
-    emission_mode: str = "source",
-) -> Tuple[Optional[Tensor], Tensor, Tensor]:
-    """Per-ray emitted radiance, optical depth and depth of packed intervals, in one fused pass.
-
-    The same values as :func:`composite_rays_torch` (see :func:`composite` for the
-    arguments; ``midpoint`` `(M,)` as there), from the C++ op on CPU, which
-    accumulates in float64 and has its own backward (density, length, midpoint and
-    emission); the twin elsewhere. Transmittance and weights per interval are not
-    materialised: use :func:`composite` for those.
-    """
-    if emission_mode not in ("source", "color"):
-        raise ValueError(f"emission_mode must be 'source' or 'color', got {emission_mode!r}")
-    if has_extension() and density.device.type == "cpu" and density.dtype in (torch.float32, torch.float64):
-        emitted, optical_depth, depth = torch.ops.torchvol.composite_rays(
-            density, length, midpoint, offsets, emission, emission_mode == "color"
-        )
-        return (None if emission is None else emitted), optical_depth, depth
-    return composite_rays_torch(density, length, midpoint, offsets, emission, emission_mode)

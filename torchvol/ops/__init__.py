@@ -1,0 +1,96 @@
+"""Python wrappers of the C++ ops (``torch.ops.torchvol.*``) and their torch twins.
+
+One module per file of ``cpp_ext/``, and in each, every op's wrapper, its pure-torch twin,
+its fake kernel (``torch.library.register_fake``, for ``torch.compile``) and its autograd
+formula (``register_autograd``) side by side:
+
+- :mod:`~torchvol.ops.ray_box`: ``ray_box_intersect`` (clip rays to the box) and
+  ``ray_end_points`` (where they enter and leave it).
+- :mod:`~torchvol.ops.ray_order`: ``ray_order_keys`` (sort rays by where they cross the box).
+- :mod:`~torchvol.ops.intervals`: ``occupied_intervals`` (empty-space skipping and early
+  termination: the kept intervals of each ray).
+- :mod:`~torchvol.ops.segmented`: ``segmented_cumsum`` / ``segmented_sum`` /
+  ``segment_broadcast`` (scans, sums and broadcasts of packed samples), ``segment_ids``,
+  ``ray_points`` (sample positions) and ``interval_nodes`` (geometry of packed intervals).
+- :mod:`~torchvol.ops.composite`: ``composite_rays`` (compositing along rays, with its own
+  backward op).
+- :mod:`~torchvol.ops.trilinear`: ``trilinear`` (the grid lookup, with its own backward op:
+  ``grid_sample`` on CPU runs on one thread for a single volume).
+- :mod:`~torchvol.ops.footprint`: ``footprint_bounds``, ``occupied_voxels``, ``window_reduce``
+  (coarse bounds of a trilinear field, and their pooling).
+- :mod:`~torchvol.ops.collisions`: ``sample_collisions`` (tentative collisions for delta /
+  ratio / residual ratio tracking).
+- :mod:`~torchvol.ops.reach`: ``optical_depth_reaches`` (render's early-termination check).
+
+Most ops are discrete and non-differentiable (tracking decisions), and values that carry
+gradients are computed by torch ops on what they return. Some are fused and carry gradients
+through their registered formulas: the scans, sums and broadcasts, ``ray_points``,
+``trilinear`` and ``composite_rays``. Every op has a pure-torch twin with the same
+semantics, used where the extension is not loaded or the tensors live on a device (or have
+a dtype) the C++ kernels do not cover, and tested against it (``tests/ops/``).
+``interval_nodes`` and ``composite_rays`` are not re-exported here but from
+:mod:`torchvol.quadrature`, next to the torch maths they fuse (which imports
+:mod:`~torchvol.ops.composite`, and so registers its op's fake kernel and autograd formula
+whenever torchvol is imported).
+"""
+from .collisions import Collisions, sample_collisions, sample_collisions_torch
+from .footprint import (
+    footprint_bounds,
+    footprint_bounds_torch,
+    occupied_voxels,
+    occupied_voxels_torch,
+    window_reduce,
+    window_reduce_torch,
+)
+from .intervals import occupied_intervals, occupied_intervals_torch
+from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
+from .ray_order import ray_order_keys, ray_order_keys_torch
+from .reach import optical_depth_reaches, optical_depth_reaches_torch
+from .segmented import (
+    ray_points,
+    ray_points_torch,
+    segment_broadcast,
+    segment_broadcast_torch,
+    segment_ids,
+    segmented_cumsum,
+    segmented_cumsum_torch,
+    segmented_sum,
+    segmented_sum_torch,
+)
+from .trilinear import trilinear, trilinear_torch  # (the function shadows its module's name here)
+from . import segmented
+
+#: Private: the accumulator of scans and sums, importable from here as before the split.
+accumulation_dtype = segmented.accumulation_dtype
+
+__all__ = [
+    "ray_box_intersect",
+    "ray_box_intersect_torch",
+    "ray_end_points",
+    "ray_order_keys",
+    "ray_order_keys_torch",
+    "occupied_intervals",
+    "occupied_intervals_torch",
+    "segmented_cumsum",
+    "segmented_cumsum_torch",
+    "segmented_sum",
+    "segment_broadcast",
+    "segment_broadcast_torch",
+    "segment_ids",
+    "ray_points",
+    "ray_points_torch",
+    "segmented_sum_torch",
+    "trilinear",
+    "trilinear_torch",
+    "footprint_bounds",
+    "footprint_bounds_torch",
+    "occupied_voxels",
+    "occupied_voxels_torch",
+    "window_reduce",
+    "window_reduce_torch",
+    "Collisions",
+    "sample_collisions",
+    "sample_collisions_torch",
+    "optical_depth_reaches",
+    "optical_depth_reaches_torch",
+]
