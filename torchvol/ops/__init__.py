@@ -21,6 +21,8 @@ formula (``register_autograd``) side by side:
 - :mod:`~torchvol.ops.collisions`: ``sample_collisions`` (tentative collisions for delta /
   ratio / residual ratio tracking).
 - :mod:`~torchvol.ops.reach`: ``optical_depth_reaches`` (render's early-termination check).
+- :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
+  its op and its twin.
 
 Most ops are discrete and non-differentiable (tracking decisions), and values that carry
 gradients are computed by torch ops on what they return. Some are fused and carry gradients

@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 
 
 class Collisions(NamedTuple):
@@ -148,6 +149,6 @@ def sample_collisions(
 ) -> Collisions:
     """Tentative collisions along rays: the C++ op on CPU, its torch twin elsewhere (no gradients)."""
     args = [a.detach() for a in (origins, directions, t_near, t_far, rate, control, grid_lo, cell)]
-    if has_extension() and origins.device.type == "cpu":
+    if use_cpp(origins, dtypes=None):
         return Collisions(*torch.ops.torchvol.sample_collisions(*args, int(seed) & 0xFFFFFFFF))
     return sample_collisions_torch(*args, int(seed) & 0xFFFFFFFF)

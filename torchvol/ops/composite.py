@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 from .segmented import segmented_sum
 
 
@@ -96,7 +97,7 @@ def composite_rays(
     """
     if emission_mode not in ("source", "color"):
         raise ValueError(f"emission_mode must be 'source' or 'color', got {emission_mode!r}")
-    if has_extension() and density.device.type == "cpu" and density.dtype in (torch.float32, torch.float64):
+    if use_cpp(density):
         emitted, optical_depth, depth = torch.ops.torchvol.composite_rays(
             density, length, midpoint, offsets, emission, emission_mode == "color"
         )

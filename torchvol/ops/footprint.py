@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import FLOATS_AND_BOOL, use_cpp
 
 
 def _footprint_pool_axis(x: Tensor, axis: int, s: int, reduce_max: bool) -> Tensor:
@@ -67,7 +68,7 @@ def footprint_bounds(volume: Tensor, cell_size: int) -> Tuple[Tensor, Tensor]:
     bool volumes: any and all): the C++ op on CPU (both at once, one coarse z-slab at a
     time), its torch twin elsewhere."""
     volume = volume.detach()
-    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64, torch.bool):
+    if use_cpp(volume, dtypes=FLOATS_AND_BOOL):
         return torch.ops.torchvol.footprint_bounds(volume, int(cell_size))
     return footprint_bounds_torch(volume, cell_size)
 
@@ -89,7 +90,7 @@ def occupied_voxels(density: Tensor, emission: Tensor, threshold: float) -> Tens
     """Bool `(D, H, W)`: density > threshold or some emission channel non-zero (no gradient);
     the C++ op on CPU (one pass), its twin elsewhere."""
     density, emission = density.detach(), emission.detach()
-    if has_extension() and density.device.type == "cpu" and density.dtype in (torch.float32, torch.float64):
+    if use_cpp(density):
         return torch.ops.torchvol.occupied_voxels(density, emission, float(threshold))
     return occupied_voxels_torch(density, emission, threshold)
 
@@ -126,6 +127,6 @@ if has_extension():
 def window_reduce(volume: Tensor, span: int, take_max: bool) -> Tensor:
     """Max (``take_max``) or min of a `(D, H, W)` grid over windows of ``span + 1`` cells per
     axis, starting at each cell (see :func:`window_reduce_torch`); the C++ op on CPU."""
-    if has_extension() and volume.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64, torch.bool):
+    if use_cpp(volume, dtypes=FLOATS_AND_BOOL):
         return torch.ops.torchvol.window_reduce(volume, span, take_max)
     return window_reduce_torch(volume, span, take_max)

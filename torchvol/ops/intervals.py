@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 from .segmented import segment_ids
 
 
@@ -155,7 +156,7 @@ def occupied_intervals(
     count in the offsets: :func:`~torchvol.ops.segmented.interval_nodes` takes None for them).
     """
     args = [t.detach() for t in (origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell)]
-    if has_extension() and origins.device.type == "cpu":
+    if use_cpp(origins, dtypes=None):
         return torch.ops.torchvol.occupied_intervals(
             *args, float(step), float(margin), float(stop_optical_depth), int(lookup_every), group_occupancy,
             bool(ray_index), bool(interval_index),

@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 
 
 def ray_box_intersect_torch(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tuple[Tensor, Tensor]:
@@ -62,7 +63,7 @@ def ray_box_intersect(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tu
         (tensor([1.]), tensor([3.]))
     """
     origins, directions, bounds = origins.detach(), directions.detach(), bounds.detach()
-    if has_extension() and origins.device.type == "cpu":
+    if use_cpp(origins, dtypes=None):
         return torch.ops.torchvol.ray_box_intersect(origins, directions, bounds)
     return ray_box_intersect_torch(origins, directions, bounds)
 

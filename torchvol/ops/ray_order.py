@@ -3,6 +3,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 from .ray_box import ray_end_points
 
 
@@ -41,6 +42,6 @@ def ray_order_keys(
     the C++ op on CPU (one pass; 65536 rays: ~0.9 ms, the twin's chain of tensor ops ~7.6 ms),
     the twin elsewhere. Everything is taken in ``origins``' dtype. Carries no gradient."""
     args = tuple(t.detach().to(origins.dtype) for t in (origins, directions, t_near, path_length, bounds))
-    if has_extension() and origins.device.type == "cpu" and origins.dtype in (torch.float32, torch.float64):
+    if use_cpp(origins):
         return torch.ops.torchvol.ray_order_keys(*args, bits)
     return ray_order_keys_torch(*args, bits)

@@ -4,6 +4,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 from .collisions import sample_collisions_torch
 
 
@@ -51,6 +52,6 @@ def optical_depth_reaches(
     elsewhere; no gradients.
     """
     args = [a.detach() for a in (origins, directions, t_near, path_length, bound, grid_lo, cell)]
-    if has_extension() and origins.device.type == "cpu":
+    if use_cpp(origins, dtypes=None):
         return torch.ops.torchvol.optical_depth_reaches(*args, float(threshold))
     return optical_depth_reaches_torch(*args, float(threshold))

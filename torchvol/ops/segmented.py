@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import use_cpp
 
 
 def accumulation_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
@@ -88,7 +89,7 @@ if has_extension():
 
 def segmented_cumsum(values: Tensor, offsets: Tensor, reverse: bool = False) -> Tensor:
     """Exclusive per-segment cumulative sum (differentiable): the C++ op on CPU, its twin elsewhere."""
-    if has_extension() and values.device.type == "cpu":
+    if use_cpp(values, dtypes=None):
         return torch.ops.torchvol.segmented_cumsum(values, offsets, reverse)
     return segmented_cumsum_torch(values, offsets, reverse)
 
@@ -130,7 +131,7 @@ if has_extension():
 
 def segmented_sum(values: Tensor, offsets: Tensor) -> Tensor:
     """Per-segment sums of packed values (differentiable): the C++ op on CPU, its twin elsewhere."""
-    if has_extension() and values.device.type == "cpu":
+    if use_cpp(values, dtypes=None):
         return torch.ops.torchvol.segmented_sum(values, offsets)
     return segmented_sum_torch(values, offsets)
 
@@ -179,7 +180,7 @@ def segment_broadcast(values: Tensor, offsets: Tensor, segment_ids: Optional[Ten
         segment_ids: optional `(M,)` segment of each output row, for the twin (see
             :func:`segment_broadcast_torch`).
     """
-    if has_extension() and values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
+    if use_cpp(values):
         return torch.ops.torchvol.segment_broadcast(values, offsets)
     return segment_broadcast_torch(values, offsets, segment_ids)
 
@@ -226,8 +227,7 @@ def ray_points(base: Tensor, directions: Tensor, offsets: Tensor, distances: Ten
     whose rows are packed by ``offsets`` -> `(M, K, 3)`, differentiable in all three: the C++
     op on CPU (no per-sample copies of the rays), its twin elsewhere (see
     :func:`segment_broadcast` for ``segment_ids``)."""
-    if (has_extension() and distances.device.type == "cpu" and distances.dtype in (torch.float32, torch.float64)
-            and base.dtype == distances.dtype and directions.dtype == distances.dtype):
+    if use_cpp(distances) and base.dtype == distances.dtype and directions.dtype == distances.dtype:
         return torch.ops.torchvol.ray_points(base, directions, offsets, distances)
     return ray_points_torch(base, directions, offsets, distances, segment_ids)
 
@@ -309,7 +309,7 @@ def interval_nodes(
         return interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids)
     path_length = path_length.detach()
     t_near = None if t_near is None else t_near.detach()
-    if has_extension() and path_length.device.type == "cpu" and path_length.dtype in (torch.float32, torch.float64):
+    if use_cpp(path_length):
         length, nodes, midpoint = torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near,
                                                                     float(step), rule)
         return length, nodes, (None if t_near is None else midpoint)

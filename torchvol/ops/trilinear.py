@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ._dispatch import FLOATS, use_cpp
 
 
 def trilinear_torch(volume: Tensor, points: Tensor, origin: Tensor, scale: Tensor) -> Tensor:
@@ -62,6 +63,7 @@ if has_extension():
 def trilinear(volume: Tensor, points: Tensor, origin: Tensor, scale: Tensor) -> Tensor:
     """Trilinear lookup `(D, H, W, C)` x points `(P, 3)` -> `(P, C)` (see :func:`trilinear_torch`):
     the C++ op on CPU (parallel over points, with its own backward), its twin elsewhere."""
-    if has_extension() and points.device.type == "cpu" and volume.dtype in (torch.float32, torch.float64):
+    # The points' device and the volume's dtype decide (the op checks that the others share it).
+    if use_cpp(points, dtypes=None) and volume.dtype in FLOATS:
         return torch.ops.torchvol.trilinear(volume, points, origin.detach(), scale.detach())
     return trilinear_torch(volume, points, origin, scale)
