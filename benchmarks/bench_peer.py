@@ -29,7 +29,7 @@ against torchvol's own earlier kernels. Three parts, all float32 on the same ray
     max abs difference to ``shadow="exact", skip_empty=False, stop_transmittance=0`` is
     reported).
 
-Timing as in ``bench_quadrature.py`` (``time_rounds``): the first, untimed run of each
+Timing as in ``bench_quadrature.py`` (``harness.time_rounds``): the first, untimed run of each
 configuration gives its differences (and error) and is the warm-up; then ``--repeats``
 timed rounds over all configurations of a part, the order alternating; median (min).
 Speed-up = peer time / torchvol time, within one run. Peak memory: the increase of peak
@@ -43,8 +43,6 @@ Usage::
     python benchmarks/bench_peer.py            # full, a few minutes on 2 cores
     python benchmarks/bench_peer.py --quick    # smoke run
 """
-import argparse
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -54,23 +52,50 @@ import torch
 import torchvol as tv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import RESULTS, machine_info, measured, time_rounds, torchvol_source  # noqa: E402
-from scenes import BOUNDS, make_fields, make_rays, sparse_fields  # noqa: E402
-import bench_scattering as scattering  # noqa: E402
+from harness import (  # noqa: E402
+    RESULTS,
+    apply_machine_options,
+    benchmark_parser,
+    command_line,
+    fmt_ms_min,
+    machine_info,
+    markdown_table,
+    measured,
+    step_label,
+    time_rounds,
+    torchvol_source,
+    write_markdown,
+)
+from scenes import (  # noqa: E402
+    ALBEDO,
+    BACKGROUND,
+    BOUNDS,
+    LIGHTS,
+    PLAIN,
+    SCATTERING_BOUNDS,
+    TARGET,
+    G,
+    fwd,
+    fwd_bwd,
+    make_fields,
+    make_rays,
+    pinhole_rays,
+    rel_rmse,
+    render_image,
+    scattering_camera,
+    scattering_density,
+    scattering_reference,
+    sparse_fields,
+    to_numpy,
+    tv_light,
+)
 from peer import in_chunks, peer_render, peer_single_scattering  # noqa: E402
 
-BACKGROUND = 1.0
-PLAIN = dict(shadow="exact", skip_empty=False, stop_transmittance=0.0)
-TARGET = 0.01
-
-
-def step_label(step: float, box: float = 2.0) -> str:
-    n = box / step
-    return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
-
-
-def fmt_ms(t) -> str:
-    return f"{t * 1e3:.0f}" if t >= 0.0995 else f"{t * 1e3:.1f}"
+PARTS = {
+    "dense": "(a) absorption-emission, the dense scene of bench_quadrature.py: fwd and fwd+bwd",
+    "sparse": "(b) absorption-emission, the sparse scene of bench_tracking.py: fwd and fwd+bwd",
+    "scattering": "(c) single scattering on the scene of bench_scattering.py, two lights: fwd at 1 % error",
+}
 
 
 # --------------------------------------------------------------------------- (a), (b)
@@ -86,14 +111,11 @@ def emission_part(name, density, emission, rays, step, chunk, device, repeats):
     d_peer, e_peer = density.clone().requires_grad_(True), emission.clone().requires_grad_(True)
 
     def tv_fwd():
-        with torch.no_grad():
-            out = tv.render(grid, rays, step, background=BACKGROUND)
+        out = fwd(grid, rays, step)
         return out.radiance.reshape(-1, emission.shape[0]), out.transmittance.reshape(-1)
 
     def tv_bwd():
-        d_tv.grad = e_tv.grad = None
-        out = tv.render(tv.DenseGrid(d_tv, bounds, emission=e_tv, validate=False), rays, step, background=BACKGROUND)
-        out.radiance.sum().backward()
+        fwd_bwd(d_tv, e_tv, rays, step)
         return d_tv.grad, e_tv.grad
 
     def peer_fwd():
@@ -137,32 +159,32 @@ def emission_part(name, density, emission, rays, step, chunk, device, repeats):
 
 
 def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, repeats):
-    density64 = torch.from_numpy(scattering.density_field(n_grid)).to(device)
+    density64 = torch.from_numpy(scattering_density(n_grid)).to(device)
     density = density64.float()
-    bounds64 = torch.tensor(scattering.BOUNDS, dtype=torch.float64, device=device)
+    bounds64 = torch.tensor(SCATTERING_BOUNDS, dtype=torch.float64, device=device)
     bounds = bounds64.float()
-    o_np, d_np = scattering.make_rays(width, 1, use_mitsuba=False)  # (H, W, 1, 3) float64
+    o_np, d_np = pinhole_rays(scattering_camera(width), 1)  # (H, W, 1, 3) float64
     rays64 = tv.Rays(torch.from_numpy(o_np).to(device), torch.from_numpy(d_np).to(device))
     rays = tv.Rays(rays64.origins.float(), rays64.directions.float())
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    phase = tv.HenyeyGreenstein(scattering.G)
-    grid = tv.DenseGrid(density, bounds, albedo=torch.tensor(scattering.ALBEDO, device=device))
-    grid64 = tv.DenseGrid(density64, bounds64, albedo=torch.tensor(scattering.ALBEDO, dtype=torch.float64,
+    phase = tv.HenyeyGreenstein(G)
+    grid = tv.DenseGrid(density, bounds, albedo=torch.tensor(ALBEDO, device=device))
+    grid64 = tv.DenseGrid(density64, bounds64, albedo=torch.tensor(ALBEDO, dtype=torch.float64,
                                                                      device=device))
     results, jobs = [], {}
-    for light_name, spec in scattering.SCENES.items():
-        light, light64 = scattering.tv_light(spec, torch.float32, device), scattering.tv_light(spec, torch.float64,
+    for light_name, spec in LIGHTS.items():
+        light, light64 = tv_light(spec, torch.float32, device), tv_light(spec, torch.float64,
                                                                                                 device)
-        ref, t_ref = scattering.reference(grid64, rays64, 2.0 / ref_steps, light64, phase, 1 << 20, device,
+        ref, t_ref = scattering_reference(grid64, rays64, 2.0 / ref_steps, light64, phase, 1 << 20, device,
                                           light_name)
 
         def tv_run(h, **kw):
-            return scattering.render_image(grid, rays, h, light, phase, **kw)
+            return render_image(grid, rays, h, light, phase, **kw)
 
         def peer_run(h):
             with torch.no_grad():
                 radiance, _ = in_chunks(peer_single_scattering, origins, directions, chunk, density,
-                                        scattering.ALBEDO, bounds, h, spec, scattering.G)
+                                        ALBEDO, bounds, h, spec, G)
             return radiance[:, 0].reshape(width, width)
 
         sweeps = {}
@@ -171,7 +193,7 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
             for n in method_steps:
                 h = 2.0 / n
                 image, seconds, mb = measured(lambda: run(h), device)
-                err = scattering.rel_rmse(scattering.to_numpy(image), ref)
+                err = rel_rmse(to_numpy(image), ref)
                 sweep.append(dict(step=h, err=err, t_first=seconds, mb=mb, image=image))
                 print(f"  [{light_name}] {method:8s} step {step_label(h):>5s}: first run {seconds:.2f} s, peak "
                       f"+{mb:.0f} MB, rel RMSE {err:.2e}", flush=True)
@@ -183,7 +205,7 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
         h_peer = peer_row["step"]
         if tv_same is None:  # torchvol reached 1 % at a coarser step: run it at the peer's too
             image, seconds, mb = measured(lambda: tv_run(h_peer), device)
-            tv_same = dict(step=h_peer, err=scattering.rel_rmse(scattering.to_numpy(image), ref), t_first=seconds,
+            tv_same = dict(step=h_peer, err=rel_rmse(to_numpy(image), ref), t_first=seconds,
                            mb=mb, image=image)
         plain = tv_run(h_peer, **PLAIN)
         check = dict(d_plain=float((plain - peer_row["image"]).abs().max()))
@@ -214,10 +236,7 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="small scenes, a smoke run (peer_quick.md)")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    parser = benchmark_parser(__doc__, "small scenes, a smoke run (peer_quick.md)", PARTS)
     parser.add_argument("--repeats", type=int, default=5, help="timed rounds after the first run (default 5)")
     parser.add_argument("--chunk", type=int, default=8192, help="rays per peer chunk, absorption-emission "
                                                                 "(default 8192)")
@@ -226,24 +245,17 @@ def main():
     parser.add_argument("--peer-steps", type=int, nargs="+", default=[32],
                         help="the peer's single-scattering sweep, steps 2/n (default 32 alone: at 2/24 its error is "
                              "above 1 %%, as bench_scattering's plain march, the same answer, shows)")
-    parser.add_argument("--parts", nargs="+", choices=["dense", "sparse", "scattering"],
-                        default=["dense", "sparse", "scattering"])
     parser.add_argument("--out", default=None, help="markdown path (default benchmarks/results/peer.md)")
     args = parser.parse_args()
 
     t_start = time.perf_counter()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    threads = torch.get_num_threads()
-    device = torch.device(args.device)
+    device, threads = apply_machine_options(args)
     quick = args.quick
     n_grid, n_rays, step = (32, 64, 2.0 / 64) if quick else (128, 256, 2.0 / 256)
     s_grid, s_width, s_ref = (16, 32, 64) if quick else (64, 256, 256)
     s_steps = [24, 32, 48, 64]
     out_path = Path(args.out) if args.out else RESULTS / ("peer_quick.md" if quick else "peer.md")
-    out_path.parent.mkdir(parents=True, exist_ok=True)
     info = machine_info(device, threads)
-    command = "python benchmarks/bench_peer.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
     print("\n".join(info), flush=True)
 
     emission_rows = []
@@ -265,7 +277,7 @@ def main():
     md = ["# torchvol against a frozen pure-torch peer", ""]
     md += [f"- {line}" for line in info]
     md += [
-        f"- reproduce: `{command}` (from the repository root); torchvol under test: {torchvol_source()}; total wall "
+        f"- reproduce: `{command_line()}` (from the repository root); torchvol under test: {torchvol_source()}; total wall "
         f"time {total:.0f} s",
         "- peer: `benchmarks/peer.py` (frozen: pure torch, (N, S) batch per chunk of rays, `grid_sample`, log-space "
         "transmittance, one marched shadow ray per camera sample); it solves torchvol's midpoint discretisation, so "
@@ -286,25 +298,24 @@ def main():
             "leaves) + render + radiance.sum().backward(). Peer: `peer_render` over chunks of "
             f"{args.chunk} rays (one batch of all 65536 rays, measured separately: a peak RSS of 2.1 GB for the "
             "forward alone against 0.6 GB in chunks of 8192, and about 1.5-2× slower); fwd+bwd calls each "
-            "chunk's radiance.sum().backward() before the next. Dense scene: `bench_quadrature.make_fields`; sparse: "
-            "`bench_tracking.sparse_fields`; rays `bench_quadrature.make_rays`. Differences: max abs over all rays "
+            "chunk's radiance.sum().backward() before the next. Dense scene: `scenes.make_fields` (bench_quadrature.py's); "
+            "sparse: `scenes.sparse_fields` (bench_tracking.py's); rays `scenes.make_rays`. Differences: max abs over all rays "
             "(radiance, transmittance), over all cells for gradients (relative to the largest torchvol gradient in "
             "brackets).",
             "",
-            "| scene | pass | torchvol ms | peer ms | speed-up | torchvol peak MB | peer peak MB | max abs Δ "
-            "radiance / ∂σ | max abs Δ T / ∂L_e |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
+        cells = []
         for r in emission_rows:
             if r["kind"] == "fwd":
-                diffs = f"{r['d_first']:.1e} | {r['d_second']:.1e}"
+                diffs = [f"{r['d_first']:.1e}", f"{r['d_second']:.1e}"]
             else:
-                diffs = (f"{r['d_first']:.1e} ({r['d_first'] / r['s_first']:.1e}) | "
-                         f"{r['d_second']:.1e} ({r['d_second'] / r['s_second']:.1e})")
-            md.append(f"| {r['scene']} | {'fwd' if r['kind'] == 'fwd' else 'fwd+bwd'} | "
-                      f"{fmt_ms(r['t_tv'][0])} ({fmt_ms(r['t_tv'][1])}) | {fmt_ms(r['t_peer'][0])} "
-                      f"({fmt_ms(r['t_peer'][1])}) | {r['speedup']:.1f}× | {r['mb_tv']:.0f} | {r['mb_peer']:.0f} | "
-                      f"{diffs} |")
+                diffs = [f"{r['d_first']:.1e} ({r['d_first'] / r['s_first']:.1e})",
+                         f"{r['d_second']:.1e} ({r['d_second'] / r['s_second']:.1e})"]
+            cells.append([r["scene"], "fwd" if r["kind"] == "fwd" else "fwd+bwd", fmt_ms_min(*r["t_tv"]),
+                          fmt_ms_min(*r["t_peer"]), f"{r['speedup']:.1f}×", f"{r['mb_tv']:.0f}", f"{r['mb_peer']:.0f}",
+                          *diffs])
+        md += markdown_table(["scene", "pass", "torchvol ms", "peer ms", "speed-up", "torchvol peak MB", "peer peak MB",
+                              "max abs Δ radiance / ∂σ", "max abs Δ T / ∂L_e"], cells, "ll" + "r" * 7)
         md.append("")
     if scatter_results:
         md += [
@@ -321,25 +332,20 @@ def main():
             "march (shadow='exact', skip_empty=False, stop_transmittance=0) at the peer's step, max abs Δ: "
             + "; ".join(f"{r['light']} {r['d_plain']:.1e}" for r in scatter_results) + ".",
             "",
-            "| light | method | step | ms median (min) | speed-up (peer / it) | peak MB | rel RMSE | max abs Δ |",
-            "|---|---|---|---:|---:|---:|---:|---:|",
         ]
-        for res in scatter_results:
-            for key, label, row in res["rows"]:
-                speedup = "1× (baseline)" if key == "peer" else f"{row['speedup']:.1f}×"
-                md.append(f"| {res['light']} | {label} | {step_label(row['step'])} | {fmt_ms(row['t'][0])} "
-                          f"({fmt_ms(row['t'][1])}) | {speedup} | {row['mb']:.0f} | {row['err']:.2e} | "
-                          f"{row['d_peer']:.1e} |")
+        md += markdown_table(
+            ["light", "method", "step", "ms median (min)", "speed-up (peer / it)", "peak MB", "rel RMSE", "max abs Δ"],
+            [[res["light"], label, step_label(row["step"]), fmt_ms_min(*row["t"]),
+              "1× (baseline)" if key == "peer" else f"{row['speedup']:.1f}×", f"{row['mb']:.0f}", f"{row['err']:.2e}",
+              f"{row['d_peer']:.1e}"] for res in scatter_results for key, label, row in res["rows"]],
+            "lllrrrrr")
         md += ["", "Sweeps (first runs, s, and rel RMSE):", ""]
         for res in scatter_results:
             for method, sweep in res["sweeps"].items():
                 md.append(f"- {res['light']}, {method}: " + ", ".join(
                     f"{step_label(r['step'])} {r['t_first']:.2f} s {r['err']:.2e}" for r in sweep))
         md.append("")
-    text = "\n".join(md)
-    print()
-    print(text)
-    out_path.write_text(text)
+    write_markdown(out_path, md)
     print(f"wrote {out_path}; total wall time {time.perf_counter() - t_start:.0f} s")
 
 

@@ -67,11 +67,14 @@ the largest rendered. At 256×256 only the noise is used (the 1-ray reference
 is not a pixel integral; the RMSE against it is shown, labelled, for
 completeness). Mitsuba times include building its scene (~ms).
 
-Timing as in ``bench_quadrature.py``: the first (untimed) run of each
+Timing as in ``bench_quadrature.py`` (``harness.time_rounds``): the first (untimed) run of each
 configuration gives its error and lookup count and warms up; then
 ``--repeats`` timed rounds over all configurations of an image, the order
 alternating, so that a slow spell of a shared machine spreads over all;
 times are medians (min in brackets).
+
+Parts (``--parts``, default all; ``--scenes`` and ``--sizes`` select them too): one image
+each, ``directional-small``, ``directional-large``, ``point-small``, ``point-large``.
 
 Writes ``benchmarks/results/scattering.md`` and ``scattering.png`` (error
 against time, log-log, all methods); ``--quick`` writes to a temporary
@@ -84,11 +87,11 @@ Usage::
     python benchmarks/bench_scattering.py --quick         # 32³ grid, 20×20 × 2×2 and 64×64 images (< 2 minutes)
     python benchmarks/bench_scattering.py --skip-mitsuba  # torchvol only
     python benchmarks/bench_scattering.py --device cuda   # torchvol on the GPU (Mitsuba stays on the CPU)
+    python benchmarks/bench_scattering.py --quick --parts point-small   # one image
 """
 import argparse
 import math
 import resource
-import shlex
 import statistics
 import sys
 import tempfile
@@ -100,7 +103,38 @@ import torch
 
 import torchvol as tv
 
-from harness import CountingGrid, machine_info as _machine_info, sync, time_rounds  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from harness import (
+    CountingGrid,
+    apply_machine_options,
+    benchmark_parser,
+    command_line,
+    fmt_ms,
+    fmt_ms_min,
+    machine_info,
+    markdown_table,
+    step_label,
+    sync,
+    time_rounds,
+    write_markdown,
+)
+from scenes import (
+    ALBEDO,
+    G,
+    LIGHTS,
+    PEAK_DENSITY,
+    PLAIN,
+    SCATTERING_BOUNDS,
+    SCATTERING_CAMERA,
+    TARGET,
+    pinhole_rays,
+    rel_rmse,
+    render_image,
+    scattering_camera,
+    scattering_density,
+    scattering_reference,
+    to_numpy,
+    tv_light,
+)
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -110,93 +144,18 @@ try:
 except ImportError:  # the tests folder is not there (an installed torchvol without its sources)
     mitsuba_reference = None
 
-BOUNDS = [[-1.0, -0.8, -0.6], [1.0, 0.8, 1.0]]
 BOX = 2.0  # the box's longest side: steps and spacings are BOX / n
-CAMERA = {"origin": (0.5, -4.0, 1.6), "target": (0.0, 0.0, 0.2), "up": (0.0, 0.0, 1.0), "fov": 40.0}
-ALBEDO = 0.8
-G = 0.5
-PEAK_DENSITY = 10.0
-SCENES = {
-    "directional": {"type": "directional", "direction": (0.4, 0.3, -1.0), "irradiance": 3.0},
-    "point": {"type": "point", "position": (0.6, -1.5, 1.8), "intensity": 8.0},
-}
-TARGET = 0.01  # the error at which methods are compared
-
-PLAIN = dict(shadow="exact", skip_empty=False, stop_transmittance=0.0)
 
 
 # --------------------------------------------------------------------------- scene
 
 
-def density_field(n: int) -> np.ndarray:
-    """`(n, n, n)` σ_t (float32 values, as float64) on the cell centres of BOUNDS: lumps with empty space, peak 10.
-
-    Gaussian blobs times (1 + 0.6 × noise), noise = five octaves (wavenumber 3 × 2^o, amplitude
-    0.6^o) of four plane waves each with random directions and phases, minus 0.35 and clipped at 0:
-    about half of the cells are exactly 0. Rounded once to float32, so that every renderer (float32,
-    float64, Mitsuba's float32 grid) sees the same values.
-    """
-    lo, hi = np.array(BOUNDS[0]), np.array(BOUNDS[1])
-    c = [lo[a] + (np.arange(n) + 0.5) / n * (hi[a] - lo[a]) for a in range(3)]
-    z, y, x = np.meshgrid(c[2], c[1], c[0], indexing="ij")  # density[k, j, i] is at (x_i, y_j, z_k)
-    rng = np.random.default_rng(3)
-    noise = np.zeros_like(x)
-    for octave in range(5):
-        k = 3.0 * 2**octave
-        for _ in range(4):
-            v = rng.normal(size=3)
-            v /= np.linalg.norm(v)
-            noise += 0.6**octave * np.sin(k * (v[0] * x + v[1] * y + v[2] * z) + rng.uniform(0, 2 * np.pi))
-    noise /= 2.0
-    rng = np.random.default_rng(103)
-    blobs = np.zeros_like(x)
-    for _ in range(5):
-        cx, cy, cz = rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.7)
-        s = rng.uniform(0.25, 0.45)
-        blobs += np.exp(-((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / (2 * s * s))
-    density = np.clip(blobs * (1.0 + 0.6 * noise) - 0.35, 0.0, None)
-    density *= PEAK_DENSITY / density.max()
-    return density.astype(np.float32).astype(np.float64)
-
-
-def camera(width: int) -> dict:
-    return dict(CAMERA, width=width, height=width)
-
-
-def pinhole_rays(cam: dict, samples_per_axis: int):
-    """Mitsuba's perspective-sensor rays (fov along x, origins on the near plane) in numpy: the fallback
-    of ``mitsuba_reference.camera_rays`` without Mitsuba (they agree to 1e-7), same layout (H, W, S, 3)."""
-    origin, target, up = (np.asarray(cam[k], dtype=np.float64) for k in ("origin", "target", "up"))
-    width, height, n = int(cam["width"]), int(cam["height"]), int(samples_per_axis)
-    forward = (target - origin) / np.linalg.norm(target - origin)
-    left = np.cross(up, forward)
-    left /= np.linalg.norm(left)
-    up = np.cross(forward, left)
-    tan_x = math.tan(math.radians(cam["fov"]) / 2)
-    tan_y = tan_x * height / width
-    offsets = (np.arange(n) + 0.5) / n
-    fx = (np.arange(width)[:, None] + offsets[None, :]) / width  # (W, n)
-    fy = (np.arange(height)[:, None] + offsets[None, :]) / height  # (H, n)
-    fx = np.broadcast_to(fx[None, :, None, :], (height, width, n, n)).reshape(height, width, n * n)
-    fy = np.broadcast_to(fy[:, None, :, None], (height, width, n, n)).reshape(height, width, n * n)
-    d = ((1 - 2 * fx) * tan_x)[..., None] * left + ((1 - 2 * fy) * tan_y)[..., None] * up + forward
-    origins = origin + cam.get("near_clip", 0.01) * d  # camera-space z of d is 1
-    return origins, d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
 def make_rays(width: int, samples_per_axis: int, use_mitsuba: bool):
     """(origins, directions) `(H, W, S, 3)` float64 numpy: Mitsuba's sensor rays, or the numpy twin."""
-    cam = camera(width)
+    cam = scattering_camera(width)
     if use_mitsuba:
         return mitsuba_reference.camera_rays(cam, samples_per_axis)
     return pinhole_rays(cam, samples_per_axis)
-
-
-def tv_light(spec: dict, dtype, device):
-    as_t = lambda v: torch.as_tensor(v, dtype=dtype, device=device)  # noqa: E731
-    if spec["type"] == "directional":
-        return tv.DirectionalLight(as_t(spec["direction"]), as_t(spec["irradiance"]))
-    return tv.PointLight(as_t(spec["position"]), as_t(spec["intensity"]))
 
 
 class VolumeSpy:
@@ -235,31 +194,13 @@ class VolumeSpy:
         return False
 
 
-def machine_info(device, threads, mitsuba_line):
-    return _machine_info(device, threads) + [mitsuba_line]
-
-
 # --------------------------------------------------------------------------- helpers
-
-
-def step_label(step: float) -> str:
-    n = BOX / step
-    return f"2/{round(n)}" if abs(n - round(n)) < 1e-9 else f"{step:.4g}"
-
-
-def rel_rmse(image, ref) -> float:
-    """RMS(image − ref) / RMS(ref) over all pixels, both `(H, W)` float64 numpy."""
-    return float(np.sqrt(np.mean((image - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
 
 
 def fmt_s(t) -> str:
     if t is None or not math.isfinite(t):
         return "—"
     return f"{t:.3g}"
-
-
-def fmt_ms(t) -> str:
-    return "—" if t is None or not math.isfinite(t) else (f"{t * 1e3:.0f}" if t >= 0.0995 else f"{t * 1e3:.1f}")
 
 
 def fmt_x(x) -> str:
@@ -284,23 +225,19 @@ def time_to_target(rows: list, target: float = TARGET) -> tuple:
     return math.nan, "not reached"
 
 
+def best_method(res):
+    """The torchvol method (not the plain march) with the shortest finite time to the target, or None."""
+    to = res["to_target"]
+    finite = [k for k, _ in res["methods"] if k != "plain" and math.isfinite(to[k]["t"])]
+    return min(finite, key=lambda k: to[k]["t"]) if finite else None
+
+
 def fastest_below(rows: list, target: float = TARGET):
     below = [r for r in rows if r["err"] <= target]
     return min(below, key=lambda r: r["t"]) if below else None
 
 
 # --------------------------------------------------------------------------- torchvol
-
-
-def render_image(grid, rays, step, light, phase, max_samples=tv.DEFAULT_MAX_SAMPLES, **kw) -> torch.Tensor:
-    """Per-pixel mean radiance `(H, W)` of rays `(H, W, S)` (one channel)."""
-    with torch.no_grad():
-        out = tv.render(grid, rays, step, lights=[light], phase=phase, max_samples=max_samples, **kw)
-    return out.radiance[..., 0].mean(dim=2)
-
-
-def to_numpy(image: torch.Tensor) -> np.ndarray:
-    return image.detach().double().cpu().numpy()
 
 
 def methods_for(scene: str, spacings: list) -> list:
@@ -317,24 +254,12 @@ def methods_for(scene: str, spacings: list) -> list:
     return methods
 
 
-def reference(grid64, rays64, step, light64, phase, max_samples, device, what: str):
-    """Float64, exact shadows, no early termination (skipping on: exact) at ``step``: (image, seconds)."""
-    sync(device)
-    t0 = time.perf_counter()
-    image = to_numpy(render_image(grid64, rays64, step, light64, phase, max_samples, shadow="exact",
-                                  stop_transmittance=0.0))
-    sync(device)
-    seconds = time.perf_counter() - t0
-    print(f"  reference {what} step {step_label(step)}: {seconds:.1f} s", flush=True)
-    return image, seconds
-
-
 def bench_torchvol(scene, density, light_spec, rays_np, args, device, steps):
     """One image: reference, then the sweep of every method. Returns a dict of results."""
     origins, directions = rays_np
     n_rays = origins.shape[0] * origins.shape[1] * origins.shape[2]
     phase = tv.HenyeyGreenstein(G)
-    bounds64 = torch.tensor(BOUNDS, dtype=torch.float64, device=device)
+    bounds64 = torch.tensor(SCATTERING_BOUNDS, dtype=torch.float64, device=device)
     rays64 = tv.Rays(torch.from_numpy(origins).to(device), torch.from_numpy(directions).to(device))
     rays32 = tv.Rays(rays64.origins.float(), rays64.directions.float())
     density64 = torch.from_numpy(density).to(device)
@@ -346,8 +271,8 @@ def bench_torchvol(scene, density, light_spec, rays_np, args, device, steps):
     light64, light32 = tv_light(light_spec, torch.float64, device), tv_light(light_spec, torch.float32, device)
 
     ref_step = BOX / args.ref_steps
-    ref, t_ref = reference(grid64, rays64, ref_step, light64, phase, args.ref_max_samples, device, "")
-    ref_coarse, t_ref2 = reference(grid64, rays64, 2 * ref_step, light64, phase, args.ref_max_samples, device,
+    ref, t_ref = scattering_reference(grid64, rays64, ref_step, light64, phase, args.ref_max_samples, device, "")
+    ref_coarse, t_ref2 = scattering_reference(grid64, rays64, 2 * ref_step, light64, phase, args.ref_max_samples, device,
                                    "check")
     ref_diff = rel_rmse(ref_coarse, ref)
     result = dict(ref=ref, ref_coarse=ref_coarse, ref_step=ref_step, ref_diff=ref_diff, ref_err=ref_diff / 3,
@@ -424,10 +349,10 @@ def pixel_reference(density, light_spec, width, samples_per_axis, step, use_mits
     """Pixel-integral reference: float64 exact shadows, ``samples_per_axis``² stratified rays per pixel."""
     origins, directions = make_rays(width, samples_per_axis, use_mitsuba)
     rays64 = tv.Rays(torch.from_numpy(origins).to(device), torch.from_numpy(directions).to(device))
-    bounds64 = torch.tensor(BOUNDS, dtype=torch.float64, device=device)
+    bounds64 = torch.tensor(SCATTERING_BOUNDS, dtype=torch.float64, device=device)
     grid64 = tv.DenseGrid(torch.from_numpy(density).to(device), bounds64,
                           albedo=torch.tensor(ALBEDO, dtype=torch.float64, device=device))
-    return reference(grid64, rays64, step, tv_light(light_spec, torch.float64, device), tv.HenyeyGreenstein(G),
+    return scattering_reference(grid64, rays64, step, tv_light(light_spec, torch.float64, device), tv.HenyeyGreenstein(G),
                      args.ref_max_samples, device, f"pixel integral ({samples_per_axis}×{samples_per_axis} rays/pixel)")
 
 
@@ -436,14 +361,14 @@ def pixel_reference(density, light_spec, width, samples_per_axis, step, use_mits
 
 def bench_mitsuba(density, light_spec, width, spps, ref, ref_label):
     """Mitsuba at each spp, two seeds: time, RMSE against ``ref`` (or None), two-seed noise; fits."""
-    cam = camera(width)
+    cam = scattering_camera(width)
     ref_rms = float(np.sqrt(np.mean(ref**2)))
     rows = []
     for spp in spps:
         images, times = [], []
         for seed in (0, 1):
             t0 = time.perf_counter()
-            image = mitsuba_reference.render_single_scattering(density, BOUNDS, ALBEDO, light_spec, G, cam, spp,
+            image = mitsuba_reference.render_single_scattering(density, SCATTERING_BOUNDS, ALBEDO, light_spec, G, cam, spp,
                                                                seed=seed)
             times.append(time.perf_counter() - t0)
             images.append(image.mean(axis=2))  # grey scene: the three channels are equal
@@ -479,9 +404,7 @@ def image_section(title, res, mit, pix, n_spp_axis):
     """Markdown lines of one image: summary, sweep table, time-to-1 % table, Mitsuba table."""
     to = res["to_target"]
     plain_t = to["plain"]["t"]
-    tv_keys = [k for k, _ in res["methods"] if k != "plain"]
-    finite = [k for k in tv_keys if math.isfinite(to[k]["t"])]
-    best = min(finite, key=lambda k: to[k]["t"]) if finite else None
+    best = best_method(res)
     lines = [f"### {title}", ""]
     summary = f"**time to 1 % RMSE: plain {fmt_s(plain_t)} s"
     if best is not None:
@@ -500,23 +423,24 @@ def image_section(title, res, mit, pix, n_spp_axis):
         f"early termination ({res['t_ref']:.0f} s with its check at {step_label(2 * res['ref_step'])}); "
         f"|R(2h) − R(h)| = {res['ref_diff']:.1e}, estimated own error {res['ref_err']:.1e}.",
         "",
-        "| method | step | shadows | lookups/ray | fwd ms median (min) | light volume build ms (1st run) | rel RMSE |",
-        "|---|---|---|---:|---:|---:|---:|",
     ]
-    for key in [k for k, _ in res["methods"]] + ["camera only"]:
-        for r in (r for r in res["rows"] if r["method"] == key):
-            err = "(n/a)" if key == "camera only" else f"{r['err']:.2e}"
-            lines.append(f"| {key} | {step_label(r['step'])} | {r['shadow']} | {r['lookups']:.0f} | "
-                         f"{fmt_ms(r['t'])} ({fmt_ms(r['t_min'])}) | {fmt_ms(r['t_volume'])} | {err} |")
-    lines += ["", "| method | time to 1 % (s) | how | fastest config ≤ 1 % | speed-up vs plain at 1 % |",
-              "|---|---:|---|---|---:|"]
-    for key in [k for k, _ in res["methods"]] + ["camera only"]:
+    keys = [k for k, _ in res["methods"]] + ["camera only"]
+    lines += markdown_table(
+        ["method", "step", "shadows", "lookups/ray", "fwd ms median (min)", "light volume build ms (1st run)",
+         "rel RMSE"],
+        [[key, step_label(r["step"]), r["shadow"], f"{r['lookups']:.0f}", fmt_ms_min(r["t"], r["t_min"]),
+          fmt_ms(r["t_volume"]), "(n/a)" if key == "camera only" else f"{r['err']:.2e}"]
+         for key in keys for r in res["rows"] if r["method"] == key],
+        "lllrrrr")
+    cells = []
+    for key in keys:
         b = to[key]["best"]
         fastest = "—" if b is None else f"{step_label(b['step'])}: {fmt_ms(b['t'])} ms, {b['err']:.1e}"
         speedup = plain_t / to[key]["t"] if math.isfinite(to[key]["t"]) and math.isfinite(plain_t) else math.nan
         label = "camera pass alone (floor)" if key == "camera only" else key
-        lines.append(f"| {label} | {fmt_s(to[key]['t'])} | {to[key]['how']} | {fastest} | "
-                     f"{'1×' if key == 'plain' else fmt_x(speedup)} |")
+        cells.append([label, fmt_s(to[key]["t"]), to[key]["how"], fastest, "1×" if key == "plain" else fmt_x(speedup)])
+    lines += [""] + markdown_table(["method", "time to 1 % (s)", "how", "fastest config ≤ 1 %",
+                                    "speed-up vs plain at 1 %"], cells, "lrllr")
     lines += ["", "*camera pass alone*: the same camera march (skipping + early termination) with no lights through "
               "an emitting copy of the medium, timed at the steps of *exact* and paired with exact shadows' error "
               "there: the time any shadow strategy would need at the camera step where exact shadows reach 1 % if "
@@ -535,12 +459,9 @@ def image_section(title, res, mit, pix, n_spp_axis):
                 "counted above).",
                 "",
             ]
-        lines += [
-            f"| Mitsuba spp | time s (median of 2 seeds) | rel RMSE vs {mit['ref_label']} | noise (2 seeds) |",
-            "|---:|---:|---:|---:|",
-        ]
-        for r in mit["rows"]:
-            lines.append(f"| {r['spp']} | {r['t']:.3g} | {r['err']:.2e} | {r['noise']:.2e} |")
+        lines += markdown_table(
+            ["Mitsuba spp", "time s (median of 2 seeds)", f"rel RMSE vs {mit['ref_label']}", "noise (2 seeds)"],
+            [[r["spp"], f"{r['t']:.3g}", f"{r['err']:.2e}", f"{r['noise']:.2e}"] for r in mit["rows"]], "rrrr")
         lines += [
             "",
             f"Fits: noise = {mit['c_noise']:.3f} / √spp (RMSE vs reference: {mit['c_err']:.3f} / √spp); time = "
@@ -599,13 +520,47 @@ def plot(path, panels, title):
 # --------------------------------------------------------------------------- main
 
 
+PARTS = {f"{light}-{size}": f"{light} light, {what}" for light in LIGHTS for size, what in (
+    ("small", "small image (40×40 × 3×3 rays; quick 20×20 × 2×2)"),
+    ("large", "large image (256×256 × 1 ray; quick 64×64)"))}
+
+
+def bench_image(scene, size, density, sizes, cfg, args, device, steps):
+    """One part: torchvol's sweep of one image, and Mitsuba's (with its pixel-integral reference on the
+    small image). Returns (res, mit, pix); mit and pix None without Mitsuba."""
+    light_spec = LIGHTS[scene]
+    width, per_axis = sizes[size]
+    print(f"\n== {scene}: {width}×{width} pixels × {per_axis}×{per_axis} rays", flush=True)
+    t0 = time.perf_counter()
+    rays_np = make_rays(width, per_axis, cfg.use_mitsuba)
+    res = bench_torchvol(scene, density, light_spec, rays_np, args, device, steps)
+    mit = pix = None
+    if cfg.use_mitsuba:
+        if size == "small":
+            pix_step = 2 * res["ref_step"]
+            pixel_ref, t_pix = pixel_reference(density, light_spec, width, cfg.pixel_axis, pix_step, cfg.use_mitsuba,
+                                               args, device)
+            # The 3×3 (2×2) image at the same step: pixel quadrature O(1/n²) -> error of the finer one.
+            base, fine = per_axis**2, cfg.pixel_axis**2
+            quad_err = rel_rmse(res["ref_coarse"], pixel_ref) * base / (fine - base)
+            pix = dict(step=pix_step, t=t_pix, quad_err=quad_err, step_err=res["ref_diff"], base=base,
+                       tv_vs_pixel=rel_rmse(res["ref"], pixel_ref))
+            mit = bench_mitsuba(density, light_spec, width, cfg.spps, pixel_ref, "pixel-integral ref")
+        else:
+            mit = bench_mitsuba(density, light_spec, width, cfg.spps_large, res["ref"],
+                                "1-ray ref (not a pixel integral)")
+    print(f"  ({scene} {size}: {time.perf_counter() - t0:.0f} s)", flush=True)
+    return res, mit, pix
+
+
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="32³ grid, 20×20 × 2×2 and 64×64 × 1 images, coarse reference: a smoke run (< 2 minutes)")
-    parser.add_argument("--device", default="cpu", help="torch device of the torchvol renders (Mitsuba: CPU)")
+    parser = benchmark_parser(
+        __doc__, "32³ grid, 20×20 × 2×2 and 64×64 × 1 images, coarse reference: a smoke run (< 2 minutes)", PARTS,
+        device_help="torch device of the torchvol renders (Mitsuba: CPU)",
+        threads_help="torch.set_num_threads, also drjit's thread count for Mitsuba (default: torch's choice)")
     parser.add_argument("--skip-mitsuba", action="store_true", help="leave Mitsuba out")
-    parser.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    parser.add_argument("--scenes", nargs="+", choices=list(LIGHTS), default=list(LIGHTS),
+                        help="lights (with --sizes: the parts, in this order)")
     parser.add_argument("--sizes", nargs="+", choices=["small", "large"], default=["small", "large"],
                         help="small: 40×40 × 3×3 rays (quick 20×20 × 2×2); large: 256×256 × 1 ray (quick 64×64)")
     parser.add_argument("--grid", type=int, help="density grid resolution (default 64, quick 32)")
@@ -622,8 +577,6 @@ def main():
     parser.add_argument("--spp", type=int, nargs="+", help="Mitsuba spp, small image (default 4 16 64 256 1024; "
                                                            "quick 4 16 64)")
     parser.add_argument("--spp-large", type=int, nargs="+", help="Mitsuba spp, large image (default 1 4 16; quick 1 4)")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch.set_num_threads, also drjit's thread count for Mitsuba (default: torch's choice)")
     parser.add_argument("--repeats", type=int, help="timed rounds after the untimed first run (default 3, quick 2)")
     parser.add_argument("--ref-max-samples", type=int, default=1 << 20, help="max_samples of the float64 references")
     parser.add_argument("--out-dir", default=None,
@@ -632,25 +585,26 @@ def main():
 
     t_start = time.perf_counter()
     quick = args.quick
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    threads = torch.get_num_threads()
-    device = torch.device(args.device)
+    device, threads = apply_machine_options(args)
     n_grid = args.grid or (32 if quick else 64)
     steps = args.steps or ([8, 12, 16, 24, 32, 48, 64] if quick else [8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256])
     steps = sorted(set(steps))
     args.ref_steps = args.ref_steps or (128 if quick else 256)
     args.stop_error = args.stop_error or (0.005 if quick else 0.004)
     args.repeats = args.repeats or (2 if quick else 3)
-    spps = args.spp or ([4, 16, 64] if quick else [4, 16, 64, 256, 1024])
-    spps_large = args.spp_large or ([1, 4] if quick else [1, 4, 16])
     sizes = {"small": (20, 2) if quick else (40, 3), "large": (64, 1) if quick else (256, 1)}
-    pixel_axis = 4 if quick else 6  # rays per pixel axis of the pixel-integral reference (small image)
+    images = [(scene, size) for scene in args.scenes for size in args.sizes if f"{scene}-{size}" in args.parts]
     out_dir = Path(args.out_dir) if args.out_dir else (
         Path(tempfile.gettempdir()) / "torchvol_bench_scattering_quick" if quick else RESULTS)
     out_dir.mkdir(parents=True, exist_ok=True)
 
     use_mitsuba = (not args.skip_mitsuba) and mitsuba_reference is not None and mitsuba_reference.available()
+    cfg = argparse.Namespace(
+        use_mitsuba=use_mitsuba,
+        spps=args.spp or ([4, 16, 64] if quick else [4, 16, 64, 256, 1024]),
+        spps_large=args.spp_large or ([1, 4] if quick else [1, 4, 16]),
+        pixel_axis=4 if quick else 6,  # rays per pixel axis of the pixel-integral reference (small image)
+    )
     if use_mitsuba:
         import drjit
         import mitsuba
@@ -662,53 +616,29 @@ def main():
     else:
         why = "--skip-mitsuba" if args.skip_mitsuba else "not installed"
         mitsuba_line = f"mitsuba: not used ({why}); camera rays from the numpy twin of Mitsuba's sensor"
-    info = machine_info(device, threads, mitsuba_line)
-    command = "python benchmarks/bench_scattering.py" + "".join(" " + shlex.quote(a) for a in sys.argv[1:])
+    info = machine_info(device, threads) + [mitsuba_line]
     print("\n".join(info), flush=True)
 
-    density = density_field(n_grid)
+    density = scattering_density(n_grid)
     empty = float((density == 0).mean())
     print(f"density {n_grid}³: max {density.max():.2f}, mean {density.mean():.3f}, {100 * empty:.0f} % of cells "
           "exactly 0", flush=True)
 
     results = {}  # (scene, size) -> (res, mit, pix)
-    for scene in args.scenes:
-        light_spec = SCENES[scene]
-        for size in args.sizes:
-            width, per_axis = sizes[size]
-            print(f"\n== {scene}: {width}×{width} pixels × {per_axis}×{per_axis} rays", flush=True)
-            t0 = time.perf_counter()
-            rays_np = make_rays(width, per_axis, use_mitsuba)
-            res = bench_torchvol(scene, density, light_spec, rays_np, args, device, steps)
-            mit = pix = None
-            if use_mitsuba:
-                if size == "small":
-                    pix_step = 2 * res["ref_step"]
-                    pixel_ref, t_pix = pixel_reference(density, light_spec, width, pixel_axis, pix_step, use_mitsuba,
-                                                       args, device)
-                    # The 3×3 (2×2) image at the same step: pixel quadrature O(1/n²) -> error of the finer one.
-                    base, fine = per_axis**2, pixel_axis**2
-                    quad_err = rel_rmse(res["ref_coarse"], pixel_ref) * base / (fine - base)
-                    pix = dict(step=pix_step, t=t_pix, quad_err=quad_err, step_err=res["ref_diff"], base=base,
-                               tv_vs_pixel=rel_rmse(res["ref"], pixel_ref))
-                    mit = bench_mitsuba(density, light_spec, width, spps, pixel_ref, "pixel-integral ref")
-                else:
-                    mit = bench_mitsuba(density, light_spec, width, spps_large, res["ref"],
-                                        "1-ray ref (not a pixel integral)")
-            results[(scene, size)] = (res, mit, pix)
-            print(f"  ({scene} {size}: {time.perf_counter() - t0:.0f} s)", flush=True)
+    for scene, size in images:
+        results[(scene, size)] = bench_image(scene, size, density, sizes, cfg, args, device, steps)
 
     total = time.perf_counter() - t_start
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     md = ["# Single scattering: time against error", ""]
     md += [f"- {line}" for line in info]
     md += [
-        f"- reproduce: `{command}` (from the repository root); total wall time {total:.0f} s, peak RSS "
+        f"- reproduce: `{command_line()}` (from the repository root); total wall time {total:.0f} s, peak RSS "
         f"{peak_mb:.0f} MB",
         f"- scene: {n_grid}³ lumpy σ_t (peak {PEAK_DENSITY:g}, mean {density.mean():.2f}, {100 * empty:.0f} % of "
-        f"cells exactly 0) in the box {BOUNDS}, albedo {ALBEDO}, Henyey–Greenstein g = {G}; camera "
-        f"{CAMERA['origin']} → {CAMERA['target']}, horizontal fov {CAMERA['fov']:g}°; lights: "
-        + "; ".join(f"{k} {v}" for k, v in SCENES.items() if k in args.scenes),
+        f"cells exactly 0) in the box {SCATTERING_BOUNDS}, albedo {ALBEDO}, Henyey–Greenstein g = {G}; camera "
+        f"{SCATTERING_CAMERA['origin']} → {SCATTERING_CAMERA['target']}, horizontal fov {SCATTERING_CAMERA['fov']:g}°; lights: "
+        + "; ".join(f"{k} {v}" for k, v in LIGHTS.items() if k in {scene for scene, _ in images}),
         "- camera rays: " + ("Mitsuba's sensor (`mitsuba_reference.camera_rays`)" if use_mitsuba else
                              "numpy twin of Mitsuba's sensor (Mitsuba not used)")
         + "; a pixel's value is the mean of its rays (stratified film positions)",
@@ -734,8 +664,7 @@ def main():
         width, per_axis = sizes[size]
         to = res["to_target"]
         plain_t = to["plain"]["t"]
-        finite = [k for k, _ in res["methods"] if k != "plain" and math.isfinite(to[k]["t"])]
-        best = min(finite, key=lambda k: to[k]["t"]) if finite else None
+        best = best_method(res)
         rpp = per_axis * per_axis
         line = (f"- {scene}, {width}×{width} × {rpp} ray{'s' if rpp > 1 else ''}/pixel: time to 1 % RMSE: plain "
                 f"{fmt_s(plain_t)} s")
@@ -751,12 +680,9 @@ def main():
     for (scene, size), (res, mit, pix) in results.items():
         width, per_axis = sizes[size]
         md += image_section(f"{scene} light, {width}×{width} pixels × {per_axis}×{per_axis} rays", res, mit, pix,
-                            pixel_axis)
-    text = "\n".join(md) + "\n"
-    print()
-    print(text)
+                            cfg.pixel_axis)
     md_path = out_dir / "scattering.md"
-    md_path.write_text(text)
+    write_markdown(md_path, md)
     try:
         panels = [(f"{scene}, {sizes[size][0]}² × {sizes[size][1] ** 2} rays", res, mit)
                   for (scene, size), (res, mit, _) in results.items()]

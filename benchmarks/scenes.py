@@ -4,13 +4,22 @@
   :func:`make_fields` (the smooth 128³ medium of ``bench_quadrature.py``; ``bench_tracking.py``,
   ``bench_memory.py``, ``bench_peer.py``), :func:`sparse_fields` (compact blobs;
   ``bench_tracking.py``, ``bench_peer.py``), :func:`make_rays` (one pinhole camera), and the
-  forward / forward+backward renders all of them time (:func:`fwd`, :func:`fwd_bwd`).
+  forward / forward+backward renders they time (:func:`fwd`, :func:`fwd_bwd`).
+* **Single scattering** in the box of ``tests/test_scattering_mitsuba.py``
+  (``SCATTERING_BOUNDS``; ``bench_scattering.py``, ``bench_peer.py``): :func:`scattering_density`,
+  :func:`scattering_camera`, :func:`pinhole_rays` (the numpy twin of Mitsuba's sensor), the
+  lights ``LIGHTS`` (:func:`tv_light`), :func:`render_image` and the float64
+  :func:`scattering_reference`, errors by :func:`rel_rmse` (methods compared at ``TARGET``;
+  ``PLAIN``, the plain march's settings).
 """
 import math
+import time
 
+import numpy as np
 import torch
 
 import torchvol as tv
+from harness import step_label, sync
 from torchvol.ops import ray_box_intersect
 
 # --------------------------------------------------------------------------- absorption-emission
@@ -122,3 +131,112 @@ def fwd_bwd(density, emission, rays, step, **kw):
     out = tv.render(grid, rays, step, background=BACKGROUND, **kw)
     out.radiance.sum().backward()
     return out
+
+
+# --------------------------------------------------------------------------- single scattering
+
+SCATTERING_BOUNDS = [[-1.0, -0.8, -0.6], [1.0, 0.8, 1.0]]
+SCATTERING_CAMERA = {"origin": (0.5, -4.0, 1.6), "target": (0.0, 0.0, 0.2), "up": (0.0, 0.0, 1.0), "fov": 40.0}
+ALBEDO = 0.8
+G = 0.5
+PEAK_DENSITY = 10.0
+LIGHTS = {
+    "directional": {"type": "directional", "direction": (0.4, 0.3, -1.0), "irradiance": 3.0},
+    "point": {"type": "point", "position": (0.6, -1.5, 1.8), "intensity": 8.0},
+}
+TARGET = 0.01  # the error at which methods are compared
+PLAIN = dict(shadow="exact", skip_empty=False, stop_transmittance=0.0)  # the plain march: one shadow ray a sample
+
+
+def scattering_density(n: int) -> np.ndarray:
+    """`(n, n, n)` σ_t (float32 values, as float64) on the cell centres of SCATTERING_BOUNDS: lumps with empty
+    space, peak 10.
+
+    Gaussian blobs times (1 + 0.6 × noise), noise = five octaves (wavenumber 3 × 2^o, amplitude
+    0.6^o) of four plane waves each with random directions and phases, minus 0.35 and clipped at 0:
+    about half of the cells are exactly 0. Rounded once to float32, so that every renderer (float32,
+    float64, Mitsuba's float32 grid) sees the same values.
+    """
+    lo, hi = np.array(SCATTERING_BOUNDS[0]), np.array(SCATTERING_BOUNDS[1])
+    c = [lo[a] + (np.arange(n) + 0.5) / n * (hi[a] - lo[a]) for a in range(3)]
+    z, y, x = np.meshgrid(c[2], c[1], c[0], indexing="ij")  # density[k, j, i] is at (x_i, y_j, z_k)
+    rng = np.random.default_rng(3)
+    noise = np.zeros_like(x)
+    for octave in range(5):
+        k = 3.0 * 2**octave
+        for _ in range(4):
+            v = rng.normal(size=3)
+            v /= np.linalg.norm(v)
+            noise += 0.6**octave * np.sin(k * (v[0] * x + v[1] * y + v[2] * z) + rng.uniform(0, 2 * np.pi))
+    noise /= 2.0
+    rng = np.random.default_rng(103)
+    blobs = np.zeros_like(x)
+    for _ in range(5):
+        cx, cy, cz = rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.7)
+        s = rng.uniform(0.25, 0.45)
+        blobs += np.exp(-((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / (2 * s * s))
+    density = np.clip(blobs * (1.0 + 0.6 * noise) - 0.35, 0.0, None)
+    density *= PEAK_DENSITY / density.max()
+    return density.astype(np.float32).astype(np.float64)
+
+
+def scattering_camera(width: int) -> dict:
+    """The sensor of ``tests/test_scattering_mitsuba.py`` with square images ``width`` wide."""
+    return dict(SCATTERING_CAMERA, width=width, height=width)
+
+
+def pinhole_rays(cam: dict, samples_per_axis: int):
+    """Mitsuba's perspective-sensor rays (fov along x, origins on the near plane) in numpy: the fallback
+    of ``mitsuba_reference.camera_rays`` without Mitsuba (they agree to 1e-7), same layout (H, W, S, 3)."""
+    origin, target, up = (np.asarray(cam[k], dtype=np.float64) for k in ("origin", "target", "up"))
+    width, height, n = int(cam["width"]), int(cam["height"]), int(samples_per_axis)
+    forward = (target - origin) / np.linalg.norm(target - origin)
+    left = np.cross(up, forward)
+    left /= np.linalg.norm(left)
+    up = np.cross(forward, left)
+    tan_x = math.tan(math.radians(cam["fov"]) / 2)
+    tan_y = tan_x * height / width
+    offsets = (np.arange(n) + 0.5) / n
+    fx = (np.arange(width)[:, None] + offsets[None, :]) / width  # (W, n)
+    fy = (np.arange(height)[:, None] + offsets[None, :]) / height  # (H, n)
+    fx = np.broadcast_to(fx[None, :, None, :], (height, width, n, n)).reshape(height, width, n * n)
+    fy = np.broadcast_to(fy[:, None, :, None], (height, width, n, n)).reshape(height, width, n * n)
+    d = ((1 - 2 * fx) * tan_x)[..., None] * left + ((1 - 2 * fy) * tan_y)[..., None] * up + forward
+    origins = origin + cam.get("near_clip", 0.01) * d  # camera-space z of d is 1
+    return origins, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def tv_light(spec: dict, dtype, device):
+    """The torchvol light of a ``LIGHTS`` entry."""
+    as_t = lambda v: torch.as_tensor(v, dtype=dtype, device=device)  # noqa: E731
+    if spec["type"] == "directional":
+        return tv.DirectionalLight(as_t(spec["direction"]), as_t(spec["irradiance"]))
+    return tv.PointLight(as_t(spec["position"]), as_t(spec["intensity"]))
+
+
+def render_image(grid, rays, step, light, phase, max_samples=tv.DEFAULT_MAX_SAMPLES, **kw) -> torch.Tensor:
+    """Per-pixel mean radiance `(H, W)` of rays `(H, W, S)` (one channel)."""
+    with torch.no_grad():
+        out = tv.render(grid, rays, step, lights=[light], phase=phase, max_samples=max_samples, **kw)
+    return out.radiance[..., 0].mean(dim=2)
+
+
+def to_numpy(image: torch.Tensor) -> np.ndarray:
+    return image.detach().double().cpu().numpy()
+
+
+def rel_rmse(image, ref) -> float:
+    """RMS(image − ref) / RMS(ref) over all pixels, both `(H, W)` float64 numpy."""
+    return float(np.sqrt(np.mean((image - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
+
+
+def scattering_reference(grid64, rays64, step, light64, phase, max_samples, device, what: str):
+    """Float64, exact shadows, no early termination (skipping on: exact) at ``step``: (image, seconds)."""
+    sync(device)
+    t0 = time.perf_counter()
+    image = to_numpy(render_image(grid64, rays64, step, light64, phase, max_samples, shadow="exact",
+                                  stop_transmittance=0.0))
+    sync(device)
+    seconds = time.perf_counter() - t0
+    print(f"  reference {what} step {step_label(step)}: {seconds:.1f} s", flush=True)
+    return image, seconds
