@@ -35,3 +35,14 @@ def test_fit_single_scattering_tiny(tmp_path):
     )
     assert results["heldout_psnr"] > results["initial_psnr"]
     assert (tmp_path / "heldout.png").exists()
+
+
+def test_fit_hash_field_tiny(tmp_path):
+    # A medium that is no grid (hash encoding + MLP), skipped through an estimated occupancy.
+    pytest.importorskip("kornia")
+    results = load("fit_hash_field").main(
+        ["--steps", "12", "--batch", "256", "--views", "6", "--image-size", "12", "--grid-resolution", "16",
+         "--occupancy-every", "4", "--out", str(tmp_path)]
+    )
+    assert results["hash_field_heldout_psnr"] > results["initial_heldout_psnr"]
+    assert results["dense_grid_heldout_psnr"] > 0 and (tmp_path / "metrics.json").exists()
