@@ -4,7 +4,6 @@ Truth no one tuned: a protocol-only view of a DenseGrid must render exactly what
 renders (its fields are the same function), view-dependent emission has a closed form in a
 homogeneous slab, and an MLP field is checked by gradcheck in float64.
 """
-import math
 
 import pytest
 import torch
