@@ -53,41 +53,13 @@ import torchvol as tv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import (  # noqa: E402
-    RESULTS,
-    apply_machine_options,
-    benchmark_parser,
-    command_line,
-    fmt_ms_min,
-    machine_info,
-    markdown_table,
-    measured,
-    step_label,
-    time_rounds,
-    torchvol_source,
-    write_markdown,
+    RESULTS, apply_machine_options, benchmark_parser, command_line, fmt_ms_min, machine_info, markdown_table,
+    measured, step_label, time_rounds, torchvol_source, write_markdown,
 )
 from scenes import (  # noqa: E402
-    ALBEDO,
-    BACKGROUND,
-    BOUNDS,
-    LIGHTS,
-    PLAIN,
-    SCATTERING_BOUNDS,
-    TARGET,
-    G,
-    fwd,
-    fwd_bwd,
-    make_fields,
-    make_rays,
-    pinhole_rays,
-    rel_rmse,
-    render_image,
-    scattering_camera,
-    scattering_density,
-    scattering_reference,
-    sparse_fields,
-    to_numpy,
-    tv_light,
+    ALBEDO, BACKGROUND, BOUNDS, LIGHTS, PLAIN, SCATTERING_BOUNDS, TARGET, G, fwd, fwd_bwd, make_fields, make_rays,
+    pinhole_rays, rel_rmse, render_image, scattering_camera, scattering_density, scattering_reference,
+    sparse_fields, to_numpy, tv_light,
 )
 from peer import in_chunks, peer_render, peer_single_scattering  # noqa: E402
 

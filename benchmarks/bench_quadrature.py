@@ -55,19 +55,8 @@ import torch
 
 import torchvol as tv
 from harness import (
-    RESULTS,
-    CountingGrid,
-    apply_machine_options,
-    benchmark_parser,
-    machine_info,
-    markdown_table,
-    measured,
-    run_worker,
-    settled_rss_kb,
-    step_label,
-    sync,
-    time_rounds,
-    write_markdown,
+    RESULTS, CountingGrid, apply_machine_options, benchmark_parser, machine_info, markdown_table, measured,
+    run_worker, settled_rss_kb, step_label, sync, time_rounds, write_markdown,
 )
 from scenes import BACKGROUND, BOUNDS, fwd, fwd_bwd, hit_mask, make_fields, make_rays
 

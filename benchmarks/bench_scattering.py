@@ -104,36 +104,12 @@ import torch
 import torchvol as tv
 
 from harness import (
-    CountingGrid,
-    apply_machine_options,
-    benchmark_parser,
-    command_line,
-    fmt_ms,
-    fmt_ms_min,
-    machine_info,
-    markdown_table,
-    step_label,
-    sync,
-    time_rounds,
-    write_markdown,
+    CountingGrid, apply_machine_options, benchmark_parser, command_line, fmt_ms, fmt_ms_min, machine_info,
+    markdown_table, step_label, sync, time_rounds, write_markdown,
 )
 from scenes import (
-    ALBEDO,
-    G,
-    LIGHTS,
-    PEAK_DENSITY,
-    PLAIN,
-    SCATTERING_BOUNDS,
-    SCATTERING_CAMERA,
-    TARGET,
-    pinhole_rays,
-    rel_rmse,
-    render_image,
-    scattering_camera,
-    scattering_density,
-    scattering_reference,
-    to_numpy,
-    tv_light,
+    ALBEDO, G, LIGHTS, PEAK_DENSITY, PLAIN, SCATTERING_BOUNDS, SCATTERING_CAMERA, TARGET, pinhole_rays, rel_rmse,
+    render_image, scattering_camera, scattering_density, scattering_reference, to_numpy, tv_light,
 )
 
 HERE = Path(__file__).resolve().parent

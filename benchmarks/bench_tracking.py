@@ -59,22 +59,8 @@ import torch
 
 import torchvol as tv
 from harness import (
-    RESULTS,
-    CountingGrid,
-    apply_machine_options,
-    benchmark_parser,
-    command_line,
-    fmt_ms,
-    fmt_ms_min,
-    load_average,
-    machine_info,
-    markdown_table,
-    median_ci,
-    paired,
-    step_label,
-    sync,
-    time_rounds,
-    write_markdown,
+    RESULTS, CountingGrid, apply_machine_options, benchmark_parser, command_line, fmt_ms, fmt_ms_min, load_average,
+    machine_info, markdown_table, median_ci, paired, step_label, sync, time_rounds, write_markdown,
 )
 from scenes import BACKGROUND, BOUNDS, cell_centres, fwd, fwd_bwd, hit_mask, make_fields, make_rays, sparse_fields
 from torchvol.ops import ray_box_intersect
