@@ -76,3 +76,28 @@ def random_rays(n: int, generator: torch.Generator, spread: float = 3.0, axis_al
         directions[r] = 0
         directions[r, r % 3] = 1.0 if (r // 3) % 2 == 0 else -1.0
     return origins, directions
+
+
+def special_rays(dtype):
+    """Rays the slab test gets wrong when written carelessly, against the box [-1, 1]^3."""
+    o = [
+        [-3.0, 0.0, 0.0],  # axis-parallel, hits
+        [-3.0, 1.0, 0.0],  # axis-parallel in the face plane y = 1 (grazing: inside the closed slab)
+        [-3.0, 1.5, 0.0],  # axis-parallel, misses
+        [0.2, 0.3, -0.4],  # starts inside
+        [3.0, 3.0, 3.0],  # box behind the ray
+        [-1.0, -1.0, -1.0],  # starts on a corner, goes in
+        [-2.0, -2.0, -2.0],  # through two corners along the diagonal
+        [0.0, 0.0, 5.0],  # -0.0 components
+    ]
+    d = [
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.3, -0.2, 0.9],
+        [1.0, 1.0, 1.0],
+        [1.0, 1.0, 1.0],
+        [1.0, 1.0, 1.0],
+        [-0.0, -0.0, -1.0],
+    ]
+    return torch.tensor(o, dtype=dtype), torch.nn.functional.normalize(torch.tensor(d, dtype=dtype), dim=-1)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchvol as tv
-from torchvol.quadrature import composite_rays, composite_rays_torch
+from torchvol.ops.composite import composite_rays, composite_rays_torch
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 

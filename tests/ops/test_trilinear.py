@@ -1,0 +1,95 @@
+"""``torchvol.ops.trilinear``: the grid lookup and its backward against ``grid_sample``."""
+import pytest
+import torch
+
+import torchvol as tv
+from torchvol.ops.trilinear import trilinear_torch
+
+needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
+
+
+@needs_extension
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (5, 4, 3, 1), (6, 7, 5, 3)])
+def test_trilinear_cpp_matches_grid_sample_twin_values_and_gradients(dtype, shape):
+    generator = torch.Generator().manual_seed(sum(shape))
+    volume = torch.rand(shape, generator=generator, dtype=dtype).requires_grad_()
+    # Points inside, on and beyond the border (clamped), as the renderer's rounding can give.
+    points = (torch.rand(500, 3, generator=generator, dtype=dtype) * 1.4 - 0.2).requires_grad_()
+    origin = torch.tensor([0.05, -0.1, 0.02], dtype=dtype)
+    scale = torch.tensor([shape[2] - 1, shape[1] - 1, shape[0] - 1], dtype=dtype).clamp_min(1) * 1.1
+    ours = torch.ops.torchvol.trilinear(volume, points, origin, scale)
+    twin = trilinear_torch(volume, points, origin, scale)
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(ours, twin, **tol)
+    weights = torch.rand(ours.shape, generator=generator, dtype=dtype)
+    grads = torch.autograd.grad((ours * weights).sum(), (volume, points))
+    twin_grads = torch.autograd.grad((twin * weights).sum(), (volume, points))
+    torch.testing.assert_close(grads[0], twin_grads[0], **tol)
+    torch.testing.assert_close(grads[1], twin_grads[1], **tol)
+    # A non-contiguous volume gives the same values.
+    strided = volume.detach().permute(3, 0, 1, 2).contiguous().permute(1, 2, 3, 0)
+    torch.testing.assert_close(torch.ops.torchvol.trilinear(strided, points.detach(), origin, scale), ours.detach())
+
+
+@needs_extension
+def test_trilinear_volume_gradient_by_slabs_matches_twin_and_is_thread_independent():
+    """Many points: the volume gradient is scattered by z-slabs, one task each (points
+    crossing slab cuts, clamped ones and points bunched in z included): equal to the
+    grid_sample twin's, and bitwise the same on 1 and 2 threads."""
+    g = torch.Generator().manual_seed(4)
+    volume = torch.rand(9, 6, 7, 2, generator=g, dtype=torch.float64)
+    points = torch.rand(30000, 3, generator=g, dtype=torch.float64) * 1.4 - 0.2
+    points[:10000, 2] = points[:10000, 2] * 0.1 + 0.6  # most points in a few z cells
+    origin, scale = torch.zeros(3, dtype=torch.float64), torch.tensor([6.0, 5.0, 8.0], dtype=torch.float64)
+    grad = torch.rand(30000, 2, generator=g, dtype=torch.float64)
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            results.append(torch.ops.torchvol.trilinear_backward(grad, volume, points, origin, scale, True, True))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+    leaf = volume.clone().requires_grad_()
+    (trilinear_torch(leaf, points, origin, scale) * grad).sum().backward()
+    torch.testing.assert_close(results[1][0], leaf.grad, rtol=1e-12, atol=1e-12)
+
+
+@needs_extension
+def test_trilinear_reads_channels_first_grids_in_place():
+    """A (C, D, H, W) grid permuted to (D, H, W, C) is read with its strides: same values
+    and gradients as a contiguous copy, the volume gradient in the volume's layout."""
+    g = torch.Generator().manual_seed(2)
+    volume = torch.rand(3, 5, 4, 6, generator=g, dtype=torch.float64)
+    points = torch.rand(40, 3, generator=g, dtype=torch.float64) * 1.2 - 0.1
+    origin, scale = torch.zeros(3, dtype=torch.float64), torch.tensor([5.0, 3.0, 4.0], dtype=torch.float64)
+    strided = volume.clone().requires_grad_()
+    view = strided.permute(1, 2, 3, 0)
+    assert not view.is_contiguous()
+    copy = view.detach().contiguous().requires_grad_()
+    weights = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    a = torch.ops.torchvol.trilinear(view, points, origin, scale)
+    b = torch.ops.torchvol.trilinear(copy, points, origin, scale)
+    assert torch.equal(a, b)
+    (a * weights).sum().backward()
+    (b * weights).sum().backward()
+    torch.testing.assert_close(strided.grad.permute(1, 2, 3, 0), copy.grad, rtol=0, atol=1e-15)
+    torch.library.opcheck(torch.ops.torchvol.trilinear.default, (view, points, origin, scale),
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    sliced = volume.permute(1, 2, 3, 0)[:, 1:3]  # not a dense permutation: copied inside
+    torch.testing.assert_close(torch.ops.torchvol.trilinear(sliced, points, origin, scale),
+                               trilinear_torch(sliced, points, origin, scale))
+
+
+@needs_extension
+def test_trilinear_gradcheck_and_opcheck():
+    generator = torch.Generator().manual_seed(9)
+    volume = torch.rand(4, 3, 5, 2, generator=generator, dtype=torch.float64, requires_grad=True)
+    # Away from cell faces (the field has kinks there) and inside the grid (the border clamps).
+    points = (torch.rand(40, 3, generator=generator, dtype=torch.float64) * 0.8 + 0.1).requires_grad_()
+    origin = torch.zeros(3, dtype=torch.float64)
+    scale = torch.tensor([4.0, 2.0, 3.0], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda v, p: torch.ops.torchvol.trilinear(v, p, origin, scale), (volume, points))
+    torch.library.opcheck(torch.ops.torchvol.trilinear.default, (volume, points, origin, scale),
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
