@@ -5,7 +5,6 @@ import pytest
 import torch
 
 DTYPES = [torch.float32, torch.float64]
-DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 #: Set by .ci/run: a missing extension or Mitsuba then fails the run instead of skipping tests.
 REQUIRE_EXTENSION = os.environ.get("TORCHVOL_REQUIRE_EXTENSION", "0") == "1"
@@ -32,11 +31,6 @@ RTOL = {torch.float32: 2e-5, torch.float64: 1e-11}
 @pytest.fixture(params=DTYPES, ids=["float32", "float64"])
 def dtype(request):
     return request.param
-
-
-@pytest.fixture(params=DEVICES)
-def device(request):
-    return torch.device(request.param)
 
 
 def box_path_length(origins: np.ndarray, directions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
