@@ -20,7 +20,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import RESULTS, machine_info  # noqa: E402
+from harness import RESULTS, machine_info, markdown_table, write_markdown  # noqa: E402
 
 SIZES = (64, 128, 256)
 CHANNELS = (1, 4)
@@ -61,14 +61,11 @@ def main():
     lines = ["# Gradient all-reduce per step of a multi-process fit (gloo)", "",
              *[f"- {line}" for line in machine_info(torch.device("cpu"), 1)],
              f"- {args.processes} processes on this machine, loopback; float32, one flat all_reduce; "
-             f"median of {args.repeats}", "",
-             "| grid | channels | MiB | all-reduce ms |", "|---|---:|---:|---:|"]
-    for (size, channels), seconds in results.items():
-        mib = 4 * channels * size**3 / 2**20
-        lines.append(f"| {size}³ | {channels} | {mib:.0f} | {1e3 * seconds:.1f} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    (RESULTS / "allreduce.md").write_text(text)
+             f"median of {args.repeats}", ""]
+    lines += markdown_table(["grid", "channels", "MiB", "all-reduce ms"],
+                            [[f"{size}³", channels, f"{4 * channels * size**3 / 2**20:.0f}", f"{1e3 * seconds:.1f}"]
+                             for (size, channels), seconds in results.items()], "lrrr")
+    write_markdown(RESULTS / "allreduce.md", lines)
 
 
 if __name__ == "__main__":

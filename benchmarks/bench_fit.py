@@ -18,7 +18,6 @@ Writes ``benchmarks/results/fit.md`` and ``fit.png``. Usage::
     python benchmarks/bench_fit.py                 # 60 s each, resolution 64
     python benchmarks/bench_fit.py --seconds 20    # shorter
 """
-import argparse
 import json
 import math
 import sys
@@ -31,7 +30,9 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torchvol as tv  # noqa: E402
-from harness import RESULTS, machine_info, torchvol_source  # noqa: E402
+from harness import (  # noqa: E402
+    RESULTS, apply_machine_options, benchmark_parser, machine_info, markdown_table, torchvol_source, write_markdown,
+)
 from torchvol.dataset import load_dataset  # noqa: E402
 from torchvol.demo import write_demo_dataset  # noqa: E402
 from torchvol.fitting import FitConfig, Fitter, fit, grid_shape, render_views, total_variation_3d  # noqa: E402
@@ -104,16 +105,15 @@ def first_time_at(evaluations, psnr):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = benchmark_parser(__doc__, device=False, threads_help="torch.set_num_threads (default 1)", threads_default=1)
     parser.add_argument("--seconds", type=float, default=60.0, help="fitting time of each method")
     parser.add_argument("--steps", type=int, default=FitConfig().steps, help="schedule length of both")
     parser.add_argument("--resolution", type=int, default=FitConfig().resolution)
     parser.add_argument("--batch-rays", type=int, default=FitConfig().batch_rays)
     parser.add_argument("--eval-every", type=int, default=50)
-    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    apply_machine_options(args)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as folder:
         write_demo_dataset(folder)
@@ -140,13 +140,11 @@ def main():
         "over the schedule, TV 1e-4, step half a cell; torchvol fit: its defaults from an all-zero grid "
         f"(held-out PSNR of that grid {zero:.2f} dB)",
         "",
-        "| method | steps | fitting s | held-out PSNR dB | best PSNR dB |",
-        "|---|---:|---:|---:|---:|",
     ]
-    for name, evaluations in runs.items():
-        last = evaluations[-1]
-        best = max(e["psnr"] for e in evaluations)
-        lines.append(f"| {name} | {last['step']} | {last['seconds']:.1f} | {last['psnr']:.2f} | {best:.2f} |")
+    lines += markdown_table(
+        ["method", "steps", "fitting s", "held-out PSNR dB", "best PSNR dB"],
+        [[name, e[-1]["step"], f"{e[-1]['seconds']:.1f}", f"{e[-1]['psnr']:.2f}", f"{max(x['psnr'] for x in e):.2f}"]
+         for name, e in runs.items()], "lrrrr")
     lines += [
         "",
         f"torchvol fit reaches the plain loop's final {plain_final:.2f} dB after "
@@ -156,16 +154,12 @@ def main():
         "",
         "Evaluations (fitting seconds, PSNR dB):",
         "",
-        "| method | " + " | ".join(f"e{i}" for i in range(1, 9)) + " |",
-        "|---|" + "---:|" * 8,
     ]
-    for name, evaluations in runs.items():
-        picks = [evaluations[round(i * (len(evaluations) - 1) / 7)] for i in range(8)]
-        lines.append(f"| {name} | " + " | ".join(f"{e['seconds']:.1f} s: {e['psnr']:.2f}" for e in picks) + " |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "fit.md").write_text(text)
+    picks = {name: [e[round(i * (len(e) - 1) / 7)] for i in range(8)] for name, e in runs.items()}
+    lines += markdown_table(["method"] + [f"e{i}" for i in range(1, 9)],
+                            [[name] + [f"{e['seconds']:.1f} s: {e['psnr']:.2f}" for e in p] for name, p in picks.items()],
+                            "l" + "r" * 8)
+    write_markdown(RESULTS / "fit.md", lines)
     (RESULTS / "fit.json").write_text(json.dumps(runs, indent=1) + "\n")
     try:
         import matplotlib

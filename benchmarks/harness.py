@@ -94,10 +94,11 @@ def command_line() -> str:
 
 
 def benchmark_parser(doc: str, quick: str = None, parts: dict = None, device: bool = True, device_help: str = None,
-                     threads_help: str = "torch.set_num_threads (default: torch's choice)"):
+                     threads_help: str = "torch.set_num_threads (default: torch's choice)", threads_default=None):
     """An argparse parser described by the first paragraph of ``doc`` (the script's docstring), with
     ``--quick`` (its help ``quick``) where given, ``--parts`` where ``parts`` ({name: what it
-    measures}) is, ``--device`` (default cpu) unless ``device`` is False, and ``--threads``."""
+    measures}) is, ``--device`` (default cpu) unless ``device`` is False, and ``--threads``
+    (default ``threads_default``, None: torch's choice)."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     if quick:
         parser.add_argument("--quick", action="store_true", help=quick)
@@ -105,7 +106,7 @@ def benchmark_parser(doc: str, quick: str = None, parts: dict = None, device: bo
         add_parts_option(parser, parts)
     if device:
         parser.add_argument("--device", default="cpu", help=device_help)
-    parser.add_argument("--threads", type=int, default=None, help=threads_help)
+    parser.add_argument("--threads", type=int, default=threads_default, help=threads_help)
     return parser
 
 

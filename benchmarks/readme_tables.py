@@ -4,12 +4,7 @@ Run from the repository root after the three benchmarks (all at one git commit, 
 ``python benchmarks/readme_tables.py``. The prose around the tables is written here.
 """
 import re
-readme = open('README.md').read()
-q = open('benchmarks/results/quadrature.md').read()
-t = open('benchmarks/results/tracking.md').read()
-s = open('benchmarks/results/scattering.md').read()
-commit = re.search(r"git ([0-9a-f]{7})", t).group(1)
-assert commit == re.search(r"git ([0-9a-f]{7})", q).group(1) == re.search(r"git ([0-9a-f]{7})", s).group(1)
+
 
 def table_after(text, marker):
     lines = text[text.index(marker):].splitlines()
@@ -21,32 +16,40 @@ def table_after(text, marker):
             break
     return "\n".join(out)
 
-quad_table = table_after(q, '- total benchmark wall time')
-order_table = table_after(q, 'Observed convergence order')
-ray_order_table = table_after(q, 'Ray order (midpoint')
-sparse = table_after(t, '### sparse')
-dense = table_after(t, '### dense')
-m = open('benchmarks/results/memory.md').read()
-memory_commit = re.search(r"git ([0-9a-f]{7})", m).group(1)
-memory_table = table_after(m, 'Peak RSS')
-memory_pairs = m[m.index('Time of recomputing'):].split('\n')[0]
-f = open('benchmarks/results/fit.md').read()
-fit_commit = re.search(r"git ([0-9a-f]{7})", f).group(1)
-fit_table = table_after(f, '- plain loop (frozen)')
-fit_reach = f[f.index('torchvol fit reaches'):].split('\n')[0]
-a = open('benchmarks/results/allreduce.md').read()
-allreduce_table = table_after(a, '- 2 processes')
-summary = s[s.index('## Summary'):].split('\n## ')[0].replace('## Summary', '').strip()
-est = table_after(t, '## 3. Transmittance estimators')
-dense_build = re.findall(r"build: ([0-9.]+) \(", t)[1]
-pairs = table_after(t, '### dense: each configuration')
-pair_lines = [line for line in pairs.splitlines() if line.startswith('| skipping')]
-extra = {line.split(' | ')[0][2:]: (line.split(' | ')[3].split(' ')[0], line.split(' | ')[4].rstrip(' |'))
-         for line in pair_lines}
-extra_skip, extra_et = extra['skipping'], extra['skipping + early termination']
-start = readme.index('## Benchmarks')
-end = readme.index('## Layout')
-new = f'''## Benchmarks
+
+def main():
+    readme = open('README.md').read()
+    q = open('benchmarks/results/quadrature.md').read()
+    t = open('benchmarks/results/tracking.md').read()
+    s = open('benchmarks/results/scattering.md').read()
+    commit = re.search(r"git ([0-9a-f]{7})", t).group(1)
+    assert commit == re.search(r"git ([0-9a-f]{7})", q).group(1) == re.search(r"git ([0-9a-f]{7})", s).group(1)
+    quad_table = table_after(q, '- total benchmark wall time')
+    order_table = table_after(q, 'Observed convergence order')
+    ray_order_table = table_after(q, 'Ray order (midpoint')
+    sparse = table_after(t, '### sparse')
+    dense = table_after(t, '### dense')
+    m = open('benchmarks/results/memory.md').read()
+    memory_commit = re.search(r"git ([0-9a-f]{7})", m).group(1)
+    memory_table = table_after(m, 'Peak RSS')
+    memory_pairs = m[m.index('Time of recomputing'):].split('\n')[0]
+    f = open('benchmarks/results/fit.md').read()
+    fit_commit = re.search(r"git ([0-9a-f]{7})", f).group(1)
+    fit_table = table_after(f, '- plain loop (frozen)')
+    fit_reach = f[f.index('torchvol fit reaches'):].split('\n')[0]
+    a = open('benchmarks/results/allreduce.md').read()
+    allreduce_table = table_after(a, '- 2 processes')
+    summary = s[s.index('## Summary'):].split('\n## ')[0].replace('## Summary', '').strip()
+    est = table_after(t, '## 3. Transmittance estimators')
+    dense_build = re.findall(r"build: ([0-9.]+) \(", t)[1]
+    pairs = table_after(t, '### dense: each configuration')
+    pair_lines = [line for line in pairs.splitlines() if line.startswith('| skipping')]
+    extra = {line.split(' | ')[0][2:]: (line.split(' | ')[3].split(' ')[0], line.split(' | ')[4].rstrip(' |'))
+             for line in pair_lines}
+    extra_skip, extra_et = extra['skipping'], extra['skipping + early termination']
+    start = readme.index('## Benchmarks')
+    end = readme.index('## Layout')
+    new = f'''## Benchmarks
 
 Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), the
 renderer's tables all at git {commit}; each script prints its table and writes it, with plots, to `benchmarks/results/`
@@ -147,5 +150,9 @@ The camera march alone, which any shadow method must pay, is already a large par
 time at 1 % (the "ceiling" above is the plain march's time over it).
 
 '''
-open('README.md', 'w').write(readme[:start] + new + readme[end:])
-print("README benchmarks from", commit)
+    open('README.md', 'w').write(readme[:start] + new + readme[end:])
+    print("README benchmarks from", commit)
+
+
+if __name__ == "__main__":
+    main()
