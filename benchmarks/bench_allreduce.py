@@ -20,7 +20,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import RESULTS, machine_info, markdown_table, write_markdown  # noqa: E402
+from harness import RESULTS, machine_info, markdown_header, markdown_table, write_markdown  # noqa: E402
 
 SIZES = (64, 128, 256)
 CHANNELS = (1, 4)
@@ -58,10 +58,10 @@ def main():
     mp.start_processes(worker, args=(args.processes, args.repeats, args.port, queue), nprocs=args.processes,
                        join=True, start_method="spawn")
     results = queue.get()
-    lines = ["# Gradient all-reduce per step of a multi-process fit (gloo)", "",
-             *[f"- {line}" for line in machine_info(torch.device("cpu"), 1)],
-             f"- {args.processes} processes on this machine, loopback; float32, one flat all_reduce; "
-             f"median of {args.repeats}", ""]
+    lines = markdown_header("Gradient all-reduce per step of a multi-process fit (gloo)",
+                            machine_info(torch.device("cpu"), 1))
+    lines += [f"- {args.processes} processes on this machine, loopback; float32, one flat all_reduce; "
+              f"median of {args.repeats}", ""]
     lines += markdown_table(["grid", "channels", "MiB", "all-reduce ms"],
                             [[f"{size}³", channels, f"{4 * channels * size**3 / 2**20:.0f}", f"{1e3 * seconds:.1f}"]
                              for (size, channels), seconds in results.items()], "lrrr")

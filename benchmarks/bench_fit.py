@@ -31,7 +31,8 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torchvol as tv  # noqa: E402
 from harness import (  # noqa: E402
-    RESULTS, apply_machine_options, benchmark_parser, machine_info, markdown_table, torchvol_source, write_markdown,
+    RESULTS, apply_machine_options, benchmark_parser, machine_info, markdown_header, markdown_table, pyplot,
+    save_figure, torchvol_source, write_markdown,
 )
 from torchvol.dataset import load_dataset  # noqa: E402
 from torchvol.demo import write_demo_dataset  # noqa: E402
@@ -126,10 +127,8 @@ def main():
     command_final = runs["torchvol fit"][-1]["psnr"]
     reach = first_time_at(runs["torchvol fit"], plain_final)
     plain_time = runs["plain loop"][-1]["seconds"]
-    lines = [
-        "# Fitting the built-in demo: held-out PSNR against fitting time",
-        "",
-        *[f"- {line}" for line in machine_info(torch.device("cpu"), args.threads)],
+    lines = markdown_header("Fitting the built-in demo: held-out PSNR against fitting time",
+                            machine_info(torch.device("cpu"), args.threads)) + [
         f"- torchvol: {torchvol_source()}",
         f"- reproduce: `python benchmarks/bench_fit.py --seconds {args.seconds:g}`; total wall time "
         f"{time.perf_counter() - started:.0f} s",
@@ -162,19 +161,13 @@ def main():
     write_markdown(RESULTS / "fit.md", lines)
     (RESULTS / "fit.json").write_text(json.dumps(runs, indent=1) + "\n")
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        figure, axis = plt.subplots(figsize=(6, 3.6))
+        figure, axis = pyplot().subplots(figsize=(6, 3.6))
         for name, evaluations in runs.items():
             axis.plot([e["seconds"] for e in evaluations], [e["psnr"] for e in evaluations], label=name)
         axis.set(xlabel="fitting time (s)", ylabel="held-out PSNR (dB)", title="built-in demo")
         axis.grid(True, alpha=0.3)
         axis.legend()
-        figure.tight_layout()
-        figure.savefig(RESULTS / "fit.png", dpi=110)
+        save_figure(figure, RESULTS / "fit.png", dpi=110)
     except ImportError:
         pass
 

@@ -53,8 +53,8 @@ import torchvol as tv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import (  # noqa: E402
-    RESULTS, apply_machine_options, benchmark_parser, command_line, fmt_ms_min, machine_info, markdown_table,
-    measured, step_label, time_rounds, torchvol_source, write_markdown,
+    RESULTS, apply_machine_options, benchmark_parser, command_line, fmt_ms_min, machine_info, markdown_header,
+    markdown_table, measured, step_label, time_rounds, torchvol_source, write_markdown,
 )
 from scenes import (  # noqa: E402
     ALBEDO, BACKGROUND, BOUNDS, LIGHTS, PLAIN, SCATTERING_BOUNDS, TARGET, G, fwd, fwd_bwd, make_fields, make_rays,
@@ -246,8 +246,7 @@ def main():
                                            args.repeats)
 
     total = time.perf_counter() - t_start
-    md = ["# torchvol against a frozen pure-torch peer", ""]
-    md += [f"- {line}" for line in info]
+    md = markdown_header("torchvol against a frozen pure-torch peer", info)
     md += [
         f"- reproduce: `{command_line()}` (from the repository root); torchvol under test: {torchvol_source()}; total wall "
         f"time {total:.0f} s",

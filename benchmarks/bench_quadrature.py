@@ -55,8 +55,8 @@ import torch
 
 import torchvol as tv
 from harness import (
-    RESULTS, CountingGrid, apply_machine_options, benchmark_parser, machine_info, markdown_table, measured,
-    run_worker, settled_rss_kb, step_label, sync, time_rounds, write_markdown,
+    RESULTS, CountingGrid, apply_machine_options, benchmark_parser, machine_info, markdown_header, markdown_table,
+    measured, pyplot, run_worker, save_figure, settled_rss_kb, step_label, sync, time_rounds, write_markdown,
 )
 from scenes import BACKGROUND, BOUNDS, fwd, fwd_bwd, hit_mask, make_fields, make_rays
 
@@ -279,8 +279,7 @@ def ms_min(t, t_min) -> str:
 
 def report(info, rules, order, n_hit, hit, path, args, device, total) -> list:
     """Markdown lines of the parts that ran."""
-    md = ["# Quadrature rules: run time against error", ""]
-    md += [f"- {line}" for line in info]
+    md = markdown_header("Quadrature rules: run time against error", info)
     if rules:
         finest = min(r["err_rad"] for r in rules["rows"])
         ref_step = rules["ref_step"]
@@ -318,7 +317,7 @@ def report(info, rules, order, n_hit, hit, path, args, device, total) -> list:
         order_rows = order["rows"]
         image_row = order_rows["image order"]
         md += [
-            "",
+            *([""] if md[-1] else []),
             f"Ray order (midpoint, step {step_label(order['step'])}): the same rays in image order and shuffled (a "
             f"fixed random permutation, as a random training batch is); render marches incoherent batches in a "
             f"coherent order and puts the results back. Max abs radiance difference (shuffled, unshuffled, against "
@@ -346,10 +345,7 @@ def report(info, rules, order, n_hit, hit, path, args, device, total) -> list:
 
 
 def plot(path, rows, ref_err_rad, title):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
@@ -370,9 +366,7 @@ def plot(path, rows, ref_err_rad, title):
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("radiance relative RMS error")
     axes[0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, title)
 
 
 # --------------------------------------------------------------------------- main

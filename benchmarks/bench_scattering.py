@@ -94,7 +94,6 @@ import math
 import resource
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -105,7 +104,7 @@ import torchvol as tv
 
 from harness import (
     CountingGrid, apply_machine_options, benchmark_parser, command_line, fmt_ms, fmt_ms_min, machine_info,
-    markdown_table, step_label, sync, time_rounds, write_markdown,
+    markdown_header, markdown_table, output_dir, pyplot, save_figure, step_label, sync, time_rounds, write_markdown,
 )
 from scenes import (
     ALBEDO, G, LIGHTS, PEAK_DENSITY, PLAIN, SCATTERING_BOUNDS, SCATTERING_CAMERA, TARGET, pinhole_rays, rel_rmse,
@@ -452,11 +451,7 @@ def image_section(title, res, mit, pix, n_spp_axis):
 
 
 def plot(path, panels, title):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     n_cols = 2 if len(panels) > 1 else 1
     n_rows = -(-len(panels) // n_cols)
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(6.2 * n_cols, 4.8 * n_rows), squeeze=False)
@@ -487,10 +482,7 @@ def plot(path, panels, title):
         ax.set_title(name, fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=6, loc="upper right")
-    fig.suptitle(title + "  (labels: step = 2/n)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, title + "  (labels: step = 2/n)", fontsize=9)
 
 
 # --------------------------------------------------------------------------- main
@@ -570,9 +562,7 @@ def main():
     args.repeats = args.repeats or (2 if quick else 3)
     sizes = {"small": (20, 2) if quick else (40, 3), "large": (64, 1) if quick else (256, 1)}
     images = [(scene, size) for scene in args.scenes for size in args.sizes if f"{scene}-{size}" in args.parts]
-    out_dir = Path(args.out_dir) if args.out_dir else (
-        Path(tempfile.gettempdir()) / "torchvol_bench_scattering_quick" if quick else RESULTS)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_dir(args.out_dir, quick, "torchvol_bench_scattering_quick")
 
     use_mitsuba = (not args.skip_mitsuba) and mitsuba_reference is not None and mitsuba_reference.available()
     cfg = argparse.Namespace(
@@ -606,8 +596,7 @@ def main():
 
     total = time.perf_counter() - t_start
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    md = ["# Single scattering: time against error", ""]
-    md += [f"- {line}" for line in info]
+    md = markdown_header("Single scattering: time against error", info)
     md += [
         f"- reproduce: `{command_line()}` (from the repository root); total wall time {total:.0f} s, peak RSS "
         f"{peak_mb:.0f} MB",

@@ -51,16 +51,15 @@ Usage::
 import argparse
 import math
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
 import torchvol as tv
 from harness import (
-    RESULTS, CountingGrid, apply_machine_options, benchmark_parser, command_line, fmt_ms, fmt_ms_min, load_average,
-    machine_info, markdown_table, median_ci, paired, step_label, sync, time_rounds, write_markdown,
+    CountingGrid, apply_machine_options, benchmark_parser, command_line, fmt_ms, fmt_ms_min, load_average,
+    machine_info, markdown_header, markdown_table, median_ci, output_dir, paired, pyplot, save_figure, step_label,
+    sync, time_rounds, write_markdown,
 )
 from scenes import BACKGROUND, BOUNDS, cell_centres, fwd, fwd_bwd, hit_mask, make_fields, make_rays, sparse_fields
 from torchvol.ops import ray_box_intersect
@@ -377,11 +376,7 @@ def _estimator_row(estimator, setting, T, T_ref, lookups, n=None):
 
 
 def plot_occupancy(path, sweep, title):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     frac = [r["occupied"] for r in sweep]
     for key, label, marker in (("full", "full march", "o-"), ("skip", "skipping (stop_transmittance=0)", "s-")):
@@ -404,18 +399,11 @@ def plot_occupancy(path, sweep, title):
         ax.set_ylim(bottom=0)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, title)
 
 
 def plot_estimators(path, rows, ref_err, title):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
     for estimator in ("quadrature", "ratio_tracking", "residual_ratio_tracking", "delta_tracking"):
         rr = [r for r in rows if r["estimator"] == estimator]
@@ -431,10 +419,7 @@ def plot_estimators(path, rows, ref_err, title):
     axes[1].set_xlabel("density lookups per ray")
     axes[0].set_ylabel("RMSE of T against the reference")
     axes[0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, title)
 
 
 # --------------------------------------------------------------------------- main
@@ -660,9 +645,7 @@ def main():
     t_start = time.perf_counter()
     device, threads = apply_machine_options(args)
     quick = args.quick
-    out_dir = Path(args.out_dir) if args.out_dir else (
-        Path(tempfile.gettempdir()) / "torchvol_bench_tracking_quick" if quick else RESULTS)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_dir(args.out_dir, quick, "torchvol_bench_tracking_quick")
     cfg = argparse.Namespace(
         device=device, threads=threads, out_dir=out_dir,
         n_grid=args.grid or (32 if quick else 128),
@@ -683,8 +666,7 @@ def main():
     info = machine_info(device, threads)
     print("\n".join(info), flush=True)
 
-    md = ["# Empty-space skipping, early termination, transmittance estimators", ""]
-    md += [f"- {line}" for line in info]
+    md = markdown_header("Empty-space skipping, early termination, transmittance estimators", info)
     md += [
         f"- reproduce: `{command_line()}` (from the repository root)",
         f"- times: median (min) in ms of {cfg.scene_repeats} repeats in part 1, {cfg.repeats} in parts 2 and 3, "

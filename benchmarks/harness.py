@@ -10,7 +10,8 @@
 * **Memory** (CPU): peak RSS (VmHWM) and its reset, :func:`measured` (time and peak of one
   call), :func:`run_worker` (a configuration in a fresh subprocess of the benchmark).
 * **Work**: :class:`CountingGrid` counts field lookups.
-* **Output**: :func:`step_label`, :func:`fmt_ms`, :func:`markdown_table`, :func:`write_markdown`.
+* **Output**: :func:`step_label`, :func:`fmt_ms`, :func:`markdown_header`, :func:`markdown_table`,
+  :func:`write_markdown`, :func:`output_dir`; plots: :func:`pyplot`, :func:`save_figure`.
 * **Options**: :func:`benchmark_parser` (``--quick``, ``--parts``: the tables a script can
   make, ``--device``, ``--threads``), :func:`apply_machine_options`.
 
@@ -29,6 +30,7 @@ import shlex
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -331,6 +333,38 @@ def markdown_table(header, rows, align) -> list:
     assert len(align) == len(header), (align, header)
     lines = ["| " + " | ".join(header) + " |", "|" + "".join("---:|" if a == "r" else "---|" for a in align)]
     return lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+
+
+def markdown_header(title: str, info: list) -> list:
+    """The first lines of a report: ``# title`` and the machine header ``info`` as a list."""
+    return [f"# {title}", ""] + [f"- {line}" for line in info]
+
+
+def output_dir(out_dir, quick: bool, name: str) -> Path:
+    """``out_dir`` if given, else a temporary folder for a ``--quick`` run (so that a smoke run leaves
+    the results alone), else ``RESULTS``; created."""
+    path = Path(out_dir) if out_dir else (Path(tempfile.gettempdir()) / name if quick else RESULTS)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (ImportError without matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path, title=None, fontsize=10, dpi=120):
+    """Title, lay out, save and close a figure."""
+    if title is not None:
+        fig.suptitle(title, fontsize=fontsize)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
 
 
 def write_markdown(path, lines) -> str:
