@@ -67,12 +67,12 @@ TORCH_LIBRARY(torchvol, m) {
       "-> (Tensor, Tensor, Tensor)");
   // Geometry of packed intervals: interval_index (M,) (None: each ray's first intervals,
   // k = m - offsets[r]) with per-ray offsets (R + 1,), path
-  // lengths (R,), optional box entries t_near (R,), step and rule ("midpoint", "trapezoid",
-  // "left") -> (length (M,), nodes (M, K) distances from the entry, midpoint (M,) distances
-  // from the origin, or (0,) without t_near). Not differentiable (placement).
+  // lengths (R,), optional box entries t_near (R,), step and the rule's K node fractions in
+  // [0, 1] (torchvol/rules.py) -> (length (M,), nodes (M, K) distances from the entry, midpoint
+  // (M,) distances from the origin, or (0,) without t_near). Not differentiable (placement).
   m.def(
       "interval_nodes(Tensor? interval_index, Tensor offsets, Tensor path_length, Tensor? t_near, float step, "
-      "str rule) -> (Tensor, Tensor, Tensor)");
+      "float[] fractions) -> (Tensor, Tensor, Tensor)");
   // Compositing of packed intervals along rays (torchvol/quadrature.py's composite and the
   // depth sum in one pass): density (M,), length (M,), midpoint (M,), offsets (R + 1,),
   // emission (M, C) or None; color: emission is a colour (source = density * colour), else

@@ -153,14 +153,14 @@ at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, 
 // Geometry of packed intervals (torchvol/quadrature.py's interval_geometry and the
 // midpoint distances render needs, in one pass): interval k of ray r (path length L_r)
 // is [k step, min((k + 1) step, L_r)] from the box entry, its length min(max(L_r - k step,
-// 0), step) taken directly (docs/design.md §5); nodes are the midpoint, the start ("left") or
-// both ends ("trapezoid"); midpoint[m] = (t_near[r] + start) + length / 2 where t_near is
-// given. The same float operations as the torch twin, in the same order.
+// 0), step) taken directly (docs/design.md §5); node j is start + fractions[j] * length (the
+// quadrature rule's nodes, torchvol/rules.py, passed as data); midpoint[m] = (t_near[r] + start)
+// + length / 2 where t_near is given. The same float operations as the torch twin, in the same order.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::optional<at::Tensor>& interval_index,
                                                                   const at::Tensor& offsets,
                                                                   const at::Tensor& path_length,
                                                                   const std::optional<at::Tensor>& t_near, double step,
-                                                                  c10::string_view rule) {
+                                                                  c10::ArrayRef<double> fractions) {
   const bool indexed = interval_index.has_value() && interval_index->defined();
   if (indexed) {
     TORCH_CHECK(interval_index->dim() == 1 && interval_index->scalar_type() == at::kLong,
@@ -184,12 +184,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::opt
                 t_near->scalar_type(), " ", t_near->sizes());
   }
   TORCH_CHECK(step > 0, "interval_nodes: step must be > 0, got ", step);
-  int kind = -1;  // 0 midpoint, 1 left, 2 trapezoid
-  if (rule == "midpoint") kind = 0;
-  if (rule == "left") kind = 1;
-  if (rule == "trapezoid") kind = 2;
-  TORCH_CHECK(kind >= 0, "interval_nodes: rule must be 'midpoint', 'trapezoid' or 'left', got '", rule, "'");
-  const int64_t K = kind == 2 ? 2 : 1;
+  const int64_t K = static_cast<int64_t>(fractions.size());
+  TORCH_CHECK(K >= 1, "interval_nodes: a rule needs at least one node, got none");
+  for (const double f : fractions) {
+    TORCH_CHECK(f >= 0.0 && f <= 1.0, "interval_nodes: node fractions must lie in [0, 1], got ", f);
+  }
   const at::Tensor idx = indexed ? interval_index->contiguous() : at::Tensor();
   const auto len = path_length.contiguous();
   const at::Tensor tn = with_midpoint ? t_near->contiguous() : at::Tensor();
@@ -206,6 +205,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::opt
     scalar_t* out_nodes = nodes.mutable_data_ptr<scalar_t>();
     scalar_t* out_mid = with_midpoint ? midpoint.mutable_data_ptr<scalar_t>() : nullptr;
     const scalar_t h = static_cast<scalar_t>(step), half = static_cast<scalar_t>(0.5);
+    std::vector<scalar_t> f(fractions.begin(), fractions.end());  // node j at start + f[j] * length
     parallel_for_segments(off_ptr, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         TORCH_CHECK(off_ptr[r] <= off_ptr[r + 1], "interval_nodes: offsets must be non-decreasing");
@@ -216,14 +216,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::opt
           const scalar_t rest = L - start;
           const scalar_t d = rest < scalar_t(0) ? scalar_t(0) : (rest > h ? h : rest);
           out_length[m] = d;
-          if (kind == 0) {
-            out_nodes[m] = start + half * d;
-          } else if (kind == 1) {
-            out_nodes[m] = start;
-          } else {
-            out_nodes[2 * m] = start;
-            out_nodes[2 * m + 1] = start + d;
-          }
+          for (int64_t j = 0; j < K; ++j) out_nodes[K * m + j] = start + f[j] * d;
           if (with_midpoint) out_mid[m] = (tp[r] + start) + half * d;
         }
       }

@@ -72,7 +72,7 @@ def _per_ray_op_results():
     out.append(ops.ray_points(base, directions, offsets, distances))
     out += ops.ray_points_backward(torch.rand(m, 2, 3, generator=g), directions, offsets, distances)
     index = torch.cat([torch.arange(int(c)) for c in offsets.diff()])
-    out += ops.interval_nodes(index, offsets, offsets.diff().float() * 0.01 + 0.005, None, 0.01, "midpoint")
+    out += ops.interval_nodes(index, offsets, offsets.diff().float() * 0.01 + 0.005, None, 0.01, [0.5])
     volume = torch.rand(16, 12, 20, 4, generator=g)
     points = torch.rand(m, 3, generator=g) * 2.2 - 1.1
     origin, scale = torch.full((3,), -1.0), torch.tensor([9.5, 5.5, 7.5])

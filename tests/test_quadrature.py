@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from torchvol.quadrature import QUADRATURES, composite, exprel_neg, interval_geometry, interval_means
+from torchvol.quadrature import RULES, QuadratureRule, QUADRATURES, composite, exprel_neg, interval_geometry, interval_means
 
 
 def test_exprel_neg_values_and_gradients_are_finite_and_accurate():
@@ -33,18 +33,29 @@ def test_intervals_cover_the_path_exactly(rule):
     assert bool((intervals.length <= step).all()) and bool((intervals.length > 0).all())
     assert bool((intervals.nodes >= intervals.start[:, None]).all())
     assert bool((intervals.nodes <= (intervals.start + intervals.length)[:, None]).all())
-    assert intervals.nodes.shape == (len(k), 2 if rule == "trapezoid" else 1)
+    assert intervals.nodes.shape == (len(k), RULES[rule].size)
 
 
 def test_bad_rule_raises():
     with pytest.raises(ValueError, match="quadrature must be one of"):
-        interval_geometry(torch.zeros(2, dtype=torch.long), torch.ones(2), 0.1, "simpson")
+        interval_geometry(torch.zeros(2, dtype=torch.long), torch.ones(2), 0.1, "gauss")
 
 
 def test_interval_means():
     values = torch.tensor([[1.0, 3.0], [7.0, 9.0]])
     torch.testing.assert_close(interval_means(values), torch.tensor([2.0, 8.0]))
     torch.testing.assert_close(interval_means(values[:, :1]), torch.tensor([1.0, 7.0]))
+    simpson = torch.tensor([[1.0, 4.0, 7.0], [0.0, 6.0, 0.0]])[:, :, None].expand(-1, -1, 2)
+    torch.testing.assert_close(interval_means(simpson, "simpson"), torch.tensor([[4.0, 4.0], [4.0, 4.0]]))
+
+
+@pytest.mark.parametrize("nodes, weights, message", [
+    ((0.5,), (0.5,), "sum to 1"), ((0.7, 0.2), (0.5, 0.5), "increasing"), ((0.0, 1.5), (0.5, 0.5), r"\[0, 1\]"),
+    ((0.5,), (0.5, 0.5), "as many"), ((0.0, 1.0), (1.5, -0.5), ">= 0"),
+])
+def test_bad_rules_raise(nodes, weights, message):
+    with pytest.raises(ValueError, match=message):
+        QuadratureRule("bad", nodes, weights, 1)
 
 
 def test_composite_piecewise_constant_is_exact():

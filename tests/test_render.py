@@ -125,14 +125,17 @@ def convergence_errors(quadrature, steps, reference_step=0.001, n=64):
     return errors
 
 
-@pytest.mark.parametrize("quadrature, order", [("midpoint", 2.0), ("trapezoid", 2.0), ("left", 1.0)])
-def test_measured_order_of_convergence_on_a_grid(quadrature, order):
+@pytest.mark.parametrize("quadrature, order, band", [("midpoint", 2.0, 0.35), ("trapezoid", 2.0, 0.35),
+                                                     ("left", 1.0, 0.35), ("simpson", 2.0, 0.45)])
+def test_measured_order_of_convergence_on_a_grid(quadrature, order, band):
     # Trilinear interpolation has kinks at the cell-centre planes, which make the
     # measured order wander around 2 (1.7 to 2.1 at these steps); hence the wider band.
+    # Simpson's fourth order needs a smooth field: on a grid the kinks' O(step²) share leaves
+    # 2.0 (radiance) and 1.6 (transmittance, smaller than midpoint's: 1.9e-6 vs 6.3e-6) here.
     coarse, fine = convergence_errors(quadrature, [0.08, 0.02])
     for e_coarse, e_fine in zip(coarse, fine):
         measured = math.log(e_coarse / e_fine, 4)  # 4x smaller step
-        assert abs(measured - order) < 0.35, (quadrature, measured)
+        assert abs(measured - order) < band, (quadrature, measured)
 
 
 class AnalyticField:
@@ -148,19 +151,37 @@ class AnalyticField:
         return tv.Fields(density, (1.0 + 0.5 * torch.cos(3 * z + x))[:, None], None)
 
 
-@pytest.mark.parametrize("quadrature, order", [("midpoint", 2.0), ("trapezoid", 2.0), ("left", 1.0)])
-def test_measured_order_of_convergence_on_an_analytic_field(quadrature, order):
+GAUSS2 = tv.QuadratureRule("gauss-legendre-2", (0.5 - math.sqrt(3) / 6, 0.5 + math.sqrt(3) / 6), (0.5, 0.5), 4)
+
+
+@pytest.mark.parametrize("quadrature, orders", [
+    ("midpoint", (2.0, 2.0)), ("trapezoid", (2.0, 2.0)), ("left", (1.0, 1.0)),
+    # Fourth-order rules: the optical depth (transmittance) is fourth order, the emitted radiance
+    # second (the compositing of per-interval constants); a rule given as data, not by name, too.
+    ("simpson", (2.0, 4.0)), (GAUSS2, (2.0, 4.0)),
+], ids=["midpoint", "trapezoid", "left", "simpson", "gauss2"])
+def test_measured_order_of_convergence_on_an_analytic_field(quadrature, orders):
     field = AnalyticField()
     rays, _ = ray_batch(300, seed=8, dtype=torch.float64, spread=2.0)
-    reference = tv.render(field, rays, 0.0005, quadrature="trapezoid", background=0.5)
+    reference = tv.render(field, rays, 0.0005, quadrature="simpson", background=0.5)
     errors = []
     for step in (0.08, 0.02):
         out = tv.render(field, rays, step, quadrature=quadrature, background=0.5)
         errors.append([(out.radiance - reference.radiance).pow(2).mean().sqrt(),
                        (out.transmittance - reference.transmittance).pow(2).mean().sqrt()])
-    for e_coarse, e_fine in zip(*errors):
+    for e_coarse, e_fine, order in zip(*errors, orders):
         measured = math.log(e_coarse / e_fine, 4)
         assert abs(measured - order) < 0.15, (quadrature, measured)
+
+
+def test_a_rule_given_as_data_runs_the_cpp_op_and_its_twin_alike(monkeypatch):
+    grid = smooth_grid(torch.float64, emission=True)
+    rays, _ = ray_batch(200, seed=3, dtype=torch.float64, spread=2.0)
+    ours = tv.render(grid, rays, 0.05, quadrature=GAUSS2, background=0.5)
+    monkeypatch.setattr(tv._ext, "_LOADED", False)  # the torch twins
+    twins = tv.render(grid, rays, 0.05, quadrature=GAUSS2, background=0.5)
+    for a, b in zip(ours, twins):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-14)
 
 
 def test_float32_agrees_with_float64_on_heterogeneous_grid():
@@ -344,7 +365,7 @@ def test_transmittance_bad_estimator():
         (dict(step_size=-1), ValueError, "step_size must be a finite number > 0"),
         (dict(step_size=float("nan")), ValueError, "step_size must be a finite number > 0"),
         (dict(step_size="0.1"), TypeError, "step_size must be a number"),
-        (dict(quadrature="simpson"), ValueError, "quadrature must be one of"),
+        (dict(quadrature="gauss"), ValueError, "quadrature must be one of"),
         (dict(max_samples=0), ValueError, "max_samples must be an int >= 1"),
         (dict(background=torch.ones(3)), ValueError, r"background must broadcast to the ray batch shape \(4,\) with 2 channels.*got \(3,\)"),
         (dict(background=torch.ones(5, 2)), ValueError, r"background must broadcast.*got \(5, 2\)"),

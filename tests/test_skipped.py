@@ -108,7 +108,7 @@ def test_zero_grid_fit_moves_from_zero():
     assert losses[-1] < 0.2 * losses[0]
 
 
-@pytest.mark.parametrize("quadrature", ["midpoint", "trapezoid", "left"])
+@pytest.mark.parametrize("quadrature", ["midpoint", "trapezoid", "left", "simpson"])
 @pytest.mark.parametrize("mode", ["source", "color"])
 @pytest.mark.parametrize("zero", [False, True], ids=["blob", "all-zero"])
 def test_gradients_equal_the_full_march(quadrature, mode, zero):
@@ -126,9 +126,9 @@ def test_gradients_equal_the_full_march(quadrature, mode, zero):
     assert_same_gradients(ours, full)
 
 
-@pytest.mark.parametrize("shadow", ["exact", "volume"])
+@pytest.mark.parametrize("shadow, quadrature", [("exact", "midpoint"), ("volume", "midpoint"), ("exact", "simpson")])
 @pytest.mark.parametrize("mode", ["source", "color"])
-def test_gradients_with_lights_equal_the_full_march(shadow, mode):
+def test_gradients_with_lights_equal_the_full_march(shadow, quadrature, mode):
     # Lights, phase and albedo all carry gradients; skipping and early termination act on camera
     # and shadow rays, on a grid that is mostly empty.
     density, emission = blob_fields(dense_color=(mode == "color"))
@@ -143,7 +143,7 @@ def test_gradients_with_lights_equal_the_full_march(shadow, mode):
     def render(**kw):
         lights = [tv.DirectionalLight([0.3, 0.2, -1.0], irradiance), tv.PointLight([0.2, 0.1, 2.5], intensity)]
         return tracked_render(grid, rays, 0.05, lights=lights, phase=tv.HenyeyGreenstein(g), background=0.3,
-                         shadow=shadow, light_volume_spacing=0.1, **kw)
+                              shadow=shadow, light_volume_spacing=0.1, quadrature=quadrature, **kw)
 
     with torch.no_grad():  # values: skipping and early termination (defaults) change none
         for a, b in zip(render(), render(**FULL_MARCH)):

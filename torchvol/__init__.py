@@ -13,7 +13,7 @@ from .grid import DenseGrid
 from .medium import FieldBounds, Fields, Medium
 from .lights import DirectionalLight, Light, PointLight
 from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
-from .quadrature import QUADRATURES
+from .rules import QUADRATURES, QuadratureRule
 from .rays import Rays, rays_from_pinhole
 from .march import DEFAULT_MAX_SAMPLES
 from .placement import PlacementPolicy
@@ -43,6 +43,7 @@ __all__ = [
     "PhaseFunction",
     "ESTIMATORS",
     "QUADRATURES",
+    "QuadratureRule",
     "DEFAULT_MAX_SAMPLES",
     "DEFAULT_STOP_TRANSMITTANCE",
     "MajorantGrid",

@@ -19,7 +19,7 @@ from .functional import clip_rays, interval_points
 from .medium import field_sampler, view_dependent, voxel_fields
 from .ops import ray_end_points, ray_order_keys, segment_ids, segmented_sum
 from .placement import DEFAULT_POLICY, PlacementPolicy, place_intervals
-from .quadrature import composite_rays, interval_means, interval_nodes
+from .quadrature import QuadratureRule, as_rule, composite_rays, interval_nodes
 from .skipped import SkippedIntervals
 from .tracking import MajorantGrid
 
@@ -40,7 +40,7 @@ def integrate_rays(
     origins: Tensor,
     directions: Tensor,
     step: float,
-    quadrature: str,
+    quadrature: "str | QuadratureRule",
     emission: bool,
     max_samples: int = DEFAULT_MAX_SAMPLES,
     skip_empty: bool = True,
@@ -83,7 +83,8 @@ def integrate_rays(
     # view-dependent medium (the direction of each point).
     directional = view_dependent(grid)
     need_ray_ids = scatter is not None or directional or not (has_extension() and origins.device.type == "cpu")
-    nodes_per_interval = 2 if quadrature == "trapezoid" else 1
+    rule = as_rule(quadrature)
+    nodes_per_interval = rule.size
     offsets_host = placed.offsets.cpu()
     sample = field_sampler(grid, emission, expected_points=int(offsets_host[-1]) * nodes_per_interval)
     emission_mode = grid.emission_mode
@@ -105,7 +106,7 @@ def integrate_rays(
         # Lengths, nodes and (for the depth) midpoint distances of the chunk's intervals.
         lengths, nodes, midpoints = interval_nodes(
             chunk.interval_index, chunk.offsets, chunk.path_length, None if optical_depth_only else chunk.t_near,
-            step, quadrature, rays,
+            step, rule, rays,
         )
         points = interval_points(o, d, chunk, nodes, rays)
         ray_of_point = None
@@ -116,9 +117,9 @@ def integrate_rays(
             scattered = scatter(points, d, ray_of_point)
             scattered = scattered if emission_mode == "color" else density[:, None] * scattered
             emission_values = scattered if emission_values is None else emission_values + scattered
-        density = interval_means(density.reshape(nodes.shape))
+        density = rule.means(density.reshape(nodes.shape))
         if emission_values is not None:
-            emission_values = interval_means(emission_values.reshape(*nodes.shape, emission_values.shape[-1]))
+            emission_values = rule.means(emission_values.reshape(*nodes.shape, emission_values.shape[-1]))
         if optical_depth_only:  # shadow rays and transmittance: no scan, no weights
             chunk_emitted, chunk_depth = None, None
             chunk_optical_depth = segmented_sum(density * lengths, chunk.offsets)
@@ -128,7 +129,7 @@ def integrate_rays(
             )
         if restore_skipped:
             plan = SkippedIntervals(
-                grid, o, d, chunk.t_near, chunk.path_length, chunk.interval_index, chunk.offsets, step, quadrature,
+                grid, o, d, chunk.t_near, chunk.path_length, chunk.interval_index, chunk.offsets, step, rule,
                 stop_transmittance, emission_mode, scatter, max_samples, optical_depth_only,
             )
             extra_emitted, extra_tau, extra_depth = plan.outputs(

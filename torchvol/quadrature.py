@@ -26,11 +26,15 @@ The C++ ops that fuse these steps, ``interval_nodes`` (the nodes of packed inter
 :mod:`torchvol.ops.segmented` and :mod:`torchvol.ops.composite` with their torch twins,
 and are importable from here too.
 
-Rules (``QUADRATURES``):
+Rules (``QUADRATURES``, :mod:`torchvol.rules`: each a :class:`~torchvol.rules.QuadratureRule`
+of node fractions and weights):
     ``"midpoint"``: σ̄, L̄ at the interval midpoint (N lookups per ray), second order.
     ``"trapezoid"``: mean of the values at the interval ends (N + 1 lookups), second order.
     ``"left"``: value at the interval start (N lookups), first order: the
         classic ray-marching rule, kept as a baseline.
+    ``"simpson"``: (σ(start) + 4 σ(mid) + σ(end)) / 6 (2N + 1 lookups): the optical depth and
+        transmittance are fourth order; the emitted radiance stays second order (the exact
+        per-interval compositing of constants ignores how T and L_e co-vary inside an interval).
 """
 import math
 from typing import NamedTuple, Optional
@@ -42,9 +46,13 @@ from torch import Tensor
 # formulas), and this module's names too.
 from .ops.composite import composite_rays, composite_rays_torch
 from .ops.segmented import interval_nodes, interval_nodes_torch, segmented_cumsum, segmented_sum
+from .rules import QUADRATURES, RULES, QuadratureRule, as_rule
 
 __all__ = [
     "QUADRATURES",
+    "RULES",
+    "QuadratureRule",
+    "as_rule",
     "Intervals",
     "interval_geometry",
     "interval_nodes",
@@ -57,16 +65,13 @@ __all__ = [
     "exprel_neg",
 ]
 
-QUADRATURES = ("midpoint", "trapezoid", "left")
-
-
 class Intervals(NamedTuple):
     """Packed intervals, distances measured from each ray's box entry.
 
     Attributes:
         start: interval starts `(M,)`.
         length: interval lengths δ `(M,)`, > 0.
-        nodes: where the fields are looked up: `(M, 1)`, or `(M, 2)` (both ends) for the trapezoid rule.
+        nodes: where the fields are looked up: `(M, K)`, the rule's K nodes per interval.
     """
 
     start: Tensor
@@ -74,35 +79,34 @@ class Intervals(NamedTuple):
     nodes: Tensor
 
 
-def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float, rule: str) -> Intervals:
+def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float,
+                      rule: "str | QuadratureRule") -> Intervals:
     """Start, length and quadrature nodes of interval k of rays of length ``path_length``.
 
     Interval k is ``[k step, min((k + 1) step, L)]`` from the box entry. Its length
     is taken as ``L - k step`` directly, so float32 does not lose a short last
-    step to large t values (docs/design.md §5).
+    step to large t values (docs/design.md §5). Node j is ``start + f_j length`` with
+    f_j the rule's node fractions.
 
     Args:
         interval_index: k per interval `(M,)`, int64.
         path_length: L of each interval's ray `(M,)`.
         step: interval length > 0.
-        rule: one of ``QUADRATURES``.
+        rule: a :class:`~torchvol.rules.QuadratureRule` or the name of one (``QUADRATURES``).
     """
+    fractions = path_length.new_tensor(as_rule(rule).nodes)
     start = interval_index.to(path_length.dtype) * step
     length = (path_length - start).clamp(min=0.0, max=step)
-    if rule == "midpoint":
-        nodes = (start + 0.5 * length)[:, None]
-    elif rule == "left":
-        nodes = start[:, None]
-    elif rule == "trapezoid":
-        nodes = torch.stack([start, start + length], dim=1)
-    else:
-        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
+    nodes = start[:, None] + fractions * length[:, None]
     return Intervals(start, length, nodes)
 
 
-def interval_means(values: Tensor) -> Tensor:
-    """Per-interval constant from node values: `(M, n_nodes, ...)` -> `(M, ...)` (mean over nodes)."""
-    return values[:, 0] if values.shape[1] == 1 else values.mean(dim=1)
+def interval_means(values: Tensor, rule: "str | QuadratureRule | None" = None) -> Tensor:
+    """Per-interval constant from node values: `(M, K, ...)` -> `(M, ...)`, weighted by the rule
+    (None: the nodes' mean)."""
+    if rule is None:
+        return values[:, 0] if values.shape[1] == 1 else values.mean(dim=1)
+    return as_rule(rule).means(values)
 
 
 def exprel_neg(x: Tensor) -> Tensor:

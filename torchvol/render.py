@@ -27,7 +27,7 @@ from .medium import Medium, albedo_channels, check_medium, has_bounds_grid, scat
 from .ops import ray_box_intersect
 from .phase import PhaseFunction
 from .placement import DEFAULT_POLICY, PlacementPolicy
-from .quadrature import QUADRATURES
+from .rules import QuadratureRule, as_rule
 from .rays import Rays
 from .scattering import SHADOW_MODES, InScattering
 from .tracking import MajorantGrid
@@ -99,15 +99,14 @@ def check_grid_and_rays(grid, rays) -> None:
 
 
 def check_march_settings(
-    step_size, quadrature: str, max_samples, stop_transmittance=0.0, majorant: Optional[MajorantGrid] = None,
+    step_size, quadrature: "str | QuadratureRule", max_samples, stop_transmittance=0.0, majorant: Optional[MajorantGrid] = None,
     policy: PlacementPolicy = DEFAULT_POLICY,
 ) -> float:
     """Validate the marching settings shared by render and transmittance; returns the step."""
     if not isinstance(policy, PlacementPolicy):
         raise TypeError(f"policy must be a torchvol.PlacementPolicy, got {type(policy).__name__}")
     step = check_positive_number("step_size", step_size)
-    if quadrature not in QUADRATURES:
-        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
+    as_rule(quadrature)  # ValueError for an unknown rule
     if isinstance(max_samples, bool) or not isinstance(max_samples, int) or max_samples < 1:
         raise ValueError(f"max_samples must be an int >= 1, got {max_samples!r}")
     if isinstance(stop_transmittance, bool) or not isinstance(stop_transmittance, (int, float)) or not (
@@ -144,7 +143,7 @@ def render(
     phase: Optional[PhaseFunction] = None,
     background: Union[Tensor, float, Sequence[float], None] = None,
     *,
-    quadrature: str = "midpoint",
+    quadrature: "str | QuadratureRule" = "midpoint",
     max_samples: int = DEFAULT_MAX_SAMPLES,
     skip_empty: bool = True,
     stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
@@ -173,13 +172,14 @@ def render(
             ``majorant`` is an :class:`OccupancyGrid` of it).
         rays: rays of batch shape `(...)`.
         step_size: interval length in world units, > 0. Homogeneous media are exact at
-            any step; otherwise the error falls as step² (midpoint, trapezoid).
+            any step; otherwise the error falls as step² (midpoint, trapezoid; Simpson: the
+            transmittance as step⁴, the emitted radiance as step²).
         lights: :class:`DirectionalLight` / :class:`PointLight` sources for single scattering.
         phase: phase function (:class:`Isotropic` if None).
         background: radiance entering from behind: a number, `(C,)` or `(..., C)`;
             None for black.
-        quadrature: ``"midpoint"`` (default), ``"trapezoid"`` or ``"left"``
-            (see :mod:`torchvol.quadrature`).
+        quadrature: ``"midpoint"`` (default), ``"trapezoid"``, ``"simpson"`` or ``"left"``, or
+            any :class:`~torchvol.rules.QuadratureRule` (see :mod:`torchvol.rules`).
         max_samples: at most this many field lookups per chunk of rays; lower it
             to save memory. It bounds the backward's memory too: a march of several
             chunks marches each again in the backward (``policy.recompute_chunks_in_backward``)
@@ -260,7 +260,7 @@ def render(
             )[1]
 
         clipped = t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
-        camera_samples = int(torch.ceil((t_far - t_near) / step).sum()) * (2 if quadrature == "trapezoid" else 1)
+        camera_samples = int(torch.ceil((t_far - t_near) / step).sum()) * as_rule(quadrature).size
         if light_volume_spacing is not None:
             light_volume_spacing = check_positive_number("light_volume_spacing", light_volume_spacing)
         scatter = InScattering(

@@ -17,8 +17,9 @@ T_k the transmittance before k, B_k and D_k the emitted radiance and the depth
 sum of what lies behind k, and u_k = ∂L̄/∂σ (the colour in ``"color"`` mode, the
 in-scattered ρ Σ p E T_light with lights; 0 otherwise). T_k, B_k and D_k are
 the same over a whole empty stretch: nothing between its ends changes them. A
-node's share of σ̄ is 1 / nodes per interval, and each node's derivative reaches
-the grid through the trilinear weights of its lookup.
+node's share of σ̄ is its weight in the rule (1 / nodes per interval for the uniform
+rules), and each node's derivative reaches the grid through the trilinear weights of
+its lookup.
 
 :class:`SkippedIntervals` does this without any lookup in the forward pass (only
 color mode and scattering, which need u_k, look up the colour / in-scattering at
@@ -43,7 +44,7 @@ from torch import Tensor
 from ._ext import has_extension
 from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
 from .grid import _index_map
-from .quadrature import interval_emission, interval_nodes
+from .quadrature import as_rule, interval_emission, interval_nodes
 
 __all__ = ["SkippedIntervals", "splat"]
 
@@ -109,7 +110,7 @@ class SkippedIntervals:
         self.grid = grid
         self.rays = tuple(t.detach() for t in (origins, directions, t_near, path_length))
         self.interval_index, self.offsets = interval_index, offsets
-        self.step, self.quadrature = step, quadrature
+        self.step, self.rule = step, as_rule(quadrature)
         self.stop_transmittance = stop_transmittance
         self.emission_mode = emission_mode
         self.scatter = scatter
@@ -229,7 +230,7 @@ class SkippedIntervals:
             slope = g_depth * transmittance
             if grad_emitted is not None:
                 along = along - (grad_emitted.to(tau_ext.dtype)[slot_ray] * emitted_ext).sum(-1)
-        nodes_per_interval = 2 if self.quadrature == "trapezoid" else 1
+        nodes_per_interval = self.rule.size
         needs_u = grad_emitted is not None and (
             self.scatter is not None or (self.emission_mode == "color" and grid.emission is not None))
         state = dict(
@@ -287,7 +288,7 @@ class SkippedIntervals:
             else None
         length, nodes, midpoint = interval_nodes(
             k, offsets, path_length[r0:r1], None if self.optical_depth_only else t_near[r0:r1], self.step,
-            self.quadrature, ray,
+            self.rule, ray,
         )
         o, d = origins[r0:r1], directions[r0:r1]
         points = ray_points(o + t_near[r0:r1, None] * d, d, offsets, nodes, ray).reshape(-1, 3)
@@ -304,12 +305,20 @@ class SkippedIntervals:
                 g = grad_emitted.index_select(0, ray + r0)
                 share = (g[:, None, :] * u).sum(-1) * (state["transmittance"].index_select(0, slot) * length)[:, None]
                 per_node = per_node + share
-            columns.append((per_node / n_nodes).reshape(-1, 1))
+            # (A node's share of σ̄ is its weight: 1 / K for the uniform rules.)
+            shared = per_node / n_nodes if self.rule.uniform else per_node * per_node.new_tensor(self.rule.weights)
+            columns.append(shared.reshape(-1, 1))
         if state["want_emission"] and grad_emitted is not None:
             ray_of = ray if ray is not None else segment_ids(offsets, n_skipped)
-            weight = state["transmittance"].index_select(0, slot) * length / n_nodes
-            per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
-            columns.append(per_interval.repeat_interleave(n_nodes, dim=0) if n_nodes > 1 else per_interval)
+            if self.rule.uniform:
+                weight = state["transmittance"].index_select(0, slot) * length / n_nodes
+                per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
+                columns.append(per_interval.repeat_interleave(n_nodes, dim=0) if n_nodes > 1 else per_interval)
+            else:
+                weight = state["transmittance"].index_select(0, slot) * length
+                per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
+                node_weights = per_interval.new_tensor(self.rule.weights)[None, :, None]
+                columns.append((per_interval[:, None, :] * node_weights).reshape(-1, per_interval.shape[1]))
         if not columns:
             return
         # One scatter for all fields (a (D, H, W, 1 + C) gradient: the lookup's stacked layout).
@@ -335,7 +344,7 @@ class SkippedIntervals:
             if sample is not None:
                 colour = sample(points)[1].reshape(n_intervals, n_nodes, -1)
                 slope = colour if slope is None else slope + colour
-            slope = slope.mean(dim=1, keepdim=True).expand(-1, n_nodes, -1)
+            slope = self.rule.means(slope)[:, None].expand(-1, n_nodes, -1)
         return slope
 
 

@@ -16,7 +16,7 @@ from torchvol.ops.segmented import (
     segmented_sum,
     segmented_sum_torch,
 )
-from torchvol.quadrature import QUADRATURES, interval_geometry
+from torchvol.quadrature import QUADRATURES, RULES, interval_geometry
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 
@@ -147,13 +147,14 @@ def test_interval_nodes_cpp_matches_twin_bitwise(dtype, rule, with_midpoint):
     if with_midpoint:
         assert torch.equal(want[2], t_near[ids] + geometry.start + 0.5 * geometry.length)
     if tv.has_extension():
-        args = (interval_index, offsets, path_length, t_near, step, rule)
+        args = (interval_index, offsets, path_length, t_near, step, list(RULES[rule].nodes))
         torch.library.opcheck(torch.ops.torchvol.interval_nodes.default, args,
                               test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
-        with pytest.raises(RuntimeError, match="rule must be"):
-            torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near, step, "simpson")
+        for bad in ([], [0.5, 1.5]):  # the op takes a rule as data: its node fractions
+            with pytest.raises(RuntimeError, match="at least one node|must lie in"):
+                torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near, step, bad)
     with pytest.raises(ValueError, match="quadrature must be one of"):
-        interval_nodes(interval_index, offsets, path_length, t_near, step, "simpson")
+        interval_nodes(interval_index, offsets, path_length, t_near, step, "gauss")
     # interval_index None: each ray's first intervals (a full march, or one stopped early on
     # a fully occupied grid), the same numbers as that index written out.
     prefix_counts = torch.minimum(n_per_ray, offsets.diff() + 3)
@@ -167,6 +168,6 @@ def test_interval_nodes_cpp_matches_twin_bitwise(dtype, rule, with_midpoint):
         for g, w in zip(got, want):
             assert (g is None) == (w is None) and (w is None or torch.equal(g, w))
     if tv.has_extension():
-        args = (None, prefix_offsets, path_length, t_near, step, rule)
+        args = (None, prefix_offsets, path_length, t_near, step, list(RULES[rule].nodes))
         torch.library.opcheck(torch.ops.torchvol.interval_nodes.default, args,
                               test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))

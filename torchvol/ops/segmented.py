@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from .._ext import has_extension
+from ..rules import QuadratureRule, as_rule
 from ._dispatch import use_cpp
 
 
@@ -246,7 +247,7 @@ def interval_nodes_torch(
     path_length: Tensor,
     t_near: Optional[Tensor],
     step: float,
-    rule: str,
+    rule: "str | QuadratureRule",
     segment_ids: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
     """Pure-torch twin of ``torch.ops.torchvol.interval_nodes``:
@@ -279,9 +280,9 @@ def interval_nodes_torch(
 if has_extension():
 
     @torch.library.register_fake("torchvol::interval_nodes")
-    def _interval_nodes_fake(interval_index, offsets, path_length, t_near, step, rule):
+    def _interval_nodes_fake(interval_index, offsets, path_length, t_near, step, fractions):
         m = interval_index.shape[0] if interval_index is not None else torch.library.get_ctx().new_dynamic_size()
-        k = 2 if rule == "trapezoid" else 1
+        k = len(fractions)
         return (path_length.new_empty(m), path_length.new_empty((m, k)),
                 path_length.new_empty(m if t_near is not None else 0))
 
@@ -292,17 +293,14 @@ def interval_nodes(
     path_length: Tensor,
     t_near: Optional[Tensor],
     step: float,
-    rule: str,
+    rule: "str | QuadratureRule",
     segment_ids: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
     """Lengths, lookup nodes and midpoint distances of packed intervals: the C++ op on CPU, one
     pass, without gradient; :func:`interval_nodes_torch` elsewhere, and where ``path_length`` or
     ``t_near`` carry gradients (rays that do: the interval placement itself is not differentiated,
     but the last interval ends at the box exit and every node moves with the entry)."""
-    from ..quadrature import QUADRATURES
-
-    if rule not in QUADRATURES:
-        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {rule!r}")
+    rule = as_rule(rule)
     if torch.is_grad_enabled() and (path_length.requires_grad or (t_near is not None and t_near.requires_grad)):
         # Rays that carry gradients: the last interval's length and every midpoint distance
         # move with the box entry and exit (the twin is differentiable in both).
@@ -311,6 +309,6 @@ def interval_nodes(
     t_near = None if t_near is None else t_near.detach()
     if use_cpp(path_length):
         length, nodes, midpoint = torch.ops.torchvol.interval_nodes(interval_index, offsets, path_length, t_near,
-                                                                    float(step), rule)
+                                                                    float(step), list(rule.nodes))
         return length, nodes, (None if t_near is None else midpoint)
     return interval_nodes_torch(interval_index, offsets, path_length, t_near, step, rule, segment_ids)
