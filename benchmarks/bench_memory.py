@@ -6,7 +6,7 @@ one pinhole camera, midpoint rule at step 2/256, early termination off) at image
 RSS (VmHWM) over its RSS with the scene built, for one forward (``no_grad``) and one
 forward+backward (``radiance.sum().backward()`` into density and emission).
 
-Two backward strategies: *recompute* (the default, ``render.RECOMPUTE_CHUNKS_IN_BACKWARD``):
+Two backward strategies: *recompute* (the default, ``PlacementPolicy.recompute_chunks_in_backward``):
 each chunk of at most ``max_samples`` lookups is marched again in the backward, so memory stays
 that of one chunk plus per-ray state; *keep*: every chunk's intermediates are kept until the
 backward (what torchvol did before), run only up to ``--keep-max`` (its memory grows with the
@@ -37,7 +37,6 @@ from harness import (  # noqa: E402
 )
 from scenes import BOUNDS, fwd, fwd_bwd, make_fields, make_rays  # noqa: E402
 
-render_module = sys.modules["torchvol.render"]
 STEP = 2.0 / 256
 GRID = 128
 PARTS = {
@@ -49,7 +48,7 @@ PARTS = {
 def worker(cfg: dict) -> dict:
     """In a fresh process: peak RSS over the built scene of a forward and a forward+backward."""
     torch.set_num_threads(cfg["threads"])
-    render_module.RECOMPUTE_CHUNKS_IN_BACKWARD = cfg["recompute"]
+    policy = tv.PlacementPolicy(recompute_chunks_in_backward=cfg["recompute"])
     density, emission = make_fields(GRID, "cpu")
     rays = make_rays(cfg["width"], "cpu")
     density.requires_grad_(True)
@@ -57,13 +56,14 @@ def worker(cfg: dict) -> dict:
     c = cfg["width"] // 2
     # Load the code paths, the recomputing backward's too (several chunks: its first use imports
     # torch's compiler stack, ~3 s and some RSS, once per process), before the baseline.
-    fwd_bwd(density, emission, rays[c - 1:c + 1, c - 1:c + 1], STEP, stop_transmittance=0.0, max_samples=64)
+    fwd_bwd(density, emission, rays[c - 1:c + 1, c - 1:c + 1], STEP, stop_transmittance=0.0, max_samples=64,
+            policy=policy)
     density.grad = emission.grad = None
     base = settled_rss_kb()
     _, t_fwd, fwd_mb = measured(lambda: fwd(tv.DenseGrid(density.detach(), BOUNDS, emission=emission.detach()), rays,
-                                            STEP, stop_transmittance=0.0), base_kb=base)
-    _, t_bwd, fwd_bwd_mb = measured(lambda: fwd_bwd(density, emission, rays, STEP, stop_transmittance=0.0),
-                                    base_kb=base)
+                                            STEP, stop_transmittance=0.0, policy=policy), base_kb=base)
+    _, t_bwd, fwd_bwd_mb = measured(lambda: fwd_bwd(density, emission, rays, STEP, stop_transmittance=0.0,
+                                                    policy=policy), base_kb=base)
     return {"fwd_mb": fwd_mb, "fwd_bwd_mb": fwd_bwd_mb, "fwd_s": t_fwd, "fwd_bwd_s": t_bwd}
 
 
@@ -97,15 +97,14 @@ def time_pairs(width: int, n_pairs: int, threads: int):
     rays = make_rays(width, "cpu")
 
     def strategy(recompute):
+        policy = tv.PlacementPolicy(recompute_chunks_in_backward=recompute)
+
         def run():
-            render_module.RECOMPUTE_CHUNKS_IN_BACKWARD = recompute
-            fwd_bwd(density, emission, rays, STEP, stop_transmittance=0.0)
+            fwd_bwd(density, emission, rays, STEP, stop_transmittance=0.0, policy=policy)
         return run
 
     fwd_bwd(density, emission, rays[:4, :4], STEP, stop_transmittance=0.0, max_samples=64)  # (first recompute: imports, once)
-    pairs = paired(strategy(True), strategy(False), n_pairs, torch.device("cpu"))  # (one warm-up run of each first)
-    render_module.RECOMPUTE_CHUNKS_IN_BACKWARD = True
-    return pairs
+    return paired(strategy(True), strategy(False), n_pairs, torch.device("cpu"))  # (one warm-up run of each first)
 
 
 def main():

@@ -46,7 +46,6 @@ import gc
 import inspect
 import json
 import math
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -81,8 +80,8 @@ def fwd_rule(grid, rays, step, rule, max_samples, **extra):
     return fwd(grid, rays, step, quadrature=rule, max_samples=max_samples, **{**RENDER_KW, **extra})
 
 
-def fwd_bwd_rule(density, emission, rays, step, rule, max_samples):
-    return fwd_bwd(density, emission, rays, step, quadrature=rule, max_samples=max_samples, **RENDER_KW)
+def fwd_bwd_rule(density, emission, rays, step, rule, max_samples, **extra):
+    return fwd_bwd(density, emission, rays, step, quadrature=rule, max_samples=max_samples, **{**RENDER_KW, **extra})
 
 
 def rel_rms(x, ref, mask):
@@ -239,29 +238,19 @@ def bench_ray_order(density, emission, rays, grid, order_step, args, device) -> 
     density_leaf = density.clone().requires_grad_(True)
     emission_leaf = emission.clone().requires_grad_(True)
     # "shuffled, not reordered": render's reordering switched off (its gap threshold set to infinity).
-    render_module = sys.modules[tv.render.__module__]
-    gap = getattr(render_module, "SORT_RAYS_MEAN_GAP", None)
-    order_rows = {"image order": {"rays": flat, "gap": gap}, "shuffled": {"rays": shuffled, "gap": gap}}
-    if gap is not None:
-        order_rows["shuffled, not reordered"] = {"rays": shuffled, "gap": math.inf}
-
-    def job(row, run):  # with render's reordering set as the row wants it
-        def timed():
-            if gap is not None:
-                render_module.SORT_RAYS_MEAN_GAP = row["gap"]
-            return run()
-        return timed
-
+    reordering = tv.PlacementPolicy()
+    never = tv.PlacementPolicy(sort_rays_mean_gap=math.inf)
+    order_rows = {"image order": {"rays": flat, "policy": reordering}, "shuffled": {"rays": shuffled, "policy": reordering},
+                  "shuffled, not reordered": {"rays": shuffled, "policy": never}}
     jobs = {}
     for name, row in order_rows.items():
-        row["radiance"] = job(row, lambda: fwd_rule(grid, row["rays"], order_step, "midpoint", args.max_samples))().radiance
-        jobs[name, "fwd"] = job(row, lambda row=row: fwd_rule(grid, row["rays"], order_step, "midpoint",
-                                                              args.max_samples))
-        jobs[name, "bwd"] = job(row, lambda row=row: fwd_bwd_rule(density_leaf, emission_leaf, row["rays"],
-                                                                  order_step, "midpoint", args.max_samples))
+        row["radiance"] = fwd_rule(grid, row["rays"], order_step, "midpoint", args.max_samples,
+                                   policy=row["policy"]).radiance
+        jobs[name, "fwd"] = lambda row=row: fwd_rule(grid, row["rays"], order_step, "midpoint", args.max_samples,
+                                                     policy=row["policy"])
+        jobs[name, "bwd"] = lambda row=row: fwd_bwd_rule(density_leaf, emission_leaf, row["rays"], order_step,
+                                                         "midpoint", args.max_samples, policy=row["policy"])
     times = time_rounds(jobs, device, args.repeats, "ray order")
-    if gap is not None:
-        render_module.SORT_RAYS_MEAN_GAP = gap
     for name, row in order_rows.items():
         (row["t_fwd"], row["t_fwd_min"]), (row["t_bwd"], row["t_bwd_min"]) = times[name, "fwd"], times[name, "bwd"]
     order_diff = float((order_rows["shuffled"]["radiance"] - order_rows["image order"]["radiance"][perm.to(device)]).abs().max())
