@@ -14,10 +14,10 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from ._ext import has_extension
 from .functional import clip_rays, interval_points
 from .medium import field_sampler, view_dependent, voxel_fields
 from .ops import ray_end_points, ray_order_keys, segment_ids, segmented_sum
+from .ops._dispatch import use_cpp
 from .placement import DEFAULT_POLICY, PlacementPolicy, place_intervals
 from .quadrature import QuadratureRule, as_rule, composite_rays, interval_nodes
 from .skipped import SkippedIntervals
@@ -82,7 +82,7 @@ def integrate_rays(
     # with it (no host syncs on GPUs), the in-scattering callback takes it, and so does a
     # view-dependent medium (the direction of each point).
     directional = view_dependent(grid)
-    need_ray_ids = scatter is not None or directional or not (has_extension() and origins.device.type == "cpu")
+    need_ray_ids = scatter is not None or directional or not use_cpp(origins, dtypes=None)
     rule = as_rule(quadrature)
     nodes_per_interval = rule.size
     offsets_host = placed.offsets.cpu()

@@ -15,9 +15,9 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from ._ext import has_extension
 from .medium import has_bounds_grid, voxel_fields
 from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
+from .ops._dispatch import use_cpp
 from .tracking import MajorantGrid
 
 __all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "place_intervals"]
@@ -179,7 +179,7 @@ def place_intervals(
         """Whether some ray's optical depth may reach the stop, with ``bound`` a majorant per cell."""
         # (The threshold lowered by a margin for the walk's rounding.)
         threshold = stop_optical_depth / (1.0 + 1e-4)
-        if not (has_extension() and origins.device.type == "cpu"):
+        if not use_cpp(origins, dtypes=None):
             # The torch twin's lockstep walk costs more than the search it could save: only
             # the global maximum is checked (either way the answer is the same; this picks the path).
             return path_length.numel() > 0 and float(path_length.max()) * float(bound.max()) >= threshold

@@ -41,8 +41,8 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from ._ext import has_extension
 from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
+from .ops._dispatch import FLOATS, use_cpp
 from .grid import _index_map
 from .quadrature import as_rule, interval_emission, interval_nodes
 
@@ -61,7 +61,7 @@ def splat(values: Tensor, points: Tensor, like: Tensor, origin: Tensor, scale: T
     Returns:
         `(D, H, W, C)`: what ``trilinear(volume, points, ...)``'s backward gives the volume.
     """
-    if has_extension() and points.device.type == "cpu" and like.dtype in (torch.float32, torch.float64):
+    if use_cpp(points, dtypes=None) and like.dtype in FLOATS:
         return torch.ops.torchvol.trilinear_backward(
             values.to(like.dtype).contiguous(), like, points.to(like.dtype).contiguous(), origin, scale, True, False
         )[0]
@@ -284,7 +284,7 @@ class SkippedIntervals:
         # Skipped intervals per ray: the sizes of its stretches (count + 1 slots each).
         ray_slots = (self.offsets[r0:r1 + 1] - self.offsets[r0]) + torch.arange(r1 - r0 + 1, device=device)
         offsets = running.index_select(0, ray_slots)
-        ray = segment_ids(offsets, n_skipped) if not has_extension() or device.type != "cpu" or state["needs_u"] \
+        ray = segment_ids(offsets, n_skipped) if not use_cpp(origins, dtypes=None) or state["needs_u"] \
             else None
         length, nodes, midpoint = interval_nodes(
             k, offsets, path_length[r0:r1], None if self.optical_depth_only else t_near[r0:r1], self.step,
