@@ -14,6 +14,7 @@ Prints the held-out PSNR of both fits and writes ``metrics.json`` to ``--out``.
 import argparse
 import json
 import math
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,6 +27,9 @@ import torchvol as tv
 from torchvol.dataset import load_dataset
 from torchvol.demo import write_demo_dataset
 from torchvol.fitting import FitConfig, fit, psnr_from_mse
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
+from _common import run_with_threads  # noqa: E402
 
 #: Large primes of the spatial hash (Teschner et al. 2003, as in Instant NGP).
 _PRIMES = (1, 2654435761, 805459861)
@@ -134,14 +138,7 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
-    args = parse_args(argv)
-    threads = torch.get_num_threads()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        return run(args)
-    finally:
-        torch.set_num_threads(threads)
+    return run_with_threads(run, parse_args(argv))
 
 
 def run(args: argparse.Namespace) -> Dict[str, object]:

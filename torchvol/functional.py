@@ -26,8 +26,7 @@ import torch
 from torch import Tensor
 
 from .ops import ray_box_intersect, ray_box_intersect_torch, ray_points, segment_ids, segmented_sum
-from .placement import DEFAULT_POLICY, PackedIntervals, PlacementPolicy
-from .placement import place_intervals as _place_intervals
+from .placement import PackedIntervals, PlacementPolicy, place_intervals
 from .quadrature import Composite, composite, composite_rays, interval_means
 from .quadrature import interval_nodes as _interval_nodes
 
@@ -79,44 +78,6 @@ def clip_rays(
     if t_max is not None:
         t_far = torch.minimum(t_far, t_max.detach())
     return t_near, (t_far - t_near).clamp_min(0.0)
-
-
-def place_intervals(
-    medium,
-    origins: Tensor,
-    directions: Tensor,
-    t_near: Tensor,
-    path_length: Tensor,
-    step: float,
-    skip_empty: bool = True,
-    stop_transmittance: float = 0.0,
-    majorant=None,
-    ray_index: bool = False,
-    policy: PlacementPolicy = DEFAULT_POLICY,
-) -> PackedIntervals:
-    """The intervals of length ``step`` that a march of flat rays keeps, packed (no gradient).
-
-    Every step from each ray's box entry, less those in coarse cells where the medium's
-    bounds say it is empty (``skip_empty``), less those behind a point where a lower bound
-    of the transmittance falls below ``stop_transmittance`` (0: never). See
-    :func:`torchvol.placement.place_intervals` for how the walk is chosen.
-
-    Args:
-        medium: a :class:`~torchvol.Medium` (its ``bounds_grid`` is used for skipping when it has one).
-        origins, directions: `(R, 3)`; t_near, path_length: `(R,)` from :func:`clip_rays`.
-        majorant: a :class:`~torchvol.MajorantGrid` / :class:`~torchvol.OccupancyGrid` to walk.
-        ray_index: also write each interval's ray (``PackedIntervals.ray_index``).
-
-    Example:
-        >>> import torchvol as tv, torchvol.functional as F
-        >>> grid = tv.DenseGrid(torch.ones(2, 2, 2), [[0.0, 0, 0], [1, 1, 1]])
-        >>> o, d = torch.tensor([[0.5, 0.5, -1.0]]), torch.tensor([[0.0, 0, 1]])
-        >>> packed = F.place_intervals(grid, o, d, *F.clip_rays(o, d, grid.bounds), 0.3)
-        >>> packed.offsets, packed.interval_index
-        (tensor([0, 4]), None)
-    """
-    return _place_intervals(medium, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
-                            majorant, ray_index=ray_index, policy=policy)
 
 
 def interval_nodes(

@@ -157,6 +157,14 @@ def place_intervals(
     without the search. The same grid's minimum tells, without a majorant grid, that the
     density is > 0 everywhere (nothing to skip); without a stop, the density's own minimum
     does (one pass, no bounds).
+
+    Example:
+        >>> import torchvol as tv, torchvol.functional as F
+        >>> grid = tv.DenseGrid(torch.ones(2, 2, 2), [[0.0, 0, 0], [1, 1, 1]])
+        >>> o, d = torch.tensor([[0.5, 0.5, -1.0]]), torch.tensor([[0.0, 0, 1]])
+        >>> packed = F.place_intervals(grid, o, d, *F.clip_rays(o, d, grid.bounds), 0.3)
+        >>> packed.offsets, packed.interval_index, packed.ray_index
+        (tensor([0, 4]), None, tensor([0, 0, 0, 0]))
     """
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = medium.bounds.detach()
