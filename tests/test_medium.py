@@ -200,3 +200,27 @@ def test_a_field_that_is_not_a_medium_is_refused():
     lying = Lies(blob_grid(), scatters=True)
     with pytest.raises(ValueError, match="scatters is True but sample\\(\\) returned no albedo"):
         tv.render(lying, camera_rays(4), 0.1, lights=[tv.DirectionalLight([0.0, 0, -1], 1.0)])
+
+
+class VoxelView(BoundedView):
+    """... and the grid's voxels: skipping restores the skipped zeros' derivatives (torchvol.skipped)."""
+
+    view_dependent = False
+
+    def voxel_fields(self):
+        return self.grid.voxel_fields()
+
+
+def test_a_voxel_medium_that_is_no_dense_grid_gets_exact_skipped_gradients():
+    # A zero density's derivative is not 0 (raising it dims what lies behind): with voxel_fields the
+    # renderer restores it for any medium, not only DenseGrid, so its gradient is the full march's.
+    grid = blob_grid()
+    density = grid.density.clone().requires_grad_()
+    view = VoxelView(tv.DenseGrid(density, BOUNDS, emission=grid.emission))
+    rays = camera_rays()
+    skipped = torch.autograd.grad(tv.render(view, rays, 0.05, background=0.5, policy=ALWAYS_TRACK).radiance.sum(),
+                                  density)[0]
+    full = torch.autograd.grad(tv.render(view.grid, rays, 0.05, background=0.5, **FULL_MARCH).radiance.sum(),
+                               density)[0]
+    assert float((full * (grid.density == 0)).abs().max()) > 0  # zero voxels do get gradient
+    torch.testing.assert_close(skipped, full, rtol=1e-10, atol=1e-13)

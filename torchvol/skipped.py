@@ -44,6 +44,7 @@ from torch import Tensor
 from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
 from .ops._dispatch import FLOATS, use_cpp
 from .grid import _index_map
+from .medium import field_sampler, voxel_fields
 from .quadrature import as_rule, interval_emission, interval_nodes
 
 __all__ = ["SkippedIntervals", "splat"]
@@ -92,7 +93,8 @@ class SkippedIntervals:
     recomputed in the backward (``torch.utils.checkpoint``) holds none of them meanwhile.
 
     Args:
-        grid: the :class:`~torchvol.DenseGrid` (its density, emission and index map).
+        grid: a voxel-grid medium (:meth:`~torchvol.Medium.voxel_fields`: its density, emission and
+            index map), e.g. a :class:`~torchvol.DenseGrid`.
         origins, directions: `(R, 3)` the chunk's rays as marched (after any reordering).
         t_near, path_length: `(R,)` box entry and length in the box.
         interval_index, offsets: the chunk's kept intervals, packed (see ``occupied_intervals``).
@@ -108,6 +110,7 @@ class SkippedIntervals:
     def __init__(self, grid, origins, directions, t_near, path_length, interval_index, offsets, step, quadrature,
                  stop_transmittance, emission_mode, scatter, max_samples, optical_depth_only):
         self.grid = grid
+        self.voxels = voxel_fields(grid)  # (density (D, H, W), emission (C, D, H, W) or None)
         self.rays = tuple(t.detach() for t in (origins, directions, t_near, path_length))
         self.interval_index, self.offsets = interval_index, offsets
         self.step, self.rule = step, as_rule(quadrature)
@@ -122,8 +125,8 @@ class SkippedIntervals:
         """(density, emission): which grid tensors would get a skipped interval's gradient."""
         if not torch.is_grad_enabled():
             return False, False
-        emission = getattr(grid, "emission", None)
-        return (bool(grid.density.requires_grad),
+        density, emission = voxel_fields(grid)
+        return (bool(density.requires_grad),
                 emission is not None and emission_mode == "source" and bool(emission.requires_grad))
 
     def outputs(self, density: Tensor, length: Tensor, midpoint: Optional[Tensor], source: Optional[Tensor],
@@ -132,8 +135,8 @@ class SkippedIntervals:
         outputs, from its kept intervals (σ̄, δ, midpoint distance or None, source L̄ or None)
         and their optical depth per ray: the zeros' backward carries the skipped intervals'
         gradients."""
-        grid_density = self.grid.density
-        grid_emission = self.grid.emission if self.grid.emission is not None else grid_density.new_zeros(0)
+        grid_density, grid_emission = self.voxels
+        grid_emission = grid_emission if grid_emission is not None else grid_density.new_zeros(0)
         self.channels = None if source is None else source.shape[1]
         self.present = (True, True, midpoint is not None, source is not None, True)
         none = grid_density.new_zeros(0)  # (stands for an absent tensor among the saved ones)
@@ -212,7 +215,8 @@ class SkippedIntervals:
                  want_density: bool, want_emission: bool) -> Tuple[Optional[Tensor], Optional[Tensor]]:
         origins, directions, t_near, path_length = self.rays
         grid = self.grid
-        origin, scale = _index_map(grid.bounds, grid.density.shape)
+        voxel_density, voxel_emission = self.voxels
+        origin, scale = _index_map(grid.bounds, voxel_density.shape)
         tau_ext, emitted_ext, depth_ext = self._behind(kept)
         # (The gradients of a sum arrive expanded, stride 0, where gathers are ~50x slower.)
         grad_tau, grad_depth = grad_tau.contiguous(), grad_depth.contiguous()
@@ -232,12 +236,12 @@ class SkippedIntervals:
                 along = along - (grad_emitted.to(tau_ext.dtype)[slot_ray] * emitted_ext).sum(-1)
         nodes_per_interval = self.rule.size
         needs_u = grad_emitted is not None and (
-            self.scatter is not None or (self.emission_mode == "color" and grid.emission is not None))
+            self.scatter is not None or (self.emission_mode == "color" and voxel_emission is not None))
         state = dict(
             origin=origin, scale=scale, along=along, slope=slope, transmittance=transmittance, start=start,
             size=size, grad_emitted=grad_emitted, nodes_per_interval=nodes_per_interval, needs_u=needs_u,
-            sample=grid.sampler(emission=True) if needs_u and self.emission_mode == "color" else None,
-            volume_shape=tuple(grid.density.shape),
+            sample=field_sampler(grid, emission=True) if needs_u and self.emission_mode == "color" else None,
+            volume_shape=tuple(voxel_density.shape),
             want_density=want_density, want_emission=want_emission,
         )
         # Chunks of whole rays with at most about max_samples skipped nodes each.
@@ -342,7 +346,7 @@ class SkippedIntervals:
             slope = self.scatter(points, directions, ray_of_point).reshape(n_intervals, n_nodes, -1)
         if self.emission_mode == "color":
             if sample is not None:
-                colour = sample(points)[1].reshape(n_intervals, n_nodes, -1)
+                colour = sample(points, None)[1].reshape(n_intervals, n_nodes, -1)  # (voxel media: no view)
                 slope = colour if slope is None else slope + colour
             slope = self.rule.means(slope)[:, None].expand(-1, n_nodes, -1)
         return slope
@@ -370,6 +374,6 @@ class _SkippedGradient(torch.autograd.Function):
             grad_emitted = None
         grad_density, grad_emission = plan.backward(
             kept, grad_emitted, grad_tau, grad_depth, want_density,
-            want_emission and plan.grid.emission is not None and plan.emission_mode == "source",
+            want_emission and plan.voxels[1] is not None and plan.emission_mode == "source",
         )
         return (None, grad_density, grad_emission) + (None,) * len(saved)
