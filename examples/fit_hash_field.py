@@ -62,6 +62,7 @@ class HashField(nn.Module):
         self.tables = nn.Parameter((torch.rand(levels, self.table_size, features, generator=g) * 2 - 1) * 1e-4)
         self.decoder = nn.Sequential(nn.Linear(levels * features, hidden), nn.ReLU(), nn.Linear(hidden, 1))
         self.channels, self.emission_mode = None, "source"
+        self.lookup_bytes = self.tables.numel() * self.tables.element_size()  # random batches get reordered
 
     def encode(self, points: Tensor) -> Tensor:
         """`(P, levels * features)` features of points `(P, 3)` in the box."""

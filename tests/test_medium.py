@@ -224,3 +224,22 @@ def test_a_voxel_medium_that_is_no_dense_grid_gets_exact_skipped_gradients():
                                density)[0]
     assert float((full * (grid.density == 0)).abs().max()) > 0  # zero voxels do get gradient
     torch.testing.assert_close(skipped, full, rtol=1e-10, atol=1e-13)
+
+
+def test_a_medium_that_declares_its_lookup_bytes_gets_incoherent_batches_reordered(monkeypatch):
+    import sys
+
+    grid = blob_grid()
+    rays = camera_rays(400)
+    view = ProtocolView(grid)
+    march = sys.modules["torchvol.march"]
+    orders = []
+    real = march.coherent_order
+    monkeypatch.setattr(march, "coherent_order", lambda *a: orders.append(1) or real(*a))
+    plain = tv.render(view, rays, 0.05, background=0.5)
+    assert not orders  # declares nothing: never reordered
+    view.lookup_bytes = 1 << 30
+    reordered = tv.render(view, rays, 0.05, background=0.5)
+    assert orders  # (random rays: an incoherent batch)
+    for a, b in zip(plain, reordered):
+        assert torch.equal(a, b)  # rays are independent: the same bits in the caller's order

@@ -72,7 +72,7 @@ def integrate_rays(
     # Rays in no particular order (random training batches) are marched in a coherent one,
     # where the grid is too large for the cache to hold it anyway.
     voxels = voxel_fields(grid)
-    big = voxels is not None and _voxel_bytes(voxels) >= policy.sort_rays_min_grid_bytes
+    big = _lookup_bytes(grid, voxels) >= policy.sort_rays_min_grid_bytes
     order = coherent_order(origins, directions, t_near, path_length, grid.bounds, policy) if big else None
     if order is not None:
         origins, directions, t_near, path_length = (x[order] for x in (origins, directions, t_near, path_length))
@@ -178,8 +178,11 @@ def chunk_bounds(offsets_host: Tensor, budget: int) -> List[Tuple[int, int]]:
     return chunks
 
 
-def _voxel_bytes(voxels) -> int:
-    """Bytes of the fields a lookup reads: density and emission."""
+def _lookup_bytes(grid, voxels) -> int:
+    """Bytes of the data the medium's lookups read: a voxel grid's density and emission, else what
+    the medium says (``lookup_bytes``, :class:`~torchvol.Medium`), else 0 (never reordered)."""
+    if voxels is None:
+        return int(getattr(grid, "lookup_bytes", 0))
     density, emission = voxels
     channels = 1 + (emission.shape[0] if emission is not None else 0)
     return density.numel() * channels * density.element_size()

@@ -35,6 +35,10 @@ Optional members, each a capability the renderer uses where present:
 ``sampler(emission, expected_points) -> (points (P, 3) -> (density (P,), emission (P, C) or None))``
     Prepared lookups for a medium that is not view-dependent: called once per render
     (e.g. to stack fields into one volume), the function it returns once per chunk.
+``lookup_bytes`` (int, default 0)
+    How much data the lookups read (a hash table's size, say): an incoherent batch of rays
+    (a random training batch) is marched in a coherent order where this is at least
+    ``PlacementPolicy.sort_rays_min_grid_bytes`` (voxel grids: their density and emission).
 ``voxel_fields() -> (density (D, H, W), emission (C, D, H, W) or None)``
     The medium's density and emission are the cell-centred trilinear interpolation of
     these tensors over ``bounds`` (docs/design.md §1). It lets skipping restore the
