@@ -56,8 +56,9 @@ TORCH_LIBRARY(torchvol, m) {
   // Sum of each segment of a packed (M, C) array -> (R, C), accumulated in double.
   m.def("segmented_sum(Tensor values, Tensor offsets) -> Tensor");
   // Each segment's value repeated over the segment: (R, C) -> (M, C) with M = offsets[R]
-  // (the transpose of segmented_sum, and its backward).
-  m.def("segment_broadcast(Tensor values, Tensor offsets) -> Tensor");
+  // (the transpose of segmented_sum, and its backward); total, where the caller knows M
+  // (segmented_sum's backward), lets the fake kernel give the output a static size.
+  m.def("segment_broadcast(Tensor values, Tensor offsets, SymInt? total=None) -> Tensor");
   // Points along rays: out[m, k] = base[r] + distances[m, k] * directions[r] for the rows m
   // of segment r: base, directions (R, 3), distances (M, K) -> (M, K, 3); and its backward,
   // (grad_base, grad_directions, grad_distances).

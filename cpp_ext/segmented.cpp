@@ -84,7 +84,8 @@ at::Tensor segmented_sum_cpu(const at::Tensor& values, const at::Tensor& offsets
   return values.dim() == 1 ? out.reshape({n_segments}) : out;
 }
 
-at::Tensor segment_broadcast_cpu(const at::Tensor& values, const at::Tensor& offsets) {
+at::Tensor segment_broadcast_cpu(const at::Tensor& values, const at::Tensor& offsets,
+                                 std::optional<int64_t> total_hint) {
   TORCH_CHECK(values.dim() == 1 || values.dim() == 2,
               "segment_broadcast: values must have shape (R,) or (R, C), got ", values.sizes());
   TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) == values.size(0) + 1 && offsets.scalar_type() == at::kLong,
@@ -96,6 +97,8 @@ at::Tensor segment_broadcast_cpu(const at::Tensor& values, const at::Tensor& off
   const int64_t* off_ptr = off.const_data_ptr<int64_t>();
   TORCH_CHECK(off_ptr[0] == 0, "segment_broadcast: offsets must start at 0, got ", off_ptr[0]);
   const int64_t total = off_ptr[n_segments];
+  TORCH_CHECK(!total_hint.has_value() || *total_hint == total, "segment_broadcast: total must be offsets[-1] = ",
+              total, ", got ", total_hint.value_or(-1));
   auto out = at::empty({total, channels}, v.options());
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "segment_broadcast", [&] {
     const scalar_t* in = v.const_data_ptr<scalar_t>();

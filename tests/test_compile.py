@@ -249,3 +249,15 @@ def test_dense_step_compiles_with_dynamic_output_shapes_captured(settings):
         got = loss_and_grads(torch.compile(step, backend="aot_eager"), density, emission, origins, directions)
     for name, a, b in zip(("loss", "density.grad", "emission.grad"), expected, got):
         assert torch.equal(a, b), f"{name}: max abs diff {(a - b).abs().max().item():.3e}"
+
+
+def test_exact_shadows_compile_bitwise():
+    # Exact shadow rays: segmented_sum's backward passes segment_broadcast its output size
+    # (total=), so AOTAutograd can trace that backward (docs/compile.md); eager's numbers, bit for bit.
+    density, emission, origins, directions, lights, albedo, target = make_scene("sparse + sun")
+    step = make_step(lights, albedo, target, dict(shadow="exact"))
+    expected = loss_and_grads(step, density, emission, origins, directions)
+    torch._dynamo.reset()  # (the eager run above traced nothing; compile from scratch)
+    got = loss_and_grads(torch.compile(step, backend="aot_eager"), density, emission, origins, directions)
+    for a, b in zip(expected, got):
+        assert torch.equal(a, b)

@@ -128,7 +128,7 @@ def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional
             counts["albedo"] = albedo_channels(grid)
         for i, light in enumerate(lights):
             counts[f"lights[{i}]"] = light.channels
-    n = max(counts.values(), default=None)
+    n = max(counts.values()) if counts else None  # (no default=: torch.compile cannot trace it)
     bad = {name: c for name, c in counts.items() if c not in (1, n)}
     if bad:
         raise ValueError(f"channel counts must be 1 or one common C, got {counts}")

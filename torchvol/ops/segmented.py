@@ -125,7 +125,8 @@ if has_extension():
     def _segmented_sum_backward(ctx, grad):
         # Every value of a segment receives that segment's gradient.
         (offsets,) = ctx.saved_tensors
-        return torch.ops.torchvol.segment_broadcast(grad.contiguous(), offsets), None
+        # (The values' count, known here, spares torch.compile a dynamic output size.)
+        return torch.ops.torchvol.segment_broadcast(grad.contiguous(), offsets, ctx.n_values), None
 
     torch.library.register_autograd("torchvol::segmented_sum", _segmented_sum_backward, setup_context=_segmented_sum_setup)
 
@@ -156,8 +157,8 @@ def segment_broadcast_torch(values: Tensor, offsets: Tensor, segment_ids: Option
 if has_extension():
 
     @torch.library.register_fake("torchvol::segment_broadcast")
-    def _segment_broadcast_fake(values, offsets):
-        n = torch.library.get_ctx().new_dynamic_size()
+    def _segment_broadcast_fake(values, offsets, total=None):
+        n = total if total is not None else torch.library.get_ctx().new_dynamic_size()
         return values.new_empty((n, *values.shape[1:]))
 
     def _segment_broadcast_setup(ctx, inputs, output):
@@ -165,7 +166,7 @@ if has_extension():
 
     def _segment_broadcast_backward(ctx, grad):
         (offsets,) = ctx.saved_tensors
-        return torch.ops.torchvol.segmented_sum(grad.contiguous(), offsets), None
+        return torch.ops.torchvol.segmented_sum(grad.contiguous(), offsets), None, None
 
     torch.library.register_autograd(
         "torchvol::segment_broadcast", _segment_broadcast_backward, setup_context=_segment_broadcast_setup
