@@ -17,7 +17,7 @@ from .rules import QUADRATURES, QuadratureRule
 from .rays import Rays, rays_from_pinhole
 from .march import DEFAULT_MAX_SAMPLES
 from .placement import PlacementPolicy
-from .render import DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render
+from .render import DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render, tolerance_step
 from .tracking import MajorantGrid, OccupancyGrid
 from .transmittance import ESTIMATORS, transmittance
 from . import functional, ops, skipped  # noqa: F401  (tv.functional, tv.ops, tv.skipped)
@@ -31,6 +31,7 @@ __all__ = [
     "FieldBounds",
     "PlacementPolicy",
     "render",
+    "tolerance_step",
     "VolumeRenderer",
     "RenderOutput",
     "transmittance",

@@ -30,10 +30,12 @@ from .placement import DEFAULT_POLICY, PlacementPolicy
 from .rules import QuadratureRule, as_rule
 from .rays import Rays
 from .scattering import SHADOW_MODES, InScattering
+from .tolerance import check_tolerance, rule_order, step_for_tolerance
 from .tracking import MajorantGrid
 
 __all__ = [
     "render",
+    "tolerance_step",
     "VolumeRenderer",
     "RenderOutput",
         "DEFAULT_MAX_SAMPLES",
@@ -153,6 +155,7 @@ def render(
     light_volume_spacing: Optional[float] = None,
     validate: bool = True,
     policy: PlacementPolicy = DEFAULT_POLICY,
+    tolerance: Optional[float] = None,
 ) -> RenderOutput:
     """Render rays through a medium: absorption, emission, single scattering and background.
 
@@ -222,6 +225,10 @@ def render(
             the radiance of every ray that crosses it NaN, never a silent 0.
         policy: the march's tuning constants (:class:`~torchvol.placement.PlacementPolicy`):
             when skipping, the stop search and ray reordering pay; time only.
+        tolerance: the relative RMS radiance error ε the caller accepts, instead of a step:
+            ``step_size`` is then ignored and the step chosen from pilot marches of a few
+            rays (:mod:`torchvol.tolerance`; :func:`tolerance_step` gives the same step without
+            rendering). Shadow rays take it too unless ``shadow_step`` is set.
 
     Returns:
         :class:`RenderOutput` with radiance `(..., C)` (C from emission, albedo,
@@ -248,6 +255,12 @@ def render(
     channels = _scene_channels(grid, lights, scattering)
     background = _background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
+    if tolerance is not None:
+        step = _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
+            lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,
+            stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=shadow_step,
+            light_volume_spacing=light_volume_spacing, validate=False, policy=policy))
+        shadow_step = step if shadow_step is None else shadow_step
     scatter, clipped = None, None
     if scattering:
         if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(grid):
@@ -281,6 +294,45 @@ def render(
         optical_depth.reshape(batch),
         depth.reshape(batch),
     )
+
+
+def tolerance_step(
+    grid: Medium, rays: Rays, tolerance: float, lights: Sequence[Light] = (), phase: Optional[PhaseFunction] = None,
+    background: Union[Tensor, float, Sequence[float], None] = None, **settings,
+) -> float:
+    """The step ``render(grid, rays, lights=lights, phase=phase, background=background,
+    tolerance=tolerance, **settings)`` marches with (deterministic: the same arguments give the
+    same step; see :mod:`torchvol.tolerance`).
+
+    Example:
+        >>> from torchvol import DenseGrid
+        >>> grid = DenseGrid(torch.full((4, 4, 4), 2.0), [[-1.0, -1, -1], [1, 1, 1]])
+        >>> rays = Rays(torch.tensor([[0.0, 0, -3]]), torch.tensor([[0.0, 0, 1]]))
+        >>> tolerance_step(grid, rays, 1e-3)  # a homogeneous medium is exact at any step: the largest
+        0.5
+    """
+    check_grid_and_rays(grid, rays)
+    quadrature = settings.get("quadrature", "midpoint")
+    as_rule(quadrature)
+    lights = check_lights(lights, phase)
+    scattering = bool(lights) and scatters(grid)
+    origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    flat_background = _background(background, rays.shape, rays.origins, _scene_channels(grid, lights, scattering))
+    settings = dict(settings, lights=lights, phase=phase, validate=False)
+    return _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, flat_background, settings)
+
+
+def _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, settings) -> float:
+    """The step of ``render(..., tolerance=)`` (:func:`torchvol.tolerance.step_for_tolerance`)."""
+    epsilon = check_tolerance(tolerance)
+    order = rule_order(as_rule(quadrature), emission=grid.channels is not None or scattering)
+
+    def pilot(index: Tensor, step: float) -> Tensor:
+        rays = Rays(origins[index], directions[index], validate=False)
+        return render(grid, rays, step, background=None if background is None else background[index],
+                      **settings).radiance
+
+    return step_for_tolerance(grid, origins, directions, epsilon, order, pilot)
 
 
 def check_lights(lights, phase) -> list:

@@ -39,6 +39,8 @@ from .rays import Rays
 from .march import DEFAULT_MAX_SAMPLES, integrate_rays
 from .placement import DEFAULT_POLICY, PlacementPolicy
 from .render import check_grid_and_rays, check_march_settings
+from .rules import as_rule
+from .tolerance import check_tolerance, rule_order, step_for_tolerance
 from .tracking import MajorantGrid
 
 __all__ = ["transmittance", "ESTIMATORS"]
@@ -106,6 +108,7 @@ def transmittance(
     return_lookups: bool = False,
     check_majorant: bool = True,
     policy: PlacementPolicy = DEFAULT_POLICY,
+    tolerance: Optional[float] = None,
 ):
     """One transmittance estimate per ray, through the grid's box.
 
@@ -129,6 +132,8 @@ def transmittance(
             so density that grew in a cell the majorant calls empty (no
             collisions there) goes unnoticed.
         policy: the march's tuning constants (see :func:`~torchvol.render`).
+        tolerance: ``"quadrature"`` only: the relative RMS error of T the caller accepts, instead
+            of ``step_size`` (:mod:`torchvol.tolerance`).
 
     Returns:
         `(...)` estimates (in [0, 1] except for residual ratio tracking, whose
@@ -150,14 +155,23 @@ def transmittance(
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    if tolerance is not None and estimator != "quadrature":
+        raise ValueError(f"tolerance is for the quadrature estimator, got estimator={estimator!r}")
     if estimator == "quadrature":
         if return_lookups:
             raise ValueError("return_lookups is for the tracking estimators")
-        _, optical_depth, _ = integrate_rays(
-            grid, origins, directions, step, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant,
-            optical_depth_only=True, policy=policy,
-        )
-        return torch.exp(-optical_depth).reshape(rays.shape)
+        def march(o: Tensor, d: Tensor, h: float) -> Tensor:
+            _, optical_depth, _ = integrate_rays(
+                grid, o, d, h, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant,
+                optical_depth_only=True, policy=policy,
+            )
+            return torch.exp(-optical_depth)
+
+        if tolerance is not None:
+            step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
+                                      rule_order(as_rule(quadrature), emission=False),
+                                      lambda index, h: march(origins[index], directions[index], h))
+        return march(origins, directions, step).reshape(rays.shape)
     if majorant is None and not has_bounds_grid(grid):
         raise TypeError(f"tracking estimators need bounds of the density: a medium with bounds_grid (a DenseGrid), "
                         f"or a MajorantGrid passed as majorant; {type(grid).__name__} has neither")
