@@ -30,7 +30,7 @@ from .placement import DEFAULT_POLICY, PlacementPolicy
 from .rules import QuadratureRule, as_rule
 from .rays import Rays
 from .scattering import SHADOW_MODES, InScattering
-from .tolerance import check_tolerance, rule_order, step_for_tolerance
+from .tolerance import check_tolerance, pilot_policy, rule_order, step_for_tolerance
 from .tracking import MajorantGrid
 
 __all__ = [
@@ -256,6 +256,8 @@ def render(
     background = _background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
     if tolerance is not None:
+        if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(grid):
+            majorant = MajorantGrid(grid)  # one for the pilot marches and the answer
         step = _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
             lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,
             stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=shadow_step,
@@ -326,6 +328,9 @@ def _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering
     """The step of ``render(..., tolerance=)`` (:func:`torchvol.tolerance.step_for_tolerance`)."""
     epsilon = check_tolerance(tolerance)
     order = rule_order(as_rule(quadrature), emission=grid.channels is not None or scattering)
+
+    # (The pilot's few rays are never reordered: a sort would cost more than their lookups save.)
+    settings = dict(settings, policy=pilot_policy(settings.get("policy", DEFAULT_POLICY)))
 
     def pilot(index: Tensor, step: float) -> Tensor:
         rays = Rays(origins[index], directions[index], validate=False)

@@ -18,6 +18,8 @@ within 2x of ε on smooth and sparse scenes (tests/test_tolerance.py). Choosing 
 cell, from the bounds of the field there, is the next lever (fewer samples where the field is
 smooth or the ray is already dark).
 """
+import dataclasses
+import math
 from typing import Callable
 
 import torch
@@ -25,7 +27,7 @@ from torch import Tensor
 
 from .medium import finest_cell
 
-__all__ = ["step_for_tolerance", "rule_order", "relative_rms", "check_tolerance", "PILOT_RAYS"]
+__all__ = ["step_for_tolerance", "rule_order", "relative_rms", "check_tolerance", "pilot_policy", "PILOT_RAYS"]
 
 #: Rays of the pilot marches (spread evenly over the rays that meet the box).
 PILOT_RAYS = 512
@@ -35,6 +37,11 @@ SAFETY = 0.8
 
 #: The largest step, as a fraction of the box's longest side (a homogeneous medium is exact at any step).
 MAX_STEP_FRACTION = 0.25
+
+
+def pilot_policy(policy):
+    """``policy`` for the pilot marches: their rays, spread over the batch, are never reordered."""
+    return dataclasses.replace(policy, sort_rays_mean_gap=math.inf)
 
 
 def check_tolerance(tolerance) -> float:

@@ -40,7 +40,7 @@ from .march import DEFAULT_MAX_SAMPLES, integrate_rays
 from .placement import DEFAULT_POLICY, PlacementPolicy
 from .render import check_grid_and_rays, check_march_settings
 from .rules import as_rule
-from .tolerance import check_tolerance, rule_order, step_for_tolerance
+from .tolerance import check_tolerance, pilot_policy, rule_order, step_for_tolerance
 from .tracking import MajorantGrid
 
 __all__ = ["transmittance", "ESTIMATORS"]
@@ -160,7 +160,7 @@ def transmittance(
     if estimator == "quadrature":
         if return_lookups:
             raise ValueError("return_lookups is for the tracking estimators")
-        def march(o: Tensor, d: Tensor, h: float) -> Tensor:
+        def march(o: Tensor, d: Tensor, h: float, policy: PlacementPolicy = policy) -> Tensor:
             _, optical_depth, _ = integrate_rays(
                 grid, o, d, h, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant,
                 optical_depth_only=True, policy=policy,
@@ -168,9 +168,10 @@ def transmittance(
             return torch.exp(-optical_depth)
 
         if tolerance is not None:
+            pilot = pilot_policy(policy)
             step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
                                       rule_order(as_rule(quadrature), emission=False),
-                                      lambda index, h: march(origins[index], directions[index], h))
+                                      lambda index, h: march(origins[index], directions[index], h, pilot))
         return march(origins, directions, step).reshape(rays.shape)
     if majorant is None and not has_bounds_grid(grid):
         raise TypeError(f"tracking estimators need bounds of the density: a medium with bounds_grid (a DenseGrid), "
