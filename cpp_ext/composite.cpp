@@ -31,14 +31,11 @@
 #include <tuple>
 #include <vector>
 
-#include "clones.h"
+#include "composite.h"
 #include "segments.h"
 
 namespace torchvol {
 namespace {
-
-// (1 - e^{-x}) / x for x >= 0 from alpha = 1 - e^{-x} = -expm1(-x), accurate near 0.
-inline double exprel_neg(double x, double alpha) { return x < 1e-8 ? 1.0 - 0.5 * x : alpha / x; }
 
 // Its derivative, (e^{-x} - exprel(x)) / x, from alpha and exprel(x).
 inline double exprel_neg_derivative(double x, double alpha, double exprel) {
@@ -47,163 +44,6 @@ inline double exprel_neg_derivative(double x, double alpha, double exprel) {
   }
   return ((1.0 - alpha) - exprel) / x;
 }
-
-// e^{-x} for float x, branch-free so that loops over arrays vectorise (with
-// -fno-trapping-math, setup.py): x = n ln2 - r, e^{-x} = 2^-n e^r with |r| <= ln2 / 2
-// and e^r by its Taylor polynomial to r^7 (truncation < 1e-8 relative: within 2 ulp of
-// std::exp); 0 beyond x = 87 (< 2e-38); x below -87 (negative optical depths, from
-// unvalidated grids) is taken as -87 (e^87 = 6e37, where std::exp overflows at 88.7).
-inline float exp_neg_float(float x) {
-  const float big = 87.0f;
-  const float xc = x < big ? (x > -big ? x : -big) : big;
-  const float v = xc * 1.44269504f;
-  const int n = static_cast<int>(v + (v >= 0.0f ? 0.5f : -0.5f));  // round(x / ln2), |n| <= 126
-  const float nf = static_cast<float>(n);
-  const float r = (nf * 0.693145752f - xc) + nf * 1.42860677e-06f;  // n ln2 - x, ln2 split hi + lo
-  float p = 1.0f / 5040;
-  p = p * r + 1.0f / 720;
-  p = p * r + 1.0f / 120;
-  p = p * r + 1.0f / 24;
-  p = p * r + 1.0f / 6;
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
-  const int bits = (127 - n) << 23;  // 2^-n
-  float scale;
-  std::memcpy(&scale, &bits, sizeof scale);
-  // 0 past the clamp; NaN stays NaN (x itself: a select, so the loop still vectorises),
-  // as in torch.exp and the float64 path.
-  const float keep = x < big ? 1.0f : (x >= big ? 0.0f : x);
-  return p * scale * keep;
-}
-
-// 1 - e^{-x} for float x: its Taylor polynomial for |x| < 1/4 (no cancellation;
-// truncation < 1e-9 relative), else 1 - e^{-x} (cancellation at most a factor 3.5).
-inline float one_minus_exp_neg_float(float x) {
-  float p = -1.0f / 40320;
-  p = p * x + 1.0f / 5040;
-  p = p * x - 1.0f / 720;
-  p = p * x + 1.0f / 120;
-  p = p * x - 1.0f / 24;
-  p = p * x + 1.0f / 6;
-  p = p * x - 0.5f;
-  p = p * x + 1.0f;
-  const float small = p * x, large = 1.0f - exp_neg_float(x);
-  return (x < 0.25f && x > -0.25f) ? small : large;
-}
-
-// Array forms of the float32 exponentials, also compiled for AVX2 (clones.h):
-// composite_rays forward 10-15 % faster where the CPU has it, the same bits.
-TORCHVOL_AVX2_CLONES void exp_neg_floats(const float* __restrict__ x, float* __restrict__ out, int64_t n) {
-  for (int64_t j = 0; j < n; ++j) out[j] = exp_neg_float(x[j]);
-}
-
-TORCHVOL_AVX2_CLONES void one_minus_exp_neg_floats(const float* __restrict__ x, float* __restrict__ out,
-                                                    int64_t n) {
-  for (int64_t j = 0; j < n; ++j) out[j] = one_minus_exp_neg_float(x[j]);
-}
-
-// Per interval of one ray (n intervals): T = exp(-before) with `before` the exclusive
-// optical depth scanned in double and rounded once (never a product of (1 - alpha)),
-// and alpha = 1 - exp(-tau). float32: the branch-free forms above over whole arrays
-// (they vectorise); float64: std::exp / std::expm1.
-template <typename scalar_t>
-struct RayTerms {
-  std::vector<scalar_t> tau, before, T, alpha, rel;
-
-  // Fills the per-interval terms; returns the ray's optical depth (the scan's total).
-  double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
-    tau.resize(n);
-    before.resize(n);
-    T.resize(n);
-    alpha.resize(n);
-    double running = 0.0;
-    for (int64_t j = 0; j < n; ++j) {
-      tau[j] = s[j * ds] * d[j];
-      before[j] = static_cast<scalar_t>(running);
-      running += static_cast<double>(tau[j]);
-    }
-    exponentials(n);
-    return running;
-  }
-
-  // rel = (1 - exp(-tau)) / tau (exprel_neg) after compute: the source factor of "source"
-  // emission. float32 as a branch-free select over the array (the division vectorises).
-  void source_factors(int64_t n) {
-    rel.resize(n);
-    scalar_t* __restrict__ out = rel.data();
-    const scalar_t* __restrict__ a = alpha.data();
-    const scalar_t* __restrict__ x = tau.data();
-    if constexpr (std::is_same_v<scalar_t, float>) {
-      for (int64_t j = 0; j < n; ++j) {
-        const float quotient = a[j] / x[j], series = 1.0f - 0.5f * x[j];  // (0 / 0 where unused)
-        out[j] = x[j] < 1e-8f ? series : quotient;
-      }
-    } else {
-      for (int64_t j = 0; j < n; ++j) out[j] = exprel_neg(x[j], a[j]);
-    }
-  }
-
- private:
-  void exponentials(int64_t n) {
-    scalar_t* __restrict__ t = T.data();
-    scalar_t* __restrict__ a = alpha.data();
-    const scalar_t* __restrict__ b = before.data();
-    const scalar_t* __restrict__ x = tau.data();
-    if constexpr (std::is_same_v<scalar_t, float>) {
-      exp_neg_floats(b, t, n);
-      one_minus_exp_neg_floats(x, a, n);
-    } else {
-      for (int64_t j = 0; j < n; ++j) t[j] = std::exp(-b[j]);
-      for (int64_t j = 0; j < n; ++j) a[j] = -std::expm1(-x[j]);
-    }
-  }
-};
-
-// What the forward reads per interval besides the RayTerms (copied into the worker, so
-// that the loop keeps them in registers).
-template <typename scalar_t>
-struct ForwardInputs {
-  const scalar_t* length;
-  const scalar_t* midpoint;
-  const scalar_t* emission;
-  int64_t emission_stride0, emission_stride1, channels;
-  bool color;
-};
-
-// One ray's emitted radiance (into acc[0 .. C)) and depth sum (returned), sums in double.
-// NC is the channel count when known at compile time (its sums then stay in registers),
-// -1 for any.
-template <typename scalar_t, int NC>
-inline double ray_forward(const RayTerms<scalar_t>& terms, const ForwardInputs<scalar_t> in, int64_t first,
-                          int64_t last, double* acc) {
-  const int64_t C = NC >= 0 ? NC : in.channels;
-  constexpr int kLocal = NC > 0 ? NC : 1;
-  double local[kLocal] = {};
-  double* sums = NC >= 0 ? local : acc;
-  if (NC < 0) std::fill(acc, acc + C, 0.0);
-  double depth_sum = 0.0;
-  const scalar_t* __restrict__ d = in.length;
-  const scalar_t* __restrict__ mid = in.midpoint;
-  const scalar_t* __restrict__ e = in.emission;
-  const int64_t es0 = in.emission_stride0, es1 = in.emission_stride1;
-  for (int64_t k = first; k < last; ++k) {
-    const int64_t j = k - first;
-    const double dk = d[k];
-    const double T = terms.T[j], alpha = terms.alpha[j], w = T * alpha;
-    if (NC != 0) {
-      const double f = in.color ? w : T * dk * static_cast<double>(terms.rel[j]);
-      const scalar_t* ek = e + k * es0;
-      for (int64_t c = 0; c < C; ++c) sums[c] += f * static_cast<double>(ek[c * es1]);
-    }
-    depth_sum += w * static_cast<double>(mid[k]);
-  }
-  if (NC > 0) std::copy(local, local + NC, acc);
-  return depth_sum;
-}
-
-// Stack accumulators for up to this many channels (a heap vector beyond).
-constexpr int64_t kStackChannels = 16;
 
 struct Checked {
   // density and emission keep their strides (they are usually columns of one stacked
@@ -277,16 +117,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = off[r], last = off[r + 1];
         TORCH_CHECK(first <= last, "composite_rays: offsets must be non-decreasing");
-        const double optical = terms.compute(s + first * ds, ds, d + first, last - first);
-        if (C > 0 && !color) terms.source_factors(last - first);
         double depth_sum;
-        switch (C) {  // the usual channel counts with their sums in registers
-          case 0: depth_sum = ray_forward<scalar_t, 0>(terms, args, first, last, acc); break;
-          case 1: depth_sum = ray_forward<scalar_t, 1>(terms, args, first, last, acc); break;
-          case 3: depth_sum = ray_forward<scalar_t, 3>(terms, args, first, last, acc); break;
-          case 4: depth_sum = ray_forward<scalar_t, 4>(terms, args, first, last, acc); break;
-          default: depth_sum = ray_forward<scalar_t, -1>(terms, args, first, last, acc);
-        }
+        const double optical = composite_ray(terms, s + first * ds, ds, args, first, last, acc, &depth_sum);
         for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
         out_tau[r] = static_cast<scalar_t>(optical);
         out_depth[r] = static_cast<scalar_t>(depth_sum);

@@ -27,111 +27,11 @@
 #include <tuple>
 #include <vector>
 
+#include "intervals.h"
 #include "segments.h"
 
 namespace torchvol {
 namespace {
-
-template <typename scalar_t>
-struct IntervalWalk {
-  const scalar_t* origins;
-  const scalar_t* directions;
-  const scalar_t* t_near;
-  const scalar_t* path_length;
-  const bool* occupancy;
-  const scalar_t* minorant;
-  scalar_t lo[3];
-  scalar_t inv_cell[3];
-  int64_t dims[3];  // (W, H, D) of the pooled grids: x, y, z
-  scalar_t step;
-  scalar_t margin;
-  double stop_optical_depth;
-  const bool* group_occupancy = nullptr;  // pooled over groups of group_every intervals (or null)
-  int64_t group_every = 1;
-  bool trivial;  // a single occupied cell and no stop: every interval is kept
-  bool dense;    // every cell occupied: the kept intervals are a prefix 0 .. K - 1 of the march
-  double max_minorant;  // over the grid: a ray whose length times it is below the stop never stops
-
-  int64_t cell_index(scalar_t u, int axis) const {
-    // u is the continuous coarse-cell coordinate. Clamped to [0, dims - 1] first
-    // (u may be far outside int64 for huge inputs), truncation is floor; this is
-    // floor-then-clamp, without a libm floor call per end point.
-    const scalar_t clamped = std::min(std::max(u, scalar_t(0)), scalar_t(dims[axis] - 1));
-    return static_cast<int64_t>(clamped);
-  }
-
-  // Calls emit(k, i) for each kept interval k of ray r (i counts them), in
-  // order; returns the count.
-  int64_t n_intervals(int64_t r) const {  // of the full march: ceil(L / step), 0 for a miss
-    const scalar_t length = path_length[r];
-    return length > scalar_t(0) ? static_cast<int64_t>(std::ceil(length / step)) : 0;
-  }
-
-  template <typename Emit>
-  int64_t walk(int64_t r, Emit&& emit) const {
-    const scalar_t length = path_length[r];
-    if (!(length > scalar_t(0))) return 0;
-    const int64_t n_intervals = this->n_intervals(r);
-    if (dense && static_cast<double>(length) * max_minorant < stop_optical_depth) {
-      for (int64_t k = 0; k < n_intervals; ++k) emit(k, k);
-      return n_intervals;
-    }
-    // Cell coordinate along the ray, linear in the distance s from the box entry:
-    // u(s) = (entry - lo) / cell + s * direction / cell. Per axis, the smaller of the
-    // two end points' cell indices is that of the end the ray comes from (rounding is
-    // monotone), so one index per axis and interval: no floor, no division, no
-    // branch on the cell geometry. This per-interval loop is cheaper than walking
-    // runs of intervals per coarse cell, whose exit computations cost more than they
-    // save when a cell holds only a few steps (the default: 2 fine cells).
-    // Locals, not members, in the loop: emit's stores could alias the members.
-    scalar_t u0[3], du[3], top[3];
-    for (int a = 0; a < 3; ++a) {
-      const scalar_t d = directions[3 * r + a];
-      const scalar_t entry = origins[3 * r + a] + t_near[r] * d;
-      u0[a] = (entry - lo[a]) * inv_cell[a];
-      du[a] = d * inv_cell[a];
-      top[a] = static_cast<scalar_t>(dims[a] - 1);
-    }
-    const auto index = [](scalar_t u, scalar_t top_a) {  // clamp, then truncate = floor (see cell_index)
-      return static_cast<int64_t>(std::min(std::max(u, scalar_t(0)), top_a));
-    };
-    const bool back_x = du[0] < 0, back_y = du[1] < 0, back_z = du[2] < 0;
-    const int64_t stride_y = dims[0], stride_z = dims[0] * dims[1];
-    const bool* const occ = occupancy;
-    const scalar_t* const lower = minorant;
-    const scalar_t h = step, m = margin;
-    const double stop = stop_optical_depth;
-    // The pooled cell of [a, b] along the ray: the index of the end the ray comes from.
-    const auto cell_of = [&](scalar_t a, scalar_t b) {
-      return index(u0[0] + (back_x ? b : a) * du[0], top[0]) + index(u0[1] + (back_y ? b : a) * du[1], top[1]) * stride_y +
-             index(u0[2] + (back_z ? b : a) * du[2], top[2]) * stride_z;
-    };
-    double optical_depth = 0.0;
-    int64_t count = 0;
-    // Groups of G intervals whose (pooled) window is empty are passed with one lookup;
-    // that window covers every window of its intervals, so the same intervals are kept.
-    const int64_t G = group_occupancy ? group_every : n_intervals;
-    for (int64_t k0 = 0; k0 < n_intervals; k0 += G) {
-      const int64_t k1 = std::min(n_intervals, k0 + G);
-      if (group_occupancy) {
-        const scalar_t start = static_cast<scalar_t>(k0) * h;
-        const scalar_t end = std::min(static_cast<scalar_t>(k1) * h, length);
-        if (!group_occupancy[cell_of(start - m, end + m)]) continue;
-      }
-      for (int64_t k = k0; k < k1; ++k) {
-        const scalar_t start = static_cast<scalar_t>(k) * h;
-        const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
-        const int64_t flat = cell_of(start - m, start + delta + m);
-        if (!occ[flat]) continue;
-        emit(k, count);
-        ++count;
-        optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
-        if (optical_depth >= stop) return count;
-      }
-    }
-    return count;
-  }
-};
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near,
@@ -139,78 +39,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin,
     double stop_optical_depth, int64_t lookup_every, const std::optional<at::Tensor>& group_occupancy,
     bool want_ray_index, bool want_interval_index) {
-  TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3,
-              "occupied_intervals: origins must have shape (R, 3), got ", origins.sizes());
-  TORCH_CHECK(directions.sizes() == origins.sizes(),
-              "occupied_intervals: directions must have shape ", origins.sizes(), ", got ",
-              directions.sizes());
-  const int64_t n_rays = origins.size(0);
-  TORCH_CHECK(t_near.dim() == 1 && t_near.size(0) == n_rays && path_length.sizes() == t_near.sizes(),
-              "occupied_intervals: t_near and path_length must have shape (", n_rays, "), got ",
-              t_near.sizes(), " and ", path_length.sizes());
-  TORCH_CHECK(occupancy.dim() == 3 && occupancy.scalar_type() == at::kBool,
-              "occupied_intervals: occupancy must be a bool tensor (D, H, W), got ",
-              occupancy.scalar_type(), " ", occupancy.sizes());
-  TORCH_CHECK(minorant.sizes() == occupancy.sizes(),
-              "occupied_intervals: minorant must have the shape of occupancy ", occupancy.sizes(),
-              ", got ", minorant.sizes());
-  TORCH_CHECK(grid_lo.numel() == 3 && inv_cell.numel() == 3,
-              "occupied_intervals: grid_lo and inv_cell must have 3 entries");
-  const auto dtype = origins.scalar_type();
-  for (const auto* t : {&directions, &t_near, &path_length, &minorant, &grid_lo, &inv_cell}) {
-    TORCH_CHECK(t->scalar_type() == dtype, "occupied_intervals: all float inputs must have dtype ",
-                dtype, ", got ", t->scalar_type());
-  }
-  TORCH_CHECK(step > 0, "occupied_intervals: step must be > 0, got ", step);
-  TORCH_CHECK(lookup_every >= 1, "occupied_intervals: lookup_every must be >= 1, got ", lookup_every);
-  const auto o = origins.contiguous(), d = directions.contiguous(), tn = t_near.contiguous(),
-             len = path_length.contiguous(), occ = occupancy.contiguous(), mn = minorant.contiguous(),
-             glo = grid_lo.contiguous(), ic = inv_cell.contiguous();
-  auto counts = at::zeros({n_rays + 1}, o.options().dtype(at::kLong));
+  const WalkTensors in = check_walk_inputs("occupied_intervals", origins, directions, t_near, path_length, occupancy,
+                                          minorant, grid_lo, inv_cell, step, lookup_every, group_occupancy);
+  const int64_t n_rays = in.rays;
+  auto counts = at::zeros({n_rays + 1}, in.origins.options().dtype(at::kLong));
   at::Tensor ray_index, interval_index;
-  AT_DISPATCH_FLOATING_TYPES(dtype, "occupied_intervals", [&] {
-    IntervalWalk<scalar_t> walk{o.const_data_ptr<scalar_t>(), d.const_data_ptr<scalar_t>(),
-                                tn.const_data_ptr<scalar_t>(), len.const_data_ptr<scalar_t>(),
-                                occ.const_data_ptr<bool>(), mn.const_data_ptr<scalar_t>()};
-    for (int a = 0; a < 3; ++a) {
-      walk.lo[a] = glo.const_data_ptr<scalar_t>()[a];
-      walk.inv_cell[a] = ic.const_data_ptr<scalar_t>()[a];
-    }
-    walk.dims[0] = occ.size(2);
-    walk.dims[1] = occ.size(1);
-    walk.dims[2] = occ.size(0);
-    walk.step = static_cast<scalar_t>(step);
-    walk.margin = static_cast<scalar_t>(margin);
-    walk.stop_optical_depth = stop_optical_depth;
-    const bool* occ_ptr = occ.const_data_ptr<bool>();
-    const scalar_t* mn_ptr = mn.const_data_ptr<scalar_t>();
-    walk.dense = std::all_of(occ_ptr, occ_ptr + occ.numel(), [](bool o) { return o; });
-    TORCH_CHECK(want_interval_index || walk.dense,
-                "occupied_intervals: interval_index=False needs an occupancy that is true everywhere (the kept "
-                "intervals are then each ray's first ones, which the offsets tell)");
-    walk.trivial = walk.dense && std::isinf(stop_optical_depth);
-    walk.max_minorant = mn.numel() ? static_cast<double>(*std::max_element(mn_ptr, mn_ptr + mn.numel())) : 0.0;
-    // lookup_every = G > 1 (every cell occupied): the bound is taken per group of G
-    // intervals, by the walk at step G * step (the minorant must be pooled for it);
-    // a ray keeps its intervals up to the end of the group where the bound passes the stop.
-    // With group_occupancy (occupancy pooled once more, over the windows of G intervals),
-    // lookup_every = G > 1 skips empty groups of G intervals at once: the same intervals.
-    const bool grouped = group_occupancy.has_value() && group_occupancy->defined();
-    const int64_t bound_every = grouped ? 1 : lookup_every;  // with groups G is theirs, not the bound's
-    TORCH_CHECK(lookup_every == 1 || walk.dense || grouped,
-                "occupied_intervals: lookup_every > 1 needs an occupancy that is true everywhere, or a "
-                "group_occupancy");
-    at::Tensor group_occ;
-    if (grouped && !walk.dense && lookup_every > 1) {
-      TORCH_CHECK(group_occupancy->sizes() == occ.sizes() && group_occupancy->scalar_type() == at::kBool,
-                  "occupied_intervals: group_occupancy must be a bool tensor of shape ", occ.sizes(), ", got ",
-                  group_occupancy->scalar_type(), " ", group_occupancy->sizes());
-      group_occ = group_occupancy->contiguous();
-      walk.group_occupancy = group_occ.const_data_ptr<bool>();
-      walk.group_every = lookup_every;
-    }
-    IntervalWalk<scalar_t> groups = walk;
-    groups.step = static_cast<scalar_t>(step * static_cast<double>(bound_every));
+  AT_DISPATCH_FLOATING_TYPES(in.origins.scalar_type(), "occupied_intervals", [&] {
+    const KeptIntervals<scalar_t> kept("occupied_intervals", in, step, margin, stop_optical_depth, lookup_every,
+                                       !want_interval_index);
+    const IntervalWalk<scalar_t>& walk = kept.walk;
     // One walk per ray. Kept intervals come in runs of consecutive indices, so each
     // block of rays keeps its runs [first, last) in a small local buffer (dense walks
     // keep one prefix run per ray, known from the count); after a scan of the
@@ -228,16 +65,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> occupied_intervals_cpu(
     parallel_for_dealt_blocks(n_blocks, [&](int64_t b) {
       const int64_t r_end = std::min(n_rays, (b + 1) * block);
       if (walk.dense) {
-        for (int64_t r = b * block; r < r_end; ++r) {
-          if (walk.trivial) {
-            count_ptr[r + 1] = walk.n_intervals(r);
-          } else if (bound_every > 1) {  // dense: the bound per group of G intervals
-            count_ptr[r + 1] =
-                std::min(walk.n_intervals(r), groups.walk(r, [](int64_t, int64_t) {}) * bound_every);
-          } else {
-            count_ptr[r + 1] = walk.walk(r, [](int64_t, int64_t) {});
-          }
-        }
+        for (int64_t r = b * block; r < r_end; ++r) count_ptr[r + 1] = kept.prefix_count(r);
         return;
       }
       auto& buffer = runs[b];

@@ -25,130 +25,10 @@
 #include <type_traits>
 #include <vector>
 
-#include "clones.h"
+#include "trilinear.h"
 
 namespace torchvol {
 namespace {
-
-// Element strides of a (D, H, W, C) volume: its own where it is a dense, non-overlapping
-// permutation (a channels-first grid seen channels-last: no copy), else those of a
-// contiguous copy. The gradient volume has the same layout (zeros_like preserves it).
-struct Strides {
-  int64_t d, h, w, c;
-};
-
-at::Tensor usable_layout(const at::Tensor& volume) {
-  return volume.is_non_overlapping_and_dense() ? volume : volume.contiguous();
-}
-
-Strides strides_of(const at::Tensor& v) { return {v.stride(0), v.stride(1), v.stride(2), v.stride(3)}; }
-
-constexpr int kBlock = 64;
-
-// The corners of a block of up to kBlock points. Per axis the continuous index
-// i = (p - origin) * scale is clamped to [0, n - 1] (NaN to 0); the lower corner is
-// floor(i), the upper one the next (the same at n - 1), with weight t = i - floor(i).
-// d(index)/d(point) is the scale inside (0, n - 1) and 0 where clamped. Corner
-// k = 4a + 2b + c (z, y, x bits) sits at base + a dz + b dy + c dx.
-template <typename scalar_t, typename index_t>
-struct CornerBlock {
-  index_t base[kBlock], dx[kBlock], dy[kBlock], dz[kBlock], z0[kBlock];
-  scalar_t tx[kBlock], ty[kBlock], tz[kBlock];
-  scalar_t gx[kBlock], gy[kBlock], gz[kBlock];  // d index / d point (with_slopes only)
-
-  // (Also compiled for AVX2, clones.h: 8 lanes where the CPU has them.)
-  TORCHVOL_AVX2_CLONES void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale,
-                                 int64_t D, int64_t H, int64_t W, const Strides& st, bool with_slopes) {
-    const scalar_t topx = static_cast<scalar_t>(W - 1), topy = static_cast<scalar_t>(H - 1),
-                   topz = static_cast<scalar_t>(D - 1);
-    const index_t sw = static_cast<index_t>(st.w), sh = static_cast<index_t>(st.h), sd = static_cast<index_t>(st.d);
-    const index_t lastx = static_cast<index_t>(W - 1), lasty = static_cast<index_t>(H - 1),
-                  lastz = static_cast<index_t>(D - 1);
-    for (int j = 0; j < n; ++j) {  // branch-free: vectorised
-      const scalar_t rx = (points[3 * j] - origin[0]) * scale[0], ry = (points[3 * j + 1] - origin[1]) * scale[1],
-                     rz = (points[3 * j + 2] - origin[2]) * scale[2];
-      scalar_t fx = rx > 0 ? rx : 0, fy = ry > 0 ? ry : 0, fz = rz > 0 ? rz : 0;  // also NaN
-      fx = fx < topx ? fx : topx;
-      fy = fy < topy ? fy : topy;
-      fz = fz < topz ? fz : topz;
-      const index_t x0 = static_cast<index_t>(fx), y0 = static_cast<index_t>(fy), z = static_cast<index_t>(fz);
-      tx[j] = fx - static_cast<scalar_t>(x0);
-      ty[j] = fy - static_cast<scalar_t>(y0);
-      tz[j] = fz - static_cast<scalar_t>(z);
-      z0[j] = z;
-      base[j] = z * sd + y0 * sh + x0 * sw;
-      dx[j] = x0 < lastx ? sw : 0;
-      dy[j] = y0 < lasty ? sh : 0;
-      dz[j] = z < lastz ? sd : 0;
-    }
-    if (with_slopes) {
-      for (int j = 0; j < n; ++j) {
-        const scalar_t rx = (points[3 * j] - origin[0]) * scale[0], ry = (points[3 * j + 1] - origin[1]) * scale[1],
-                       rz = (points[3 * j + 2] - origin[2]) * scale[2];
-        gx[j] = (rx > 0 && rx < topx) ? scale[0] : 0;
-        gy[j] = (ry > 0 && ry < topy) ? scale[1] : 0;
-        gz[j] = (rz > 0 && rz < topz) ? scale[2] : 0;
-      }
-    }
-  }
-
-  // The 8 weights of point j (the product order fixes the rounding: forward and
-  // backward use the same).
-  void weights(int j, scalar_t w[8]) const {
-    const scalar_t wz0 = 1 - tz[j], wy0 = 1 - ty[j], wx0 = 1 - tx[j];
-    const scalar_t w00 = wz0 * wy0, w01 = wz0 * ty[j], w10 = tz[j] * wy0, w11 = tz[j] * ty[j];
-    w[0] = w00 * wx0;
-    w[1] = w00 * tx[j];
-    w[2] = w01 * wx0;
-    w[3] = w01 * tx[j];
-    w[4] = w10 * wx0;
-    w[5] = w10 * tx[j];
-    w[6] = w11 * wx0;
-    w[7] = w11 * tx[j];
-  }
-
-  void offsets(int j, int64_t off[8]) const {
-    const int64_t x = dx[j], y = dy[j], z = dz[j];
-    off[0] = 0;
-    off[1] = x;
-    off[2] = y;
-    off[3] = y + x;
-    off[4] = z;
-    off[5] = z + x;
-    off[6] = z + y;
-    off[7] = z + y + x;
-  }
-};
-
-// Four values as one vector (GCC/Clang vector extension: SSE on x86-64, NEON on arm64);
-// lane by lane the same arithmetic as the scalar loops. Other compilers take those.
-#if defined(__GNUC__) || defined(__clang__)
-constexpr bool kHaveLanes4 = true;
-template <typename scalar_t>
-struct Lanes4 {
-  typedef scalar_t vec __attribute__((vector_size(4 * sizeof(scalar_t))));
-  vec v;
-  static Lanes4 zero() { return {vec{0, 0, 0, 0}}; }
-  static Lanes4 load(const scalar_t* p) {
-    Lanes4 r;
-    std::memcpy(&r.v, p, sizeof(vec));
-    return r;
-  }
-  void store(scalar_t* p) const { std::memcpy(p, &v, sizeof(vec)); }
-  Lanes4 operator*(scalar_t s) const { return {v * s}; }
-  Lanes4 operator+(const Lanes4& o) const { return {v + o.v}; }
-};
-#else
-constexpr bool kHaveLanes4 = false;
-template <typename scalar_t>
-struct Lanes4 {  // never used (kHaveLanes4 is false): keeps the code compiling
-  static Lanes4 zero() { return {}; }
-  static Lanes4 load(const scalar_t*) { return {}; }
-  void store(scalar_t*) const {}
-  Lanes4 operator*(scalar_t) const { return {}; }
-  Lanes4 operator+(const Lanes4&) const { return {}; }
-};
-#endif
 
 void check_inputs(const at::Tensor& volume, const at::Tensor& points, const at::Tensor& origin,
                   const at::Tensor& scale) {
@@ -161,26 +41,6 @@ void check_inputs(const at::Tensor& volume, const at::Tensor& points, const at::
   for (const auto* t : {&points, &origin, &scale}) {
     TORCH_CHECK(t->scalar_type() == volume.scalar_type(), "trilinear: all inputs must have dtype ",
                 volume.scalar_type(), ", got ", t->scalar_type());
-  }
-}
-
-// Calls f(index type, channel count) with int32 indices where every element index of
-// the volume fits, and C as a compile-time constant for 1, 3 and 4 channels (0: C at
-// run time), so that the per-channel loops unroll.
-template <typename F>
-void dispatch_layout(const at::Tensor& v, int64_t C, const F& f) {
-  const auto with_index = [&](auto index) {
-    switch (C) {
-      case 1: f(index, std::integral_constant<int, 1>{}); break;
-      case 3: f(index, std::integral_constant<int, 3>{}); break;
-      case 4: f(index, std::integral_constant<int, 4>{}); break;
-      default: f(index, std::integral_constant<int, 0>{});
-    }
-  };
-  if (v.numel() <= std::numeric_limits<int32_t>::max()) {
-    with_index(int32_t{});
-  } else {
-    with_index(int64_t{});
   }
 }
 
@@ -207,26 +67,7 @@ at::Tensor trilinear_cpu(const at::Tensor& volume, const at::Tensor& points, con
         for (int64_t i0 = begin; i0 < end; i0 += kBlock) {
           const int n = static_cast<int>(std::min<int64_t>(kBlock, end - i0));
           b.fill(pp + 3 * i0, n, op, sp, D, H, W, st, false);
-          for (int j = 0; j < n; ++j) {
-            scalar_t w[8];
-            int64_t off[8];
-            b.weights(j, w);
-            b.offsets(j, off);
-            const scalar_t* q = vp + b.base[j];
-            scalar_t* out_j = outp + (i0 + j) * nc;
-            if (lanes) {  // one 4-lane multiply-add per corner
-              Lanes4<scalar_t> acc = Lanes4<scalar_t>::zero();
-              for (int k = 0; k < 8; ++k) acc = acc + Lanes4<scalar_t>::load(q + off[k]) * w[k];
-              acc.store(out_j);
-              continue;
-            }
-            for (int64_t c = 0; c < nc; ++c) {
-              const scalar_t* qc = q + c * st.c;
-              scalar_t acc = 0;
-              for (int k = 0; k < 8; ++k) acc += w[k] * qc[off[k]];
-              out_j[c] = acc;
-            }
-          }
+          for (int j = 0; j < n; ++j) b.blend(j, vp, st, nc, lanes, outp + (i0 + j) * nc);
         }
       });
     });
