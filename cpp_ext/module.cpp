@@ -87,6 +87,20 @@ TORCH_LIBRARY(torchvol, m) {
       "composite_rays_backward(Tensor grad_emitted, Tensor grad_optical_depth, Tensor grad_depth, Tensor density, "
       "Tensor length, Tensor midpoint, Tensor offsets, Tensor? emission, bool color, bool length_grad=True, "
       "bool midpoint_grad=True) -> (Tensor, Tensor, Tensor, Tensor)");
+  // A march with nothing to differentiate, fused per ray (march.cpp): the intervals
+  // occupied_intervals keeps for the same arguments (origins .. group_occupancy), the rule's
+  // nodes (fractions, as interval_nodes takes them) looked up in a channels-last volume
+  // (D, H, W, 1 + C) as trilinear does (volume_origin, volume_scale), weighted into each
+  // interval's constants (weights) and composited as composite_rays does (color: the
+  // emission is a colour) -> (emitted (R, C), optical_depth (R,), depth (R,)); C = 0 without
+  // emission; optical_depth_only: the optical depth alone (emitted (R, 0), depth (0,)).
+  // Not differentiable.
+  m.def(
+      "march_rays(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, Tensor occupancy, "
+      "Tensor minorant, Tensor grid_lo, Tensor inv_cell, float step, float margin, float stop_optical_depth, "
+      "int lookup_every, Tensor? group_occupancy, Tensor volume, Tensor volume_origin, Tensor volume_scale, "
+      "float[] fractions, float[] weights, bool emission, bool color, bool optical_depth_only) "
+      "-> (Tensor, Tensor, Tensor)");
   // Whether the integral of a piecewise-constant (D, H, W) field (corner grid_lo, cell size
   // cell) along each ray over [t_near, t_near + path_length] reaches threshold -> bool (R,);
   // each walk ends as soon as its answer is known.

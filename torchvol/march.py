@@ -15,15 +15,16 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from .functional import clip_rays, interval_points
+from .grid import _index_map
 from .medium import field_sampler, view_dependent, voxel_fields
-from .ops import ray_end_points, ray_order_keys, segment_ids, segmented_sum
+from .ops import march_rays, ray_end_points, ray_order_keys, segment_ids, segmented_sum
 from .ops._dispatch import use_cpp
-from .placement import DEFAULT_POLICY, PlacementPolicy, place_intervals
+from .placement import DEFAULT_POLICY, PlacementPolicy, choose_walk, place_intervals
 from .quadrature import QuadratureRule, as_rule, composite_rays, interval_nodes
 from .skipped import SkippedIntervals
 from .tracking import MajorantGrid
 
-__all__ = ["integrate_rays", "DEFAULT_MAX_SAMPLES", "chunk_bounds", "coherent_order"]
+__all__ = ["integrate_rays", "DEFAULT_MAX_SAMPLES", "chunk_bounds", "coherent_order", "fused_march_applies"]
 
 #: Default cap on field lookups per chunk (about a million): with 4 channels in
 #: float32, each chunk's intermediates take about a hundred MB with autograd. A
@@ -69,13 +70,34 @@ def integrate_rays(
         miss the box get zeros without any sample.
     """
     t_near, path_length = clip_rays(origins, directions, grid.bounds, t_max, clipped)
+    voxels = voxel_fields(grid)
+    rule = as_rule(quadrature)
+    # Nothing to differentiate: one C++ pass per ray (torchvol.ops.march_rays), the same values
+    # without the packed samples (see fused_march_applies).
+    fused = policy.fuse_without_grad and scatter is None and fused_march_applies(
+        grid, voxels, rule, (origins, directions, t_near, path_length, grid.bounds))
     # Rays in no particular order (random training batches) are marched in a coherent one,
     # where the grid is too large for the cache to hold it anyway.
-    voxels = voxel_fields(grid)
     big = _lookup_bytes(grid, voxels) >= policy.sort_rays_min_grid_bytes
     order = coherent_order(origins, directions, t_near, path_length, grid.bounds, policy) if big else None
     if order is not None:
         origins, directions, t_near, path_length = (x[order] for x in (origins, directions, t_near, path_length))
+    back = _in_callers_order(order)
+    if fused:
+        walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
+                           majorant, policy)
+        density, emission_grid = voxels
+        if emission and emission_grid is not None and not optical_depth_only:  # stacked as DenseGrid.sampler does
+            volume = torch.cat([density[..., None], emission_grid.permute(1, 2, 3, 0)], dim=-1)  # (D, H, W, 1 + C)
+        else:
+            volume = density[..., None]
+        emitted, optical_depth, depth = march_rays(
+            origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell, step,
+            walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, volume,
+            *_index_map(grid.bounds, density.shape), rule, grid.emission_mode, optical_depth_only,
+        )
+        return (None if emitted is None else back([emitted])), back([optical_depth]), \
+            (None if depth is None else back([depth]))
     placed = place_intervals(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
                              majorant, ray_index=False, policy=policy)
     # The ray of each interval, per chunk, where something needs it: the torch twins gather
@@ -83,7 +105,6 @@ def integrate_rays(
     # view-dependent medium (the direction of each point).
     directional = view_dependent(grid)
     need_ray_ids = scatter is not None or directional or not use_cpp(origins, dtypes=None)
-    rule = as_rule(quadrature)
     nodes_per_interval = rule.size
     offsets_host = placed.offsets.cpu()
     sample = field_sampler(grid, emission, expected_points=int(offsets_host[-1]) * nodes_per_interval)
@@ -152,14 +173,46 @@ def integrate_rays(
         recompute = (policy.recompute_chunks_in_backward and 0 < i < len(chunks) - 1 and torch.is_grad_enabled()
                      and parts[0][1].requires_grad)
         parts.append(checkpoint(march, r0, r1, use_reentrant=False) if recompute else march(r0, r1))
-    if order is not None:
-        inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
-        back = lambda values: torch.cat(values)[inverse]  # noqa: E731
-    else:
-        back = torch.cat
     emitted, optical_depth, depth = zip(*parts)
     return (None if emitted[0] is None else back(emitted)), back(optical_depth), \
         (None if depth[0] is None else back(depth))
+
+
+def fused_march_applies(grid, voxels, rule: QuadratureRule, tensors: Tuple[Tensor, ...]) -> bool:
+    """Whether a march (without in-scattering) of medium ``grid`` may run fused
+    (:func:`torchvol.ops.march_rays`, which gives the unfused march's values): nothing needs a
+    gradient (grad mode off, or none of ``tensors`` (rays, their clip, bounds) nor the fields
+    requires one), the medium is a voxel grid (``voxel_fields``) whose lookups do not depend on
+    the direction and are its own (no ``sampler`` from a subclass of the class that defines
+    ``voxel_fields``: such prepared lookups, counting or changing them, are what a march uses),
+    the rule has at most 4 nodes (torch sums up to 4 in node order, as the op does: the same
+    means), and everything is on the CPU in one float dtype with the extension."""
+    if voxels is None or view_dependent(grid) or rule.size > 4:
+        return False
+    if callable(getattr(grid, "sampler", None)) and _defined_in(grid, "sampler") is not _defined_in(grid, "voxel_fields"):
+        return False
+    tensors = tensors + (voxels[0],) + (() if voxels[1] is None else (voxels[1],))
+    grad = torch.is_grad_enabled()
+    for tensor in tensors:
+        if (grad and tensor.requires_grad) or tensor.dtype != tensors[0].dtype:
+            return False
+    return use_cpp(*tensors)
+
+
+def _defined_in(medium, name: str):
+    """The class of ``medium`` whose own attributes hold ``name`` (None: an instance attribute, or none)."""
+    if name in getattr(medium, "__dict__", {}):
+        return None
+    return next((cls for cls in type(medium).__mro__ if name in vars(cls)), None)
+
+
+def _in_callers_order(order: Optional[Tensor]) -> Callable[[List[Tensor]], Tensor]:
+    """``back(parts)``: per-ray results of the marched rays (parts of them, in order) concatenated
+    and put back in the caller's order (``order``: the marched order, or None: the same)."""
+    if order is None:
+        return torch.cat
+    inverse = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
+    return lambda values: torch.cat(values)[inverse]
 
 
 def chunk_bounds(offsets_host: Tensor, budget: int) -> List[Tuple[int, int]]:

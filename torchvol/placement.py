@@ -20,7 +20,7 @@ from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
 from .ops._dispatch import use_cpp
 from .tracking import MajorantGrid
 
-__all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "place_intervals"]
+__all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "IntervalWalk", "place_intervals", "choose_walk"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +72,12 @@ class PlacementPolicy:
             sample intermediates: backward memory then stays that of one chunk plus per-ray
             state, like the forward's, for ~16 % more fwd+bwd time at 256² rays
             (benchmarks/bench_memory.py measures both).
+        fuse_without_grad: whether a march that builds no autograd graph (and whose medium is
+            a voxel grid, without lights) runs as one C++ pass per ray
+            (:func:`torchvol.ops.march_rays`: the same values, without packed samples; see
+            :func:`torchvol.march.integrate_rays` for when it applies); False marches in
+            chunks of packed samples, looked up through the medium's ``sampler``
+            (benchmarks/bench_quadrature.py's ``fused`` part times both).
     """
 
     skip_min_empty_fraction: float = 0.1
@@ -82,10 +88,31 @@ class PlacementPolicy:
     sort_rays_mean_gap: float = 1.0 / 16
     sort_rays_min_grid_bytes: int = 1 << 20
     recompute_chunks_in_backward: bool = True
+    fuse_without_grad: bool = True
 
 
 #: The policy a march uses unless told otherwise.
 DEFAULT_POLICY = PlacementPolicy()
+
+
+class IntervalWalk(NamedTuple):
+    """Which walk a march takes: the arguments of :func:`~torchvol.ops.occupied_intervals` after
+    the rays and the step (see there), as :func:`choose_walk` picks them.
+
+    Attributes:
+        prefixes: whether every ray keeps its first intervals (``occupancy`` is true everywhere:
+            a full march, or one stopped early), so that no ``interval_index`` is needed.
+    """
+
+    occupancy: Tensor
+    minorant: Tensor
+    grid_lo: Tensor
+    inv_cell: Tensor
+    margin: float
+    stop_optical_depth: float
+    lookup_every: int = 1
+    group_occupancy: Optional[Tensor] = None
+    prefixes: bool = False
 
 
 class PackedIntervals(NamedTuple):
@@ -166,22 +193,32 @@ def place_intervals(
         >>> packed.offsets, packed.interval_index, packed.ray_index
         (tensor([0, 4]), None, tensor([0, 0, 0, 0]))
     """
+    walk = choose_walk(medium, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
+                       majorant, policy)
+    ray_ids, interval_index, offsets = occupied_intervals(
+        origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell, step,
+        walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, ray_index=ray_index,
+        interval_index=not walk.prefixes,
+    )
+    # (t_near and path_length as given, gradients included: interval lengths and nodes move with them)
+    return PackedIntervals(offsets, None if walk.prefixes else interval_index, t_near, path_length, step,
+                           ray_ids if ray_index else None)
+
+
+def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, step: float,
+                skip_empty: bool = True, stop_transmittance: float = 0.0, majorant: Optional[MajorantGrid] = None,
+                policy: PlacementPolicy = DEFAULT_POLICY) -> IntervalWalk:
+    """The walk :func:`place_intervals` takes for these rays (see there for the choice), as the
+    arguments of :func:`~torchvol.ops.occupied_intervals` (which the fused march,
+    :func:`~torchvol.ops.march_rays`, takes too)."""
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = medium.bounds.detach()
-    given = (t_near, path_length)  # (kept as they are, gradients included: interval lengths and nodes move with them)
     origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
 
-    def packed(placed, prefixes: bool = False) -> PackedIntervals:
-        # (prefixes: every ray keeps its first intervals, interval_index not written)
-        return PackedIntervals(placed[2], None if prefixes else placed[1], *given, step,
-                               placed[0] if ray_index else None)
-
-    def full_march(length: Tensor) -> PackedIntervals:
+    def full_march() -> IntervalWalk:
         occupancy = torch.ones(1, 1, 1, dtype=torch.bool, device=bounds.device)
-        return packed(occupied_intervals(
-            origins, directions, t_near, length, occupancy, bounds.new_zeros(1, 1, 1), bounds[0],
-            1.0 / (bounds[1] - bounds[0]), step, 0.0, math.inf, ray_index=ray_index, interval_index=False,
-        ), prefixes=True)
+        return IntervalWalk(occupancy, bounds.new_zeros(1, 1, 1), bounds[0], 1.0 / (bounds[1] - bounds[0]), 0.0,
+                            math.inf, prefixes=True)
 
     def stop_reachable(bound: Tensor, cell: Tensor) -> bool:
         """Whether some ray's optical depth may reach the stop, with ``bound`` a majorant per cell."""
@@ -195,9 +232,9 @@ def place_intervals(
         return bool(reaches.any())
 
     if majorant is None and not has_bounds_grid(medium):
-        return full_march(path_length)
+        return full_march()
     if not skip_empty and stop_optical_depth == math.inf:
-        return full_march(path_length)
+        return full_march()
     checked = False  # whether stop_reachable has answered True
     coarse = None  # (majorant per block, block size): the grid stop_reachable walks
     if majorant is None:
@@ -205,10 +242,10 @@ def place_intervals(
         if voxels is not None:  # cheap bounds first: a pass over the density
             density = voxels[0].detach()
             if float(path_length.sum()) < step * policy.small_march_samples_per_cell * density.numel():
-                return full_march(path_length)  # too few samples for any grid to pay
+                return full_march()  # too few samples for any grid to pay
             if stop_optical_depth == math.inf:  # skipping alone (skip_empty: see above)
                 if float(density.min()) > 0:
-                    return full_march(path_length)  # density > 0 everywhere: nothing to skip
+                    return full_march()  # density > 0 everywhere: nothing to skip
             else:
                 # Before building a majorant grid, bounds on a much coarser one: if nothing can
                 # be skipped (density > 0 everywhere, or skipping off) and no ray can stop, the
@@ -220,7 +257,7 @@ def place_intervals(
                 coarse = (bound, cell)
                 if not skip_empty or float(floor.min()) > 0:
                     if not stop_reachable(*coarse):
-                        return full_march(path_length)
+                        return full_march()
                     checked = True
         majorant = MajorantGrid(medium)
     else:
@@ -237,22 +274,17 @@ def place_intervals(
             occupancy = None  # too little to skip: the walk would cost more than it saves
     if occupancy is None:  # nothing (worth) skipping
         if stop_optical_depth == math.inf:
-            return full_march(path_length)
+            return full_march()
         if not checked and not stop_reachable(*(coarse or majorant.coarse_majorant(policy.stop_check_cells))):
-            return full_march(path_length)
+            return full_march()
         per_block = max(1, int(policy.stop_search_block_cells * float(majorant.cell.min()) // step))
         block = per_block * step
         everywhere = torch.ones_like(majorant.occupancy)
-        return packed(occupied_intervals(
-            origins, directions, t_near, path_length, everywhere, majorant.pooled("minorant", block, margin), grid_lo,
-            inv_cell, step, margin, stop_optical_depth, lookup_every=per_block, ray_index=ray_index,
-            interval_index=False,
-        ), prefixes=True)
+        return IntervalWalk(everywhere, majorant.pooled("minorant", block, margin), grid_lo, inv_cell, margin,
+                            stop_optical_depth, lookup_every=per_block, prefixes=True)
     # Without a stop the minorant is not read: the unpooled one has the right shape.
     minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
     per_group = max(1, int(policy.skip_group_cells * float(majorant.cell.min()) // step))
     groups = majorant.pooled_groups(step, margin, per_group) if per_group > 1 else None
-    return packed(occupied_intervals(
-        origins, directions, t_near, path_length, occupancy, minorant, grid_lo, inv_cell, step, margin,
-        stop_optical_depth, lookup_every=per_group, group_occupancy=groups, ray_index=ray_index,
-    ))
+    return IntervalWalk(occupancy, minorant, grid_lo, inv_cell, margin, stop_optical_depth, lookup_every=per_group,
+                        group_occupancy=groups)

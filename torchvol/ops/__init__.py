@@ -21,6 +21,9 @@ formula (``register_autograd``) side by side:
 - :mod:`~torchvol.ops.collisions`: ``sample_collisions`` (tentative collisions for delta /
   ratio / residual ratio tracking).
 - :mod:`~torchvol.ops.reach`: ``optical_depth_reaches`` (render's early-termination check).
+- :mod:`~torchvol.ops.march`: ``march_rays`` (a march without gradient, fused per ray: walk,
+  lookup and compositing in one pass; its twin is the unfused march of
+  :func:`torchvol.march.integrate_rays`, which calls it where nothing needs a gradient).
 - :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
   its op and its twin.
 
@@ -45,6 +48,7 @@ from .footprint import (
     window_reduce_torch,
 )
 from .intervals import occupied_intervals, occupied_intervals_torch
+from .march import march_rays
 from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
 from .reach import optical_depth_reaches, optical_depth_reaches_torch
@@ -95,4 +99,5 @@ __all__ = [
     "sample_collisions_torch",
     "optical_depth_reaches",
     "optical_depth_reaches_torch",
+    "march_rays",
 ]

@@ -1,0 +1,188 @@
+// A march with nothing to differentiate, fused: per ray, the intervals occupied_intervals
+// keeps (its walk, intervals.h), their quadrature nodes as interval_nodes places them, the
+// trilinear lookup of the fields at the nodes (trilinear.h), the rule's means and the
+// compositing of composite_rays (composite.h), one ray at a time with nothing but that
+// ray's intervals in memory: no packed intervals, nodes, points or field values.
+//
+// Each step is the unfused march's arithmetic in the same order (torchvol/march.py, the
+// twin: tests/ops/test_march.py compares them bit for bit):
+//   base = origin + t_near direction, start_k = k step, length_k = clamp(L - start_k, 0, step),
+//   node_kj = start_k + f_j length_k, point = base + node direction, midpoint_k = (t_near +
+//   start_k) + length_k / 2; the rule's mean of the node values: the value (one node), their
+//   sum / K (equal weights, as torch's mean) or the sum of value * weight, summed in node
+//   order as torch's reductions of up to 4 nodes do; then composite_rays per ray (sums in
+//   double, rounded once), or for the optical depth alone the sum of density * length
+//   in double (segmented_sum).
+// Rays are walked in blocks dealt to the threads in turn (segments.h): a ray's cost shows
+// only as it is walked.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <optional>
+#include <tuple>
+#include <vector>
+
+#include "composite.h"
+#include "intervals.h"
+#include "segments.h"
+#include "trilinear.h"
+
+namespace torchvol {
+namespace {
+
+// A rule's constant over an interval from its K node values v[0], v[stride], ... (the
+// per-interval constant of torchvol.rules.QuadratureRule.means).
+template <typename scalar_t>
+inline scalar_t rule_mean(const scalar_t* v, int64_t stride, int64_t K, const scalar_t* weights, bool uniform) {
+  if (K == 1) return v[0];
+  scalar_t sum = 0;
+  if (uniform) {
+    for (int64_t j = 0; j < K; ++j) sum += v[j * stride];
+    return sum / static_cast<scalar_t>(K);
+  }
+  for (int64_t j = 0; j < K; ++j) sum += v[j * stride] * weights[j];
+  return sum;
+}
+
+// One ray's kept intervals and their constants, reused from ray to ray.
+template <typename scalar_t>
+struct RayScratch {
+  std::vector<int64_t> kept;  // k of each kept interval (walks that skip)
+  std::vector<scalar_t> density, length, midpoint, emission;  // per kept interval (emission: C each)
+  RayTerms<scalar_t> terms;
+};
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
+    const at::Tensor& origins, const at::Tensor& directions, const at::Tensor& t_near,
+    const at::Tensor& path_length, const at::Tensor& occupancy, const at::Tensor& minorant,
+    const at::Tensor& grid_lo, const at::Tensor& inv_cell, double step, double margin, double stop_optical_depth,
+    int64_t lookup_every, const std::optional<at::Tensor>& group_occupancy, const at::Tensor& volume,
+    const at::Tensor& volume_origin, const at::Tensor& volume_scale, c10::ArrayRef<double> fractions,
+    c10::ArrayRef<double> weights, bool emission, bool color, bool optical_depth_only) {
+  const WalkTensors in = check_walk_inputs("march_rays", origins, directions, t_near, path_length, occupancy, minorant,
+                                          grid_lo, inv_cell, step, lookup_every, group_occupancy);
+  TORCH_CHECK(volume.dim() == 4 && volume.size(0) > 0 && volume.size(1) > 0 && volume.size(2) > 0 &&
+                  volume.size(3) >= 1,
+              "march_rays: volume must have shape (D, H, W, 1 + C), not empty, got ", volume.sizes());
+  TORCH_CHECK(volume_origin.numel() == 3 && volume_scale.numel() == 3,
+              "march_rays: volume_origin and volume_scale must have 3 entries");
+  const auto dtype = in.origins.scalar_type();
+  for (const auto* t : {&volume, &volume_origin, &volume_scale}) {
+    TORCH_CHECK(t->scalar_type() == dtype, "march_rays: the volume, its origin and scale must have dtype ", dtype,
+                ", got ", t->scalar_type());
+  }
+  const int64_t K = static_cast<int64_t>(fractions.size());
+  TORCH_CHECK(K >= 1 && K <= kBlock && static_cast<int64_t>(weights.size()) == K,
+              "march_rays: a rule needs 1 to ", kBlock, " nodes and a weight for each, got ", K, " nodes and ",
+              weights.size(), " weights");
+  for (const double f : fractions) {
+    TORCH_CHECK(f >= 0.0 && f <= 1.0, "march_rays: node fractions must lie in [0, 1], got ", f);
+  }
+  const auto v = usable_layout(volume), vo = volume_origin.contiguous(), vs = volume_scale.contiguous();
+  const int64_t D = v.size(0), H = v.size(1), W = v.size(2);
+  const int64_t C = emission && !optical_depth_only ? v.size(3) - 1 : 0;  // emission channels composited
+  const int64_t n_values = 1 + C;                                        // channels looked up
+  const Strides st = strides_of(v);
+  const int64_t R = in.rays;
+  auto emitted = at::empty({R, C}, in.origins.options());
+  auto optical_depth = at::empty({R}, in.origins.options());
+  auto depth = at::empty({optical_depth_only ? 0 : R}, in.origins.options());
+  AT_DISPATCH_FLOATING_TYPES(dtype, "march_rays", [&] {
+    const KeptIntervals<scalar_t> walks("march_rays", in, step, margin, stop_optical_depth, lookup_every, false);
+    const scalar_t* o = in.origins.const_data_ptr<scalar_t>();
+    const scalar_t* dir = in.directions.const_data_ptr<scalar_t>();
+    const scalar_t* tn = in.t_near.const_data_ptr<scalar_t>();
+    const scalar_t* len = in.path_length.const_data_ptr<scalar_t>();
+    const scalar_t* vp = v.const_data_ptr<scalar_t>();
+    const scalar_t* op = vo.const_data_ptr<scalar_t>();
+    const scalar_t* sp = vs.const_data_ptr<scalar_t>();
+    scalar_t* out_e = emitted.mutable_data_ptr<scalar_t>();
+    scalar_t* out_tau = optical_depth.mutable_data_ptr<scalar_t>();
+    scalar_t* out_depth = optical_depth_only ? nullptr : depth.mutable_data_ptr<scalar_t>();
+    const scalar_t h = static_cast<scalar_t>(step), half = static_cast<scalar_t>(0.5);
+    const std::vector<scalar_t> f(fractions.begin(), fractions.end()), w(weights.begin(), weights.end());
+    const bool uniform = std::all_of(weights.begin(), weights.end(), [&](double x) { return x == weights[0]; });
+    const int64_t per_block = kBlock / K;  // intervals whose nodes fill one block of lookups
+    dispatch_layout(v, n_values, [&](auto index, auto channels) {
+      using index_t = decltype(index);
+      constexpr int NC = decltype(channels)::value;
+      const int64_t nc = NC > 0 ? NC : n_values;
+      const bool lanes = NC == 4 && kHaveLanes4 && st.c == 1;
+      constexpr int64_t rays_per_block = 64;
+      parallel_for_dealt_blocks((R + rays_per_block - 1) / rays_per_block, [&](int64_t block) {
+        RayScratch<scalar_t> ray;
+        CornerBlock<scalar_t, index_t> corners;
+        scalar_t points[3 * kBlock];
+        std::vector<scalar_t> values(kBlock * nc);
+        std::vector<double> acc(std::max<int64_t>(C, 1));
+        for (int64_t r = block * rays_per_block; r < std::min(R, (block + 1) * rays_per_block); ++r) {
+          // The kept intervals: each ray's first ones where every cell is occupied, else the walk's.
+          int64_t n;
+          if (walks.walk.dense) {
+            n = walks.prefix_count(r);
+          } else {
+            ray.kept.clear();
+            n = walks.walk.walk(r, [&](int64_t k, int64_t) { ray.kept.push_back(k); });
+          }
+          ray.density.resize(n);
+          ray.length.resize(n);
+          ray.midpoint.resize(n);
+          ray.emission.resize(n * C);
+          const scalar_t L = len[r], entry = tn[r];
+          scalar_t base[3], d[3];
+          for (int a = 0; a < 3; ++a) {
+            d[a] = dir[3 * r + a];
+            base[a] = o[3 * r + a] + entry * d[a];
+          }
+          for (int64_t i0 = 0; i0 < n; i0 += per_block) {
+            const int64_t i1 = std::min(n, i0 + per_block);
+            for (int64_t i = i0; i < i1; ++i) {
+              const scalar_t start = static_cast<scalar_t>(walks.walk.dense ? i : ray.kept[i]) * h;
+              const scalar_t rest = L - start;
+              const scalar_t dl = rest < scalar_t(0) ? scalar_t(0) : (rest > h ? h : rest);
+              ray.length[i] = dl;
+              ray.midpoint[i] = (entry + start) + half * dl;
+              for (int64_t j = 0; j < K; ++j) {
+                const scalar_t t = start + f[j] * dl;
+                scalar_t* p = points + 3 * ((i - i0) * K + j);
+                for (int a = 0; a < 3; ++a) p[a] = base[a] + t * d[a];
+              }
+            }
+            const int count = static_cast<int>((i1 - i0) * K);
+            corners.fill(points, count, op, sp, D, H, W, st, false);
+            for (int j = 0; j < count; ++j) corners.blend(j, vp, st, nc, lanes, values.data() + j * nc);
+            for (int64_t i = i0; i < i1; ++i) {
+              const scalar_t* node_values = values.data() + (i - i0) * K * nc;
+              ray.density[i] = rule_mean(node_values, nc, K, w.data(), uniform);
+              for (int64_t c = 0; c < C; ++c)
+                ray.emission[i * C + c] = rule_mean(node_values + 1 + c, nc, K, w.data(), uniform);
+            }
+          }
+          if (optical_depth_only) {  // as segmented_sum(density * length): the products summed in double
+            double running = 0.0;
+            for (int64_t i = 0; i < n; ++i) running += static_cast<double>(ray.density[i] * ray.length[i]);
+            out_tau[r] = static_cast<scalar_t>(running);
+            continue;
+          }
+          const ForwardInputs<scalar_t> args{ray.length.data(), ray.midpoint.data(), ray.emission.data(), C, 1, C,
+                                             color};
+          double depth_sum;
+          out_tau[r] = static_cast<scalar_t>(
+              composite_ray(ray.terms, ray.density.data(), 1, args, 0, n, acc.data(), &depth_sum));
+          out_depth[r] = static_cast<scalar_t>(depth_sum);
+          for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
+        }
+      });
+    });
+  });
+  return {emitted, optical_depth, depth};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("march_rays", &march_rays_cpu); }
+
+}  // namespace torchvol

@@ -1,0 +1,180 @@
+"""``torchvol.ops.march``: the fused march without gradient against its twin, the unfused march
+(``PlacementPolicy(fuse_without_grad=False)``), bit for bit; when render takes it; its schema."""
+import dataclasses
+import math
+
+import pytest
+import torch
+
+import torchvol as tv
+import torchvol.march
+from torchvol.functional import clip_rays
+from torchvol.grid import _index_map
+from torchvol.placement import choose_walk
+from torchvol.rules import RULES
+
+from tracking_scenes import ALWAYS_TRACK, BOUNDS, dense_grid, hard_rays, sparse_grid
+
+needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
+
+#: The placement machinery runs even on these small scenes (ALWAYS_TRACK); the twin marches unfused.
+FUSED = ALWAYS_TRACK
+UNFUSED = dataclasses.replace(ALWAYS_TRACK, fuse_without_grad=False)
+
+
+@pytest.fixture
+def fused_calls(monkeypatch):
+    """A list that gets one entry per call of the fused op from integrate_rays."""
+    calls = []
+    op = torchvol.march.march_rays
+
+    def counted(*args, **kwargs):
+        calls.append(args[0].shape[0])
+        return op(*args, **kwargs)
+
+    monkeypatch.setattr(torchvol.march, "march_rays", counted)
+    return calls
+
+
+def grid_with_mode(grid, mode):
+    density, emission = grid.voxel_fields()
+    return tv.DenseGrid(density, BOUNDS, emission=emission, emission_mode=mode)
+
+
+def assert_same_outputs(fused, unfused):
+    for name in ("radiance", "transmittance", "optical_depth", "depth"):
+        a, b = getattr(fused, name), getattr(unfused, name)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        assert torch.equal(a, b), f"{name}: max abs difference {float((a - b).abs().max())}"
+
+
+@needs_extension
+@pytest.mark.parametrize("scene", ["dense", "sparse"])
+@pytest.mark.parametrize("mode", ["source", "color"])
+@pytest.mark.parametrize("rule", tv.QUADRATURES)
+@pytest.mark.parametrize("stop", [0.0, 1e-2])
+def test_render_fused_is_bitwise_the_unfused_march(dtype, scene, mode, rule, stop, fused_calls):
+    """Every output bit for bit: the same kept intervals (skipping, early termination), nodes,
+    lookups, rule means and float64 compositing; rays that miss included (hard_rays has them)."""
+    grid = grid_with_mode(dense_grid(dtype) if scene == "dense" else sparse_grid(dtype, emission=True), mode)
+    rays = hard_rays(dtype)
+    kw = dict(quadrature=rule, stop_transmittance=stop, background=0.5)
+    with torch.no_grad():
+        fused = tv.render(grid, rays, 0.03, policy=FUSED, **kw)
+        assert len(fused_calls) == 1
+        unfused = tv.render(grid, rays, 0.03, policy=UNFUSED, **kw)
+    assert len(fused_calls) == 1
+    assert_same_outputs(fused, unfused)
+    assert bool((fused.transmittance < 1).any()) and bool((fused.transmittance == 1).any())  # hits and misses
+
+
+@needs_extension
+def test_scenes_take_every_walk(dtype):
+    """The scenes above exercise the three walks of placement: the full march, the early-stop
+    search in blocks (dense, with a stop) and skipping with groups and a stop (sparse)."""
+    rays = hard_rays(dtype)
+
+    def walk(grid, stop):
+        t_near, length = clip_rays(rays.origins, rays.directions, grid.bounds)
+        return choose_walk(grid, rays.origins, rays.directions, t_near, length, 0.03, True, stop, None, ALWAYS_TRACK)
+
+    full = walk(dense_grid(dtype), 0.0)
+    assert full.prefixes and full.occupancy.numel() == 1 and math.isinf(full.stop_optical_depth)
+    stop_search = walk(dense_grid(dtype), 1e-2)
+    assert stop_search.prefixes and stop_search.lookup_every > 1 and stop_search.stop_optical_depth < math.inf
+    skipping = walk(sparse_grid(dtype, emission=True), 1e-2)
+    assert not skipping.prefixes and not bool(skipping.occupancy.all()) and skipping.group_occupancy is not None
+
+
+@needs_extension
+def test_transmittance_and_empty_batch_fused(dtype, fused_calls):
+    grid = sparse_grid(dtype)
+    rays = hard_rays(dtype)
+    with torch.no_grad():
+        fused = tv.transmittance(grid, rays, step_size=0.02, policy=FUSED, stop_transmittance=1e-3)
+        unfused = tv.transmittance(grid, rays, step_size=0.02, policy=UNFUSED, stop_transmittance=1e-3)
+        assert torch.equal(fused, unfused)
+        empty = tv.Rays(rays.origins[:0], rays.directions[:0])
+        out = tv.render(grid_with_mode(dense_grid(dtype), "source"), empty, 0.03, policy=FUSED)
+    assert len(fused_calls) == 2
+    assert out.radiance.shape == (0, 2) and out.depth.shape == (0,)
+
+
+@needs_extension
+@pytest.mark.parametrize("light", ["directional", "point"])
+def test_shadow_rays_are_fused(dtype, light, fused_calls):
+    """A scattering render: the camera march has in-scattering (unfused), its shadow rays (optical
+    depth only, with t_max towards a point light) are fused, and nothing changes."""
+    base = sparse_grid(dtype, emission=True)
+    density, emission = base.voxel_fields()
+    grid = tv.DenseGrid(density, BOUNDS, emission=emission, albedo=torch.tensor([0.8], dtype=dtype))
+    lights = [tv.DirectionalLight(torch.tensor([0.3, -0.4, 1.0], dtype=dtype), torch.tensor(2.0, dtype=dtype))
+              if light == "directional" else
+              tv.PointLight(torch.tensor([0.2, 1.6, -0.3], dtype=dtype), torch.tensor(5.0, dtype=dtype))]
+    rays = hard_rays(dtype, n=300)
+    kw = dict(lights=lights, phase=tv.HenyeyGreenstein(0.3), shadow="exact", stop_transmittance=1e-3)
+    with torch.no_grad():
+        fused = tv.render(grid, rays, 0.05, policy=FUSED, **kw)
+        n_fused = len(fused_calls)
+        unfused = tv.render(grid, rays, 0.05, policy=UNFUSED, **kw)
+    assert n_fused >= 1 and len(fused_calls) == n_fused
+    assert_same_outputs(fused, unfused)
+
+
+@needs_extension
+def test_gradients_take_the_unfused_march(fused_calls):
+    """With a gradient to build the unfused march runs (and so the gradients are its own); without
+    one, the same leaf requiring grad is marched fused."""
+    grid = dense_grid(torch.float64)
+    density, emission = (t.clone().requires_grad_() for t in grid.voxel_fields())
+    rays = hard_rays(torch.float64, n=200)
+    out = tv.render(tv.DenseGrid(density, BOUNDS, emission=emission), rays, 0.05, policy=FUSED)
+    out.radiance.sum().backward()
+    assert not fused_calls
+    grads = density.grad.clone(), emission.grad.clone()
+    density.grad = emission.grad = None
+    tv.render(tv.DenseGrid(density, BOUNDS, emission=emission), rays, 0.05, policy=UNFUSED).radiance.sum().backward()
+    assert torch.equal(grads[0], density.grad) and torch.equal(grads[1], emission.grad)
+    origins = rays.origins.clone().requires_grad_()
+    tv.render(grid, tv.Rays(origins, rays.directions), 0.05, policy=FUSED).radiance.sum().backward()
+    assert not fused_calls and origins.grad is not None
+    with torch.no_grad():
+        tv.render(tv.DenseGrid(density, BOUNDS, emission=emission), rays, 0.05, policy=FUSED)
+    assert len(fused_calls) == 1
+
+
+def op_args(dtype, rule="simpson", optical_depth_only=False):
+    grid = sparse_grid(dtype, emission=True)
+    rays = hard_rays(dtype, n=100)
+    t_near, length = clip_rays(rays.origins, rays.directions, grid.bounds)
+    walk = choose_walk(grid, rays.origins, rays.directions, t_near, length, 0.03, True, 1e-2, None, ALWAYS_TRACK)
+    density, emission = grid.voxel_fields()
+    volume = torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
+    return (rays.origins, rays.directions, t_near, length, walk.occupancy, walk.minorant, walk.grid_lo,
+            walk.inv_cell, 0.03, walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy,
+            volume, *_index_map(grid.bounds, density.shape), list(RULES[rule].nodes), list(RULES[rule].weights),
+            True, False, optical_depth_only)
+
+
+@needs_extension
+@pytest.mark.parametrize("optical_depth_only", [False, True])
+def test_opcheck(optical_depth_only):
+    args = op_args(torch.float64, optical_depth_only=optical_depth_only)
+    torch.library.opcheck(torch.ops.torchvol.march_rays.default, args,
+                          test_utils=("test_schema", "test_faketensor", "test_aot_dispatch_dynamic"))
+    emitted, optical_depth, depth = torch.ops.torchvol.march_rays(*args)
+    n_rays = args[0].shape[0]
+    assert emitted.shape == (n_rays, 0 if optical_depth_only else 2) and optical_depth.shape == (n_rays,)
+    assert depth.shape == ((0,) if optical_depth_only else (n_rays,))
+
+
+@needs_extension
+def test_bad_inputs_name_the_argument():
+    args = list(op_args(torch.float32))
+    args[13] = args[13][..., 0]  # a (D, H, W) volume
+    with pytest.raises(RuntimeError, match=r"march_rays: volume must have shape \(D, H, W, 1 \+ C\)"):
+        torch.ops.torchvol.march_rays(*args)
+    args = list(op_args(torch.float32))
+    args[13] = args[13].double()
+    with pytest.raises(RuntimeError, match="march_rays: the volume, its origin and scale must have dtype"):
+        torch.ops.torchvol.march_rays(*args)
