@@ -18,9 +18,14 @@ emitting medium seen by one 256×256 pinhole camera, measures
   and the max abs error of transmittance;
 * the observed convergence order between consecutive (halved) steps.
 
-Two parts (``--parts``, default both): ``rules``, the above, and ``order``, the
+Three parts (``--parts``, default all): ``rules``, the above; ``order``, the
 midpoint rule at the finest step on the same rays in image order and shuffled
-(a random training batch), forward and forward+backward times. The timing
+(a random training batch), forward and forward+backward times; and ``fused``, the
+forward without gradient at the finest step marched fused (``torchvol.ops.march_rays``,
+render's default there) against unfused (``PlacementPolicy(fuse_without_grad=False)``),
+in pairs at 1 and 2 threads (medians and ~95 % CIs), and whether their outputs are the
+same bits. Run alone, the ``fused`` part writes ``benchmarks/results/fused_march.md``
+(``--quick``: ``fused_march_quick.md``). The timing
 protocol, the machine header and the memory measurement are ``harness.py``'s,
 the scene ``scenes.py``'s.
 
@@ -36,6 +41,7 @@ Usage::
     python benchmarks/bench_quadrature.py --quick    # 32³ grid, 64×64 rays
     python benchmarks/bench_quadrature.py --device cuda
     python benchmarks/bench_quadrature.py --quick --parts order   # the ray-order table alone
+    python benchmarks/bench_quadrature.py --parts fused           # fused against unfused forward
 
 On this project's 2 idle CPU cores the full run takes about 2 minutes (114 s at
 b604db9, the float64 reference about 30 s of it); on cores shared with other jobs
@@ -55,7 +61,8 @@ import torch
 import torchvol as tv
 from harness import (
     RESULTS, CountingGrid, apply_machine_options, benchmark_parser, machine_info, markdown_header, markdown_table,
-    measured, pyplot, run_worker, save_figure, settled_rss_kb, step_label, sync, time_rounds, write_markdown,
+    measured, median_ci, paired, pyplot, run_worker, save_figure, settled_rss_kb, step_label, sync, time_rounds,
+    write_markdown,
 )
 from scenes import BACKGROUND, BOUNDS, fwd, fwd_bwd, hit_mask, make_fields, make_rays
 
@@ -63,7 +70,11 @@ PARTS = {
     "rules": "each rule of tv.QUADRATURES at each step: lookups, fwd and fwd+bwd times, peak memory, errors against "
              "a float64 reference, convergence orders (and the plot)",
     "order": "the same rays in image order and shuffled: midpoint at the finest step, fwd and fwd+bwd times",
+    "fused": "the no-grad forward fused (torchvol.ops.march_rays) against unfused, in pairs at 1 and 2 threads",
 }
+
+#: The march without the fused no-grad path (the twin it is timed against).
+UNFUSED = tv.PlacementPolicy(fuse_without_grad=False)
 
 #: Extra keywords for tv.render, only those the installed torchvol has (see render_keywords).
 RENDER_KW = {}
@@ -259,6 +270,31 @@ def bench_ray_order(density, emission, rays, grid, order_step, args, device) -> 
     return dict(rows=order_rows, diff=order_diff, step=order_step)
 
 
+def bench_fused(grid, rays, step, args, device) -> dict:
+    """Part ``fused``: the no-grad forward (midpoint at ``step``) fused and unfused, ``args.pairs`` pairs
+    (:func:`harness.paired`, the order alternating) at 1 and 2 threads, and whether the outputs are equal."""
+    def run(policy=None):
+        return fwd_rule(grid, rays, step, "midpoint", args.max_samples, **({} if policy is None else {"policy": policy}))
+
+    fused, unfused = run(), run(UNFUSED)
+    fields = ("radiance", "transmittance", "optical_depth", "depth")
+    bitwise = all(torch.equal(getattr(fused, k), getattr(unfused, k)) for k in fields)
+    max_rel = max(float(((getattr(fused, k) - getattr(unfused, k)).abs()
+                         / getattr(unfused, k).abs().clamp_min(1e-30)).max()) for k in fields)
+    rows = []
+    threads_before = torch.get_num_threads()
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        pairs = paired(lambda: run(UNFUSED), run, args.pairs, device)
+        rows.append(dict(threads=threads, unfused=median_ci(pairs.base_times), fused=median_ci(pairs.other_times),
+                         speedup=median_ci(pairs.ratios)))
+        print(f"fused march, {threads} thread(s): unfused {rows[-1]['unfused'][0] * 1e3:.0f} ms, fused "
+              f"{rows[-1]['fused'][0] * 1e3:.0f} ms, speed-up (median of pair ratios) {rows[-1]['speedup'][0]:.2f}x",
+              flush=True)
+    torch.set_num_threads(threads_before)
+    return dict(rows=rows, step=step, bitwise=bitwise, max_rel=max_rel)
+
+
 # --------------------------------------------------------------------------- output
 
 
@@ -266,7 +302,7 @@ def ms_min(t, t_min) -> str:
     return f"{t * 1e3:.0f} ({t_min * 1e3:.0f})"
 
 
-def report(info, rules, order, n_hit, hit, path, args, device, total) -> list:
+def report(info, rules, order, n_hit, hit, path, args, device, total, fused=None) -> list:
     """Markdown lines of the parts that ran."""
     md = markdown_header("Quadrature rules: run time against error", info)
     if rules:
@@ -321,6 +357,22 @@ def report(info, rules, order, n_hit, hit, path, args, device, total) -> list:
                 f"{row['t_bwd'] / image_row['t_bwd']:.2f}×"] for name, row in order_rows.items()
                if name != "image order"],
             "lrr")
+    if fused:
+        ms = lambda t: f"{t[0] * 1e3:.0f} [{t[1] * 1e3:.0f}, {t[2] * 1e3:.0f}]"  # noqa: E731
+        md += [
+            *([""] if md[-1] else []),
+            f"Fused march (midpoint, step {step_label(fused['step'])}, no grad): torchvol.ops.march_rays against the "
+            f"unfused march (PlacementPolicy(fuse_without_grad=False)), {args.pairs} pairs each, run back to back in "
+            f"alternating order; median [~95 % CI] ms, speed-up = median of the pairs' unfused / fused ratios. "
+            f"Outputs (radiance, transmittance, optical depth, depth) "
+            + ("bitwise equal." if fused["bitwise"] else f"differ: max relative difference {fused['max_rel']:.1e}."),
+            "",
+        ]
+        md += markdown_table(
+            ["threads", "unfused ms", "fused ms", "speed-up"],
+            [[str(r["threads"]), ms(r["unfused"]), ms(r["fused"]),
+              f"{r['speedup'][0]:.2f}× [{r['speedup'][1]:.2f}, {r['speedup'][2]:.2f}]"] for r in fused["rows"]],
+            "rrrr")
     if rules:
         orders = rules["orders"]
         md += ["", "Observed convergence order, log(err(h) / err(h/2)) / log 2: radiance rel RMS (transmittance max "
@@ -376,6 +428,8 @@ def main():
     parser.add_argument("--stop-transmittance", type=float, default=0.0,
                         help="render's early termination, where torchvol has it (default 0: march every step, so "
                              "the error is the quadrature's alone; the reference always uses 0)")
+    parser.add_argument("--pairs", type=int, default=None,
+                        help="part fused: timed pairs per thread count (default 12, quick 6)")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
     parser.add_argument("--memory-jobs", type=int, default=2,
                         help="CPU: memory-measuring subprocesses run at once, after the timings (default 2)")
@@ -394,7 +448,9 @@ def main():
     steps = [2.0 / n for n in args.steps]
     args.repeats = args.repeats or (5 if args.quick else 3)
     RENDER_KW.update(render_keywords(args.stop_transmittance))
-    out_stem = Path(args.out) if args.out else RESULTS / ("quadrature_quick" if args.quick else "quadrature")
+    args.pairs = args.pairs or (6 if args.quick else 12)
+    name = "fused_march" if set(args.parts) == {"fused"} else "quadrature"  # (the fused part alone: its own file)
+    out_stem = Path(args.out) if args.out else RESULTS / (f"{name}_quick" if args.quick else name)
 
     info = machine_info(device, threads) + [
         f"scene: {n_grid}³ density (max 10/unit) + 3-channel emission ('source') in [-1, 1]³, "
@@ -413,7 +469,9 @@ def main():
     print(f"{n_hit} of {hit.numel()} rays hit the box; path length in box: mean {float(path.mean()):.3f}, "
           f"max {float(path.max()):.3f}", flush=True)
 
-    rules = order = None
+    rules = order = fused = None
+    if "fused" in args.parts:
+        fused = bench_fused(grid, rays, min(steps), args, device)
     if "rules" in args.parts:
         rules = bench_rules(density, emission, rays, grid, hit, path, steps, args, device)
     if "order" in args.parts:
@@ -421,7 +479,7 @@ def main():
     if rules and not args.no_memory:
         add_memory(rules["rows"], density, emission, rays, n_grid, n_rays, args, device, threads)
 
-    md = report(info, rules, order, n_hit, hit, path, args, device, time.perf_counter() - t_start)
+    md = report(info, rules, order, n_hit, hit, path, args, device, time.perf_counter() - t_start, fused)
     write_markdown(out_stem.with_suffix(".md"), md)
     written = f"{out_stem.with_suffix('.md')}"
     if rules:
