@@ -243,3 +243,90 @@ def test_a_medium_that_declares_its_lookup_bytes_gets_incoherent_batches_reorder
     assert orders  # (random rays: an incoherent batch)
     for a, b in zip(plain, reordered):
         assert torch.equal(a, b)  # rays are independent: the same bits in the caller's order
+
+
+# --------------------------------------------------------------------------- review regressions
+
+
+def test_occupancy_estimate_sees_view_dependent_emission():
+    # A pure emitter visible only to rays travelling -z: the estimate looks from random directions.
+    class OneWayGlow:
+        bounds = torch.tensor(BOUNDS, dtype=torch.float64)
+        channels, emission_mode = 1, "source"
+
+        def sample(self, points, directions):
+            density = torch.zeros(points.shape[0], dtype=points.dtype)
+            return tv.Fields(density, (directions[:, 2:3] < -0.5).to(points.dtype), None)
+
+    occupancy = tv.OccupancyGrid(OneWayGlow(), threshold=0.0, resolution=4, samples_per_cell=16)
+    assert occupancy.occupied_fraction > 0.9
+    rays = tv.Rays(torch.tensor([[0.1, 0.2, 3.0]], dtype=torch.float64), torch.tensor([[0.0, 0, -1]], dtype=torch.float64))
+    free = tv.render(OneWayGlow(), rays, 0.1)
+    skipped = tv.render(OneWayGlow(), rays, 0.1, majorant=occupancy)
+    torch.testing.assert_close(skipped.radiance, free.radiance)
+    assert float(free.radiance) > 1.9  # 2 units of path emitting 1 per unit
+
+
+def test_a_reused_majorant_of_another_box_is_refused():
+    grid = blob_grid()
+    tracker = tv.MajorantGrid(grid)
+    moved = tv.DenseGrid(grid.density, [[-1.0, -1, -1], [2.0, 2, 2]], emission=grid.emission)
+    with pytest.raises(ValueError, match="in the box"):
+        tv.render(moved, camera_rays(4), 0.1, majorant=tracker)
+
+
+def test_view_dependent_voxel_colour_medium_gets_directions_in_the_skipped_backward():
+    class ColourVoxels(VoxelView):
+        view_dependent = True  # (asks for directions; the voxel colour ignores them)
+
+        def sample(self, points, directions):
+            assert directions is not None and directions.shape == points.shape
+            return self.grid.sample(points)
+
+    density, colour = blob_grid().density.clone().requires_grad_(), torch.rand(2, 16, 16, 16, dtype=torch.float64)
+    medium = ColourVoxels(tv.DenseGrid(density, BOUNDS, emission=colour, emission_mode="color"))
+    rays = camera_rays(40)
+    got = torch.autograd.grad(tv.render(medium, rays, 0.05, policy=ALWAYS_TRACK).radiance.sum(), density)[0]
+    full = torch.autograd.grad(tv.render(medium.grid, rays, 0.05, **FULL_MARCH).radiance.sum(), density)[0]
+    torch.testing.assert_close(got, full, rtol=1e-10, atol=1e-13)
+
+
+def test_albedo_channels_are_learnt_from_a_lookup_when_not_declared():
+    grid = blob_grid(albedo=torch.tensor([0.7, 0.4], dtype=torch.float64))
+    view = ProtocolView(tv.DenseGrid(grid.density, BOUNDS, albedo=grid.albedo), scatters=True)
+    light = [tv.DirectionalLight([0.3, 0.2, -1.0], 1.0)]  # one channel, broadcast to the albedo's two
+    out = tv.render(view, camera_rays(8), 0.1, lights=light)
+    expected = tv.render(view.grid, camera_rays(8), 0.1, lights=light, **FULL_MARCH)
+    assert out.radiance.shape == (8, 2)
+    torch.testing.assert_close(out.radiance, expected.radiance, rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("emission, message", [(lambda p: torch.ones(p.shape[0], 3, dtype=p.dtype), r"emission of shape"),
+                                               (lambda p: torch.ones(p.shape[0], dtype=p.dtype), None)])
+def test_emission_shapes_are_checked(emission, message):
+    class Field:
+        bounds = torch.tensor(BOUNDS, dtype=torch.float64)
+        channels, emission_mode, view_dependent = 2, "source", False
+
+        def sample(self, points, directions):
+            return tv.Fields(torch.ones(points.shape[0], dtype=points.dtype), emission(points), None)
+
+    if message is None:  # (P,): one channel, broadcast to the two
+        assert tv.render(Field(), camera_rays(4), 0.1).radiance.shape == (4, 2)
+    else:
+        with pytest.raises(ValueError, match=message):
+            tv.render(Field(), camera_rays(4), 0.1)
+
+
+@pytest.mark.parametrize("bounds", [torch.zeros(3, 2), torch.zeros(6), [[0.0] * 3, [1.0] * 3], torch.zeros(2, 3, dtype=torch.long)])
+def test_bad_bounds_of_a_medium_raise(bounds):
+    class Field:
+        channels, emission_mode = None, "source"
+
+        def sample(self, points, directions):
+            return tv.Fields(torch.ones(points.shape[0]), None, None)
+
+    field = Field()
+    field.bounds = bounds
+    with pytest.raises(TypeError, match=r"grid.bounds must be a floating \(2, 3\) tensor"):
+        tv.render(field, camera_rays(2), 0.1)

@@ -43,8 +43,10 @@ def test_bad_rule_raises():
 
 def test_interval_means():
     values = torch.tensor([[1.0, 3.0], [7.0, 9.0]])
-    torch.testing.assert_close(interval_means(values), torch.tensor([2.0, 8.0]))
+    torch.testing.assert_close(interval_means(values, "trapezoid"), torch.tensor([2.0, 8.0]))
     torch.testing.assert_close(interval_means(values[:, :1]), torch.tensor([1.0, 7.0]))
+    with pytest.raises(ValueError, match="needs the rule"):
+        interval_means(values)  # two nodes: their weights decide
     simpson = torch.tensor([[1.0, 4.0, 7.0], [0.0, 6.0, 0.0]])[:, :, None].expand(-1, -1, 2)
     torch.testing.assert_close(interval_means(simpson, "simpson"), torch.tensor([[4.0, 4.0], [4.0, 4.0]]))
 

@@ -105,3 +105,14 @@ def test_bad_tolerances_raise(bad, error):
 def test_tolerance_is_for_quadrature_only():
     with pytest.raises(ValueError, match="tolerance is for the quadrature estimator"):
         tv.transmittance(smooth_medium(), rays(4), "ratio_tracking", tolerance=1e-3)
+
+
+def test_with_lights_the_shadow_rays_take_the_chosen_step():
+    # The step render marches with (camera and shadow rays alike) is tolerance_step's, whatever step_size says.
+    grid = tv.DenseGrid(blob_medium().density, BOUNDS, albedo=0.7)
+    lights, batch = [tv.DirectionalLight([0.3, 0.2, -1.0], 2.0)], rays(200)
+    step = tv.tolerance_step(grid, batch, 1e-3, lights=lights, background=0.2, shadow="exact")
+    expected = tv.render(grid, batch, step, lights=lights, background=0.2, shadow="exact")
+    for step_size in (0.01, 0.2):
+        got = tv.render(grid, batch, step_size, lights=lights, background=0.2, shadow="exact", tolerance=1e-3)
+        assert torch.equal(got.radiance, expected.radiance)

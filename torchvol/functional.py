@@ -8,8 +8,8 @@
     points = interval_points(origins, directions, packed, nodes)            # (M K, 3)
     fields = medium.sample(points, directions[ray of each point])           # look up
     emitted, optical_depth, depth = composite_rays(                          # integrate
-        interval_means(fields.density.reshape(nodes.shape)), lengths, midpoints, packed.offsets,
-        interval_means(fields.emission.reshape(*nodes.shape, -1)))
+        interval_means(fields.density.reshape(nodes.shape), "midpoint"), lengths, midpoints,
+        packed.offsets, interval_means(fields.emission.reshape(*nodes.shape, -1), "midpoint"))
     radiance = emitted + exp(-optical_depth)[:, None] * background          # background
 
 and a user can call them to build another renderer: a different lookup, extra

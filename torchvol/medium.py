@@ -19,11 +19,12 @@ Any object with these members is a medium (:class:`Medium`, a ``typing.Protocol`
 Optional members, each a capability the renderer uses where present:
 
 ``view_dependent`` (bool, default True)
-    False: ``sample`` ignores ``directions`` and receives None (no per-point gather).
+    False: ``sample`` ignores ``directions``, and may receive None for them (no per-point gather).
 ``scatters`` (bool, default False)
     Whether lights matter: ``sample`` returns an albedo (ρ = σ_s / σ_t in [0, 1]).
 ``albedo_channels`` (int or None)
-    C' of the albedo, to check it against the lights' and emission's channels up front.
+    C' of the albedo, to check it against the lights' and emission's channels up front (without
+    it, one lookup at the box's centre tells).
 ``bounds_grid(cell_size, threshold) -> FieldBounds``
     Conservative bounds of the density over coarse cells: what empty-space skipping,
     early termination's search and the tracking estimators (delta / ratio tracking)
@@ -33,8 +34,11 @@ Optional members, each a capability the renderer uses where present:
     marched without skipping, or skips through an :class:`~torchvol.OccupancyGrid` the
     caller owns (which treats its empty cells as empty by name, gradients included).
 ``sampler(emission, expected_points) -> (points (P, 3) -> (density (P,), emission (P, C) or None))``
-    Prepared lookups for a medium that is not view-dependent: called once per render
-    (e.g. to stack fields into one volume), the function it returns once per chunk.
+    Prepared lookups for a medium that is not view-dependent: called once per march (a render's
+    camera march, its light volumes, the skipped gradients' backward, the trackers; e.g. to
+    stack fields into one volume), the function it returns once per chunk.
+``albedo_sampler() -> (points (P, 3) -> albedo (P, C'))``
+    Prepared albedo lookups (a medium that scatters); without it the albedo comes from ``sample``.
 ``lookup_bytes`` (int, default 0)
     How much data the lookups read (a hash table's size, say): an incoherent batch of rays
     (a random training batch) is marched in a coherent order where this is at least
@@ -112,14 +116,21 @@ _REQUIRED = ("bounds", "channels", "emission_mode", "sample")
 
 
 def check_medium(medium, name: str = "grid") -> None:
-    """TypeError naming the missing members unless ``medium`` follows the :class:`Medium` protocol."""
+    """TypeError / ValueError naming what is wrong unless ``medium`` follows the :class:`Medium`
+    protocol: the required members, ``bounds`` a floating `(2, 3)` tensor, ``emission_mode``."""
     missing = [member for member in _REQUIRED if not hasattr(medium, member)]
-    if missing or not callable(getattr(medium, "sample", None)) or not isinstance(medium.bounds, Tensor):
+    if not missing and not callable(medium.sample):
+        missing = ["a callable .sample"]
+    if missing:
         raise TypeError(
             f"{name} must be a torchvol medium (a DenseGrid, or an object with .bounds (2, 3) tensor, "
-            f".channels, .emission_mode and .sample(points, directions)); {type(medium).__name__} "
-            f"lacks {missing or ['a tensor .bounds / callable .sample']}"
+            f".channels, .emission_mode and .sample(points, directions)); {type(medium).__name__} lacks {missing}"
         )
+    bounds = medium.bounds
+    if not isinstance(bounds, Tensor) or not bounds.is_floating_point() or tuple(bounds.shape) != (2, 3):
+        what = f"{tuple(bounds.shape)} {bounds.dtype}" if isinstance(bounds, Tensor) else type(bounds).__name__
+        raise TypeError(f"{name}.bounds must be a floating (2, 3) tensor [[xmin, ymin, zmin], [xmax, ymax, zmax]], "
+                        f"got {what}")
     if medium.emission_mode not in ("source", "color"):
         raise ValueError(f"{name}.emission_mode must be 'source' or 'color', got {medium.emission_mode!r}")
 
@@ -135,8 +146,16 @@ def scatters(medium) -> bool:
 
 
 def albedo_channels(medium) -> Optional[int]:
-    """C' of the medium's albedo where it says (None: unknown or none)."""
-    return getattr(medium, "albedo_channels", None)
+    """C' of the albedo of a medium that scatters: what it says (``albedo_channels``), else what
+    ``sample`` returns at the box's centre (one lookup); None for a single-channel albedo."""
+    if hasattr(medium, "albedo_channels"):
+        return medium.albedo_channels
+    if not scatters(medium):
+        return None
+    bounds = medium.bounds.detach()
+    centre = bounds.mean(dim=0, keepdim=True)
+    albedo = albedo_sampler(medium)(centre, torch.tensor([[0.0, 0.0, 1.0]], dtype=bounds.dtype, device=bounds.device))
+    return None if albedo.shape[-1] == 1 else int(albedo.shape[-1])
 
 
 def has_bounds_grid(medium) -> bool:
@@ -165,7 +184,13 @@ def field_sampler(medium, emission: bool, expected_points: Optional[int] = None)
 
     def sample(points: Tensor, directions: Optional[Tensor]) -> Tuple[Tensor, Optional[Tensor]]:
         fields = medium.sample(points, directions)
-        return fields.density.reshape(-1), (fields.emission if emission else None)
+        values = None
+        if emission and fields.emission is not None:
+            values = fields.emission if fields.emission.dim() == 2 else fields.emission.reshape(-1, 1)  # (P,): one
+            if values.shape[1] not in (1, medium.channels):
+                raise ValueError(f"{type(medium).__name__}.sample() returned emission of shape "
+                                 f"{tuple(fields.emission.shape)}; expected ({points.shape[0]}, {medium.channels})")
+        return fields.density.reshape(-1), values
 
     return sample
 

@@ -103,9 +103,12 @@ def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float,
 
 def interval_means(values: Tensor, rule: "str | QuadratureRule | None" = None) -> Tensor:
     """Per-interval constant from node values: `(M, K, ...)` -> `(M, ...)`, weighted by the rule
-    (None: the nodes' mean)."""
+    (:meth:`~torchvol.rules.QuadratureRule.means`); ``rule`` may be left out only for one node
+    per interval (a mean of several nodes depends on the rule's weights)."""
     if rule is None:
-        return values[:, 0] if values.shape[1] == 1 else values.mean(dim=1)
+        if values.shape[1] != 1:
+            raise ValueError(f"interval_means of {values.shape[1]} nodes per interval needs the rule (its weights)")
+        return values[:, 0]
     return as_rule(rule).means(values)
 
 

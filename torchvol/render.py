@@ -126,8 +126,9 @@ def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional
     if grid.channels is not None:
         counts["emission"] = grid.channels
     if scattering:
-        if albedo_channels(grid) is not None:
-            counts["albedo"] = albedo_channels(grid)
+        albedo = albedo_channels(grid)
+        if albedo is not None:
+            counts["albedo"] = albedo
         for i, light in enumerate(lights):
             counts[f"lights[{i}]"] = light.channels
     n = max(counts.values()) if counts else None  # (no default=: torch.compile cannot trace it)
@@ -247,7 +248,7 @@ def render(
     lights = check_lights(lights, phase)
     if shadow not in SHADOW_MODES:
         raise ValueError(f"shadow must be one of {SHADOW_MODES}, got {shadow!r}")
-    shadow_step = step if shadow_step is None else check_positive_number("shadow_step", shadow_step)
+    given_shadow_step = None if shadow_step is None else check_positive_number("shadow_step", shadow_step)
 
     batch = rays.shape
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
@@ -255,18 +256,17 @@ def render(
     channels = _scene_channels(grid, lights, scattering)
     background = _background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
+    if (tolerance is not None or scattering) and majorant is None and (skip_empty or stop_transmittance > 0) \
+            and has_bounds_grid(grid):
+        majorant = MajorantGrid(grid)  # shared by the pilot marches, the camera and all shadow rays
     if tolerance is not None:
-        if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(grid):
-            majorant = MajorantGrid(grid)  # one for the pilot marches and the answer
         step = _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
             lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,
-            stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=shadow_step,
+            stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=given_shadow_step,
             light_volume_spacing=light_volume_spacing, validate=False, policy=policy))
-        shadow_step = step if shadow_step is None else shadow_step
+    shadow_step = step if given_shadow_step is None else given_shadow_step
     scatter, clipped = None, None
     if scattering:
-        if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(grid):
-            majorant = MajorantGrid(grid)  # shared by the camera and all shadow rays
 
         def shadow_optical_depth(points: Tensor, towards_light: Tensor, distance: Tensor) -> Tensor:
             return integrate_rays(
@@ -361,7 +361,7 @@ class VolumeRenderer(nn.Module):
 
     Args:
         step_size, quadrature, max_samples, skip_empty, stop_transmittance, shadow,
-            shadow_step, policy: see :func:`render`.
+            shadow_step, policy, tolerance, light_volume_spacing: see :func:`render`.
         background: default background radiance (see :func:`render`); a
             ``forward`` argument overrides it.
 
@@ -384,8 +384,12 @@ class VolumeRenderer(nn.Module):
         shadow: str = "auto",
         shadow_step: Optional[float] = None,
         policy: PlacementPolicy = DEFAULT_POLICY,
+        tolerance: Optional[float] = None,
+        light_volume_spacing: Optional[float] = None,
     ):
         super().__init__()
+        self.tolerance = None if tolerance is None else check_tolerance(tolerance)
+        self.light_volume_spacing = light_volume_spacing
         if shadow not in SHADOW_MODES:
             raise ValueError(f"shadow must be one of {SHADOW_MODES}, got {shadow!r}")
         self.shadow = shadow
@@ -417,10 +421,13 @@ class VolumeRenderer(nn.Module):
             shadow=self.shadow,
             shadow_step=self.shadow_step,
             policy=self.policy,
+            tolerance=self.tolerance,
+            light_volume_spacing=self.light_volume_spacing,
         )
 
     def extra_repr(self) -> str:
         return (
             f"step_size={self.step_size}, quadrature={self.quadrature!r}, max_samples={self.max_samples}, "
             f"skip_empty={self.skip_empty}, stop_transmittance={self.stop_transmittance}, shadow={self.shadow!r}"
+            + ("" if self.tolerance is None else f", tolerance={self.tolerance}")
         )

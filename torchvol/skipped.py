@@ -44,7 +44,7 @@ from torch import Tensor
 from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
 from .ops._dispatch import FLOATS, use_cpp
 from .grid import _index_map
-from .medium import field_sampler, voxel_fields
+from .medium import field_sampler, view_dependent, voxel_fields
 from .quadrature import as_rule, interval_emission, interval_nodes
 
 __all__ = ["SkippedIntervals", "splat"]
@@ -309,20 +309,14 @@ class SkippedIntervals:
                 g = grad_emitted.index_select(0, ray + r0)
                 share = (g[:, None, :] * u).sum(-1) * (state["transmittance"].index_select(0, slot) * length)[:, None]
                 per_node = per_node + share
-            # (A node's share of σ̄ is its weight: 1 / K for the uniform rules.)
-            shared = per_node / n_nodes if self.rule.uniform else per_node * per_node.new_tensor(self.rule.weights)
-            columns.append(shared.reshape(-1, 1))
+            # (A node's share of σ̄ is its weight in the rule.)
+            columns.append((per_node * per_node.new_tensor(self.rule.weights)).reshape(-1, 1))
         if state["want_emission"] and grad_emitted is not None:
             ray_of = ray if ray is not None else segment_ids(offsets, n_skipped)
-            if self.rule.uniform:
-                weight = state["transmittance"].index_select(0, slot) * length / n_nodes
-                per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
-                columns.append(per_interval.repeat_interleave(n_nodes, dim=0) if n_nodes > 1 else per_interval)
-            else:
-                weight = state["transmittance"].index_select(0, slot) * length
-                per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
-                node_weights = per_interval.new_tensor(self.rule.weights)[None, :, None]
-                columns.append((per_interval[:, None, :] * node_weights).reshape(-1, per_interval.shape[1]))
+            weight = state["transmittance"].index_select(0, slot) * length
+            per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
+            node_weights = per_interval.new_tensor(self.rule.weights)[None, :, None]
+            columns.append((per_interval[:, None, :] * node_weights).reshape(-1, per_interval.shape[1]))
         if not columns:
             return
         # One scatter for all fields (a (D, H, W, 1 + C) gradient: the lookup's stacked layout).
@@ -341,12 +335,13 @@ class SkippedIntervals:
         interval means in ``"color"`` mode (L̄ = c̄ + S̄ there, and σ̄ multiplies it)."""
         n_intervals, n_nodes = node_shape
         slope = None
+        ray_of_point = ray if n_nodes == 1 else ray.repeat_interleave(n_nodes)
         if self.scatter is not None:
-            ray_of_point = ray if n_nodes == 1 else ray.repeat_interleave(n_nodes)
             slope = self.scatter(points, directions, ray_of_point).reshape(n_intervals, n_nodes, -1)
         if self.emission_mode == "color":
             if sample is not None:
-                colour = sample(points, None)[1].reshape(n_intervals, n_nodes, -1)  # (voxel media: no view)
+                view = directions.index_select(0, ray_of_point) if view_dependent(self.grid) else None
+                colour = sample(points, view)[1].reshape(n_intervals, n_nodes, -1)
                 slope = colour if slope is None else slope + colour
             slope = self.rule.means(slope)[:, None].expand(-1, n_nodes, -1)
         return slope

@@ -10,8 +10,8 @@ with p the rule's order for what is measured: the optical depth's for the transm
 most 2 for radiance with emission or lights, docs/physics.md), and the step follows from the
 error's power law, ``h* = (h/4) (ε / e)^(1/p)``. A homogeneous medium (e = 0 to rounding) gets
 the largest step the model allows. Rays that miss the box have no error but count in the
-batch's RMS: their share is taken from a few of them. The pilot costs 7 marches of
-``PILOT_RAYS`` rays at the pilot's own steps.
+batch's RMS: their share is taken from a few of them. The pilot marches ``PILOT_RAYS`` rays
+at h, h/2 and h/4 (7 times the lookups of one march at h) and as many misses, which cost none.
 
 This chooses one step per batch, which is exact to state and to test; the answer's error lies
 within 2x of ε on smooth and sparse scenes (tests/test_tolerance.py). Choosing steps per coarse

@@ -45,7 +45,7 @@ class MajorantGrid:
     """Occupancy, majorant and minorant of a ``DenseGrid`` on a coarse grid.
 
     Args:
-        grid: the :class:`~torchvol.DenseGrid` to bound.
+        grid: the medium to bound: one with :meth:`~torchvol.Medium.bounds_grid` (a :class:`~torchvol.DenseGrid`).
         cell_size: fine cells per coarse cell along each axis. The default 2 (a 128³
             grid gets a 64³ coarse grid) skips tightly: the interval walk costs the
             same at any coarse resolution, only the pooling pass grows.
@@ -101,7 +101,8 @@ class MajorantGrid:
         # Nothing to skip anywhere (a host read, unless the medium knew).
         self.all_occupied = bool(occupancy.all()) if all_occupied is None else all_occupied
         self._pooled = {}  # interval-window poolings of these grids, by (what, span)
-        self.lo = grid.bounds.detach()[0].clone()
+        self.box = grid.bounds.detach().clone()
+        self.lo = self.box[0]
         self.cell = cell
         self.resolution = _layout(grid, majorant)
 
@@ -138,7 +139,9 @@ class MajorantGrid:
 
     def is_current(self, grid) -> bool:
         """Whether this was built from ``grid``'s present density and emission: the same tensors,
-        not modified in place since (their version counters). Reads no data."""
+        not modified in place since (their version counters). Reads no data. (Writes that bypass
+        the version counter, ``tensor.data[...] = ...``, and tensors a medium holds as plain
+        attributes rather than parameters or buffers are not seen: call :meth:`update` then.)"""
         if not self._built_from:
             return False
         fields = _fields(grid)
@@ -164,10 +167,10 @@ class MajorantGrid:
     def check_compatible(self, grid) -> None:
         """ValueError if this was built for a grid of another resolution or box."""
         layout = _layout(grid, self.majorant)
-        if layout != self.resolution or not torch.equal(grid.bounds.detach()[0], self.lo):
+        if layout != self.resolution or not torch.equal(grid.bounds.detach(), self.box):
             raise ValueError(
-                f"majorant grid was built for resolution {self.resolution} with corner {self.lo.tolist()}, "
-                f"got a grid of resolution {layout} with corner {grid.bounds[0].tolist()}"
+                f"majorant grid was built for resolution {self.resolution} in the box {self.box.tolist()}, "
+                f"got a grid of resolution {layout} in the box {grid.bounds.detach().tolist()}"
             )
 
     def pooled(self, what: str, step: float, margin: float) -> Tensor:
@@ -273,9 +276,9 @@ class OccupancyGrid(MajorantGrid):
 
     A medium without :meth:`~torchvol.Medium.bounds_grid` (an MLP, a hash grid) gets an
     *estimated* occupancy: its fields are looked up at ``samples_per_cell`` jittered
-    points in each of ``resolution`` cells per axis, and a cell is occupied where some
-    lookup has density above ``threshold`` (or, in ``"source"`` mode, emission above it
-    in absolute value). That is an estimate, not a bound: thin matter between the
+    points in each of ``resolution`` cells per axis (uniform in the cell, a random view
+    direction each for a view-dependent medium), and a cell is occupied where some lookup has
+    density above ``threshold`` (or, in ``"source"`` mode, emission above it in absolute value). That is an estimate, not a bound: thin matter between the
     points can be missed, which is the caller's trade (more points, a lower threshold).
     Such a grid drives skipping only (the tracking estimators need true bounds).
 
@@ -284,7 +287,7 @@ class OccupancyGrid(MajorantGrid):
         threshold: cells whose density majorant is <= this are empty (default 0.01).
         cell_size, update_every: as :class:`MajorantGrid` (``cell_size`` for media with bounds).
         resolution: coarse cells per axis of an estimated occupancy (an int or (x, y, z) counts).
-        samples_per_cell: lookups per cell of an estimated occupancy, at stratified random points.
+        samples_per_cell: lookups per cell of an estimated occupancy, at uniform random points.
         seed: of those points (each update draws new ones).
 
     Example:
@@ -334,9 +337,9 @@ class OccupancyGrid(MajorantGrid):
         points = (bounds[0] + (corner + jitter.to(bounds.device)) * cell).reshape(-1, 3)
         sample = field_sampler(grid, emission=grid.emission_mode == "source" and grid.channels is not None)
         directions = None
-        if view_dependent(grid):  # density does not depend on it; any unit vector will do
-            directions = torch.zeros_like(points)
-            directions[:, 2] = 1.0
+        if view_dependent(grid):  # emission may depend on it: a random direction per point
+            directions = torch.randn(points.shape, generator=self._generator, dtype=points.dtype).to(points.device)
+            directions = torch.nn.functional.normalize(directions, dim=-1)
         occupied = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
         for lo in range(0, points.shape[0], 1 << 18):
             hi = lo + (1 << 18)

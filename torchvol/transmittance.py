@@ -168,6 +168,8 @@ def transmittance(
             return torch.exp(-optical_depth)
 
         if tolerance is not None:
+            if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(grid):
+                majorant = MajorantGrid(grid)  # one for the pilot marches and the answer
             pilot = pilot_policy(policy)
             step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
                                       rule_order(as_rule(quadrature), emission=False),
