@@ -307,7 +307,7 @@ class DenseGrid(nn.Module):
             expected_points is None or expected_points >= STACK_MIN_POINTS_PER_CELL * self.density.numel()
         )
         if stack:
-            volume = torch.cat([self.density[..., None], self.emission.permute(1, 2, 3, 0)], dim=-1)  # (D, H, W, 1 + C)
+            volume = stack_channels_last(self.density, self.emission)
         else:
             volume = self.density[..., None]  # a view
         emission_view = self.emission.permute(1, 2, 3, 0) if with_emission and not stack else None  # no copy
@@ -368,6 +368,12 @@ class DenseGrid(nn.Module):
         if self.albedo is not None:
             albedo = torch.where(inside[:, None], self.albedo_sampler()(flat), zero).reshape(*batch, -1)
         return Fields(density, emission, albedo)
+
+
+def stack_channels_last(density: Tensor, emission: Tensor) -> Tensor:
+    """`(D, H, W, 1 + C)`: density `(D, H, W)` and emission `(C, D, H, W)` in one volume, each voxel's
+    channels together (what one trilinear lookup of every field reads; differentiable)."""
+    return torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
 
 
 def _index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:

@@ -15,7 +15,7 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from .functional import clip_rays, interval_points
-from .grid import _index_map
+from .grid import _index_map, stack_channels_last
 from .medium import field_sampler, view_dependent, voxel_fields
 from .ops import march_rays, ray_end_points, ray_order_keys, segment_ids, segmented_sum
 from .ops._dispatch import use_cpp
@@ -88,7 +88,7 @@ def integrate_rays(
                            majorant, policy)
         density, emission_grid = voxels
         if emission and emission_grid is not None and not optical_depth_only:  # stacked as DenseGrid.sampler does
-            volume = torch.cat([density[..., None], emission_grid.permute(1, 2, 3, 0)], dim=-1)  # (D, H, W, 1 + C)
+            volume = stack_channels_last(density, emission_grid)
         else:
             volume = density[..., None]
         emitted, optical_depth, depth = march_rays(
