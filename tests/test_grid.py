@@ -181,3 +181,36 @@ def test_load_refuses_other_files(tmp_path):
     np.savez(tmp_path / "other.npz", density=np.zeros((2, 2, 2)))
     with pytest.raises(ValueError, match=r"other.npz is not a torchvol grid: it has no 'format' array"):
         tv.DenseGrid.load(tmp_path / "other.npz")
+
+
+# --------------------------------------------------------------------------- prepared fields
+
+
+def test_prepared_fields_are_reused_only_where_safe():
+    from torchvol.grid import stack_channels_last
+
+    density, emission = torch.rand(6, 6, 6, dtype=torch.float64), torch.rand(2, 6, 6, 6, dtype=torch.float64)
+    assert stack_channels_last(density, emission) is not stack_channels_last(density, emission)  # no context
+    with tv.reuse_prepared_fields():
+        first = stack_channels_last(density, emission)
+        with tv.reuse_prepared_fields():  # nested: the same cache
+            assert stack_channels_last(density, emission) is first
+        density.mul_(2.0)  # in place: the copy is stale and made anew
+        again = stack_channels_last(density, emission)
+        assert again is not first and torch.equal(again[..., 0], density)
+        leaf = density.clone().requires_grad_()
+        graph = stack_channels_last(leaf, emission)  # a gradient flows through it: never cached
+        assert graph.requires_grad and stack_channels_last(leaf, emission) is not graph
+    assert stack_channels_last(density, emission) is not again  # freed on leaving
+
+
+def test_renders_within_reuse_prepared_fields_are_unchanged():
+    grid = tv.DenseGrid(torch.rand(16, 16, 16, dtype=torch.float64), [[-1.0, -1, -1], [1, 1, 1]],
+                        emission=torch.rand(3, 16, 16, 16, dtype=torch.float64))
+    rays = tv.Rays(torch.tensor([[0.1, 0.2, -3.0], [0.3, -0.2, -3.0]], dtype=torch.float64),
+                   torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]], dtype=torch.float64))
+    plain = tv.render(grid, rays, 0.05, background=0.5)
+    with tv.reuse_prepared_fields():
+        for _ in range(2):
+            for a, b in zip(tv.render(grid, rays, 0.05, background=0.5), plain):
+                assert torch.equal(a, b)

@@ -9,7 +9,7 @@ Public contract (docs/design.md §2)::
 """
 from ._ext import has_extension
 from .cameras import look_at, orbit_cameras
-from .grid import DenseGrid
+from .grid import DenseGrid, reuse_prepared_fields
 from .medium import FieldBounds, Fields, Medium
 from .lights import DirectionalLight, Light, PointLight
 from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
@@ -26,6 +26,7 @@ __all__ = [
     "Rays",
     "rays_from_pinhole",
     "DenseGrid",
+    "reuse_prepared_fields",
     "Medium",
     "Fields",
     "FieldBounds",

@@ -6,8 +6,11 @@ trilinear between centres; inside the box, positions past the outer centres take
 the border cell's value; outside the box every field is 0. This is
 ``F.grid_sample(..., align_corners=False, padding_mode="border")`` inside the box.
 """
+import contextlib
+import contextvars
 import json
 import os
+import weakref
 from typing import Callable, Optional, Tuple, Union
 
 import numpy as np
@@ -26,7 +29,7 @@ from ._io import atomic_open
 from .medium import FieldBounds, Fields
 from .ops import footprint_bounds, occupied_voxels, trilinear
 
-__all__ = ["DenseGrid", "Fields", "EMISSION_MODES"]
+__all__ = ["DenseGrid", "Fields", "EMISSION_MODES", "reuse_prepared_fields"]
 
 #: How ``emission`` enters the transfer equation:
 #: ``"source"``: L_e is a source per unit length (docs/physics.md (3)), the default;
@@ -370,10 +373,59 @@ class DenseGrid(nn.Module):
         return Fields(density, emission, albedo)
 
 
+#: The channels-last copies kept while :func:`reuse_prepared_fields` is active (else None).
+_PREPARED: contextvars.ContextVar = contextvars.ContextVar("torchvol_prepared_fields", default=None)
+
+
+@contextlib.contextmanager
+def reuse_prepared_fields():
+    """Within this context, renders of unchanged grids that need no gradient reuse the channels-last
+    copy of density and emission they look up (:func:`stack_channels_last`) instead of making it anew
+    each render: evaluation loops, turntables, ``render(..., tolerance=)``'s pilot marches. A copy is
+    reused while both tensors are the same objects, unmodified in place (version counters); the
+    copies (one per grid: (1 + C) x the density's bytes) are freed on leaving the outermost context.
+
+    Example:
+        >>> import torchvol as tv
+        >>> grid = tv.DenseGrid(torch.rand(8, 8, 8), [[-1.0, -1, -1], [1, 1, 1]], emission=torch.rand(3, 8, 8, 8))
+        >>> with tv.reuse_prepared_fields():
+        ...     stack_channels_last(grid.density, grid.emission) is stack_channels_last(grid.density, grid.emission)
+        True
+    """
+    token = _PREPARED.set({}) if _PREPARED.get() is None else None
+    try:
+        yield
+    finally:
+        if token is not None:
+            _PREPARED.reset(token)
+
+
+def preparing_fields() -> bool:
+    """Whether a :func:`reuse_prepared_fields` context is active."""
+    return _PREPARED.get() is not None
+
+
+def _version(tensor: Tensor):
+    return None if tensor.is_inference() else tensor._version
+
+
 def stack_channels_last(density: Tensor, emission: Tensor) -> Tensor:
     """`(D, H, W, 1 + C)`: density `(D, H, W)` and emission `(C, D, H, W)` in one volume, each voxel's
-    channels together (what one trilinear lookup of every field reads; differentiable)."""
-    return torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
+    channels together (what one trilinear lookup of every field reads; differentiable). Reused
+    within :func:`reuse_prepared_fields` where no gradient flows through it."""
+    # (The gradient check first: torch.compile traces training steps without reading the context.)
+    if (torch.is_grad_enabled() and (density.requires_grad or emission.requires_grad)) or _PREPARED.get() is None:
+        return torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
+    cache = _PREPARED.get()
+    key = (id(density), id(emission))
+    versions = (_version(density), _version(emission))
+    hit = cache.get(key)
+    if hit is not None and hit[0]() is density and hit[1]() is emission and hit[2] == versions:
+        return hit[3]
+    with torch.no_grad():
+        volume = torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
+    cache[key] = (weakref.ref(density), weakref.ref(emission), versions, volume)
+    return volume
 
 
 def _index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:

@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from ._checks import as_floating_tensor, check_finite, check_positive_number, check_same_float_dtype
 from .lights import Light
+from .grid import preparing_fields, reuse_prepared_fields
 from .march import DEFAULT_MAX_SAMPLES, integrate_rays
 from .medium import Medium, albedo_channels, check_medium, has_bounds_grid, scatters
 from .ops import ray_box_intersect
@@ -243,6 +244,13 @@ def render(
         >>> torch.allclose(out.transmittance, torch.exp(torch.tensor([-4.0])))
         True
     """
+    if tolerance is not None and not preparing_fields():
+        with reuse_prepared_fields():  # (the pilot marches and the answer share one stacked copy of the fields)
+            return render(grid, rays, step_size, lights, phase, background, quadrature=quadrature,
+                          max_samples=max_samples, skip_empty=skip_empty, stop_transmittance=stop_transmittance,
+                          majorant=majorant, shadow=shadow, shadow_step=shadow_step,
+                          light_volume_spacing=light_volume_spacing, validate=validate, policy=policy,
+                          tolerance=tolerance)
     check_grid_and_rays(grid, rays)
     step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
     lights = check_lights(lights, phase)
@@ -321,7 +329,8 @@ def tolerance_step(
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     flat_background = _background(background, rays.shape, rays.origins, _scene_channels(grid, lights, scattering))
     settings = dict(settings, lights=lights, phase=phase, validate=False)
-    return _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, flat_background, settings)
+    with reuse_prepared_fields():
+        return _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, flat_background, settings)
 
 
 def _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, settings) -> float:
