@@ -26,7 +26,7 @@ from ._checks import (
     check_shape,
 )
 from ._io import atomic_open
-from .medium import FieldBounds, Fields
+from .medium import FieldBounds, Fields, voxel_cell
 from .ops import footprint_bounds, occupied_voxels, trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES", "reuse_prepared_fields"]
@@ -149,8 +149,7 @@ class DenseGrid(nn.Module):
     @property
     def cell_size(self) -> Tensor:
         """`(3,)` size of one grid cell in world units (x, y, z), detached."""
-        bounds = self.bounds.detach()
-        return (bounds[1] - bounds[0]) / bounds.new_tensor(self.density.shape[::-1])
+        return voxel_cell(self)
 
     @property
     def channels(self) -> Optional[int]:
@@ -170,8 +169,9 @@ class DenseGrid(nn.Module):
     def sample(self, points: Tensor, directions: Optional[Tensor] = None) -> Fields:
         """Fields at points `(P, 3)` inside the box (the :class:`~torchvol.Medium` lookup;
         ``directions`` are ignored): density `(P,)`, emission `(P, C)` or None, albedo `(P, C)`
-        or None. :meth:`lookup` takes points anywhere."""
-        density, emission = self.sampler()(points)
+        or None. :meth:`lookup` takes points anywhere. (The layout for this many points: a few
+        are looked up in place, without the channels-last copy a render's many lookups pay for.)"""
+        density, emission = self.sampler(expected_points=points.shape[0])(points)
         albedo = None if self.albedo is None else self.albedo_sampler()(points)
         return Fields(density, emission, albedo)
 
@@ -362,14 +362,13 @@ class DenseGrid(nn.Module):
         batch = points.shape[:-1]
         flat = points.reshape(-1, 3)
         inside = ((flat >= self.bounds[0]) & (flat <= self.bounds[1])).all(dim=-1)
-        density, emission = self.sampler()(flat)
+        density, emission, albedo = self.sample(flat)
         zero = torch.zeros((), dtype=density.dtype, device=density.device)
         density = torch.where(inside, density, zero).reshape(batch)
         if emission is not None:
             emission = torch.where(inside[:, None], emission, zero).reshape(*batch, -1)
-        albedo = None
-        if self.albedo is not None:
-            albedo = torch.where(inside[:, None], self.albedo_sampler()(flat), zero).reshape(*batch, -1)
+        if albedo is not None:
+            albedo = torch.where(inside[:, None], albedo, zero).reshape(*batch, -1)
         return Fields(density, emission, albedo)
 
 
@@ -414,9 +413,10 @@ def stack_channels_last(density: Tensor, emission: Tensor) -> Tensor:
     channels together (what one trilinear lookup of every field reads; differentiable). Reused
     within :func:`reuse_prepared_fields` where no gradient flows through it."""
     # (The gradient check first: torch.compile traces training steps without reading the context.)
-    if (torch.is_grad_enabled() and (density.requires_grad or emission.requires_grad)) or _PREPARED.get() is None:
+    differentiable = torch.is_grad_enabled() and (density.requires_grad or emission.requires_grad)
+    cache = None if differentiable else _PREPARED.get()
+    if cache is None:
         return torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
-    cache = _PREPARED.get()
     key = (id(density), id(emission))
     versions = (_version(density), _version(emission))
     hit = cache.get(key)

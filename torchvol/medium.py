@@ -213,11 +213,16 @@ def albedo_sampler(medium) -> Callable[[Tensor, Optional[Tensor]], Tensor]:
     return albedo
 
 
-def finest_cell(medium) -> Optional[float]:
-    """The smallest voxel side of a voxel-grid medium (world units), else None."""
+def voxel_cell(medium) -> Optional[Tensor]:
+    """`(3,)` voxel size (x, y, z) in world units, detached, of a voxel-grid medium, else None."""
     fields = voxel_fields(medium)
     if fields is None:
         return None
     bounds = medium.bounds.detach()
-    shape = torch.tensor(tuple(fields[0].shape)[::-1], dtype=bounds.dtype, device=bounds.device)
-    return float(((bounds[1] - bounds[0]) / shape).min())
+    return (bounds[1] - bounds[0]) / bounds.new_tensor(fields[0].shape[::-1])
+
+
+def finest_cell(medium) -> Optional[float]:
+    """The smallest voxel side of a voxel-grid medium (world units), else None."""
+    cell = voxel_cell(medium)
+    return None if cell is None else float(cell.min())

@@ -15,12 +15,13 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .medium import has_bounds_grid, voxel_fields
+from .medium import has_bounds_grid, voxel_cell, voxel_fields
 from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
 from .ops._dispatch import use_cpp
 from .tracking import MajorantGrid
 
-__all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "IntervalWalk", "place_intervals", "choose_walk"]
+__all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "IntervalWalk", "place_intervals", "choose_walk",
+           "shared_majorant"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +153,16 @@ class PackedIntervals(NamedTuple):
         )
 
 
+def shared_majorant(medium, majorant: Optional[MajorantGrid], skip_empty: bool,
+                    stop_transmittance: float) -> Optional[MajorantGrid]:
+    """``majorant`` if given; else, where skipping or a stop can act on a medium with bounds, one
+    :class:`MajorantGrid` of it for several marches to share (a render's shadow rays, the pilot
+    marches of ``tolerance=``) instead of each building its own; else None."""
+    if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(medium):
+        return MajorantGrid(medium)
+    return majorant
+
+
 def place_intervals(
     medium,
     origins: Tensor,
@@ -252,9 +263,7 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
                 # full march is the answer.
                 block = max(1, -(-max(density.shape) // policy.stop_check_cells))
                 bound, floor = footprint_bounds(density, block)
-                extent = bounds[1] - bounds[0]
-                cell = extent / bounds.new_tensor(density.shape[::-1]) * block
-                coarse = (bound, cell)
+                coarse = (bound, voxel_cell(medium) * block)
                 if not skip_empty or float(floor.min()) > 0:
                     if not stop_reachable(*coarse):
                         return full_march()

@@ -15,6 +15,7 @@ transmittance is below ``stop_transmittance``; the radiance error this admits is
 (background plus emission), and the transmittance error at most ``stop_transmittance``.
 Rays that miss the box get no samples and T = 1.
 """
+import functools
 from typing import NamedTuple, Optional, Sequence, Union
 
 import torch
@@ -24,10 +25,10 @@ from ._checks import as_floating_tensor, check_finite, check_positive_number, ch
 from .lights import Light
 from .grid import preparing_fields, reuse_prepared_fields
 from .march import DEFAULT_MAX_SAMPLES, integrate_rays
-from .medium import Medium, albedo_channels, check_medium, has_bounds_grid, scatters
+from .medium import Medium, albedo_channels, check_medium, scatters
 from .ops import ray_box_intersect
 from .phase import PhaseFunction
-from .placement import DEFAULT_POLICY, PlacementPolicy
+from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
 from .rules import QuadratureRule, as_rule
 from .rays import Rays
 from .scattering import SHADOW_MODES, InScattering
@@ -139,6 +140,21 @@ def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional
     return n
 
 
+def _prepared_under_tolerance(render_fn):
+    """``render`` with ``tolerance=`` runs within :func:`~torchvol.reuse_prepared_fields`: its pilot
+    marches and the answer share one channels-last copy of the fields."""
+
+    @functools.wraps(render_fn)
+    def wrapper(*args, tolerance=None, **kwargs):
+        if tolerance is None or preparing_fields():
+            return render_fn(*args, tolerance=tolerance, **kwargs)
+        with reuse_prepared_fields():
+            return render_fn(*args, tolerance=tolerance, **kwargs)
+
+    return wrapper
+
+
+@_prepared_under_tolerance
 def render(
     grid: Medium,
     rays: Rays,
@@ -244,13 +260,6 @@ def render(
         >>> torch.allclose(out.transmittance, torch.exp(torch.tensor([-4.0])))
         True
     """
-    if tolerance is not None and not preparing_fields():
-        with reuse_prepared_fields():  # (the pilot marches and the answer share one stacked copy of the fields)
-            return render(grid, rays, step_size, lights, phase, background, quadrature=quadrature,
-                          max_samples=max_samples, skip_empty=skip_empty, stop_transmittance=stop_transmittance,
-                          majorant=majorant, shadow=shadow, shadow_step=shadow_step,
-                          light_volume_spacing=light_volume_spacing, validate=validate, policy=policy,
-                          tolerance=tolerance)
     check_grid_and_rays(grid, rays)
     step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
     lights = check_lights(lights, phase)
@@ -264,9 +273,8 @@ def render(
     channels = _scene_channels(grid, lights, scattering)
     background = _background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
-    if (tolerance is not None or scattering) and majorant is None and (skip_empty or stop_transmittance > 0) \
-            and has_bounds_grid(grid):
-        majorant = MajorantGrid(grid)  # shared by the pilot marches, the camera and all shadow rays
+    if tolerance is not None or scattering:  # one majorant grid for the pilot, the camera and the shadow rays
+        majorant = shared_majorant(grid, majorant, skip_empty, stop_transmittance)
     if tolerance is not None:
         step = _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
             lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,

@@ -37,7 +37,7 @@ from .ops import ray_box_intersect, sample_collisions
 from .random import ray_key, seed_from, uniform53
 from .rays import Rays
 from .march import DEFAULT_MAX_SAMPLES, integrate_rays
-from .placement import DEFAULT_POLICY, PlacementPolicy
+from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
 from .render import check_grid_and_rays, check_march_settings
 from .rules import as_rule
 from .tolerance import check_tolerance, pilot_policy, rule_order, step_for_tolerance
@@ -168,8 +168,7 @@ def transmittance(
             return torch.exp(-optical_depth)
 
         if tolerance is not None:
-            if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(grid):
-                majorant = MajorantGrid(grid)  # one for the pilot marches and the answer
+            majorant = shared_majorant(grid, majorant, skip_empty, stop_transmittance)  # pilot and answer
             pilot = pilot_policy(policy)
             step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
                                       rule_order(as_rule(quadrature), emission=False),
