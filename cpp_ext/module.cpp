@@ -101,6 +101,17 @@ TORCH_LIBRARY(torchvol, m) {
       "int lookup_every, Tensor? group_occupancy, Tensor volume, Tensor volume_origin, Tensor volume_scale, "
       "float[] fractions, float[] weights, bool emission, bool color, bool optical_depth_only) "
       "-> (Tensor, Tensor, Tensor)");
+  // The gradient volume (D, H, W, density + C) that the intervals dropped by empty-space
+  // skipping send to the grid (skipped.cpp): slot s holds intervals start[s] .. start[s] +
+  // size[s] - 1 of ray slot_ray[s], placed as interval_nodes places them (step, fractions);
+  // node j of interval k carries w_j (along[s] + slope[s] m_k) δ_k for the density (if
+  // density) and w_j grad_emitted[r, c] transmittance[s] δ_k per emission channel c, scattered
+  // as trilinear_backward scatters (volume_origin, volume_scale). Not differentiable.
+  m.def(
+      "skipped_splat(Tensor origins, Tensor directions, Tensor t_near, Tensor path_length, Tensor start, "
+      "Tensor size, Tensor slot_ray, Tensor along, Tensor? slope, Tensor? transmittance, Tensor? grad_emitted, "
+      "float step, float[] fractions, float[] weights, int[] volume_shape, Tensor volume_origin, "
+      "Tensor volume_scale, bool density) -> Tensor");
   // Whether the integral of a piecewise-constant (D, H, W) field (corner grid_lo, cell size
   // cell) along each ray over [t_near, t_near + path_length] reaches threshold -> bool (R,);
   // each walk ends as soon as its answer is known.

@@ -119,12 +119,7 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
             const scalar_t z = (pp[3 * i + 2] - op[2]) * sp[2];  // the lower corner's z, as in fill
             ++histogram[static_cast<int64_t>(z > 0 ? std::min<scalar_t>(z, static_cast<scalar_t>(D - 1)) : 0)];
           }
-          int64_t running = 0, slab = 1;
-          for (int64_t z = 0; z < D && slab < n_slabs; ++z) {
-            running += histogram[z];
-            while (slab < n_slabs && running * n_slabs >= slab * sampled) cuts[slab++] = z + 1;
-          }
-          for (; slab < n_slabs; ++slab) cuts[slab] = D;
+          cuts = slab_cuts(histogram, n_slabs, sampled);
         }
         at::parallel_for(0, n_slabs, 1, [&](int64_t begin, int64_t end) {
           CornerBlock<scalar_t, index_t> b;
@@ -134,26 +129,7 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
             for (int64_t i0 = 0; i0 < P; i0 += kBlock) {
               const int n = static_cast<int>(std::min<int64_t>(kBlock, P - i0));
               b.fill(pp + 3 * i0, n, op, sp, D, H, W, st, false);
-              for (int j = 0; j < n; ++j) {
-                // Corners at z0 (k < 4) and z0 + 1 (k >= 4; z0 itself at the last layer).
-                const int64_t za = b.z0[j], zb = b.dz[j] != 0 ? za + 1 : za;
-                const bool lower = za >= z_lo && za < z_hi, upper = zb >= z_lo && zb < z_hi;
-                if (!lower && !upper) continue;
-                scalar_t w[8];
-                int64_t off[8];
-                b.weights(j, w);
-                b.offsets(j, off);
-                scalar_t* q = gv + b.base[j];
-                const scalar_t* g_j = gp + (i0 + j) * nc;
-                const int k_lo = lower ? 0 : 4, k_hi = upper ? 8 : 4;
-                if (lanes) {
-                  const auto gj = Lanes4<scalar_t>::load(g_j);
-                  for (int k = k_lo; k < k_hi; ++k) (Lanes4<scalar_t>::load(q + off[k]) + gj * w[k]).store(q + off[k]);
-                  continue;
-                }
-                for (int k = k_lo; k < k_hi; ++k)
-                  for (int64_t c = 0; c < nc; ++c) q[off[k] + c * st.c] += w[k] * g_j[c];
-              }
+              for (int j = 0; j < n; ++j) b.scatter(j, gp + (i0 + j) * nc, gv, st, nc, lanes, z_lo, z_hi);
             }
           }
         });

@@ -12,6 +12,7 @@
 #include <cstring>
 #include <limits>
 #include <type_traits>
+#include <vector>
 
 #include "clones.h"
 
@@ -25,11 +26,11 @@ struct Strides {
   int64_t d, h, w, c;
 };
 
-at::Tensor usable_layout(const at::Tensor& volume) {
+[[maybe_unused]] at::Tensor usable_layout(const at::Tensor& volume) {
   return volume.is_non_overlapping_and_dense() ? volume : volume.contiguous();
 }
 
-Strides strides_of(const at::Tensor& v) { return {v.stride(0), v.stride(1), v.stride(2), v.stride(3)}; }
+[[maybe_unused]] Strides strides_of(const at::Tensor& v) { return {v.stride(0), v.stride(1), v.stride(2), v.stride(3)}; }
 
 // Four values as one vector (GCC/Clang vector extension: SSE on x86-64, NEON on arm64);
 // lane by lane the same arithmetic as the scalar loops. Other compilers take those.
@@ -137,6 +138,30 @@ struct CornerBlock {
     off[7] = z + y + x;
   }
 
+  // Adds point j's values g_j (nc channels) times its weights to the corners of the gradient
+  // volume gv whose z lies in [z_lo, z_hi) (the slab of a task: trilinear_backward's and
+  // skipped_splat's parallel scheme), in corner order.
+  void scatter(int j, const scalar_t* g_j, scalar_t* gv, const Strides& st, int64_t nc, bool lanes, int64_t z_lo,
+               int64_t z_hi) const {
+    // Corners at z0 (k < 4) and z0 + 1 (k >= 4; z0 itself at the last layer).
+    const int64_t za = z0[j], zb = dz[j] != 0 ? za + 1 : za;
+    const bool lower = za >= z_lo && za < z_hi, upper = zb >= z_lo && zb < z_hi;
+    if (!lower && !upper) return;
+    scalar_t w[8];
+    int64_t off[8];
+    weights(j, w);
+    offsets(j, off);
+    scalar_t* q = gv + base[j];
+    const int k_lo = lower ? 0 : 4, k_hi = upper ? 8 : 4;
+    if (lanes) {
+      const auto gj = Lanes4<scalar_t>::load(g_j);
+      for (int k = k_lo; k < k_hi; ++k) (Lanes4<scalar_t>::load(q + off[k]) + gj * w[k]).store(q + off[k]);
+      return;
+    }
+    for (int k = k_lo; k < k_hi; ++k)
+      for (int64_t c = 0; c < nc; ++c) q[off[k] + c * st.c] += w[k] * g_j[c];
+  }
+
   // The nc channels of point j's trilinear value into out (lanes: NC = 4 channels side by
   // side, st.c = 1, one 4-lane multiply-add per corner; lane by lane the same arithmetic).
   void blend(int j, const scalar_t* volume, const Strides& st, int64_t nc, bool lanes, scalar_t* out) const {
@@ -159,6 +184,21 @@ struct CornerBlock {
     }
   }
 };
+
+// Cuts 0 = c_0 <= c_1 <= ... <= c_n = D of the z layers into n slabs of about equal weight,
+// from a histogram (D,) of the work per layer that sums to total: slab i is [c_i, c_{i+1}).
+inline std::vector<int64_t> slab_cuts(const std::vector<int64_t>& histogram, int64_t n_slabs, int64_t total) {
+  const int64_t D = static_cast<int64_t>(histogram.size());
+  std::vector<int64_t> cuts(n_slabs + 1, 0);
+  cuts[n_slabs] = D;
+  int64_t running = 0, slab = 1;
+  for (int64_t z = 0; z < D && slab < n_slabs; ++z) {
+    running += histogram[z];
+    while (slab < n_slabs && running * n_slabs >= slab * total) cuts[slab++] = z + 1;
+  }
+  for (; slab < n_slabs; ++slab) cuts[slab] = D;
+  return cuts;
+}
 
 // Calls f(index type, channel count) with int32 indices where every element index of
 // the volume fits, and C as a compile-time constant for 1, 3 and 4 channels (0: C at

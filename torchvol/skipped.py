@@ -41,35 +41,14 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops import ray_points, segment_ids, segmented_cumsum, segmented_sum, trilinear_torch
-from .ops._dispatch import FLOATS, use_cpp
+from .ops import segment_ids, segmented_cumsum, segmented_sum
+from .ops._dispatch import use_cpp
+from .ops.skipped import skipped_nodes, skipped_splat, skipped_values, splat
 from .grid import _index_map
 from .medium import field_sampler, view_dependent, voxel_fields
-from .quadrature import as_rule, interval_emission, interval_nodes
+from .quadrature import as_rule, interval_emission
 
 __all__ = ["SkippedIntervals", "splat"]
-
-
-def splat(values: Tensor, points: Tensor, like: Tensor, origin: Tensor, scale: Tensor) -> Tensor:
-    """The adjoint of the trilinear lookup with respect to the volume: ``Σ_p values[p] w_p``.
-
-    Args:
-        values: `(P, C)` per-point values (a gradient with respect to the lookup's output).
-        points: `(P, 3)` lookup positions (see :func:`torchvol.ops.trilinear_torch`).
-        like: a `(D, H, W, C)` volume of the shape (and layout) of the result; not read.
-        origin, scale: `(3,)` the index map of the lookup.
-
-    Returns:
-        `(D, H, W, C)`: what ``trilinear(volume, points, ...)``'s backward gives the volume.
-    """
-    if use_cpp(points, dtypes=None) and like.dtype in FLOATS:
-        return torch.ops.torchvol.trilinear_backward(
-            values.to(like.dtype).contiguous(), like, points.to(like.dtype).contiguous(), origin, scale, True, False
-        )[0]
-    with torch.enable_grad():
-        volume = torch.zeros(like.shape, dtype=like.dtype, device=like.device, requires_grad=True)
-        looked_up = trilinear_torch(volume, points.to(like.dtype), origin, scale)
-        return torch.autograd.grad(looked_up, volume, values.to(like.dtype))[0]
 
 
 class _Kept(NamedTuple):
@@ -244,22 +223,18 @@ class SkippedIntervals:
             volume_shape=tuple(voxel_density.shape),
             want_density=want_density, want_emission=want_emission,
         )
-        # Chunks of whole rays with at most about max_samples skipped nodes each.
-        n_rays = origins.shape[0]
-        # (Ray r's slots are offsets[r] + r ... offsets[r + 1] + r: the running sum at its first slot.)
-        running = torch.cat([size.new_zeros(1), torch.cumsum(size, 0)])
-        ends = running[self.offsets + torch.arange(n_rays + 1, device=size.device)].cpu()
-        # (A skipped node holds ~70 bytes here against the forward's ~100 per sample with autograd:
-        # chunks of twice as many nodes take about the forward's memory, and pay half as many
-        # zero-filled gradient volumes.)
-        budget = max(1, 2 * self.max_samples // nodes_per_interval)
-        r0 = 0
-        while r0 < n_rays:
-            r1 = int(torch.searchsorted(ends, ends[r0] + budget, right=True)) - 1
-            r1 = min(max(r1, r0 + 1), n_rays)
-            if ends[r1] > ends[r0]:
-                self._backward_rays(r0, r1, state)
-            r0 = r1
+        if not needs_u and use_cpp(origins, voxel_density):
+            # One pass, nothing per node in memory (torchvol.ops.skipped_splat).
+            dtype = voxel_density.dtype
+            emitting = want_emission and grad_emitted is not None
+            if (want_density or emitting) and bool(size.any()):
+                state["scattered"] = skipped_splat(
+                    *(t.to(dtype) for t in (origins, directions, t_near, path_length)), start, size, slot_ray,
+                    along.to(dtype), None if slope is None else slope.to(dtype),
+                    transmittance.to(dtype) if emitting else None, grad_emitted.to(dtype) if emitting else None,
+                    self.step, self.rule, voxel_density.shape, origin.to(dtype), scale.to(dtype), want_density)
+        else:
+            self._backward_chunks(state, slot_ray)
         # (D, H, W, 1 + C): density's column, then emission's; None where nothing was skipped.
         scattered = state.get("scattered")
         grad_density = grad_emission = None
@@ -272,59 +247,56 @@ class SkippedIntervals:
                 grad_emission = scattered[..., c:].permute(3, 0, 1, 2)
         return grad_density, grad_emission
 
-    def _backward_rays(self, r0: int, r1: int, state: dict) -> None:
-        """Add the gradients of the skipped intervals of rays ``r0:r1`` to the gradient volumes."""
-        origins, directions, t_near, path_length = self.rays
-        device = origins.device
-        n_nodes = state["nodes_per_interval"]
-        s0, s1 = int(self.offsets[r0]) + r0, int(self.offsets[r1]) + r1  # the rays' stretch slots
-        size = state["size"][s0:s1]
-        n_skipped = int(size.sum())
-        slot = torch.repeat_interleave(torch.arange(s0, s1, device=device), size, output_size=n_skipped)
+    def _backward_chunks(self, state: dict, slot_ray: Tensor) -> None:
+        """The torch path of :meth:`backward`: chunks of whole rays with at most about ``max_samples``
+        skipped nodes each."""
+        origins = self.rays[0]
+        n_rays = origins.shape[0]
+        size = state["size"]
+        # (Ray r's slots are offsets[r] + r ... offsets[r + 1] + r: the running sum at its first slot.)
         running = torch.cat([size.new_zeros(1), torch.cumsum(size, 0)])
-        # k = the stretch's first interval + the row's place in it (one gather of their difference).
-        shift = (running[:-1] - state["start"][s0:s1]).index_select(0, slot - s0)
-        k = torch.arange(n_skipped, device=device) - shift
-        # Skipped intervals per ray: the sizes of its stretches (count + 1 slots each).
-        ray_slots = (self.offsets[r0:r1 + 1] - self.offsets[r0]) + torch.arange(r1 - r0 + 1, device=device)
-        offsets = running.index_select(0, ray_slots)
-        ray = segment_ids(offsets, n_skipped) if not use_cpp(origins, dtypes=None) or state["needs_u"] \
-            else None
-        length, nodes, midpoint = interval_nodes(
-            k, offsets, path_length[r0:r1], None if self.optical_depth_only else t_near[r0:r1], self.step,
-            self.rule, ray,
-        )
-        o, d = origins[r0:r1], directions[r0:r1]
-        points = ray_points(o + t_near[r0:r1, None] * d, d, offsets, nodes, ray).reshape(-1, 3)
-        coefficient = state["along"].index_select(0, slot)
-        if state["slope"] is not None:
-            coefficient = torch.addcmul(coefficient, state["slope"].index_select(0, slot), midpoint)
-        coefficient = coefficient * length
+        ends = running[self.offsets + torch.arange(n_rays + 1, device=size.device)].cpu()
+        # (A skipped node holds ~70 bytes here against the forward's ~100 per sample with autograd:
+        # chunks of twice as many nodes take about the forward's memory, and pay half as many
+        # zero-filled gradient volumes.)
+        budget = max(1, 2 * self.max_samples // state["nodes_per_interval"])
+        r0 = 0
+        while r0 < n_rays:
+            r1 = int(torch.searchsorted(ends, ends[r0] + budget, right=True)) - 1
+            r1 = min(max(r1, r0 + 1), n_rays)
+            if ends[r1] > ends[r0]:
+                self._backward_rays(int(self.offsets[r0]) + r0, int(self.offsets[r1]) + r1, state, slot_ray)
+            r0 = r1
+
+    def _backward_rays(self, s0: int, s1: int, state: dict, slot_ray: Tensor) -> None:
+        """Add the gradients of the skipped intervals of slots ``s0:s1`` (whole rays) to the gradient volumes."""
+        origins, directions, t_near, path_length = self.rays
+        n_nodes = state["nodes_per_interval"]
+        nodes = skipped_nodes(origins, directions, t_near, path_length, state["start"][s0:s1], state["size"][s0:s1],
+                              slot_ray[s0:s1], self.step, self.rule)
+        slots = slice(s0, s1)
         grad_emitted = state["grad_emitted"]
-        columns = []  # per-node values to scatter: density's, then emission's channels
-        if state["want_density"]:
-            per_node = coefficient[:, None].expand(-1, n_nodes)
-            if state["needs_u"]:
-                u = self._source_slope(points, nodes.shape, d, ray, state["sample"])  # (S, K, C) ∂L̄/∂σ per node
-                g = grad_emitted.index_select(0, ray + r0)
-                share = (g[:, None, :] * u).sum(-1) * (state["transmittance"].index_select(0, slot) * length)[:, None]
-                per_node = per_node + share
-            # (A node's share of σ̄ is its weight in the rule.)
-            columns.append((per_node * per_node.new_tensor(self.rule.weights)).reshape(-1, 1))
-        if state["want_emission"] and grad_emitted is not None:
-            ray_of = ray if ray is not None else segment_ids(offsets, n_skipped)
-            weight = state["transmittance"].index_select(0, slot) * length
-            per_interval = grad_emitted.index_select(0, ray_of + r0) * weight[:, None]
-            node_weights = per_interval.new_tensor(self.rule.weights)[None, :, None]
-            columns.append((per_interval[:, None, :] * node_weights).reshape(-1, per_interval.shape[1]))
+        emitting = state["want_emission"] and grad_emitted is not None
+        transmittance = state["transmittance"]
+        columns = skipped_values(nodes, state["along"][slots], None if state["slope"] is None else state["slope"][slots],
+                                 transmittance[slots] if emitting else None, grad_emitted if emitting else None,
+                                 self.rule.weights, state["want_density"])
+        if state["want_density"] and state["needs_u"]:
+            # ∂L̄/∂σ at each node, (N, K, C), times T δ and the incoming gradient: the density's share
+            # through the in-scattering or colour (a node's share of σ̄ is its weight in the rule).
+            u = self._source_slope(nodes.points.reshape(-1, 3), nodes.points.shape[:2], directions, nodes.ray,
+                                   state["sample"])
+            g = grad_emitted.index_select(0, nodes.ray)
+            share = (g[:, None, :] * u).sum(-1) * (transmittance.index_select(0, nodes.slot + s0) * nodes.length)[:, None]
+            columns[0] = columns[0] + share * share.new_tensor(self.rule.weights)
         if not columns:
             return
         # One scatter for all fields (a (D, H, W, 1 + C) gradient: the lookup's stacked layout).
-        values = torch.cat(columns, dim=1) if len(columns) > 1 else columns[0]
+        values = torch.cat([c.reshape(c.shape[0] * n_nodes, -1) for c in columns], dim=1)
         like = state.get("like")
         if like is None or like.shape[3] != values.shape[1]:  # (its values are not read)
             like = state["like"] = values.new_empty((*state["volume_shape"], values.shape[1]))
-        scattered = splat(values, points, like, state["origin"], state["scale"])
+        scattered = splat(values, nodes.points.reshape(-1, 3), like, state["origin"], state["scale"])
         total = state.get("scattered")
         state["scattered"] = scattered if total is None else total.add_(scattered)
 

@@ -24,6 +24,8 @@ formula (``register_autograd``) side by side:
 - :mod:`~torchvol.ops.march`: ``march_rays`` (a march without gradient, fused per ray: walk,
   lookup and compositing in one pass; its twin is the unfused march of
   :func:`torchvol.march.integrate_rays`, which calls it where nothing needs a gradient).
+- :mod:`~torchvol.ops.skipped`: ``skipped_splat`` (the gradient volume of the intervals that
+  skipping dropped, one pass: :mod:`torchvol.skipped`'s backward on CPU) and its twin.
 - :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
   its op and its twin.
 
@@ -51,6 +53,7 @@ from .intervals import occupied_intervals, occupied_intervals_torch
 from .march import march_rays
 from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
+from .skipped import skipped_splat, skipped_splat_torch
 from .reach import optical_depth_reaches, optical_depth_reaches_torch
 from .segmented import (
     ray_points,
@@ -100,4 +103,6 @@ __all__ = [
     "optical_depth_reaches",
     "optical_depth_reaches_torch",
     "march_rays",
+    "skipped_splat",
+    "skipped_splat_torch",
 ]
