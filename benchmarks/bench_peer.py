@@ -35,6 +35,10 @@ timed rounds over all configurations of a part, the order alternating; median (m
 Speed-up = peer time / torchvol time, within one run. Peak memory: the increase of peak
 RSS (VmHWM, reset before the call) over the RSS before it, in the first run.
 
+Mitsuba 3 (where installed; ``--skip-mitsuba`` not given) renders part (c) afterwards at
+``--mitsuba-spp`` samples per pixel, two seeds each; its time to 1 % comes from its noise law
+(``scenes.bench_mitsuba``, as in ``bench_scattering.py``).
+
 Writes ``benchmarks/results/peer.md`` (``--quick``: 32³ / 64×64 / 16³ scenes, to
 ``benchmarks/results/peer_quick.md``).
 
@@ -57,8 +61,8 @@ from harness import (  # noqa: E402
     markdown_table, measured, step_label, time_rounds, torchvol_source, write_markdown,
 )
 from scenes import (  # noqa: E402
-    ALBEDO, BACKGROUND, BOUNDS, LIGHTS, PLAIN, SCATTERING_BOUNDS, TARGET, G, fwd, fwd_bwd, make_fields, make_rays,
-    pinhole_rays, rel_rmse, render_image, scattering_camera, scattering_density, scattering_reference,
+    ALBEDO, BACKGROUND, BOUNDS, LIGHTS, PLAIN, SCATTERING_BOUNDS, TARGET, G, bench_mitsuba, fwd, fwd_bwd, make_fields,
+    make_rays, mitsuba_reference, pinhole_rays, rel_rmse, render_image, scattering_camera, scattering_density, scattering_reference,
     sparse_fields, to_numpy, tv_light,
 )
 from peer import in_chunks, peer_render, peer_single_scattering  # noqa: E402
@@ -130,7 +134,7 @@ def emission_part(name, density, emission, rays, step, chunk, device, repeats):
 # --------------------------------------------------------------------------- (c)
 
 
-def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, repeats):
+def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, repeats, mitsuba_spps):
     density64 = torch.from_numpy(scattering_density(n_grid)).to(device)
     density = density64.float()
     bounds64 = torch.tensor(SCATTERING_BOUNDS, dtype=torch.float64, device=device)
@@ -193,14 +197,19 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
             row.pop("image", None)
         results.append(dict(light=light_name, spec=spec, t_ref=t_ref, rows=[(k, lab, r) for k, lab, r in rows],
                             sweeps={m: [dict((k, v) for k, v in r.items() if k != "image") for r in s]
-                                    for m, s in sweeps.items()}, **check))
-        del ref
+                                    for m, s in sweeps.items()}, ref=ref, **check))
     times = time_rounds(jobs, device, repeats, "scattering", warmup=False)
     for res in results:
         t_peer = times[(res["light"], "peer")]
         for key, _, row in res["rows"]:
             row["t"] = times[(res["light"], key)]
             row["speedup"] = t_peer[0] / row["t"][0]
+    if mitsuba_spps:  # Mitsuba 3 after the timed rounds (its threads would disturb them)
+        for res in results:
+            res["mitsuba"] = bench_mitsuba(density64.cpu().numpy(), res["spec"], width, mitsuba_spps, res["ref"],
+                                           "the reference")
+            t_tv = next(row for key, _, row in res["rows"] if key == "torchvol")["t"][0]
+            res["mitsuba"]["speedup"] = res["mitsuba"]["t_target"] / t_tv
     return results
 
 
@@ -217,6 +226,9 @@ def main():
     parser.add_argument("--peer-steps", type=int, nargs="+", default=[32],
                         help="the peer's single-scattering sweep, steps 2/n (default 32 alone: at 2/24 its error is "
                              "above 1 %%, as bench_scattering's plain march, the same answer, shows)")
+    parser.add_argument("--mitsuba-spp", type=int, nargs="+", default=[1, 4, 16],
+                        help="Mitsuba 3's samples per pixel, single scattering (default 1 4 16; two seeds each)")
+    parser.add_argument("--skip-mitsuba", action="store_true", help="no Mitsuba 3 timing")
     parser.add_argument("--out", default=None, help="markdown path (default benchmarks/results/peer.md)")
     args = parser.parse_args()
 
@@ -242,8 +254,10 @@ def main():
         del density, emission
     scatter_results = []
     if "scattering" in args.parts:
+        use_mitsuba = (not args.skip_mitsuba and device.type == "cpu" and mitsuba_reference is not None
+                       and mitsuba_reference.available())
         scatter_results = scattering_part(s_grid, s_width, s_steps, args.peer_steps, s_ref, args.scatter_chunk, device,
-                                           args.repeats)
+                                           args.repeats, args.mitsuba_spp if use_mitsuba else None)
 
     total = time.perf_counter() - t_start
     md = markdown_header("torchvol against a frozen pure-torch peer", info)
@@ -310,6 +324,24 @@ def main():
               "1× (baseline)" if key == "peer" else f"{row['speedup']:.1f}×", f"{row['mb']:.0f}", f"{row['err']:.2e}",
               f"{row['d_peer']:.1e}"] for res in scatter_results for key, label, row in res["rows"]],
             "lllrrrrr")
+        mitsuba_rows = [res for res in scatter_results if "mitsuba" in res]
+        if mitsuba_rows:
+            md += ["", "Mitsuba 3 (`volpath`, `max_depth=2`: single scattering; `scalar_rgb`; "
+                   f"{', '.join(str(n) for n in args.mitsuba_spp)} spp, two seeds each; its pixel is a box-filtered "
+                   "pixel integral, not the pixel centre): time to 1 % from its noise law, noise = c/√spp (c from the "
+                   "two seeds' difference) and time = t0 + a·spp (fitted), against torchvol's median above (defaults, "
+                   "the first step at 1 %).", ""]
+            md += markdown_table(
+                ["light", "Mitsuba c (noise × √spp)", "spp for 1 %", "Mitsuba s to 1 %", "torchvol ms", "speed-up",
+                 "Mitsuba RMSE vs ref at the largest spp (beyond noise)"],
+                [[res["light"], f"{m['c_noise']:.3f}", f"{m['spp_target']:.0f}",
+                  f"{m['t_target']:.1f}{' (extrapolated)' if m['extrapolated'] else ''}",
+                  f"{1e3 * next(r for k, _, r in res['rows'] if k == 'torchvol')['t'][0]:.1f}",
+                  f"{m['speedup']:.0f}×", f"{m['rows'][-1]['err']:.2e} ({m['beyond_noise']:.1e})"]
+                 for res in mitsuba_rows for m in [res["mitsuba"]]], "lrrrrrr")
+            md += ["", "Mitsuba runs (median of two seeds): " + "; ".join(
+                f"{res['light']}: " + ", ".join(f"{r['spp']} spp {r['t']:.2f} s" for r in res["mitsuba"]["rows"])
+                for res in mitsuba_rows)]
         md += ["", "Sweeps (first runs, s, and rel RMSE):", ""]
         for res in scatter_results:
             for method, sweep in res["sweeps"].items():

@@ -92,8 +92,6 @@ Usage::
 import argparse
 import math
 import resource
-import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -108,16 +106,12 @@ from harness import (
 )
 from scenes import (
     ALBEDO, G, LIGHTS, PEAK_DENSITY, PLAIN, SCATTERING_BOUNDS, SCATTERING_CAMERA, TARGET, pinhole_rays, rel_rmse,
-    render_image, scattering_camera, scattering_density, scattering_reference, to_numpy, tv_light,
+    bench_mitsuba, mitsuba_reference, render_image, scattering_camera, scattering_density, scattering_reference,
+    to_numpy, tv_light,
 )
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-sys.path.insert(0, str(HERE.parent / "tests"))
-try:
-    import mitsuba_reference
-except ImportError:  # the tests folder is not there (an installed torchvol without its sources)
-    mitsuba_reference = None
 
 BOX = 2.0  # the box's longest side: steps and spacings are BOX / n
 
@@ -332,44 +326,6 @@ def pixel_reference(density, light_spec, width, samples_per_axis, step, use_mits
 
 
 # --------------------------------------------------------------------------- Mitsuba
-
-
-def bench_mitsuba(density, light_spec, width, spps, ref, ref_label):
-    """Mitsuba at each spp, two seeds: time, RMSE against ``ref`` (or None), two-seed noise; fits."""
-    cam = scattering_camera(width)
-    ref_rms = float(np.sqrt(np.mean(ref**2)))
-    rows = []
-    for spp in spps:
-        images, times = [], []
-        for seed in (0, 1):
-            t0 = time.perf_counter()
-            image = mitsuba_reference.render_single_scattering(density, SCATTERING_BOUNDS, ALBEDO, light_spec, G, cam, spp,
-                                                               seed=seed)
-            times.append(time.perf_counter() - t0)
-            images.append(image.mean(axis=2))  # grey scene: the three channels are equal
-        noise = float(np.sqrt(np.mean((images[0] - images[1]) ** 2) / 2) / ref_rms)
-        err = float(np.sqrt(np.mean([rel_rmse(im, ref) ** 2 for im in images])))
-        rows.append(dict(spp=spp, t=statistics.median(times), times=times, noise=noise, err=err))
-        print(f"  mitsuba {width}×{width} spp {spp:6d}: {statistics.median(times):7.2f} s  "
-              f"noise {noise:.2e}  RMSE vs {ref_label} {err:.2e}", flush=True)
-    spp = np.array([r["spp"] for r in rows], dtype=np.float64)
-    noise = np.array([r["noise"] for r in rows])
-    err = np.array([r["err"] for r in rows])
-    t = np.array([r["t"] for r in rows])
-    c_noise = float(np.sqrt(np.mean(noise**2 * spp)))  # noise = c / sqrt(spp)
-    c_err = float(np.sqrt(np.mean(err**2 * spp)))
-    if len(rows) >= 2:
-        slope, intercept = np.polyfit(spp, t, 1, w=1.0 / np.maximum(t, 1e-9))  # relative residuals
-    else:
-        slope, intercept = t[0] / spp[0], 0.0
-    slope = max(float(slope), 1e-12)
-    intercept = max(float(intercept), 0.0)
-    spp_target = (c_noise / TARGET) ** 2
-    # Beyond noise: what of the RMSE against the reference the noise does not explain, at the largest spp.
-    beyond = math.sqrt(max(0.0, err[-1] ** 2 - noise[-1] ** 2))
-    return dict(rows=rows, c_noise=c_noise, c_err=c_err, slope=slope, intercept=intercept, spp_target=spp_target,
-                t_target=intercept + slope * spp_target, extrapolated=spp_target > spp.max(),
-                beyond_noise=beyond, ref_label=ref_label)
 
 
 # --------------------------------------------------------------------------- output

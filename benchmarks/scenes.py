@@ -10,10 +10,14 @@
   :func:`scattering_camera`, :func:`pinhole_rays` (the numpy twin of Mitsuba's sensor), the
   lights ``LIGHTS`` (:func:`tv_light`), :func:`render_image` and the float64
   :func:`scattering_reference`, errors by :func:`rel_rmse` (methods compared at ``TARGET``;
-  ``PLAIN``, the plain march's settings).
+  ``PLAIN``, the plain march's settings); Mitsuba 3 on the same scene, timed to ``TARGET`` by
+  its noise law (:func:`bench_mitsuba`; ``bench_scattering.py``, ``bench_peer.py``).
 """
 import math
+import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,6 +25,12 @@ import torch
 import torchvol as tv
 from harness import step_label, sync
 from torchvol.ops import ray_box_intersect
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+try:
+    import mitsuba_reference
+except ImportError:  # the tests folder is not there (an installed torchvol without its sources)
+    mitsuba_reference = None
 
 # --------------------------------------------------------------------------- absorption-emission
 
@@ -240,3 +250,41 @@ def scattering_reference(grid64, rays64, step, light64, phase, max_samples, devi
     seconds = time.perf_counter() - t0
     print(f"  reference {what} step {step_label(step)}: {seconds:.1f} s", flush=True)
     return image, seconds
+
+
+def bench_mitsuba(density, light_spec, width, spps, ref, ref_label):
+    """Mitsuba at each spp, two seeds: time, RMSE against ``ref`` (or None), two-seed noise; fits."""
+    cam = scattering_camera(width)
+    ref_rms = float(np.sqrt(np.mean(ref**2)))
+    rows = []
+    for spp in spps:
+        images, times = [], []
+        for seed in (0, 1):
+            t0 = time.perf_counter()
+            image = mitsuba_reference.render_single_scattering(density, SCATTERING_BOUNDS, ALBEDO, light_spec, G, cam, spp,
+                                                               seed=seed)
+            times.append(time.perf_counter() - t0)
+            images.append(image.mean(axis=2))  # grey scene: the three channels are equal
+        noise = float(np.sqrt(np.mean((images[0] - images[1]) ** 2) / 2) / ref_rms)
+        err = float(np.sqrt(np.mean([rel_rmse(im, ref) ** 2 for im in images])))
+        rows.append(dict(spp=spp, t=statistics.median(times), times=times, noise=noise, err=err))
+        print(f"  mitsuba {width}×{width} spp {spp:6d}: {statistics.median(times):7.2f} s  "
+              f"noise {noise:.2e}  RMSE vs {ref_label} {err:.2e}", flush=True)
+    spp = np.array([r["spp"] for r in rows], dtype=np.float64)
+    noise = np.array([r["noise"] for r in rows])
+    err = np.array([r["err"] for r in rows])
+    t = np.array([r["t"] for r in rows])
+    c_noise = float(np.sqrt(np.mean(noise**2 * spp)))  # noise = c / sqrt(spp)
+    c_err = float(np.sqrt(np.mean(err**2 * spp)))
+    if len(rows) >= 2:
+        slope, intercept = np.polyfit(spp, t, 1, w=1.0 / np.maximum(t, 1e-9))  # relative residuals
+    else:
+        slope, intercept = t[0] / spp[0], 0.0
+    slope = max(float(slope), 1e-12)
+    intercept = max(float(intercept), 0.0)
+    spp_target = (c_noise / TARGET) ** 2
+    # Beyond noise: what of the RMSE against the reference the noise does not explain, at the largest spp.
+    beyond = math.sqrt(max(0.0, err[-1] ** 2 - noise[-1] ** 2))
+    return dict(rows=rows, c_noise=c_noise, c_err=c_err, slope=slope, intercept=intercept, spp_target=spp_target,
+                t_target=intercept + slope * spp_target, extrapolated=spp_target > spp.max(),
+                beyond_noise=beyond, ref_label=ref_label)
