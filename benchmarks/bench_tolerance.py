@@ -12,6 +12,13 @@ A step per batch cannot beat the best fixed step for the same error (it is one o
 the pilot): the ratio says what the pilot costs and how well ε is met. Per-cell steps are what
 could beat it.
 
+Part ``scattering``: single scattering on the scene of ``bench_scattering.py`` / ``bench_peer.py``
+(64³ lumpy medium, albedo 0.8, HG g = 0.5, ``--width``² pinhole rays, a directional and a point
+light), torchvol's defaults (``shadow="auto"``, early termination at 1e-5) at fixed steps 2/16 ...
+2/96 against ``tolerance=ε`` (1e-2, 3e-3, 1e-3), where the camera step and the shadows' resolution
+are chosen separately; error against the float64 reference of ``scenes.scattering_reference``
+(exact shadows, step 2/256).
+
     python benchmarks/bench_tolerance.py            # both scenes, 128²
     python benchmarks/bench_tolerance.py --quick    # 64², fewer repeats
 """
@@ -27,12 +34,16 @@ from harness import (  # noqa: E402
     benchmark_parser, command_line, machine_info, markdown_header, markdown_table, output_dir, pyplot, save_figure,
     write_markdown,
 )
-from scenes import BACKGROUND, BOUNDS, make_fields, make_rays, sparse_fields  # noqa: E402
+from scenes import (  # noqa: E402
+    ALBEDO, BACKGROUND, BOUNDS, LIGHTS, SCATTERING_BOUNDS, G, make_fields, make_rays, pinhole_rays, scattering_camera,
+    scattering_density, scattering_reference, sparse_fields, tv_light,
+)
 
 import torchvol as tv  # noqa: E402
 from torchvol.tolerance import relative_rms  # noqa: E402
 
-PARTS = {"dense": "the dense 128³ scene", "sparse": "the sparse 128³ scene (skipping acts)"}
+PARTS = {"dense": "the dense 128³ scene", "sparse": "the sparse 128³ scene (skipping acts)",
+         "scattering": "single scattering, bench_scattering's scene, two lights"}
 SETTINGS = dict(background=BACKGROUND, stop_transmittance=0.0)
 
 
@@ -68,6 +79,42 @@ def scene_rows(name, density, emission, width, repeats):
     return fixed, adaptive
 
 
+def scattering_rows(light_name, width, repeats):
+    """Fixed steps and tolerance runs of single scattering with one light: (fixed, adaptive) rows."""
+    density64 = torch.from_numpy(scattering_density(64))
+    bounds64 = torch.tensor(SCATTERING_BOUNDS, dtype=torch.float64)
+    o, d = pinhole_rays(scattering_camera(width), 1)
+    rays64 = tv.Rays(torch.from_numpy(o), torch.from_numpy(d))
+    rays = tv.Rays(rays64.origins.float(), rays64.directions.float())
+    phase = tv.HenyeyGreenstein(G)
+    grid64 = tv.DenseGrid(density64, bounds64, albedo=torch.tensor(ALBEDO, dtype=torch.float64))
+    grid = tv.DenseGrid(density64.float(), bounds64.float(), albedo=torch.tensor(ALBEDO))
+    spec = LIGHTS[light_name]
+    reference, _ = scattering_reference(grid64, rays64, 2.0 / 256, tv_light(spec, torch.float64, "cpu"), phase,
+                                        1 << 20, torch.device("cpu"), light_name)
+    reference = torch.from_numpy(reference)
+    light = tv_light(spec, torch.float32, "cpu")
+
+    def image(**kw):
+        with torch.no_grad():
+            return tv.render(grid, rays, lights=[light], phase=phase, **kw).radiance[..., 0].mean(dim=2).double()
+
+    fixed, adaptive = [], []
+    for n in (16, 24, 32, 48, 64, 96):
+        out, t = timed(lambda: image(step_size=2.0 / n), repeats)
+        fixed.append({"what": f"step 2/{n}", "step": 2.0 / n, "error": relative_rms(out, reference), "t": t})
+    for eps in (1e-2, 3e-3, 1e-3):
+        out, t = timed(lambda: image(tolerance=eps), repeats)
+        steps = tv.tolerance_steps(grid, rays, eps, lights=[light], phase=phase)
+        volume = "volume" in steps.shadow
+        shadows = (f"{steps.shadow[0]} {2.0 / (steps.light_volume_spacing if volume else steps.shadow_step):.0f}")
+        adaptive.append({"what": f"tolerance {eps:g}", "eps": eps, "step": steps.step, "shadows": shadows,
+                         "error": relative_rms(out, reference), "t": t})
+    for row in adaptive:
+        row["t_fixed"] = fixed_time_at(fixed, row["error"])
+    return fixed, adaptive
+
+
 def fixed_time_at(fixed, error):
     """Time of the fixed-step sweep at ``error`` (log-log interpolation; None outside the sweep)."""
     points = sorted((r["error"], r["t"]) for r in fixed)
@@ -94,22 +141,31 @@ def main(argv=None):
         results["dense"] = scene_rows("dense", *make_fields(128, "cpu"), width, repeats)
     if "sparse" in args.parts:
         results["sparse"] = scene_rows("sparse", *sparse_fields(128, "cpu"), width, repeats)
+    if "scattering" in args.parts:
+        for light_name in LIGHTS:
+            results[f"scattering, {light_name}"] = scattering_rows(light_name, width, repeats)
     lines = markdown_header("Tolerance-driven steps against fixed steps", info) + [
         f"{width}² rays, 128³ grids with 3 emission channels, midpoint, no early termination; error = relative "
         f"RMS radiance against float64 at step 2/4096; time = median of {repeats} (tolerance runs include the "
         "pilot); 'fixed at same error' interpolates the fixed-step sweep (log-log).", "",
     ]
-    header = ["scene", "run", "step", "error", "ms", "fixed at same error ms", "ratio"]
+    header = ["scene", "run", "step", "shadows (2/n)", "error", "ms", "fixed at same error ms", "ratio"]
     rows = []
     for name, (fixed, adaptive) in results.items():
+        lit = name.startswith("scattering")
         for r in fixed:
-            rows.append([name, r["what"], f"{r['step']:.4f}", f"{r['error']:.2e}", f"{1e3 * r['t']:.1f}", "", ""])
+            rows.append([name, r["what"], f"{r['step']:.4f}", "auto, as the step" if lit else "", f"{r['error']:.2e}",
+                         f"{1e3 * r['t']:.1f}", "", ""])
         for r in adaptive:
             same = r["t_fixed"]
             rows.append([name, f"{r['what']} (achieved / ε {r['error'] / r['eps']:.2f})", f"{r['step']:.4f}",
-                         f"{r['error']:.2e}", f"{1e3 * r['t']:.1f}", "" if same is None else f"{1e3 * same:.1f}",
-                         "" if same is None else f"{r['t'] / same:.2f}×"])
-    lines += markdown_table(header, rows, ["l", "l", "r", "r", "r", "r", "r"]) + ["", f"`{command_line()}`"]
+                         r.get("shadows", ""), f"{r['error']:.2e}", f"{1e3 * r['t']:.1f}",
+                         "" if same is None else f"{1e3 * same:.1f}", "" if same is None else f"{r['t'] / same:.2f}×"])
+    if any(name.startswith("scattering") for name in results):
+        lines += ["Single scattering: 64³ scene of bench_scattering.py, defaults (shadow='auto', early termination "
+                  "1e-5), pixel images against a float64 exact-shadow reference at 2/256; 'shadows' of a tolerance "
+                  "run: each light's method and its resolution (light-volume spacing or shadow step) as 2/n.", ""]
+    lines += markdown_table(header, rows, ["l", "l", "r", "l", "r", "r", "r", "r"]) + ["", f"`{command_line()}`"]
     out = output_dir(args.out_dir, args.quick, "tolerance")
     write_markdown(out / ("tolerance_quick.md" if args.quick else "tolerance.md"), lines)
     try:

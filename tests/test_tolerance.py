@@ -61,17 +61,42 @@ def test_render_reaches_the_tolerance(scene, tolerance):
     assert tolerance / 8 < achieved < 2 * tolerance, (scene, achieved / tolerance)
 
 
+def light_of(kind):
+    return tv.DirectionalLight([0.3, 0.2, -1.0], 2.0) if kind == "directional" else tv.PointLight([0.2, 0.3, 2.5], 8.0)
+
+
 @pytest.mark.parametrize("light", ["directional", "point"])
-def test_render_with_lights_reaches_the_tolerance(light):
+@pytest.mark.parametrize("shadow", ["exact", "volume", "auto"])
+def test_render_with_lights_reaches_the_tolerance(light, shadow):
+    """Shadow rays and light volumes alike (the pilot measures the method the answer uses: a light
+    volume's error is its own, not the shadow rays')."""
     grid = blob_medium()
     grid = tv.DenseGrid(grid.density, BOUNDS, albedo=0.7)
-    lights = [tv.DirectionalLight([0.3, 0.2, -1.0], 2.0) if light == "directional" else tv.PointLight([0.2, 0.3, 2.5], 8.0)]
+    lights = [light_of(light)]
     batch = rays(600)
     reference = tv.render(grid, batch, 0.001, lights=lights, background=0.2, shadow="exact")
     for tolerance in (1e-2, 1e-3):
-        out = tv.render(grid, batch, tolerance=tolerance, lights=lights, background=0.2, shadow="exact")
+        out = tv.render(grid, batch, tolerance=tolerance, lights=lights, background=0.2, shadow=shadow)
         achieved = relative_rms(out.radiance, reference.radiance)
-        assert tolerance / 8 < achieved < 2 * tolerance, (light, achieved / tolerance)
+        assert tolerance / 8 < achieved < 2 * tolerance, (light, shadow, achieved / tolerance)
+
+
+def test_shadows_are_no_finer_than_the_image_needs():
+    """An optically thin, smooth medium: the shadows' error is small, so their resolution is coarser
+    than the camera's (each pass gets the accuracy the image needs), and the image still reaches ε."""
+    n = 16
+    c = (torch.arange(n, dtype=torch.float64) + 0.5) / n * 2 - 1
+    z, y, x = torch.meshgrid(c, c, c, indexing="ij")
+    density = 0.2 + 0.15 * torch.sin(3 * x) * torch.cos(2 * y + z)
+    grid = tv.DenseGrid(density, BOUNDS, albedo=0.9)
+    lights, batch = [light_of("point")], rays(600)
+    reference = tv.render(grid, batch, 0.001, lights=lights, background=0.2, shadow="exact")
+    for shadow in ("exact", "volume"):
+        steps = tv.tolerance_steps(grid, batch, 1e-3, lights=lights, background=0.2, shadow=shadow)
+        assert steps.shadow == (shadow,)
+        assert (steps.shadow_step if shadow == "exact" else steps.light_volume_spacing) > steps.step
+        out = tv.render(grid, batch, tolerance=1e-3, lights=lights, background=0.2, shadow=shadow)
+        assert 1e-3 / 8 < relative_rms(out.radiance, reference.radiance) < 2e-3
 
 
 @pytest.mark.parametrize("quadrature", ["midpoint", "simpson"])
@@ -107,12 +132,38 @@ def test_tolerance_is_for_quadrature_only():
         tv.transmittance(smooth_medium(), rays(4), "ratio_tracking", tolerance=1e-3)
 
 
-def test_with_lights_the_shadow_rays_take_the_chosen_step():
-    # The step render marches with (camera and shadow rays alike) is tolerance_step's, whatever step_size says.
+@pytest.mark.parametrize("given", [{}, {"shadow_step": 0.05}, {"light_volume_spacing": 0.1}])
+def test_with_lights_render_marches_with_tolerance_steps(given):
+    """render(tolerance=) is the render at tolerance_steps' steps, whatever step_size says; a given
+    shadow_step or light_volume_spacing is kept (the camera's step then is the only one chosen)."""
     grid = tv.DenseGrid(blob_medium().density, BOUNDS, albedo=0.7)
-    lights, batch = [tv.DirectionalLight([0.3, 0.2, -1.0], 2.0)], rays(200)
-    step = tv.tolerance_step(grid, batch, 1e-3, lights=lights, background=0.2, shadow="exact")
-    expected = tv.render(grid, batch, step, lights=lights, background=0.2, shadow="exact")
+    lights, batch = [tv.DirectionalLight([0.3, 0.2, -1.0], 2.0), light_of("point")], rays(200)
+    steps = tv.tolerance_steps(grid, batch, 1e-3, lights=lights, background=0.2, **given)
+    assert steps.step == tv.tolerance_step(grid, batch, 1e-3, lights=lights, background=0.2, **given)
+    if given:
+        assert steps.shadow == "auto"
+        assert steps.shadow_step == given.get("shadow_step", steps.step)
+        if "light_volume_spacing" in given:
+            assert steps.light_volume_spacing == given["light_volume_spacing"]
+    else:
+        assert isinstance(steps.shadow, tuple) and set(steps.shadow) <= {"exact", "volume"}
+    expected = tv.render(grid, batch, steps.step, lights=lights, background=0.2, shadow=steps.shadow,
+                         shadow_step=steps.shadow_step, light_volume_spacing=steps.light_volume_spacing)
     for step_size in (0.01, 0.2):
-        got = tv.render(grid, batch, step_size, lights=lights, background=0.2, shadow="exact", tolerance=1e-3)
+        got = tv.render(grid, batch, step_size, lights=lights, background=0.2, tolerance=1e-3, **given)
         assert torch.equal(got.radiance, expected.radiance)
+
+
+def test_shadow_modes_per_light_and_their_errors():
+    grid = tv.DenseGrid(blob_medium().density, BOUNDS, albedo=0.7)
+    lights, batch = [light_of("directional"), light_of("point")], rays(50)
+    mixed = tv.render(grid, batch, 0.05, lights=lights, shadow=("volume", "exact")).radiance
+    parts = [tv.render(grid, batch, 0.05, lights=[light], shadow=mode).radiance
+             for light, mode in zip(lights, ("volume", "exact"))]
+    torch.testing.assert_close(mixed, parts[0] + parts[1], rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match=r"one of \('auto', 'exact', 'volume'\) per light \(2\)"):
+        tv.render(grid, batch, 0.05, lights=lights, shadow=("exact",))
+    with pytest.raises(ValueError, match="shadow must be one of"):
+        tv.render(grid, batch, 0.05, lights=lights, shadow="soft")
+    with pytest.raises(TypeError, match="shadow must be one of"):
+        tv.render(grid, batch, 0.05, lights=lights, shadow=3)

@@ -17,7 +17,9 @@ from .rules import QUADRATURES, QuadratureRule
 from .rays import Rays, rays_from_pinhole
 from .march import DEFAULT_MAX_SAMPLES
 from .placement import PlacementPolicy
-from .render import DEFAULT_STOP_TRANSMITTANCE, RenderOutput, VolumeRenderer, render, tolerance_step
+from .render import (
+    DEFAULT_STOP_TRANSMITTANCE, RenderOutput, ToleranceSteps, VolumeRenderer, render, tolerance_step, tolerance_steps,
+)
 from .tracking import MajorantGrid, OccupancyGrid
 from .transmittance import ESTIMATORS, transmittance
 from . import functional, ops, skipped  # noqa: F401  (tv.functional, tv.ops, tv.skipped)
@@ -33,6 +35,8 @@ __all__ = [
     "PlacementPolicy",
     "render",
     "tolerance_step",
+    "tolerance_steps",
+    "ToleranceSteps",
     "VolumeRenderer",
     "RenderOutput",
     "transmittance",

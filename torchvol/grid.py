@@ -404,6 +404,17 @@ def preparing_fields() -> bool:
     return _PREPARED.get() is not None
 
 
+def prepared_cache(*tensors: Tensor) -> Optional[dict]:
+    """The dict of :func:`reuse_prepared_fields` where it is active and no gradient flows through
+    ``tensors`` (what is kept there is built without one), else None. Entries key on ``id`` and
+    version counters of the tensors they were built from, and keep a weak reference to check ids."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return None
+    if any(t.is_inference() for t in tensors):
+        return None  # (no version counter to tell a change)
+    return _PREPARED.get()
+
+
 def _version(tensor: Tensor):
     return None if tensor.is_inference() else tensor._version
 

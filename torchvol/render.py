@@ -31,13 +31,17 @@ from .phase import PhaseFunction
 from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
 from .rules import QuadratureRule, as_rule
 from .rays import Rays
-from .scattering import SHADOW_MODES, InScattering
-from .tolerance import check_tolerance, pilot_policy, rule_order, step_for_tolerance
+from .scattering import InScattering, LightSpaceVolume, check_shadow, default_volume_spacing
+from .tolerance import (
+    check_tolerance, pilot_policy, pilot_step, rule_order, step_for_tolerance, steps_for_tolerance,
+)
 from .tracking import MajorantGrid
 
 __all__ = [
     "render",
     "tolerance_step",
+    "tolerance_steps",
+    "ToleranceSteps",
     "VolumeRenderer",
     "RenderOutput",
         "DEFAULT_MAX_SAMPLES",
@@ -168,7 +172,7 @@ def render(
     skip_empty: bool = True,
     stop_transmittance: float = DEFAULT_STOP_TRANSMITTANCE,
     majorant: Optional[MajorantGrid] = None,
-    shadow: str = "auto",
+    shadow: "str | Sequence[str]" = "auto",
     shadow_step: Optional[float] = None,
     light_volume_spacing: Optional[float] = None,
     validate: bool = True,
@@ -232,7 +236,7 @@ def render(
             empty and get no gradient). By default one is built for each call (a pooling
             pass over the density, small next to the march).
         shadow: how shadow transmittance is computed, one of ``"auto"``, ``"exact"``,
-            ``"volume"`` (see :mod:`torchvol.scattering`).
+            ``"volume"`` (see :mod:`torchvol.scattering`), or a sequence of them, one per light.
         shadow_step: step of shadow rays (default ``step_size``).
         light_volume_spacing: lattice spacing of light transmittance volumes, world
             units (default: the grid's smallest cell, or 1/64 of the box's smallest
@@ -245,8 +249,11 @@ def render(
             when skipping, the stop search and ray reordering pay; time only.
         tolerance: the relative RMS radiance error ε the caller accepts, instead of a step:
             ``step_size`` is then ignored and the step chosen from pilot marches of a few
-            rays (:mod:`torchvol.tolerance`; :func:`tolerance_step` gives the same step without
-            rendering). Shadow rays take it too unless ``shadow_step`` is set.
+            rays (:mod:`torchvol.tolerance`; :func:`tolerance_steps` gives the same steps without
+            rendering). With lights, the shadows get a resolution of their own (shadow step and
+            light-volume spacing, each light's shadow method decided first), unless
+            ``shadow_step`` or ``light_volume_spacing`` is given: then shadow rays take the given
+            step (or the camera's), light volumes the given spacing (or the default).
 
     Returns:
         :class:`RenderOutput` with radiance `(..., C)` (C from emission, albedo,
@@ -263,8 +270,7 @@ def render(
     check_grid_and_rays(grid, rays)
     step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
     lights = check_lights(lights, phase)
-    if shadow not in SHADOW_MODES:
-        raise ValueError(f"shadow must be one of {SHADOW_MODES}, got {shadow!r}")
+    shadow = check_shadow(shadow, len(lights))
     given_shadow_step = None if shadow_step is None else check_positive_number("shadow_step", shadow_step)
 
     batch = rays.shape
@@ -276,10 +282,14 @@ def render(
     if tolerance is not None or scattering:  # one majorant grid for the pilot, the camera and the shadow rays
         majorant = shared_majorant(grid, majorant, skip_empty, stop_transmittance)
     if tolerance is not None:
-        step = _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
+        chosen = _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
             lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,
             stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=given_shadow_step,
             light_volume_spacing=light_volume_spacing, validate=False, policy=policy))
+        step = chosen.step
+        if scattering:
+            given_shadow_step, light_volume_spacing, shadow = (chosen.shadow_step, chosen.light_volume_spacing,
+                                                               chosen.shadow)
     shadow_step = step if given_shadow_step is None else given_shadow_step
     scatter, clipped = None, None
     if scattering:
@@ -314,13 +324,63 @@ def render(
     )
 
 
+class ToleranceSteps(NamedTuple):
+    """What ``render(..., tolerance=ε)`` marches with (:func:`tolerance_steps`).
+
+    Attributes:
+        step: the camera step.
+        shadow_step: the step of shadow rays (None without scattering lights).
+        light_volume_spacing: the spacing of light volumes (None without scattering lights).
+        shadow: the shadow argument it renders with: with lights, each light's method
+            (``"volume"`` or ``"exact"``) where the shadows got a resolution of their own, else
+            as given.
+    """
+
+    step: float
+    shadow_step: Optional[float] = None
+    light_volume_spacing: Optional[float] = None
+    shadow: "str | tuple" = "auto"
+
+
+def tolerance_steps(
+    grid: Medium, rays: Rays, tolerance: float, lights: Sequence[Light] = (), phase: Optional[PhaseFunction] = None,
+    background: Union[Tensor, float, Sequence[float], None] = None, **settings,
+) -> ToleranceSteps:
+    """The steps ``render(grid, rays, lights=lights, phase=phase, background=background,
+    tolerance=tolerance, **settings)`` marches with (deterministic: the same arguments give the
+    same steps; see :mod:`torchvol.tolerance`): ``render(grid, rays, s.step, lights, phase,
+    background, shadow_step=s.shadow_step, light_volume_spacing=s.light_volume_spacing,
+    shadow=s.shadow, **settings)`` is the same render.
+
+    Example:
+        >>> from torchvol import DenseGrid, DirectionalLight
+        >>> grid = DenseGrid(torch.full((4, 4, 4), 2.0), [[-1.0, -1, -1], [1, 1, 1]], albedo=0.5)
+        >>> rays = Rays(torch.tensor([[0.0, 0, -3]]), torch.tensor([[0.0, 0, 1]]))
+        >>> tolerance_steps(grid, rays, 1e-3).step  # a homogeneous medium is exact at any step: the largest
+        0.5
+        >>> tolerance_steps(grid, rays, 1e-3, lights=[DirectionalLight([0.0, 1, 0], 1.0)]).shadow
+        ('volume',)
+    """
+    check_grid_and_rays(grid, rays)
+    quadrature = settings.get("quadrature", "midpoint")
+    as_rule(quadrature)
+    lights = check_lights(lights, phase)
+    settings["shadow"] = check_shadow(settings.get("shadow", "auto"), len(lights))
+    scattering = bool(lights) and scatters(grid)
+    origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    flat_background = _background(background, rays.shape, rays.origins, _scene_channels(grid, lights, scattering))
+    settings = dict(settings, lights=lights, phase=phase, validate=False)
+    with reuse_prepared_fields():
+        return _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, flat_background,
+                                settings)
+
+
 def tolerance_step(
     grid: Medium, rays: Rays, tolerance: float, lights: Sequence[Light] = (), phase: Optional[PhaseFunction] = None,
     background: Union[Tensor, float, Sequence[float], None] = None, **settings,
 ) -> float:
-    """The step ``render(grid, rays, lights=lights, phase=phase, background=background,
-    tolerance=tolerance, **settings)`` marches with (deterministic: the same arguments give the
-    same step; see :mod:`torchvol.tolerance`).
+    """The camera step ``render(grid, rays, lights=lights, phase=phase, background=background,
+    tolerance=tolerance, **settings)`` marches with: :func:`tolerance_steps`'s ``step``.
 
     Example:
         >>> from torchvol import DenseGrid
@@ -329,32 +389,61 @@ def tolerance_step(
         >>> tolerance_step(grid, rays, 1e-3)  # a homogeneous medium is exact at any step: the largest
         0.5
     """
-    check_grid_and_rays(grid, rays)
-    quadrature = settings.get("quadrature", "midpoint")
-    as_rule(quadrature)
-    lights = check_lights(lights, phase)
-    scattering = bool(lights) and scatters(grid)
-    origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    flat_background = _background(background, rays.shape, rays.origins, _scene_channels(grid, lights, scattering))
-    settings = dict(settings, lights=lights, phase=phase, validate=False)
-    with reuse_prepared_fields():
-        return _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, flat_background, settings)
+    return tolerance_steps(grid, rays, tolerance, lights, phase, background, **settings).step
 
 
-def _tolerance_step(grid, origins, directions, tolerance, quadrature, scattering, background, settings) -> float:
-    """The step of ``render(..., tolerance=)`` (:func:`torchvol.tolerance.step_for_tolerance`)."""
+#: The most nodes a light volume of the pilot of ``render(..., tolerance=)`` has (see ``_tolerance_steps``).
+PILOT_VOLUME_NODES = 1 << 20
+
+
+def _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, background,
+                     settings) -> ToleranceSteps:
+    """The steps of ``render(..., tolerance=)`` (:func:`torchvol.tolerance.step_for_tolerance`, or with
+    scattering lights and neither ``shadow_step`` nor ``light_volume_spacing`` given,
+    :func:`~torchvol.tolerance.steps_for_tolerance`)."""
     epsilon = check_tolerance(tolerance)
-    order = rule_order(as_rule(quadrature), emission=grid.channels is not None or scattering)
+    rule = as_rule(quadrature)
+    order = rule_order(rule, emission=grid.channels is not None or scattering)
 
     # (The pilot's few rays are never reordered: a sort would cost more than their lookups save.)
     settings = dict(settings, policy=pilot_policy(settings.get("policy", DEFAULT_POLICY)))
 
-    def pilot(index: Tensor, step: float) -> Tensor:
+    def pilot(index: Tensor, step: float, **shadows) -> Tensor:
         rays = Rays(origins[index], directions[index], validate=False)
         return render(grid, rays, step, background=None if background is None else background[index],
-                      **settings).radiance
+                      **dict(settings, **shadows)).radiance
 
-    return step_for_tolerance(grid, origins, directions, epsilon, order, pilot)
+    given_step, given_spacing = settings.get("shadow_step"), settings.get("light_volume_spacing")
+    if not scattering or given_step is not None or given_spacing is not None:
+        step = step_for_tolerance(grid, origins, directions, epsilon, order, pilot)
+        if not scattering:
+            return ToleranceSteps(step, shadow=settings["shadow"])
+        shadow_step = step if given_step is None else given_step
+        spacing = default_volume_spacing(grid, shadow_step) if given_spacing is None else given_spacing
+        return ToleranceSteps(step, shadow_step, spacing, settings["shadow"])
+    # Each light's method, for the whole batch at the pilot's first step, is held throughout.
+    lights, h = settings["lights"], pilot_step(grid)
+    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+    camera_samples = int(torch.ceil((t_far - t_near).clamp_min(0) / h).sum()) * rule.size
+    modes = InScattering.resolve_modes(grid, lights, settings["shadow"], camera_samples, h,
+                                       default_volume_spacing(grid, h))
+    base_step = h / 4  # the pilot's finest shadow resolution: shadow rays at h / 4, volumes at their default
+    base_spacing = default_volume_spacing(grid, base_step)
+    # ... coarser where a light's lattice would have more than PILOT_VOLUME_NODES nodes (a point
+    # light's perspective lattice at one voxel's spacing: 4.3 M nodes, 0.14 s, for a 64³ grid).
+    nodes = [LightSpaceVolume(grid, light, base_spacing).nodes for light, mode in zip(lights, modes) if mode == "volume"]
+    if nodes and max(nodes) > PILOT_VOLUME_NODES:
+        base_spacing *= (max(nodes) / PILOT_VOLUME_NODES) ** (1 / 3)
+    shadow_order = 2.0 if "volume" in modes else float(rule.order)  # (trilinear τ: second order)
+    largest = pilot_step(grid, largest=True)
+
+    def march(index: Tensor, step: float, scale: float) -> Tensor:
+        return pilot(index, step, shadow=modes, shadow_step=scale * base_step,
+                     light_volume_spacing=scale * base_spacing)
+
+    step, scale = steps_for_tolerance(grid, origins, directions, epsilon, order, shadow_order, march,
+                                      largest / max(base_step, base_spacing))
+    return ToleranceSteps(step, scale * base_step, scale * base_spacing, modes)
 
 
 def check_lights(lights, phase) -> list:
@@ -407,9 +496,7 @@ class VolumeRenderer(nn.Module):
         super().__init__()
         self.tolerance = None if tolerance is None else check_tolerance(tolerance)
         self.light_volume_spacing = light_volume_spacing
-        if shadow not in SHADOW_MODES:
-            raise ValueError(f"shadow must be one of {SHADOW_MODES}, got {shadow!r}")
-        self.shadow = shadow
+        self.shadow = check_shadow(shadow, 0) if isinstance(shadow, str) else tuple(shadow)
         self.shadow_step = shadow_step
         self.step_size = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, policy=policy)
         self.policy = policy

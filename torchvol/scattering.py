@@ -27,21 +27,54 @@ Shadow transmittance, per light:
 ``"auto"`` (default)
     ``"volume"`` for a light when its lattice has fewer nodes than exact shadow
     rays would take lookups, else ``"exact"``.
+
+``shadow`` may also be a sequence of these modes, one per light. Within
+:func:`torchvol.reuse_prepared_fields`, renders that need no gradient reuse a light volume
+of the same grid (unmodified), light geometry and spacing instead of marching it anew (the
+pilot marches of ``render(..., tolerance=)`` share theirs so).
 """
 import math
+import weakref
 from typing import Callable, Optional, Sequence
 
 import torch
 from torch import Tensor
 
-from .medium import Medium, albedo_sampler, field_sampler, finest_cell, view_dependent
+from .grid import prepared_cache
+from .medium import Medium, albedo_sampler, field_sampler, view_dependent, voxel_cell, voxel_fields
 from .ops import ray_box_intersect, trilinear
 from .lights import DirectionalLight, Light, PointLight
 from .phase import Isotropic, PhaseFunction
 
-__all__ = ["SHADOW_MODES", "InScattering", "LightSpaceVolume"]
+__all__ = ["SHADOW_MODES", "InScattering", "LightSpaceVolume", "check_shadow", "default_volume_spacing"]
 
 SHADOW_MODES = ("auto", "exact", "volume")
+
+
+def check_shadow(shadow, n_lights: int):
+    """``shadow`` as given (a mode) or as a tuple of modes, one per light; ValueError / TypeError
+    naming ``shadow`` otherwise."""
+    if isinstance(shadow, str):
+        if shadow not in SHADOW_MODES:
+            raise ValueError(f"shadow must be one of {SHADOW_MODES} or a sequence of them, one per light, got "
+                             f"{shadow!r}")
+        return shadow
+    if not isinstance(shadow, Sequence):
+        raise TypeError(f"shadow must be one of {SHADOW_MODES} or a sequence of them, got {type(shadow).__name__}")
+    modes = tuple(shadow)
+    if len(modes) != n_lights or any(m not in SHADOW_MODES for m in modes):
+        raise ValueError(f"shadow as a sequence must hold one of {SHADOW_MODES} per light ({n_lights}), got "
+                         f"{modes!r}")
+    return modes
+
+
+def default_volume_spacing(grid: Medium, shadow_step: float) -> float:
+    """Light-volume spacing unless given: as fine as the grid (or 1/64 of the box's smallest side
+    for coarse grids and media of no grid), but no finer than the shadow step: below it the
+    lattice costs more and the camera march dominates the error."""
+    box = (grid.bounds[1] - grid.bounds[0]).detach().min() / 64
+    cell = voxel_cell(grid)
+    return max(shadow_step, float(box if cell is None else torch.minimum(cell.min(), box)))  # (one host read)
 
 
 def _orthonormal_frame(axis: Tensor) -> Tensor:
@@ -201,6 +234,26 @@ def _corners(bounds: Tensor) -> Tensor:
     )
 
 
+def _built(grid: Medium, light: Light, volume: "LightSpaceVolume", sample) -> "LightSpaceVolume":
+    """``volume`` built; within :func:`torchvol.reuse_prepared_fields`, where no gradient flows, the
+    one built before for the same voxel density (the same tensor, unmodified), box, light geometry
+    and spacing instead."""
+    voxels = voxel_fields(grid)
+    density = None if voxels is None else voxels[0]
+    cache = prepared_cache(density) if density is not None else None
+    if cache is None:
+        return volume.build(sample)
+    spacing = volume.spacing
+    where = light.direction if isinstance(light, DirectionalLight) else light.position
+    key = ("light volume", id(density), density._version, tuple(grid.bounds.detach().reshape(-1).tolist()),
+           type(light).__name__, tuple(where.detach().reshape(-1).tolist()), float(spacing), density.dtype)
+    hit = cache.get(key)
+    if hit is not None and hit[0]() is density:
+        return hit[1]
+    cache[key] = (weakref.ref(density), volume.build(sample))
+    return volume
+
+
 class InScattering:
     """The in-scattered radiance ρ Σ p E T_light at points, for one render.
 
@@ -213,7 +266,7 @@ class InScattering:
         phase: phase function (isotropic if None).
         shadow_optical_depth: ``(origins (P, 3), directions (P, 3), t_max (P,)) -> τ (P,)``,
             the renderer's march along shadow rays.
-        shadow: one of ``SHADOW_MODES``.
+        shadow: one of ``SHADOW_MODES``, or one per light (:func:`check_shadow`).
         camera_samples: how many camera samples the render will look up (for ``"auto"``).
         shadow_step: the step of exact shadow rays (for ``"auto"``'s cost estimate).
         volume_spacing: lattice spacing of light volumes (default: the grid's smallest
@@ -238,29 +291,44 @@ class InScattering:
         self.shadow_optical_depth = shadow_optical_depth
         self.albedo = albedo_sampler(grid)
         self.view_dependent = view_dependent(grid)
-        extent = (grid.bounds[1] - grid.bounds[0]).detach()
         if volume_spacing is None:
-            # As fine as the grid (or 1/64 of the box for coarse grids and media of no grid), but
-            # no finer than the shadow step: below it the lattice costs more and the camera march
-            # dominates the error.
-            cell = finest_cell(grid)
-            box = float(extent.min()) / 64
-            volume_spacing = max(shadow_step, box if cell is None else min(cell, box))
+            volume_spacing = default_volume_spacing(grid, shadow_step)
+        planned = self._plan(grid, self.lights, shadow, camera_samples, shadow_step, volume_spacing)
+        self.modes = tuple("exact" if volume is None else "volume" for volume in planned)
+        sample = None
+        self.volumes = []
+        for light, volume in zip(self.lights, planned):
+            if volume is not None:
+                sample = sample or field_sampler(grid, emission=False)
+                volume = _built(grid, light, volume, sample)
+            self.volumes.append(volume)
+
+    @staticmethod
+    def resolve_modes(grid: Medium, lights: Sequence[Light], shadow, camera_samples: int, shadow_step: float,
+                      volume_spacing: float) -> tuple:
+        """``"volume"`` or ``"exact"`` per light: what ``shadow`` (a mode, or one per light) takes
+        for a render of ``camera_samples`` lookups with these steps (see the module)."""
+        planned = InScattering._plan(grid, lights, shadow, camera_samples, shadow_step, volume_spacing)
+        return tuple("exact" if volume is None else "volume" for volume in planned)
+
+    @staticmethod
+    def _plan(grid, lights, shadow, camera_samples, shadow_step, volume_spacing) -> list:
+        """Per light, its (unbuilt) :class:`LightSpaceVolume` where it takes one, else None (exact)."""
+        modes = (shadow,) * len(lights) if isinstance(shadow, str) else tuple(shadow)
+        extent = (grid.bounds[1] - grid.bounds[0]).detach()
         # Lookups each way: exact shadows march a shadow ray per camera sample (about half the box
         # on average) through the full tracker; a lattice looks up at most its nodes, once.
         mean_shadow_length = 0.5 * float(extent.mean())
         exact_cost = camera_samples * (mean_shadow_length / shadow_step + 1)
-        sample = field_sampler(grid, emission=False)
-        self.volumes = []
-        for light in self.lights:
+        planned = []
+        for light, mode in zip(lights, modes):
             volume = None
-            if shadow != "exact" and LightSpaceVolume.supports(grid, light):
+            if mode != "exact" and LightSpaceVolume.supports(grid, light):
                 volume = LightSpaceVolume(grid, light, volume_spacing)
-                if shadow == "volume" or volume.nodes < exact_cost:
-                    volume.build(sample)
-                else:
+                if mode != "volume" and volume.nodes >= exact_cost:
                     volume = None
-            self.volumes.append(volume)
+            planned.append(volume)
+        return planned
 
     def __call__(self, points: Tensor, ray_directions: Tensor, ray_of_point: Tensor) -> Tensor:
         """ρ Σ_lights p E T_light at points `(P, 3)` on rays travelling along unit

@@ -13,21 +13,31 @@ the largest step the model allows. Rays that miss the box have no error but coun
 batch's RMS: their share is taken from a few of them. The pilot marches ``PILOT_RAYS`` rays
 at h, h/2 and h/4 (7 times the lookups of one march at h) and as many misses, which cost none.
 
-This chooses one step per batch, which is exact to state and to test; the answer's error lies
-within 2x of ε on smooth and sparse scenes (tests/test_tolerance.py). Choosing steps per coarse
-cell, from the bounds of the field there, is the next lever (fewer samples where the field is
-smooth or the ray is already dark).
+With lights (single scattering) the camera march and the shadows (shadow rays, light volumes)
+get each their own resolution, so that shadows are no finer than the image's error requires
+(:func:`steps_for_tolerance`): the camera's error is estimated as above with the shadows held at
+a fine resolution, the shadows' by coarsening them 2x and 4x (shadow step and light-volume
+spacing together) with the camera held at h/4, and each pass gets ε/√2 (errors of the two
+passes add in quadrature when they are unrelated). The shadow method of each light ("volume" or
+"exact") is decided first, for the whole batch, and held: the pilot measures the error of the
+method the answer uses. Five pilot marches then, light volumes shared between them
+(:func:`torchvol.reuse_prepared_fields`).
+
+This chooses one step per batch (and one shadow resolution), which is exact to state and to
+test; the answer's error lies within 2x of ε on smooth and sparse scenes and with lights
+(tests/test_tolerance.py). Choosing steps per coarse cell, from the bounds of the field there,
+is the next lever (fewer samples where the field is smooth or the ray is already dark).
 """
 import dataclasses
 import math
-from typing import Callable
+from typing import Callable, Tuple
 
 import torch
 from torch import Tensor
 
 from .medium import finest_cell
 
-__all__ = ["step_for_tolerance", "rule_order", "relative_rms", "check_tolerance", "pilot_policy", "PILOT_RAYS"]
+__all__ = ["step_for_tolerance", "steps_for_tolerance", "pilot_step", "rule_order", "relative_rms", "check_tolerance", "pilot_policy", "PILOT_RAYS"]
 
 #: Rays of the pilot marches (spread evenly over the rays that meet the box).
 PILOT_RAYS = 512
@@ -37,6 +47,10 @@ SAFETY = 0.8
 
 #: The largest step, as a fraction of the box's longest side (a homogeneous medium is exact at any step).
 MAX_STEP_FRACTION = 0.25
+
+#: The finest shadow resolution :func:`steps_for_tolerance` chooses, as a fraction of its pilot's finest
+#: (light volumes grow with the cube of their resolution).
+MIN_SHADOW_SCALE = 0.5
 
 
 def pilot_policy(policy):
@@ -60,6 +74,56 @@ def relative_rms(value: Tensor, reference: Tensor) -> float:
     return 0.0 if error == 0 else error / max(scale, 1e-300)
 
 
+def pilot_step(medium, largest: bool = False) -> float:
+    """The pilot's first step h: one cell of a voxel medium, else 1/32 of the box's longest side
+    (``largest``: the largest step any tolerance gets, ``MAX_STEP_FRACTION`` of that side)."""
+    extent = float((medium.bounds.detach()[1] - medium.bounds.detach()[0]).max())
+    if largest:
+        return MAX_STEP_FRACTION * extent
+    cell = finest_cell(medium)
+    return cell if cell is not None else extent / 32
+
+
+class _Pilot:
+    """The pilot of a batch: its first step h (one cell of a voxel medium, else 1/32 of the box), the
+    largest step, the rays it marches (``pick``, spread over those that meet the box) and the
+    batch's RMS of the values (from the fine values of ``pick`` and a few rays that miss)."""
+
+    def __init__(self, medium, origins: Tensor, directions: Tensor):
+        bounds = medium.bounds.detach()
+        self.extent = float((bounds[1] - bounds[0]).max())
+        self.h, self.largest = pilot_step(medium), pilot_step(medium, largest=True)
+        # Rays that meet the box, evenly spread (deterministic); those that miss have no error
+        # but count in the batch's RMS, so a few of them give their share of the scale.
+        meets = _meets_box(origins, directions, bounds)
+        hit = torch.nonzero(meets).reshape(-1)
+        self.pick = None if hit.numel() == 0 else _spread(hit, PILOT_RAYS)
+        self.miss = torch.nonzero(~meets).reshape(-1)
+        self.hit_share = hit.numel() / max(meets.numel(), 1)
+
+    def scale2(self, fine: Tensor, march_miss: Callable[[Tensor], Tensor]) -> float:
+        """The batch's mean square value, from the pilot's finest values (and ``march_miss(rays)``)."""
+        scale2 = self.hit_share * _mean_square(fine)
+        if self.miss.numel():
+            scale2 += (1 - self.hit_share) * _mean_square(march_miss(_spread(self.miss, PILOT_RAYS)))
+        return scale2
+
+    def error(self, coarse: Tensor, mid: Tensor, fine: Tensor, scale2: float, order: float) -> float:
+        """Richardson: the relative RMS error left at the finest of three resolutions 2x apart (0 where
+        the values do not change: exact there)."""
+        change2 = self.hit_share * _mean_square(mid - fine)
+        if change2 == 0 or _mean_square(coarse - mid) == 0:
+            return 0.0
+        return (change2 / max(scale2, 1e-300)) ** 0.5 / (2.0 ** float(order) - 1.0)
+
+    def step(self, error: float, budget: float, order: float) -> float:
+        """The step at which the error at h / 4 becomes ``budget`` (power law), within the limits."""
+        if error == 0:
+            return self.largest  # (a homogeneous medium)
+        step = (self.h / 4) * (budget / error) ** (1.0 / float(order))
+        return float(min(max(step, self.extent * 1e-6), self.largest))
+
+
 @torch.no_grad()
 def step_for_tolerance(
     medium, origins: Tensor, directions: Tensor, tolerance: float, order: float,
@@ -78,32 +142,45 @@ def step_for_tolerance(
     Returns:
         The step (world units), deterministic for the same arguments.
     """
-    bounds = medium.bounds.detach()
-    extent = float((bounds[1] - bounds[0]).max())
-    cell = finest_cell(medium)
-    h = cell if cell is not None else extent / 32
-    largest = MAX_STEP_FRACTION * extent
-    # The pilot: rays that meet the box, evenly spread (deterministic); those that miss have no
-    # error but count in the batch's RMS, so a few of them give their share of the scale.
-    meets = _meets_box(origins, directions, bounds)
-    hit = torch.nonzero(meets).reshape(-1)
-    if hit.numel() == 0:
-        return largest
-    pick = _spread(hit, PILOT_RAYS)
-    coarse, mid, fine = (march(pick, h / scale) for scale in (1, 2, 4))
-    miss = torch.nonzero(~meets).reshape(-1)
-    hit_share = hit.numel() / meets.numel()
-    scale2 = hit_share * _mean_square(fine)
-    if miss.numel():
-        scale2 += (1 - hit_share) * _mean_square(march(_spread(miss, PILOT_RAYS), h))
-    p = float(order)
-    change2 = hit_share * _mean_square(mid - fine)
-    if change2 == 0 or _mean_square(coarse - mid) == 0:
-        return largest  # (exact at these steps: a homogeneous medium)
-    # Richardson: the error left at h / 4, relative to the batch's RMS.
-    error = (change2 / max(scale2, 1e-300)) ** 0.5 / (2.0 ** p - 1.0)
-    step = (h / 4) * (SAFETY * tolerance / error) ** (1.0 / p)
-    return float(min(max(step, extent * 1e-6), largest))
+    pilot = _Pilot(medium, origins, directions)
+    if pilot.pick is None:
+        return pilot.largest
+    h = pilot.h
+    coarse, mid, fine = (march(pilot.pick, h / scale) for scale in (1, 2, 4))
+    scale2 = pilot.scale2(fine, lambda rays: march(rays, h))
+    return pilot.step(pilot.error(coarse, mid, fine, scale2, order), SAFETY * tolerance, order)
+
+
+@torch.no_grad()
+def steps_for_tolerance(
+    medium, origins: Tensor, directions: Tensor, tolerance: float, order: float, shadow_order: float,
+    march: Callable[[Tensor, float, float], Tensor], largest_shadow_scale: float = math.inf,
+) -> Tuple[float, float]:
+    """The camera step and the shadow resolution at which ``march`` reaches relative RMS error
+    ``tolerance`` on these rays, each pass with ε/√2 (see the module).
+
+    Args:
+        medium, origins, directions, tolerance: as :func:`step_for_tolerance`.
+        order, shadow_order: the convergence orders in the camera step and in the shadow resolution.
+        march: ``(ray indices, step, shadow scale m) -> radiance`` with the shadows at m times the
+            pilot's finest shadow resolution (m = 1, 2, 4 here).
+        largest_shadow_scale: the largest m to return.
+
+    Returns:
+        (step, m): the camera step and the shadow scale to render with.
+    """
+    pilot = _Pilot(medium, origins, directions)
+    if pilot.pick is None:
+        return pilot.largest, min(largest_shadow_scale, pilot.largest / (pilot.h / 4))
+    h = pilot.h
+    coarse, mid, fine = (march(pilot.pick, h / scale, 1.0) for scale in (1, 2, 4))
+    shadow4, shadow2 = (march(pilot.pick, h / 4, m) for m in (4.0, 2.0))
+    scale2 = pilot.scale2(fine, lambda rays: march(rays, h, 1.0))
+    budget = SAFETY * tolerance / math.sqrt(2.0)
+    step = pilot.step(pilot.error(coarse, mid, fine, scale2, order), budget, order)
+    shadow_error = pilot.error(shadow4, shadow2, fine, scale2, shadow_order)
+    scale = largest_shadow_scale if shadow_error == 0 else (budget / shadow_error) ** (1.0 / float(shadow_order))
+    return step, float(min(max(scale, MIN_SHADOW_SCALE), largest_shadow_scale))
 
 
 def _spread(index: Tensor, n: int) -> Tensor:
