@@ -112,6 +112,10 @@ TORCH_LIBRARY(torchvol, m) {
       "Tensor size, Tensor slot_ray, Tensor along, Tensor? slope, Tensor? transmittance, Tensor? grad_emitted, "
       "float step, float[] fractions, float[] weights, int[] volume_shape, Tensor volume_origin, "
       "Tensor volume_scale, bool density) -> Tensor");
+  // Light-space coordinates of points (P, 3) (light_space.cpp): with frame (3, 3) = rows u, v, w,
+  // (p·u, p·v, p·w) for a directional light (no origin), (q·u / q·w, q·v / q·w, |q|) with
+  // q = p - origin for a point light. Not differentiable (the torch twin is).
+  m.def("light_coordinates(Tensor points, Tensor frame, Tensor? origin) -> Tensor");
   // Whether the integral of a piecewise-constant (D, H, W) field (corner grid_lo, cell size
   // cell) along each ray over [t_near, t_near + path_length] reaches threshold -> bool (R,);
   // each walk ends as soon as its answer is known.

@@ -43,6 +43,7 @@ from torch import Tensor
 from .grid import prepared_cache
 from .medium import Medium, albedo_sampler, field_sampler, view_dependent, voxel_cell, voxel_fields
 from .ops import ray_box_intersect, trilinear
+from .ops.light_space import light_coordinates
 from .lights import DirectionalLight, Light, PointLight
 from .phase import Isotropic, PhaseFunction
 
@@ -173,14 +174,9 @@ class LightSpaceVolume:
         return math.prod(self.shape)
 
     def light_coordinates(self, points: Tensor) -> Tensor:
-        """Lattice coordinates `(P, 3)` of points `(P, 3)`: (u, v, w) or (X, Y, r)."""
-        # One matrix-vector product per axis: a (P, 3) x (3, 3) matmul is several times slower on CPU.
-        if self.directional:
-            return torch.stack([points @ self.frame[a] for a in range(3)], dim=-1)
-        offset = points - self.origin
-        u, v, w = (offset @ self.frame[a] for a in range(3))
-        w = w.clamp_min(torch.finfo(points.dtype).tiny)  # > 0 in the box (the cone); guards rounding
-        return torch.stack([u / w, v / w, torch.linalg.vector_norm(offset, dim=-1)], dim=-1)
+        """Lattice coordinates `(P, 3)` of points `(P, 3)`: (u, v, w) or (X, Y, r)
+        (:func:`torchvol.ops.light_space.light_coordinates`)."""
+        return light_coordinates(points, self.frame, None if self.directional else self.origin)
 
     def build(self, sample, max_samples: int = 1 << 22) -> "LightSpaceVolume":
         """March the lattice rays with ``sample`` (see the class); returns self."""

@@ -26,6 +26,8 @@ formula (``register_autograd``) side by side:
   :func:`torchvol.march.integrate_rays`, which calls it where nothing needs a gradient).
 - :mod:`~torchvol.ops.skipped`: ``skipped_splat`` (the gradient volume of the intervals that
   skipping dropped, one pass: :mod:`torchvol.skipped`'s backward on CPU) and its twin.
+- :mod:`~torchvol.ops.light_space`: ``light_coordinates`` (where camera samples look up a light
+  volume) and its twin.
 - :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
   its op and its twin.
 
@@ -50,6 +52,7 @@ from .footprint import (
     window_reduce_torch,
 )
 from .intervals import occupied_intervals, occupied_intervals_torch
+from .light_space import light_coordinates, light_coordinates_torch
 from .march import march_rays
 from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
@@ -104,5 +107,7 @@ __all__ = [
     "optical_depth_reaches_torch",
     "march_rays",
     "skipped_splat",
+    "light_coordinates",
+    "light_coordinates_torch",
     "skipped_splat_torch",
 ]
