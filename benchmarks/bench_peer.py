@@ -62,10 +62,10 @@ from harness import (  # noqa: E402
 )
 from scenes import (  # noqa: E402
     ALBEDO, BACKGROUND, BOUNDS, LIGHTS, PLAIN, SCATTERING_BOUNDS, TARGET, G, bench_mitsuba, fwd, fwd_bwd, make_fields,
-    make_rays, mitsuba_reference, pinhole_rays, rel_rmse, render_image, scattering_camera, scattering_density, scattering_reference,
+    make_rays, mitsuba_reference, peer_jobs, pinhole_rays, rel_rmse, render_image, scattering_camera, scattering_density, scattering_reference,
     sparse_fields, to_numpy, tv_light,
 )
-from peer import in_chunks, peer_render, peer_single_scattering  # noqa: E402
+from peer import in_chunks, peer_single_scattering  # noqa: E402
 
 PARTS = {
     "dense": "(a) absorption-emission, the dense scene of bench_quadrature.py: fwd and fwd+bwd",
@@ -79,12 +79,9 @@ PARTS = {
 
 def emission_part(name, density, emission, rays, step, chunk, device, repeats):
     """Forward and forward+backward, torchvol defaults against the peer: rows and timings."""
-    bounds = torch.tensor(BOUNDS, dtype=density.dtype, device=device)
-    background = torch.full((emission.shape[0],), BACKGROUND, dtype=density.dtype, device=device)
-    origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    grid = tv.DenseGrid(density, bounds, emission=emission)
+    grid = tv.DenseGrid(density, BOUNDS, emission=emission)
     d_tv, e_tv = density.clone().requires_grad_(True), emission.clone().requires_grad_(True)
-    d_peer, e_peer = density.clone().requires_grad_(True), emission.clone().requires_grad_(True)
+    peer_fwd, peer_bwd, _ = peer_jobs(density, emission, rays, step, chunk)
 
     def tv_fwd():
         out = fwd(grid, rays, step)
@@ -93,16 +90,6 @@ def emission_part(name, density, emission, rays, step, chunk, device, repeats):
     def tv_bwd():
         fwd_bwd(d_tv, e_tv, rays, step)
         return d_tv.grad, e_tv.grad
-
-    def peer_fwd():
-        with torch.no_grad():
-            return in_chunks(peer_render, origins, directions, chunk, density, emission, bounds, step, background)
-
-    def peer_bwd():
-        d_peer.grad = e_peer.grad = None
-        in_chunks(peer_render, origins, directions, chunk, d_peer, e_peer, bounds, step, background,
-                  loss=lambda radiance, transmittance: radiance.sum())
-        return d_peer.grad, e_peer.grad
 
     jobs = {(name, "torchvol", "fwd"): tv_fwd, (name, "peer", "fwd"): peer_fwd,
             (name, "torchvol", "bwd"): tv_bwd, (name, "peer", "bwd"): peer_bwd}

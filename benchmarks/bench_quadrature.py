@@ -64,7 +64,7 @@ from harness import (
     measured, median_ci, paired, pyplot, run_worker, save_figure, settled_rss_kb, step_label, sync, time_rounds,
     write_markdown,
 )
-from scenes import BACKGROUND, BOUNDS, fwd, fwd_bwd, hit_mask, make_fields, make_rays
+from scenes import BACKGROUND, BOUNDS, fwd, fwd_bwd, hit_mask, make_fields, make_rays, peer_jobs
 
 PARTS = {
     "rules": "each rule of tv.QUADRATURES at each step: lookups, fwd and fwd+bwd times, peak memory, errors against "
@@ -72,6 +72,9 @@ PARTS = {
     "order": "the same rays in image order and shuffled: midpoint at the finest step, fwd and fwd+bwd times",
     "fused": "the no-grad forward fused (torchvol.ops.march_rays) against unfused, in pairs at 1 and 2 threads",
 }
+
+#: The rows of the frozen peer (``peer.py``: pure torch, midpoint, every step marched) beside the rules.
+PEER = "peer (frozen)"
 
 #: The march without the fused no-grad path (the twin it is timed against).
 UNFUSED = tv.PlacementPolicy(fuse_without_grad=False)
@@ -113,6 +116,11 @@ def memory_worker(cfg: dict) -> dict:
     density.requires_grad_(True)
     emission.requires_grad_(True)
     step, rule, max_samples = cfg["step"], cfg["rule"], cfg["max_samples"]
+    if rule == PEER:
+        peer_fwd, peer_fwd_bwd, _ = peer_jobs(density.detach(), emission.detach(), rays, step)
+        peer_fwd_bwd()  # (code paths loaded, as below)
+        base = settled_rss_kb()
+        return {"fwd_mb": measured(peer_fwd, base_kb=base)[2], "fwd_bwd_mb": measured(peer_fwd_bwd, base_kb=base)[2]}
     # Load the code paths (lazy library init) on a few central rays (they hit the box: a batch
     # that misses it entirely has a radiance without grad_fn) before taking the baseline.
     c = cfg["rays"] // 2
@@ -192,6 +200,19 @@ def bench_rules(density, emission, rays, grid, hit, path, steps, args, device) -
                 fwd_mb=float("nan"), fwd_bwd_mb=float("nan"),
             ))
             del out, counting
+    # The frozen peer at the same steps: the midpoint discretisation, so the midpoint's errors to rounding.
+    peers = {}
+    for step in steps:
+        peer_fwd, peer_fwd_bwd, peer_lookups = peer_jobs(density, emission, rays, step)
+        radiance, transmittance = peer_fwd()
+        rows.append(dict(
+            rule=PEER, step=step, lookups=peer_lookups, needed=float(torch.ceil(path / step).clamp(min=1).mean()),
+            err_rad=rel_rms(radiance.reshape(ref_rad.shape), ref_rad, hit),
+            err_T=float((transmittance.reshape(ref_T.shape).double() - ref_T).abs().max()),
+            fwd_mb=float("nan"), fwd_bwd_mb=float("nan"),
+        ))
+        peers[len(rows) - 1] = (peer_fwd, peer_fwd_bwd)
+        del radiance, transmittance
 
     # ... then the timings, in rounds over all configs (round 0 is the warm-up, the order alternates), so
     # that a slow spell of a shared machine spreads over every config instead of skewing a few.
@@ -199,6 +220,9 @@ def bench_rules(density, emission, rays, grid, hit, path, steps, args, device) -
     emission_leaf = emission.clone().requires_grad_(True)
     jobs = {}
     for i, r in enumerate(rows):
+        if i in peers:
+            jobs[i, "fwd"], jobs[i, "bwd"] = peers[i]
+            continue
         jobs[i, "fwd"] = lambda r=r: fwd_rule(grid, rays, r["step"], r["rule"], args.max_samples)
         jobs[i, "bwd"] = lambda r=r: fwd_bwd_rule(density_leaf, emission_leaf, rays, r["step"], r["rule"],
                                                   args.max_samples)
@@ -338,6 +362,15 @@ def report(info, rules, order, n_hit, hit, path, args, device, total, fused=None
               ms_min(r["t_fwd"], r["t_fwd_min"]), ms_min(r["t_bwd"], r["t_bwd_min"]), f"{r['fwd_mb']:.0f}",
               f"{r['fwd_bwd_mb']:.0f}", f"{r['err_rad']:.2e}", f"{r['err_T']:.2e}"] for r in rules["rows"]],
             "ll" + "r" * 8)
+        by_step = {(r["rule"], r["step"]): r for r in rules["rows"]}
+        ratios = [(step_label(r["step"]), by_step[PEER, r["step"]]["t_fwd"] / r["t_fwd"],
+                   by_step[PEER, r["step"]]["t_bwd"] / r["t_bwd"])
+                  for r in rules["rows"] if r["rule"] == "midpoint" and (PEER, r["step"]) in by_step]
+        if ratios:
+            md += ["", f"{PEER}: `benchmarks/peer.py` (pure torch, (N, S) batches of 8192 rays, `grid_sample`; the "
+                   "midpoint discretisation, every step marched) on the same rays; lookups/ray = its padded (N, S) "
+                   "samples. Midpoint against it at the same step (peer median / midpoint median): "
+                   + ", ".join(f"{label} fwd {a:.1f}×, fwd+bwd {b:.1f}×" for label, a, b in ratios) + "."]
     if order:
         order_rows = order["rows"]
         image_row = order_rows["image order"]

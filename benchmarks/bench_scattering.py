@@ -112,6 +112,10 @@ from scenes import (
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
+from peer import in_chunks, peer_single_scattering  # noqa: E402
+
+#: Camera rays per chunk of the peer's single-scattering march (as bench_peer.py's --scatter-chunk).
+PEER_SCATTER_CHUNK = 4096
 
 BOX = 2.0  # the box's longest side: steps and spacings are BOX / n
 
@@ -197,7 +201,7 @@ def time_to_target(rows: list, target: float = TARGET) -> tuple:
 def best_method(res):
     """The torchvol method (not the plain march) with the shortest finite time to the target, or None."""
     to = res["to_target"]
-    finite = [k for k, _ in res["methods"] if k != "plain" and math.isfinite(to[k]["t"])]
+    finite = [k for k, _ in res["methods"] if k not in ("plain", "peer") and math.isfinite(to[k]["t"])]
     return min(finite, key=lambda k: to[k]["t"]) if finite else None
 
 
@@ -285,6 +289,34 @@ def bench_torchvol(scene, density, light_spec, rays_np, args, device, steps):
                       flush=True)
                 break
             previous = err
+    # ---- the frozen peer (benchmarks/peer.py: pure torch, one marched shadow ray per camera sample; the
+    # plain march's answer to rounding) on the same rays, swept as the methods are.
+    result["methods"].append(("peer", "frozen peer (pure torch, one shadow ray per camera sample)"))
+    flat_o, flat_d = rays32.origins.reshape(-1, 3), rays32.directions.reshape(-1, 3)
+
+    def peer_image(h):
+        with torch.no_grad():
+            radiance, _ = in_chunks(peer_single_scattering, flat_o, flat_d, PEER_SCATTER_CHUNK, density32, ALBEDO,
+                                    bounds32, h, light_spec, G)
+        return radiance[:, 0].reshape(rays32.shape).mean(dim=2)
+
+    previous = None
+    for n in steps:
+        h = BOX / n
+        sync(device)
+        t0 = time.perf_counter()
+        image = to_numpy(peer_image(h))
+        sync(device)
+        t_first = time.perf_counter() - t0
+        err = rel_rmse(image, ref)
+        result["rows"].append(dict(method="peer", step=h, err=err, lookups=math.nan, shadow="exact (per sample)",
+                                   t_first=t_first, t_volume=math.nan, kwargs={}))
+        jobs[("peer", n)] = lambda h=h: peer_image(h)
+        print(f"  {'peer':10s} {step_label(h):>6s}  first run {t_first:7.3f} s  rel RMSE {err:.2e}", flush=True)
+        if err <= args.stop_error or t_first > args.max_config_s or (
+                previous is not None and err < 0.03 and err > 0.85 * previous):
+            break
+        previous = err
     # ---- the camera pass alone, a floor for any shadow strategy: the same march (skipping + early
     # termination) with no lights, through an emitting copy of the medium (emission = σ_t: one more channel),
     # at the steps of the exact-shadow sweep; it is paired with exact shadows' error at each step.
@@ -359,7 +391,7 @@ def image_section(title, res, mit, pix, n_spp_axis):
     lines += markdown_table(
         ["method", "step", "shadows", "lookups/ray", "fwd ms median (min)", "light volume build ms (1st run)",
          "rel RMSE"],
-        [[key, step_label(r["step"]), r["shadow"], f"{r['lookups']:.0f}", fmt_ms_min(r["t"], r["t_min"]),
+        [[key, step_label(r["step"]), r["shadow"], (f"{r['lookups']:.0f}" if math.isfinite(r["lookups"]) else "—"), fmt_ms_min(r["t"], r["t_min"]),
           fmt_ms(r["t_volume"]), "(n/a)" if key == "camera only" else f"{r['err']:.2e}"]
          for key in keys for r in res["rows"] if r["method"] == key],
         "lllrrrr")

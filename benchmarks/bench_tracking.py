@@ -61,7 +61,9 @@ from harness import (
     machine_info, markdown_header, markdown_table, median_ci, output_dir, paired, pyplot, save_figure, step_label,
     sync, time_rounds, write_markdown,
 )
-from scenes import BACKGROUND, BOUNDS, cell_centres, fwd, fwd_bwd, hit_mask, make_fields, make_rays, sparse_fields
+from scenes import (
+    BACKGROUND, BOUNDS, cell_centres, fwd, fwd_bwd, hit_mask, make_fields, make_rays, peer_jobs, sparse_fields,
+)
 from torchvol.ops import ray_box_intersect
 
 PARTS = {
@@ -72,6 +74,9 @@ PARTS = {
 }
 
 FULL = dict(skip_empty=False, stop_transmittance=0.0)
+
+#: The frozen peer's row in part 1 (``peer.py``: pure torch, every step marched, chunks of 8192 rays).
+PEER = "peer (frozen, pure torch)"
 SKIP = dict(skip_empty=True, stop_transmittance=0.0)
 SKIP_ET = dict(skip_empty=True, stop_transmittance=tv.DEFAULT_STOP_TRANSMITTANCE)
 
@@ -215,9 +220,21 @@ def bench_scenes(scenes, rays, step, device, repeats):
             # MajorantGrid build and checks included where it builds one).
             row["run"] = dict(fwd=jobs[(name, i, "fwd")], bwd=jobs[(name, i, "bwd")],
                               placement=interval_walk(grid, rays, step, settings, majorant if reuse else None))
+        # The frozen peer (benchmarks/peer.py: pure torch, every step marched) on the same work.
+        peer_fwd, peer_fwd_bwd, peer_lookups = peer_jobs(density, emission, rays, step)
+        radiance, transmittance = peer_fwd()
+        grads = peer_fwd_bwd()
+        rows.append(dict(
+            label=PEER, lookups=peer_lookups, stop=0.0, bound_ratio=float("nan"), grad_scale=rows[0]["grad_scale"],
+            d_rad=float((radiance.double() - ref["radiance"].reshape(radiance.shape)).abs().max()),
+            d_T=float((transmittance.double() - ref["T"].reshape(transmittance.shape)).abs().max()),
+            d_grad=max(float((grads[0] - ref["grads"][0]).abs()[nonzero].max()),
+                       float((grads[1] - ref["grads"][1]).abs()[:, nonzero].max())),
+        ))
+        jobs[(name, len(rows) - 1, "fwd")], jobs[(name, len(rows) - 1, "bwd")] = peer_fwd, peer_fwd_bwd
         jobs[(name, "build")] = lambda grid=grid: tv.MajorantGrid(grid)
         d_leaf.grad = e_leaf.grad = None
-        del ref, out, grads
+        del ref, out, grads, radiance, transmittance
         print(f"[{name}] occupied fraction {info['occupied']:.4f} (coarse grid {tuple(majorant.occupancy.shape)}), "
               f"{n_hit} of {hit.numel()} rays hit the box, mean path {info['path']:.3f}; full-march T min "
               f"{info['T_min']:.1e}, {info['n_opaque']} rays with T < {tv.DEFAULT_STOP_TRANSMITTANCE:g}", flush=True)
@@ -246,6 +263,8 @@ def bench_dense_pairs(rows, device, n_fwd, n_bwd, n_placement):
     full = rows[0]["run"]
     out = []
     for r in rows[1:]:
+        if "run" not in r:
+            continue  # (the peer: its own table row only)
         run = r["run"]
         res = dict(label=r["label"])
         res["fwd"] = median_ci(paired(full["fwd"], run["fwd"], n_fwd, device).ratios)
@@ -450,7 +469,9 @@ def part_scenes(cfg) -> list:
         "Configurations: *full march* `skip_empty=False, stop_transmittance=0` (every step looked up); "
         "*skipping* `skip_empty=True, stop_transmittance=0`; *skipping + early termination* the defaults "
         f"(`stop_transmittance={tv.DEFAULT_STOP_TRANSMITTANCE:g}`, a MajorantGrid built inside each call); "
-        "*…, majorant reused* the same with a prebuilt `tv.MajorantGrid(grid)` passed as `majorant`.",
+        "*…, majorant reused* the same with a prebuilt `tv.MajorantGrid(grid)` passed as `majorant`; "
+        f"*{PEER}*: `benchmarks/peer.py` on the same rays and fields (chunks of 8192 rays, every step marched; "
+        "its lookups/ray are its padded (N, S) samples; its speed-ups are the full march's over it, inverted).",
         "",
         "Differences are against the full march of the same run: radiance and transmittance over all rays; "
         "gradients (density and emission) over the grid cells whose density or emission is non-zero (cells "

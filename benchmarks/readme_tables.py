@@ -1,6 +1,7 @@
 """Copy the benchmark tables from benchmarks/results/*.md into README.md's Benchmarks section.
 
-Run from the repository root after the three benchmarks (all at one git commit, which it checks):
+Run from the repository root after the renderer's benchmarks (bench_quadrature, bench_tracking,
+bench_scattering, bench_peer and bench_memory, all at one git commit, which it checks):
 ``python benchmarks/readme_tables.py``. The prose around the tables is written here.
 """
 import re
@@ -22,8 +23,15 @@ def main():
     q = open('benchmarks/results/quadrature.md').read()
     t = open('benchmarks/results/tracking.md').read()
     s = open('benchmarks/results/scattering.md').read()
+    p = open('benchmarks/results/peer.md').read()
     commit = re.search(r"git ([0-9a-f]{7})", t).group(1)
-    assert commit == re.search(r"git ([0-9a-f]{7})", q).group(1) == re.search(r"git ([0-9a-f]{7})", s).group(1)
+    assert commit == re.search(r"git ([0-9a-f]{7})", q).group(1) == re.search(r"git ([0-9a-f]{7})", s).group(1) \
+        == re.search(r"git ([0-9a-f]{7})", p).group(1), "run the renderer's benchmarks at one commit"
+    peer_emission = table_after(p, 'Differences: max abs over all rays')
+    peer_scattering = table_after(p, 'The peer against torchvol')
+    peer_mitsuba = table_after(p, 'Mitsuba 3 (`volpath`') if 'Mitsuba 3 (`volpath`' in p else ''
+    quad_peer = [line for line in q.splitlines() if line.startswith('peer (frozen):')]
+    quad_peer = quad_peer[0] if quad_peer else ''
     quad_table = table_after(q, '- total benchmark wall time')
     order_table = table_after(q, 'Observed convergence order')
     ray_order_table = table_after(q, 'Ray order (midpoint')
@@ -31,6 +39,7 @@ def main():
     dense = table_after(t, '### dense')
     m = open('benchmarks/results/memory.md').read()
     memory_commit = re.search(r"git ([0-9a-f]{7})", m).group(1)
+    assert memory_commit == commit, "run bench_memory.py at the renderer's commit too"
     memory_table = table_after(m, 'Peak RSS')
     memory_pairs = m[m.index('Time of recomputing'):].split('\n')[0]
     f = open('benchmarks/results/fit.md').read()
@@ -75,11 +84,29 @@ this machine, one flat float32 `all_reduce` per step):
 
 {allreduce_table}
 
+**torchvol against a frozen pure-torch peer** (`bench_peer.py`; `benchmarks/peer.py` is volume
+rendering as a PyTorch3D / NeRF-style user writes it — `(N, S)` batches of uniform steps,
+`grid_sample`, log-space transmittance, one marched shadow ray per camera sample — kept as it is so
+that ratios against it stand still; it solves torchvol's midpoint discretisation, so at one step
+both agree to rounding). Absorption–emission on the quadrature scene (dense) and the tracking
+scene (sparse), 256×256 rays, step 2/256, torchvol's defaults:
+
+{peer_emission}
+
+Single scattering to 1 % RMSE on the scattering scene (256×256 rays; each method at its coarsest
+step of 2/24 … 2/64 at ≤ 1 %), and Mitsuba 3 to 1 % from its noise law:
+
+{peer_scattering}
+
+{peer_mitsuba}
+
 **Quadrature: time against error** (`bench_quadrature.py`; 128³ heterogeneous density + 3-channel
 emission, 256×256 rays, float32, error against a float64 reference at step 2/4096; early
-termination off):
+termination off; *peer (frozen)* rows: the peer above at the same steps):
 
 {quad_table}
+
+{quad_peer}
 
 Measured convergence order (radiance, transmittance in brackets):
 
@@ -103,17 +130,18 @@ not samples. The first recomputing backward in a process also imports torch's co
 (about 3 s, once).
 
 **Empty-space skipping and early termination** (`bench_tracking.py`; 128³ grids, 256×256 rays,
-step 2/256; differences against the full march; *walk* is the interval placement alone):
+step 2/256; differences against the full march; *walk* is the interval placement alone; the
+frozen peer's row on the same work):
 
 Sparse scene (2.3 % of coarse cells occupied; forward+backward restores every skipped node's
-gradient, which costs a scatter per skipped node, as a kept one's does):
+gradient: one C++ pass places, weights and scatters the skipped nodes, holding none of them):
 
 {sparse}
 
-Forward: several times faster than the full march. Forward + backward: about the full march's
-time, since the backward of a skipped node costs a scatter, as a kept one's does (the gradients
-are the full march's). Training-time skipping that is fast in the backward too is the
-`tv.OccupancyGrid` opt-in (its empty cells get no gradient).
+Forward: several times faster than the full march. Forward + backward: the gradients are the
+full march's, so every skipped node still costs a scatter (without lookups or per-node memory).
+Training-time skipping that drops those gradients is the `tv.OccupancyGrid` opt-in (its empty
+cells get no gradient).
 
 Dense scene (every cell occupied, no ray dark enough to stop):
 
@@ -141,7 +169,8 @@ Transmittance estimators on a 64³ medium, 4096 rays (RMSE against float64 quadr
 
 **Single scattering: time to 1 % RMSE** (`bench_scattering.py`; 64³ lumpy medium, albedo 0.8,
 HG g = 0.5; rays from Mitsuba's sensor; *plain* = one marched shadow ray per camera sample, no
-skipping, no early termination, no caching; Mitsuba 3 `scalar_rgb` `volpath` max_depth=2, its time
+skipping, no early termination, no caching (the peer's answer: `benchmarks/results/scattering.md`
+has the peer's own sweep beside it); Mitsuba 3 `scalar_rgb` `volpath` max_depth=2, its time
 to 1 % extrapolated from its measured noise ∝ 1/√spp):
 
 {summary}

@@ -4,7 +4,8 @@
   :func:`make_fields` (the smooth 128³ medium of ``bench_quadrature.py``; ``bench_tracking.py``,
   ``bench_memory.py``, ``bench_peer.py``), :func:`sparse_fields` (compact blobs;
   ``bench_tracking.py``, ``bench_peer.py``), :func:`make_rays` (one pinhole camera), and the
-  forward / forward+backward renders they time (:func:`fwd`, :func:`fwd_bwd`).
+  forward / forward+backward renders they time (:func:`fwd`, :func:`fwd_bwd`), and the frozen
+  peer's on the same work (:func:`peer_jobs`).
 * **Single scattering** in the box of ``tests/test_scattering_mitsuba.py``
   (``SCATTERING_BOUNDS``; ``bench_scattering.py``, ``bench_peer.py``): :func:`scattering_density`,
   :func:`scattering_camera`, :func:`pinhole_rays` (the numpy twin of Mitsuba's sensor), the
@@ -100,6 +101,38 @@ def sparse_fields(n: int, device, n_blobs: int = 10, seed: int = 7) -> tuple:
         for ch in range(3):
             emission[ch] += colour[ch] * bump
     return density.float().contiguous(), emission.float().contiguous()
+
+
+#: Rays per chunk of the peer's absorption-emission march (:func:`peer_jobs`).
+PEER_CHUNK = 8192
+
+
+def peer_jobs(density, emission, rays, step, chunk=PEER_CHUNK):
+    """The frozen peer (``peer.py``) on the rays and fields of :func:`fwd` / :func:`fwd_bwd`: (fwd, fwd_bwd,
+    lookups per hit ray). fwd() -> (radiance `(R, C)`, transmittance `(R,)`) without gradient; fwd_bwd()
+    -> (∂σ, ∂L_e) of radiance.sum(), each chunk's backward before the next (its own leaves)."""
+    from peer import clip_to_box, in_chunks, peer_render
+
+    bounds = torch.tensor(BOUNDS, dtype=density.dtype, device=density.device)
+    background = torch.full((emission.shape[0],), BACKGROUND, dtype=density.dtype, device=density.device)
+    origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    d_leaf, e_leaf = density.clone().requires_grad_(True), emission.clone().requires_grad_(True)
+
+    def peer_fwd():
+        with torch.no_grad():
+            return in_chunks(peer_render, origins, directions, chunk, density, emission, bounds, step, background)
+
+    def peer_fwd_bwd():
+        d_leaf.grad = e_leaf.grad = None
+        in_chunks(peer_render, origins, directions, chunk, d_leaf, e_leaf, bounds, step, background,
+                  loss=lambda radiance, transmittance: radiance.sum())
+        return d_leaf.grad, e_leaf.grad
+
+    # Its lookups: every chunk marches S = ceil(longest path / step) samples on each of its rays.
+    t_near, t_far = clip_to_box(origins, directions, bounds)
+    length = (t_far - t_near).clamp_min(0)
+    samples = sum(int(c.numel()) * max(1, math.ceil(float(c.max()) / step)) for c in length.split(chunk))
+    return peer_fwd, peer_fwd_bwd, samples / max(1, int((length > 0).sum()))
 
 
 def make_rays(width: int, device, dtype=torch.float32) -> tv.Rays:
