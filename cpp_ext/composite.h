@@ -48,9 +48,9 @@ inline float exp_neg_float(float x) {
   return p * scale * keep;
 }
 
-// 1 - e^{-x} for float x: its Taylor polynomial for |x| < 1/4 (no cancellation;
-// truncation < 1e-9 relative), else 1 - e^{-x} (cancellation at most a factor 3.5).
-inline float one_minus_exp_neg_float(float x) {
+// 1 - e^{-x} for float x near 0: its Taylor polynomial, for |x| < 1/4 (no cancellation;
+// truncation < 1e-9 relative). Elsewhere 1 - e^{-x} (cancellation at most a factor 3.5).
+inline float one_minus_exp_neg_series(float x) {
   float p = -1.0f / 40320;
   p = p * x + 1.0f / 5040;
   p = p * x - 1.0f / 720;
@@ -59,8 +59,7 @@ inline float one_minus_exp_neg_float(float x) {
   p = p * x + 1.0f / 6;
   p = p * x - 0.5f;
   p = p * x + 1.0f;
-  const float small = p * x, large = 1.0f - exp_neg_float(x);
-  return (x < 0.25f && x > -0.25f) ? small : large;
+  return p * x;
 }
 
 // Array forms of the float32 exponentials, also compiled for AVX2 (clones.h):
@@ -69,9 +68,16 @@ TORCHVOL_AVX2_CLONES void exp_neg_floats(const float* __restrict__ x, float* __r
   for (int64_t j = 0; j < n; ++j) out[j] = exp_neg_float(x[j]);
 }
 
+// 1 - e^{-x}: the series for |x| < 1/4, else 1 - exp_neg_float(x). Two loops, each a single
+// select, so that both vectorise (one loop with both selects does not: GCC leaves it scalar,
+// 4-5x the instructions).
 TORCHVOL_AVX2_CLONES void one_minus_exp_neg_floats(const float* __restrict__ x, float* __restrict__ out,
                                                     int64_t n) {
-  for (int64_t j = 0; j < n; ++j) out[j] = one_minus_exp_neg_float(x[j]);
+  for (int64_t j = 0; j < n; ++j) out[j] = exp_neg_float(x[j]);
+  for (int64_t j = 0; j < n; ++j) {
+    const float magnitude = x[j] < 0.0f ? -x[j] : x[j];  // (NaN: not below 1/4, takes 1 - e^{-x})
+    out[j] = magnitude < 0.25f ? one_minus_exp_neg_series(x[j]) : 1.0f - out[j];
+  }
 }
 
 // Per interval of one ray (n intervals): T = exp(-before) with `before` the exclusive

@@ -51,7 +51,8 @@ inline scalar_t rule_mean(const scalar_t* v, int64_t stride, int64_t K, const sc
 template <typename scalar_t>
 struct RayScratch {
   std::vector<int64_t> kept;  // k of each kept interval (walks that skip)
-  std::vector<scalar_t> density, length, midpoint, emission;  // per kept interval (emission: C each)
+  std::vector<scalar_t> length, midpoint;  // per kept interval
+  std::vector<scalar_t> values;  // per kept interval, nc side by side: density, then the C emission channels
   RayTerms<scalar_t> terms;
 };
 
@@ -116,7 +117,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
         RayScratch<scalar_t> ray;
         CornerBlock<scalar_t, index_t> corners;
         scalar_t points[3 * kBlock];
-        std::vector<scalar_t> values(kBlock * nc);
+        std::vector<scalar_t> nodes(K > 1 ? kBlock * nc : 0);  // the node values of a block (rules of K > 1 nodes)
         std::vector<double> acc(std::max<int64_t>(C, 1));
         for (int64_t r = block * rays_per_block; r < std::min(R, (block + 1) * rays_per_block); ++r) {
           // The kept intervals: each ray's first ones where every cell is occupied, else the walk's.
@@ -127,10 +128,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             ray.kept.clear();
             n = walks.walk.walk(r, [&](int64_t k, int64_t) { ray.kept.push_back(k); });
           }
-          ray.density.resize(n);
           ray.length.resize(n);
           ray.midpoint.resize(n);
-          ray.emission.resize(n * C);
+          ray.values.resize(n * nc);
           const scalar_t L = len[r], entry = tn[r];
           scalar_t base[3], d[3];
           for (int a = 0; a < 3; ++a) {
@@ -153,25 +153,29 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             }
             const int count = static_cast<int>((i1 - i0) * K);
             corners.fill(points, count, op, sp, D, H, W, st, false);
-            for (int j = 0; j < count; ++j) corners.blend(j, vp, st, nc, lanes, values.data() + j * nc);
+            if (K == 1) {  // the node's values are the interval's constants: blended in place
+              scalar_t* out = ray.values.data() + i0 * nc;
+              corners.blend_all(count, vp, st, nc, lanes, out, nc);
+              continue;
+            }
+            corners.blend_all(count, vp, st, nc, lanes, nodes.data(), nc);
             for (int64_t i = i0; i < i1; ++i) {
-              const scalar_t* node_values = values.data() + (i - i0) * K * nc;
-              ray.density[i] = rule_mean(node_values, nc, K, w.data(), uniform);
-              for (int64_t c = 0; c < C; ++c)
-                ray.emission[i * C + c] = rule_mean(node_values + 1 + c, nc, K, w.data(), uniform);
+              const scalar_t* node_values = nodes.data() + (i - i0) * K * nc;
+              for (int64_t c = 0; c < nc; ++c)
+                ray.values[i * nc + c] = rule_mean(node_values + c, nc, K, w.data(), uniform);
             }
           }
           if (optical_depth_only) {  // as segmented_sum(density * length): the products summed in double
             double running = 0.0;
-            for (int64_t i = 0; i < n; ++i) running += static_cast<double>(ray.density[i] * ray.length[i]);
+            for (int64_t i = 0; i < n; ++i) running += static_cast<double>(ray.values[i * nc] * ray.length[i]);
             out_tau[r] = static_cast<scalar_t>(running);
             continue;
           }
-          const ForwardInputs<scalar_t> args{ray.length.data(), ray.midpoint.data(), ray.emission.data(), C, 1, C,
+          const ForwardInputs<scalar_t> args{ray.length.data(), ray.midpoint.data(), ray.values.data() + (C > 0 ? 1 : 0), nc, 1, C,
                                              color};
           double depth_sum;
           out_tau[r] = static_cast<scalar_t>(
-              composite_ray(ray.terms, ray.density.data(), 1, args, 0, n, acc.data(), &depth_sum));
+              composite_ray(ray.terms, ray.values.data(), nc, args, 0, n, acc.data(), &depth_sum));
           out_depth[r] = static_cast<scalar_t>(depth_sum);
           for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
         }

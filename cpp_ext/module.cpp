@@ -112,6 +112,10 @@ TORCH_LIBRARY(torchvol, m) {
       "Tensor size, Tensor slot_ray, Tensor along, Tensor? slope, Tensor? transmittance, Tensor? grad_emitted, "
       "float step, float[] fractions, float[] weights, int[] volume_shape, Tensor volume_origin, "
       "Tensor volume_scale, bool density) -> Tensor");
+  // Density (D, H, W) and emission (C, D, H, W) as one channels-last volume (D, H, W, 1 + C)
+  // (stack.cpp): torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], -1), in one
+  // pass. Not differentiable (torchvol.ops.stack_channels is).
+  m.def("stack_channels(Tensor density, Tensor emission) -> Tensor");
   // Light-space coordinates of points (P, 3) (light_space.cpp): with frame (3, 3) = rows u, v, w,
   // (p·u, p·v, p·w) for a directional light (no origin), (q·u / q·w, q·v / q·w, |q|) with
   // q = p - origin for a point light. Not differentiable (the torch twin is).

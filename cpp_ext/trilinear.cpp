@@ -67,7 +67,7 @@ at::Tensor trilinear_cpu(const at::Tensor& volume, const at::Tensor& points, con
         for (int64_t i0 = begin; i0 < end; i0 += kBlock) {
           const int n = static_cast<int>(std::min<int64_t>(kBlock, end - i0));
           b.fill(pp + 3 * i0, n, op, sp, D, H, W, st, false);
-          for (int j = 0; j < n; ++j) b.blend(j, vp, st, nc, lanes, outp + (i0 + j) * nc);
+          b.blend_all(n, vp, st, nc, lanes, outp + i0 * nc, nc);
         }
       });
     });

@@ -64,6 +64,36 @@ struct Lanes4 {  // never used (kHaveLanes4 is false): keeps the code compiling
 
 constexpr int kBlock = 64;
 
+// The 4-channel blend of CornerBlock::blend: pair[k] (k = 0 .. 3) is the offset of the x = 0
+// corner of (z, y) pair k from q, x that of its x = 1 corner from it, wzy[k] the pair's
+// weight; out = ((sum over k of the x = 0 terms) + (sum over k of the x = 1 terms)), each sum
+// in k order. Both corners of a pair go in one 8-lane vector (two 4-channel halves joined in
+// registers: __builtin_shufflevector, not through memory, which stalls store forwarding).
+#if defined(__GNUC__) || defined(__clang__)
+template <typename scalar_t>
+inline void blend_lanes4(const scalar_t* q, const int64_t pair[4], int64_t x, scalar_t wx0, scalar_t tx,
+                         const scalar_t wzy[4], scalar_t* out) {
+  using Half = typename Lanes4<scalar_t>::vec;
+  typedef scalar_t Both __attribute__((vector_size(8 * sizeof(scalar_t))));
+  const Half lo_w = {wx0, wx0, wx0, wx0}, hi_w = {tx, tx, tx, tx};
+  const Both wx = __builtin_shufflevector(lo_w, hi_w, 0, 1, 2, 3, 4, 5, 6, 7);
+  Half a, b;
+  std::memcpy(&a, q + pair[0], sizeof(Half));
+  std::memcpy(&b, q + pair[0] + x, sizeof(Half));
+  Both acc = __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7) * (wx * wzy[0]);  // lanes: w_0 v_0 | w_1 v_1
+  for (int k = 1; k < 4; ++k) {
+    std::memcpy(&a, q + pair[k], sizeof(Half));
+    std::memcpy(&b, q + pair[k] + x, sizeof(Half));
+    acc = acc + __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7) * (wx * wzy[k]);
+  }
+  const Half sum = __builtin_shufflevector(acc, acc, 0, 1, 2, 3) + __builtin_shufflevector(acc, acc, 4, 5, 6, 7);
+  std::memcpy(out, &sum, sizeof(Half));
+}
+#else
+template <typename scalar_t>  // never called (kHaveLanes4 is false): keeps the code compiling
+inline void blend_lanes4(const scalar_t*, const int64_t*, int64_t, scalar_t, scalar_t, const scalar_t*, scalar_t*) {}
+#endif
+
 // The corners of a block of up to kBlock points. Per axis the continuous index
 // i = (p - origin) * scale is clamped to [0, n - 1] (NaN to 0); the lower corner is
 // floor(i), the upper one the next (the same at n - 1), with weight t = i - floor(i).
@@ -162,26 +192,37 @@ struct CornerBlock {
       for (int64_t c = 0; c < nc; ++c) q[off[k] + c * st.c] += w[k] * g_j[c];
   }
 
-  // The nc channels of point j's trilinear value into out (lanes: NC = 4 channels side by
-  // side, st.c = 1, one 4-lane multiply-add per corner; lane by lane the same arithmetic).
+  // The nc channels of point j's trilinear value into out. The sum runs over the corners in
+  // two halves, x = 0 (even k) and x = 1 (odd k), each in corner order, then adds them:
+  //   (((w0 v0 + w2 v2) + w4 v4) + w6 v6) + (((w1 v1 + w3 v3) + w5 v5) + w7 v7),
+  // the order in which `lanes` (NC = 4 channels side by side, st.c = 1) sums: both x corners of
+  // a (z, y) pair in one 8-lane multiply-add, 4 of them per point, then the halves folded.
   void blend(int j, const scalar_t* volume, const Strides& st, int64_t nc, bool lanes, scalar_t* out) const {
-    scalar_t w[8];
-    int64_t off[8];
-    weights(j, w);
-    offsets(j, off);
     const scalar_t* q = volume + base[j];
+    const scalar_t wz0 = 1 - tz[j], wy0 = 1 - ty[j], wx0 = 1 - tx[j];  // (as weights())
+    const scalar_t wzy[4] = {wz0 * wy0, wz0 * ty[j], tz[j] * wy0, tz[j] * ty[j]};  // (z, y) pairs, corner order
+    const int64_t x = dx[j], y = dy[j], z = dz[j];
+    const int64_t pair[4] = {0, y, z, z + y};  // offsets of the x = 0 corners; x = 1 adds x
     if (lanes) {
-      Lanes4<scalar_t> acc = Lanes4<scalar_t>::zero();
-      for (int k = 0; k < 8; ++k) acc = acc + Lanes4<scalar_t>::load(q + off[k]) * w[k];
-      acc.store(out);
+      blend_lanes4(q, pair, x, wx0, tx[j], wzy, out);
       return;
     }
     for (int64_t c = 0; c < nc; ++c) {
       const scalar_t* qc = q + c * st.c;
-      scalar_t acc = 0;
-      for (int k = 0; k < 8; ++k) acc += w[k] * qc[off[k]];
-      out[c] = acc;
+      scalar_t lo = qc[pair[0]] * (wx0 * wzy[0]), hi = qc[pair[0] + x] * (tx[j] * wzy[0]);
+      for (int k = 1; k < 4; ++k) {
+        lo = lo + qc[pair[k]] * (wx0 * wzy[k]);
+        hi = hi + qc[pair[k] + x] * (tx[j] * wzy[k]);
+      }
+      out[c] = lo + hi;
     }
+  }
+
+  // blend for points 0 .. n - 1, point j's channels to out + j * out_stride (also compiled for
+  // AVX2, clones.h: the 8-lane multiply-adds in one instruction each where the CPU has them).
+  TORCHVOL_AVX2_CLONES void blend_all(int n, const scalar_t* volume, const Strides& st, int64_t nc, bool lanes,
+                                      scalar_t* out, int64_t out_stride) const {
+    for (int j = 0; j < n; ++j) blend(j, volume, st, nc, lanes, out + j * out_stride);
   }
 };
 

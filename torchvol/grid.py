@@ -27,7 +27,7 @@ from ._checks import (
 )
 from ._io import atomic_open
 from .medium import FieldBounds, Fields, voxel_cell
-from .ops import footprint_bounds, occupied_voxels, trilinear
+from .ops import footprint_bounds, occupied_voxels, stack_channels, trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES", "reuse_prepared_fields"]
 
@@ -427,14 +427,14 @@ def stack_channels_last(density: Tensor, emission: Tensor) -> Tensor:
     differentiable = torch.is_grad_enabled() and (density.requires_grad or emission.requires_grad)
     cache = None if differentiable else _PREPARED.get()
     if cache is None:
-        return torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
+        return stack_channels(density, emission)
     key = (id(density), id(emission))
     versions = (_version(density), _version(emission))
     hit = cache.get(key)
     if hit is not None and hit[0]() is density and hit[1]() is emission and hit[2] == versions:
         return hit[3]
     with torch.no_grad():
-        volume = torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
+        volume = stack_channels(density, emission)
     cache[key] = (weakref.ref(density), weakref.ref(emission), versions, volume)
     return volume
 

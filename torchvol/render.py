@@ -358,7 +358,11 @@ def tolerance_steps(
         >>> rays = Rays(torch.tensor([[0.0, 0, -3]]), torch.tensor([[0.0, 0, 1]]))
         >>> tolerance_steps(grid, rays, 1e-3).step  # a homogeneous medium is exact at any step: the largest
         0.5
-        >>> tolerance_steps(grid, rays, 1e-3, lights=[DirectionalLight([0.0, 1, 0], 1.0)]).shadow
+        >>> sun = DirectionalLight([0.0, 1, 0], 1.0)
+        >>> tolerance_steps(grid, rays, 1e-3, lights=[sun]).shadow  # one ray: its shadow rays cost less than a lattice
+        ('exact',)
+        >>> many = Rays(torch.tensor([[0.0, 0, -3]]).expand(256, 3), torch.tensor([[0.0, 0, 1]]).expand(256, 3))
+        >>> tolerance_steps(grid, many, 1e-3, lights=[sun]).shadow
         ('volume',)
     """
     check_grid_and_rays(grid, rays)

@@ -93,3 +93,23 @@ def test_trilinear_gradcheck_and_opcheck():
     assert torch.autograd.gradcheck(lambda v, p: torch.ops.torchvol.trilinear(v, p, origin, scale), (volume, points))
     torch.library.opcheck(torch.ops.torchvol.trilinear.default, (volume, points, origin, scale),
                           test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+@needs_extension
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_four_channel_lanes_sum_as_the_scalar_path(dtype):
+    """The 4-channel lookup (both x corners of a (z, y) pair in one 8-lane multiply-add) sums in
+    the scalar path's order: each channel looked up alone (1 channel, scalar) and the 4 channels
+    strided (channels-first, st.c > 1: scalar) give its bits; border cells (x at the last index,
+    where both x corners are one) included."""
+    g = torch.Generator().manual_seed(5)
+    volume = torch.rand(6, 5, 7, 4, generator=g, dtype=dtype) * 10 - 3
+    points = torch.rand(5000, 3, generator=g, dtype=dtype) * 1.3 - 0.15  # some past every face
+    origin, scale = torch.zeros(3, dtype=dtype), torch.tensor([7.0, 5.0, 6.0], dtype=dtype)
+    lanes = torch.ops.torchvol.trilinear(volume, points, origin, scale)
+    strided = torch.ops.torchvol.trilinear(volume.permute(3, 0, 1, 2).contiguous().permute(1, 2, 3, 0), points,
+                                           origin, scale)
+    assert torch.equal(lanes, strided)
+    for c in range(4):
+        alone = torch.ops.torchvol.trilinear(volume[..., c:c + 1].contiguous(), points, origin, scale)
+        assert torch.equal(lanes[:, c:c + 1], alone)

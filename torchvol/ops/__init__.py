@@ -28,13 +28,15 @@ formula (``register_autograd``) side by side:
   skipping dropped, one pass: :mod:`torchvol.skipped`'s backward on CPU) and its twin.
 - :mod:`~torchvol.ops.light_space`: ``light_coordinates`` (where camera samples look up a light
   volume) and its twin.
+- :mod:`~torchvol.ops.stack`: ``stack_channels`` (density and emission as one channels-last
+  volume, what one lookup of every field reads) and its twin.
 - :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
   its op and its twin.
 
 Most ops are discrete and non-differentiable (tracking decisions), and values that carry
 gradients are computed by torch ops on what they return. Some are fused and carry gradients
 through their registered formulas: the scans, sums and broadcasts, ``ray_points``,
-``trilinear`` and ``composite_rays``. Every op has a pure-torch twin with the same
+``trilinear``, ``stack_channels`` and ``composite_rays``. Every op has a pure-torch twin with the same
 semantics, used where the extension is not loaded or the tensors live on a device (or have
 a dtype) the C++ kernels do not cover, and tested against it (``tests/ops/``).
 ``interval_nodes`` and ``composite_rays`` are not re-exported here but from
@@ -57,6 +59,7 @@ from .march import march_rays
 from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
 from .skipped import skipped_splat, skipped_splat_torch
+from .stack import stack_channels, stack_channels_torch
 from .reach import optical_depth_reaches, optical_depth_reaches_torch
 from .segmented import (
     ray_points,
@@ -109,5 +112,7 @@ __all__ = [
     "skipped_splat",
     "light_coordinates",
     "light_coordinates_torch",
+    "stack_channels",
+    "stack_channels_torch",
     "skipped_splat_torch",
 ]
