@@ -15,7 +15,7 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from .functional import clip_rays, interval_points
-from .grid import _index_map, stack_channels_last
+from .grid import _index_map, preparing_fields, stack_channels_last
 from .medium import field_sampler, view_dependent, voxel_fields
 from .ops import march_rays, ray_end_points, ray_order_keys, segment_ids, segmented_sum
 from .ops._dispatch import use_cpp
@@ -76,6 +76,11 @@ def integrate_rays(
     # without the packed samples (see fused_march_applies).
     fused = policy.fuse_without_grad and scatter is None and fused_march_applies(
         grid, voxels, rule, (origins, directions, t_near, path_length, grid.bounds))
+    if fused and emission and voxels[1] is not None and not optical_depth_only and not preparing_fields():
+        # A render of few lookups per voxel costs less unfused than stacking the fields for the
+        # fused op (PlacementPolicy.fuse_min_lookups_per_voxel): the same values, bit for bit.
+        lookups = float(torch.ceil(path_length.clamp_min(0) / step).sum()) * rule.size
+        fused = lookups >= policy.fuse_min_lookups_per_voxel * voxels[0].numel()
     # Rays in no particular order (random training batches) are marched in a coherent one,
     # where the grid is too large for the cache to hold it anyway.
     big = _lookup_bytes(grid, voxels) >= policy.sort_rays_min_grid_bytes

@@ -79,6 +79,14 @@ class PlacementPolicy:
             :func:`torchvol.march.integrate_rays` for when it applies); False marches in
             chunks of packed samples, looked up through the medium's ``sampler``
             (benchmarks/bench_quadrature.py's ``fused`` part times both).
+        fuse_min_lookups_per_voxel: the fused pass reads one channels-last copy of density and
+            emission, stacked for the render (a pass over the whole grid): a render of fewer
+            lookups than this many per voxel (at most ceil(length / step) nodes per ray) marches
+            unfused instead, where the sampler looks the fields up in place (the same values,
+            bit for bit). Renders within :func:`torchvol.reuse_prepared_fields` share one copy
+            and always fuse; so do renders without emission. 128³ with 3 channels, 2 threads,
+            no-grad renders at step 2/16: 32² rays 31.7 ms fused, 5.1 ms unfused; 128² rays
+            42.8 ms and 19.2 ms (most of the fused time is the stack's pass over the grid).
     """
 
     skip_min_empty_fraction: float = 0.1
@@ -90,6 +98,7 @@ class PlacementPolicy:
     sort_rays_min_grid_bytes: int = 1 << 20
     recompute_chunks_in_backward: bool = True
     fuse_without_grad: bool = True
+    fuse_min_lookups_per_voxel: float = 0.3
 
 
 #: The policy a march uses unless told otherwise.

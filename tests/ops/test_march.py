@@ -17,8 +17,9 @@ from tracking_scenes import ALWAYS_TRACK, BOUNDS, dense_grid, hard_rays, sparse_
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 
-#: The placement machinery runs even on these small scenes (ALWAYS_TRACK); the twin marches unfused.
-FUSED = ALWAYS_TRACK
+#: The placement machinery runs even on these small scenes (ALWAYS_TRACK), fused however few their
+#: lookups; the twin marches unfused.
+FUSED = dataclasses.replace(ALWAYS_TRACK, fuse_min_lookups_per_voxel=0.0)
 UNFUSED = dataclasses.replace(ALWAYS_TRACK, fuse_without_grad=False)
 
 
@@ -142,6 +143,30 @@ def test_gradients_take_the_unfused_march(fused_calls):
         tv.render(tv.DenseGrid(density, BOUNDS, emission=emission), rays, 0.05, policy=FUSED)
     assert len(fused_calls) == 1
 
+
+
+@needs_extension
+def test_few_lookups_march_unfused_in_place(fused_calls):
+    """A render of fewer lookups per voxel than PlacementPolicy.fuse_min_lookups_per_voxel marches
+    unfused (no stacked copy of the fields), with the fused march's bits; within
+    reuse_prepared_fields (a shared copy), and without emission (no copy), it fuses."""
+    grid = dense_grid(torch.float32)
+    rays = hard_rays(torch.float32, n=20)
+    few = dataclasses.replace(ALWAYS_TRACK, fuse_min_lookups_per_voxel=1e6)
+    with torch.no_grad():
+        forced = tv.render(grid, rays, 0.05, policy=FUSED)
+        assert len(fused_calls) == 1
+        unfused = tv.render(grid, rays, 0.05, policy=few)
+        assert len(fused_calls) == 1
+        assert_same_outputs(forced, unfused)
+        with tv.reuse_prepared_fields():
+            tv.render(grid, rays, 0.05, policy=few)
+        assert len(fused_calls) == 2
+        tv.transmittance(grid, rays, step_size=0.05, policy=few)
+        assert len(fused_calls) == 3
+        # The default policy: these 20 rays look up far fewer points than the grid has voxels.
+        tv.render(grid, rays, 0.05)
+        assert len(fused_calls) == 3
 
 def op_args(dtype, rule="simpson", optical_depth_only=False):
     grid = sparse_grid(dtype, emission=True)
