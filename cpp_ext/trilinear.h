@@ -144,16 +144,23 @@ struct CornerBlock {
   // The 8 weights of point j (the product order fixes the rounding: forward and
   // backward use the same).
   void weights(int j, scalar_t w[8]) const {
-    const scalar_t wz0 = 1 - tz[j], wy0 = 1 - ty[j], wx0 = 1 - tx[j];
-    const scalar_t w00 = wz0 * wy0, w01 = wz0 * ty[j], w10 = tz[j] * wy0, w11 = tz[j] * ty[j];
-    w[0] = w00 * wx0;
-    w[1] = w00 * tx[j];
-    w[2] = w01 * wx0;
-    w[3] = w01 * tx[j];
-    w[4] = w10 * wx0;
-    w[5] = w10 * tx[j];
-    w[6] = w11 * wx0;
-    w[7] = w11 * tx[j];
+    scalar_t wzy[4];
+    const scalar_t wx0 = pair_weights(j, wzy);
+    for (int k = 0; k < 4; ++k) {
+      w[2 * k] = wzy[k] * wx0;
+      w[2 * k + 1] = wzy[k] * tx[j];
+    }
+  }
+
+  // The weights of the (z, y) pairs of point j's corners, in corner order (pair k holds corners
+  // 2k, x = 0, and 2k + 1, x = 1), into wzy; returns the x = 0 weight 1 - tx (x = 1: tx).
+  scalar_t pair_weights(int j, scalar_t wzy[4]) const {
+    const scalar_t wz0 = 1 - tz[j], wy0 = 1 - ty[j];
+    wzy[0] = wz0 * wy0;
+    wzy[1] = wz0 * ty[j];
+    wzy[2] = tz[j] * wy0;
+    wzy[3] = tz[j] * ty[j];
+    return 1 - tx[j];
   }
 
   void offsets(int j, int64_t off[8]) const {
@@ -199,8 +206,8 @@ struct CornerBlock {
   // a (z, y) pair in one 8-lane multiply-add, 4 of them per point, then the halves folded.
   void blend(int j, const scalar_t* volume, const Strides& st, int64_t nc, bool lanes, scalar_t* out) const {
     const scalar_t* q = volume + base[j];
-    const scalar_t wz0 = 1 - tz[j], wy0 = 1 - ty[j], wx0 = 1 - tx[j];  // (as weights())
-    const scalar_t wzy[4] = {wz0 * wy0, wz0 * ty[j], tz[j] * wy0, tz[j] * ty[j]};  // (z, y) pairs, corner order
+    scalar_t wzy[4];
+    const scalar_t wx0 = pair_weights(j, wzy);
     const int64_t x = dx[j], y = dy[j], z = dz[j];
     const int64_t pair[4] = {0, y, z, z + y};  // offsets of the x = 0 corners; x = 1 adds x
     if (lanes) {

@@ -76,7 +76,9 @@ def integrate_rays(
     # without the packed samples (see fused_march_applies).
     fused = policy.fuse_without_grad and scatter is None and fused_march_applies(
         grid, voxels, rule, (origins, directions, t_near, path_length, grid.bounds))
-    if fused and emission and voxels[1] is not None and not optical_depth_only and not preparing_fields():
+    # The fused op reads density and emission stacked channels-last (as DenseGrid.sampler does).
+    stacks = emission and voxels is not None and voxels[1] is not None and not optical_depth_only
+    if fused and stacks and not preparing_fields():
         # A render of few lookups per voxel costs less unfused than stacking the fields for the
         # fused op (PlacementPolicy.fuse_min_lookups_per_voxel): the same values, bit for bit.
         lookups = float(torch.ceil(path_length.clamp_min(0) / step).sum()) * rule.size
@@ -92,7 +94,7 @@ def integrate_rays(
         walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
                            majorant, policy)
         density, emission_grid = voxels
-        if emission and emission_grid is not None and not optical_depth_only:  # stacked as DenseGrid.sampler does
+        if stacks:
             volume = stack_channels_last(density, emission_grid)
         else:
             volume = density[..., None]

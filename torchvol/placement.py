@@ -15,6 +15,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
+from .grid import STACK_MIN_POINTS_PER_CELL
 from .medium import has_bounds_grid, voxel_cell, voxel_fields
 from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
 from .ops._dispatch import use_cpp
@@ -83,7 +84,7 @@ class PlacementPolicy:
             emission, stacked for the render (a pass over the whole grid): a render of fewer
             lookups than this many per voxel (at most ceil(length / step) nodes per ray) marches
             unfused instead, where the sampler looks the fields up in place (the same values,
-            bit for bit). Renders within :func:`torchvol.reuse_prepared_fields` share one copy
+            bit for bit; the default is the sampler's own threshold, STACK_MIN_POINTS_PER_CELL). Renders within :func:`torchvol.reuse_prepared_fields` share one copy
             and always fuse; so do renders without emission. 128³ with 3 channels, 2 threads,
             no-grad renders at step 2/16: 32² rays 31.7 ms fused, 5.1 ms unfused; 128² rays
             42.8 ms and 19.2 ms (most of the fused time is the stack's pass over the grid).
@@ -98,7 +99,7 @@ class PlacementPolicy:
     sort_rays_min_grid_bytes: int = 1 << 20
     recompute_chunks_in_backward: bool = True
     fuse_without_grad: bool = True
-    fuse_min_lookups_per_voxel: float = 0.3
+    fuse_min_lookups_per_voxel: float = STACK_MIN_POINTS_PER_CELL
 
 
 #: The policy a march uses unless told otherwise.

@@ -19,15 +19,11 @@ if has_extension():
     def _stack_channels_fake(density, emission):
         return density.new_empty((*density.shape, 1 + emission.shape[0]))
 
-    def _stack_channels_setup(ctx, inputs, output):
-        pass
-
     def _stack_channels_backward(ctx, grad):
         # The slices of the gradient, as torch.cat's backward gives them (views, no copy).
         return grad[..., 0], grad[..., 1:].permute(3, 0, 1, 2)
 
-    torch.library.register_autograd("torchvol::stack_channels", _stack_channels_backward,
-                                    setup_context=_stack_channels_setup)
+    torch.library.register_autograd("torchvol::stack_channels", _stack_channels_backward)
 
 
 def stack_channels(density: Tensor, emission: Tensor) -> Tensor:
