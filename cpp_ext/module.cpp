@@ -116,6 +116,9 @@ TORCH_LIBRARY(torchvol, m) {
   // (stack.cpp): torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], -1), in one
   // pass. Not differentiable (torchvol.ops.stack_channels is).
   m.def("stack_channels(Tensor density, Tensor emission) -> Tensor");
+  // The same volume written into out (D, H, W, 1 + C), contiguous: a buffer reused from render
+  // to render (torchvol.grid.stacked_scratch).
+  m.def("stack_channels_into(Tensor density, Tensor emission, Tensor(a!) out) -> ()");
   // Light-space coordinates of points (P, 3) (light_space.cpp): with frame (3, 3) = rows u, v, w,
   // (p·u, p·v, p·w) for a directional light (no origin), (q·u / q·w, q·v / q·w, |q|) with
   // q = p - origin for a point light. Not differentiable (the torch twin is).

@@ -9,6 +9,8 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <vector>
+
 namespace torchvol {
 namespace {
 
@@ -23,18 +25,21 @@ void interleave(const scalar_t* __restrict__ d, const scalar_t* __restrict__ e, 
   }
 }
 
-at::Tensor stack_channels_cpu(const at::Tensor& density, const at::Tensor& emission) {
-  TORCH_CHECK(density.dim() == 3, "stack_channels: density must have shape (D, H, W), got ", density.sizes());
+void check_fields(const char* op, const at::Tensor& density, const at::Tensor& emission) {
+  TORCH_CHECK(density.dim() == 3, op, ": density must have shape (D, H, W), got ", density.sizes());
   TORCH_CHECK(emission.dim() == 4 && emission.size(1) == density.size(0) && emission.size(2) == density.size(1) &&
                   emission.size(3) == density.size(2),
-              "stack_channels: emission must have shape (C, D, H, W) with (D, H, W) = ", density.sizes(), ", got ",
+              op, ": emission must have shape (C, D, H, W) with (D, H, W) = ", density.sizes(), ", got ",
               emission.sizes());
-  TORCH_CHECK(emission.scalar_type() == density.scalar_type(), "stack_channels: density and emission must have one "
-              "dtype, got ", density.scalar_type(), " and ", emission.scalar_type());
+  TORCH_CHECK(emission.scalar_type() == density.scalar_type(), op, ": density and emission must have one dtype, got ",
+              density.scalar_type(), " and ", emission.scalar_type());
+}
+
+// Fills out (D, H, W, 1 + C), contiguous, from density and emission (checked).
+void fill_stacked(const at::Tensor& density, const at::Tensor& emission, at::Tensor& out) {
   const auto d = density.contiguous(), e = emission.contiguous();
   const int64_t C = e.size(0), n = d.numel();
-  auto out = at::empty({d.size(0), d.size(1), d.size(2), 1 + C}, d.options());
-  if (n == 0) return out;
+  if (n == 0) return;
   AT_DISPATCH_FLOATING_TYPES(d.scalar_type(), "stack_channels", [&] {
     const scalar_t* dp = d.const_data_ptr<scalar_t>();
     const scalar_t* ep = e.const_data_ptr<scalar_t>();
@@ -47,11 +52,33 @@ at::Tensor stack_channels_cpu(const at::Tensor& density, const at::Tensor& emiss
       }
     });
   });
+}
+
+at::Tensor stack_channels_cpu(const at::Tensor& density, const at::Tensor& emission) {
+  check_fields("stack_channels", density, emission);
+  auto out = at::empty({density.size(0), density.size(1), density.size(2), 1 + emission.size(0)}, density.options());
+  fill_stacked(density, emission, out);
   return out;
+}
+
+// The same volume written into out, an existing buffer (no fresh pages to fault in: on a
+// large volume the first touch of fresh memory costs several times the copy).
+void stack_channels_into_cpu(const at::Tensor& density, const at::Tensor& emission, at::Tensor out) {
+  check_fields("stack_channels_into", density, emission);
+  const std::vector<int64_t> shape = {density.size(0), density.size(1), density.size(2), 1 + emission.size(0)};
+  TORCH_CHECK(out.sizes() == c10::IntArrayRef(shape) && out.is_contiguous() &&
+                  out.scalar_type() == density.scalar_type() && out.device() == density.device(),
+              "stack_channels_into: out must be a contiguous ", density.scalar_type(), " tensor of shape ",
+              c10::IntArrayRef(shape), " on ", density.device(), ", got ", out.scalar_type(), " ", out.sizes(),
+              out.is_contiguous() ? "" : " (not contiguous)", " on ", out.device());
+  fill_stacked(density, emission, out);
 }
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("stack_channels", &stack_channels_cpu); }
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
+  m.impl("stack_channels", &stack_channels_cpu);
+  m.impl("stack_channels_into", &stack_channels_into_cpu);
+}
 
 }  // namespace torchvol

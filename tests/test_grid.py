@@ -4,6 +4,7 @@ import torch
 import torch.nn.functional as F
 
 import torchvol as tv
+from torchvol.ops.stack import stack_channels_torch
 
 BOUNDS = [[-1.0, -0.5, 0.0], [1.0, 1.5, 3.0]]
 
@@ -214,3 +215,51 @@ def test_renders_within_reuse_prepared_fields_are_unchanged():
         for _ in range(2):
             for a, b in zip(tv.render(grid, rays, 0.05, background=0.5), plain):
                 assert torch.equal(a, b)
+
+
+def test_stacked_scratch_is_refilled_and_freed_with_the_density():
+    import gc
+    import threading
+
+    from torchvol import grid as grid_module
+    from torchvol.grid import stacked_scratch
+
+    density, emission = torch.rand(6, 7, 8), torch.rand(3, 6, 7, 8)
+    with stacked_scratch(density, emission) as first:
+        assert torch.equal(first, stack_channels_torch(density, emission))
+        # Another thread's march while this one holds the buffer: a copy of its own.
+        other = []
+        worker = threading.Thread(target=lambda: other.append(stacked_scratch(density, emission).__enter__()))
+        worker.start()
+        worker.join()
+        assert other[0] is not first and torch.equal(other[0], first)
+    # Writes no version counter sees (.data) are there on the next entry: refilled every time.
+    density.data[2, 3, 4] = 7.0
+    emission.data[1, 0, 0, 0] = -1.0
+    with stacked_scratch(density, emission) as again:
+        assert again.data_ptr() == first.data_ptr()  # the same memory, no fresh pages
+        assert torch.equal(again, stack_channels_torch(density, emission))
+    key = id(density)
+    assert key in grid_module._SCRATCH
+    del density, first, again
+    gc.collect()
+    assert key not in grid_module._SCRATCH
+    leaf = torch.rand(6, 7, 8, requires_grad=True)
+    with stacked_scratch(leaf, emission) as graph:  # a gradient flows: never a kept buffer
+        assert graph.requires_grad and id(leaf) not in grid_module._SCRATCH
+
+
+def test_fused_renders_see_writes_between_renders():
+    # The fused march's stacked buffer is reused from render to render: a change of the fields in
+    # between (here one no version counter sees) must show in the next render.
+    grid = tv.DenseGrid(torch.rand(16, 16, 16), [[-1.0, -1, -1], [1, 1, 1]], emission=torch.rand(3, 16, 16, 16))
+    rays = tv.Rays(torch.tensor([[0.1, 0.2, -3.0], [0.3, -0.2, -3.0]]), torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]]))
+    policy = tv.PlacementPolicy(fuse_min_lookups_per_voxel=0.0)
+    with torch.no_grad():
+        before = tv.render(grid, rays, 0.05, background=0.5, policy=policy).radiance
+        grid.emission.data.mul_(2.0)
+        grid.density.data.mul_(0.5)
+        after = tv.render(grid, rays, 0.05, background=0.5, policy=policy).radiance
+        fresh = tv.render(tv.DenseGrid(grid.density.clone(), grid.bounds, emission=grid.emission.clone()), rays, 0.05,
+                          background=0.5, policy=policy).radiance
+    assert not torch.equal(before, after) and torch.equal(after, fresh)

@@ -10,6 +10,7 @@ import contextlib
 import contextvars
 import json
 import os
+import threading
 import weakref
 from typing import Callable, Optional, Tuple, Union
 
@@ -27,7 +28,7 @@ from ._checks import (
 )
 from ._io import atomic_open
 from .medium import FieldBounds, Fields, voxel_cell
-from .ops import footprint_bounds, occupied_voxels, stack_channels, trilinear
+from .ops import footprint_bounds, occupied_voxels, stack_channels, stack_channels_into, trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES", "reuse_prepared_fields"]
 
@@ -437,6 +438,48 @@ def stack_channels_last(density: Tensor, emission: Tensor) -> Tensor:
         volume = stack_channels(density, emission)
     cache[key] = (weakref.ref(density), weakref.ref(emission), versions, volume)
     return volume
+
+
+#: Buffers of :func:`stacked_scratch`: id(density) -> (weak reference to it, lock, buffer).
+_SCRATCH: dict = {}
+_SCRATCH_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def stacked_scratch(density: Tensor, emission: Tensor):
+    """Yields :func:`stack_channels_last` of density `(D, H, W)` and emission `(C, D, H, W)` for a
+    use that ends with the context (the fused march reads it, nothing keeps it), where no
+    gradient flows through them: written into a buffer kept while ``density`` lives and refilled
+    on every entry, so it is never stale (the same bits as a fresh copy). A fresh buffer of a large
+    grid costs several times the copy in page faults (128³ with 3 emission channels: ~50 ms
+    against ~7 ms, ``torchvol.ops.stack_channels_into``). The buffer is freed with ``density``.
+    Within :func:`reuse_prepared_fields`, with gradients, or while another thread holds the buffer,
+    the copy is :func:`stack_channels_last`'s."""
+    differentiable = torch.is_grad_enabled() and (density.requires_grad or emission.requires_grad)
+    if differentiable or preparing_fields() or density.dtype != emission.dtype:
+        yield stack_channels_last(density, emission)
+        return
+    shape = (*density.shape, 1 + emission.shape[0])
+    key = id(density)
+    with _SCRATCH_LOCK:
+        entry = _SCRATCH.get(key)
+        if entry is None or entry[0]() is not density or entry[2].shape != shape or \
+                entry[2].dtype != density.dtype or entry[2].device != density.device:
+            def forget(ref, key=key):
+                with _SCRATCH_LOCK:
+                    if _SCRATCH.get(key, (None,))[0] is ref:
+                        del _SCRATCH[key]
+
+            entry = (weakref.ref(density, forget), threading.Lock(), density.new_empty(shape))
+            _SCRATCH[key] = entry
+    _, lock, buffer = entry
+    if not lock.acquire(blocking=False):  # another thread's march reads it now
+        yield stack_channels_last(density, emission)
+        return
+    try:
+        yield stack_channels_into(density, emission, buffer)
+    finally:
+        lock.release()
 
 
 def _index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:

@@ -8,6 +8,7 @@ there, ``PlacementPolicy.recompute_chunks_in_backward``). A batch of rays in no 
 order (a random training batch) is marched in one, for the cache's sake, and its results
 are put back in the caller's order (``PlacementPolicy.sort_rays_mean_gap``).
 """
+import contextlib
 from typing import Callable, List, Optional, Tuple
 
 import torch
@@ -15,7 +16,7 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from .functional import clip_rays, interval_points
-from .grid import _index_map, preparing_fields, stack_channels_last
+from .grid import _index_map, preparing_fields, stacked_scratch
 from .medium import field_sampler, view_dependent, voxel_fields
 from .ops import march_rays, ray_end_points, ray_order_keys, segment_ids, segmented_sum
 from .ops._dispatch import use_cpp
@@ -94,15 +95,14 @@ def integrate_rays(
         walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
                            majorant, policy)
         density, emission_grid = voxels
-        if stacks:
-            volume = stack_channels_last(density, emission_grid)
-        else:
-            volume = density[..., None]
-        emitted, optical_depth, depth = march_rays(
-            origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell, step,
-            walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, volume,
-            *_index_map(grid.bounds, density.shape), rule, grid.emission_mode, optical_depth_only,
-        )
+        # (The stacked copy in a buffer kept with the density and refilled: no fresh pages.)
+        with stacked_scratch(density, emission_grid) if stacks else contextlib.nullcontext(density[..., None]) \
+                as volume:
+            emitted, optical_depth, depth = march_rays(
+                origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell,
+                step, walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, volume,
+                *_index_map(grid.bounds, density.shape), rule, grid.emission_mode, optical_depth_only,
+            )
         return (None if emitted is None else back([emitted])), back([optical_depth]), \
             (None if depth is None else back([depth]))
     placed = place_intervals(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,

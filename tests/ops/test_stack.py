@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import torchvol as tv
-from torchvol.ops.stack import stack_channels, stack_channels_torch
+from torchvol.ops.stack import stack_channels, stack_channels_into, stack_channels_torch
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 
@@ -59,3 +59,26 @@ def test_stack_errors_name_the_arguments():
         torch.ops.torchvol.stack_channels(density, emission.double())
     # Mixed dtypes through the wrapper: the twin's promotion, as torch.cat does.
     assert stack_channels(density, emission.double()).dtype == torch.float64
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_stack_into_writes_the_same_volume(dtype):
+    density, emission = fields(3, dtype)
+    out = torch.full((5, 7, 9, 4), float("nan"), dtype=dtype)
+    assert stack_channels_into(density, emission, out) is out
+    assert torch.equal(out, stack_channels_torch(density, emission))
+    if tv.has_extension():
+        torch.library.opcheck(torch.ops.torchvol.stack_channels_into, (density, emission, out.clone()))
+
+
+def test_stack_into_errors_name_the_arguments():
+    density, emission = fields(3)
+    with pytest.raises(ValueError, match=r"out must be a contiguous torch.float32 tensor of shape \(5, 7, 9, 4\)"):
+        stack_channels_into(density, emission, torch.empty(5, 7, 9, 3))
+    with pytest.raises(ValueError, match="not contiguous"):
+        stack_channels_into(density, emission, torch.empty(4, 5, 7, 9).permute(1, 2, 3, 0))
+    with pytest.raises(ValueError, match="out must be"):
+        stack_channels_into(density, emission, torch.empty(5, 7, 9, 4, dtype=torch.float64))
+    if tv.has_extension():
+        with pytest.raises(RuntimeError, match="stack_channels_into: out must be"):
+            torch.ops.torchvol.stack_channels_into(density, emission, torch.empty(5, 7, 9, 3))

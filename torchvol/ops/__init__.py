@@ -29,7 +29,8 @@ formula (``register_autograd``) side by side:
 - :mod:`~torchvol.ops.light_space`: ``light_coordinates`` (where camera samples look up a light
   volume) and its twin.
 - :mod:`~torchvol.ops.stack`: ``stack_channels`` (density and emission as one channels-last
-  volume, what one lookup of every field reads) and its twin.
+  volume, what one lookup of every field reads) and its twin; ``stack_channels_into`` (the
+  same, written into a buffer the caller keeps).
 - :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
   its op and its twin.
 
@@ -59,7 +60,7 @@ from .march import march_rays
 from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
 from .skipped import skipped_splat, skipped_splat_torch
-from .stack import stack_channels, stack_channels_torch
+from .stack import stack_channels, stack_channels_into, stack_channels_torch
 from .reach import optical_depth_reaches, optical_depth_reaches_torch
 from .segmented import (
     ray_points,
@@ -113,6 +114,7 @@ __all__ = [
     "light_coordinates",
     "light_coordinates_torch",
     "stack_channels",
+    "stack_channels_into",
     "stack_channels_torch",
     "skipped_splat_torch",
 ]

@@ -1,5 +1,6 @@
 """One channels-last volume from density and emission (``cpp_ext/stack.cpp``): ``stack_channels``,
-the `(D, H, W, 1 + C)` volume that one trilinear lookup of every field reads."""
+the `(D, H, W, 1 + C)` volume that one trilinear lookup of every field reads, and
+``stack_channels_into``, the same volume written into a buffer the caller keeps."""
 import torch
 from torch import Tensor
 
@@ -25,6 +26,10 @@ if has_extension():
 
     torch.library.register_autograd("torchvol::stack_channels", _stack_channels_backward)
 
+    @torch.library.register_fake("torchvol::stack_channels_into")
+    def _stack_channels_into_fake(density, emission, out):
+        return None
+
 
 def stack_channels(density: Tensor, emission: Tensor) -> Tensor:
     """Density `(D, H, W)` and emission `(C, D, H, W)` as one volume `(D, H, W, 1 + C)`, each voxel's
@@ -35,3 +40,23 @@ def stack_channels(density: Tensor, emission: Tensor) -> Tensor:
     if use_cpp(density, emission) and density.dtype == emission.dtype:
         return torch.ops.torchvol.stack_channels(density, emission)
     return stack_channels_torch(density, emission)
+
+
+def stack_channels_into(density: Tensor, emission: Tensor, out: Tensor) -> Tensor:
+    """:func:`stack_channels` written into ``out`` (contiguous, `(D, H, W, 1 + C)`, the inputs'
+    dtype and device), which is returned; not differentiable (the inputs' gradients do not flow
+    to ``out``). The C++ op on CPU, the twin's ``copy_`` elsewhere. A buffer kept from call to
+    call costs no fresh pages: on a large volume, faulting a fresh buffer's pages in costs
+    several times the copy (128³ with 4 channels, 32 MB, one thread: ~50 ms fresh, ~7 ms reused)."""
+    shape = (*density.shape, 1 + emission.shape[0]) if density.dim() == 3 and emission.dim() == 4 else None
+    if shape is None or tuple(out.shape) != shape or out.dtype != density.dtype or not out.is_contiguous():
+        raise ValueError(f"stack_channels_into: out must be a contiguous {density.dtype} tensor of shape "
+                         f"{shape or '(D, H, W, 1 + C)'} for density {tuple(density.shape)} and emission "
+                         f"{tuple(emission.shape)}, got {out.dtype} {tuple(out.shape)}"
+                         f"{'' if out.is_contiguous() else ' (not contiguous)'}")
+    with torch.no_grad():
+        if use_cpp(density, emission, out) and density.dtype == emission.dtype:
+            torch.ops.torchvol.stack_channels_into(density, emission, out)
+        else:
+            out.copy_(stack_channels_torch(density, emission))
+    return out
