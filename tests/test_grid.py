@@ -229,7 +229,8 @@ def test_stacked_scratch_is_refilled_and_freed_with_the_density():
         assert torch.equal(first, stack_channels_torch(density, emission))
         # Another thread's march while this one holds the buffer: a copy of its own.
         other = []
-        worker = threading.Thread(target=lambda: other.append(stacked_scratch(density, emission).__enter__()))
+        worker = threading.Thread(target=lambda d, e: other.append(stacked_scratch(d, e).__enter__()),
+                                  args=(density, emission))
         worker.start()
         worker.join()
         assert other[0] is not first and torch.equal(other[0], first)
