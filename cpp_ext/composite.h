@@ -138,7 +138,9 @@ struct RayTerms {
 };
 
 // What the forward reads per interval besides the RayTerms (copied into the worker, so
-// that the loop keeps them in registers).
+// that the loop keeps them in registers). padded: one more value may be read past each
+// interval's last channel (the fused march's interleaved values: the next interval's, or
+// padding after the last).
 template <typename scalar_t>
 struct ForwardInputs {
   const scalar_t* length;
@@ -146,7 +148,37 @@ struct ForwardInputs {
   const scalar_t* emission;
   int64_t emission_stride0, emission_stride1, channels;
   bool color;
+  bool padded = false;
 };
+
+#if defined(__GNUC__) || defined(__clang__)
+// ray_forward for float32 and 3 channels side by side (emission stride 1, padded): the three
+// channel sums and the depth sum as the 4 lanes of one double vector, each lane the scalar
+// loop's arithmetic (the product in double, then the sum, in interval order): the same bits.
+// The channels and the midpoint go in one 4-float load (the padding value replaced by the
+// midpoint), widened at once. Also compiled for AVX2 (clones.h): 4 double lanes in one register.
+TORCHVOL_AVX2_CLONES double ray_forward_rgb(const float* __restrict__ T, const float* __restrict__ alpha,
+                                            const float* __restrict__ rel, const float* __restrict__ d,
+                                            const float* __restrict__ mid, const float* __restrict__ e, int64_t es0,
+                                            int64_t n, bool color, double* acc) {
+  typedef float F4 __attribute__((vector_size(16)));
+  typedef double D4 __attribute__((vector_size(32)));
+  D4 sums = {0.0, 0.0, 0.0, 0.0};
+  for (int64_t k = 0; k < n; ++k) {
+    const double Tk = T[k], w = Tk * static_cast<double>(alpha[k]);
+    const double f = color ? w : Tk * static_cast<double>(d[k]) * static_cast<double>(rel[k]);
+    F4 v;
+    std::memcpy(&v, e + k * es0, sizeof v);  // e0, e1, e2 and the padding value
+    v[3] = mid[k];
+    const D4 wide = __builtin_convertvector(v, D4), weight = {f, f, f, w};
+    sums = sums + wide * weight;
+  }
+  acc[0] = sums[0];
+  acc[1] = sums[1];
+  acc[2] = sums[2];
+  return sums[3];
+}
+#endif
 
 // One ray's emitted radiance (into acc[0 .. C)) and depth sum (returned), sums in double.
 // NC is the channel count when known at compile time (its sums then stay in registers),
@@ -191,6 +223,16 @@ inline double composite_ray(RayTerms<scalar_t>& terms, const scalar_t* s, int64_
                             double* depth) {
   const double optical = terms.compute(s, ds, args.length + first, last - first);
   if (args.channels > 0 && !args.color) terms.source_factors(last - first);
+#if defined(__GNUC__) || defined(__clang__)
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    if (args.channels == 3 && args.padded && args.emission_stride1 == 1) {
+      *depth = ray_forward_rgb(terms.T.data(), terms.alpha.data(), args.color ? terms.alpha.data() : terms.rel.data(),
+                               args.length + first, args.midpoint + first, args.emission + first * args.emission_stride0,
+                               args.emission_stride0, last - first, args.color, acc);
+      return optical;
+    }
+  }
+#endif
   switch (args.channels) {  // the usual channel counts with their sums in registers
     case 0: *depth = ray_forward<scalar_t, 0>(terms, args, first, last, acc); break;
     case 1: *depth = ray_forward<scalar_t, 1>(terms, args, first, last, acc); break;

@@ -21,10 +21,12 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <limits>
 #include <optional>
 #include <tuple>
 #include <vector>
 
+#include "clones.h"
 #include "composite.h"
 #include "intervals.h"
 #include "segments.h"
@@ -47,10 +49,50 @@ inline scalar_t rule_mean(const scalar_t* v, int64_t stride, int64_t K, const sc
   return sum;
 }
 
+// The quadrature nodes of a block of up to kBlock / K intervals of one ray, node-major: node j
+// of the block's interval i at j * ni + i (ni intervals), as coordinate arrays (what
+// CornerBlock::fill_soa reads).
+template <typename scalar_t>
+struct NodeBlock {
+  int32_t k[kBlock];  // each interval's index along the march
+  scalar_t start[kBlock];
+  scalar_t x[kBlock], y[kBlock], z[kBlock];
+
+  // From k[0 .. ni): start = k step, length = clamp(L - start, 0, step), midpoint = (entry +
+  // start) + length / 2 (into length and midpoint), node t_j = start + f_j length and its point
+  // base + t_j direction; loops over arrays, vectorised (also compiled for AVX2, clones.h).
+  TORCHVOL_AVX2_CLONES void place(int ni, int K, const scalar_t* f, scalar_t h, scalar_t L, scalar_t entry,
+                                  const scalar_t* base, const scalar_t* d, scalar_t* __restrict__ length,
+                                  scalar_t* __restrict__ midpoint) {
+    const scalar_t half = static_cast<scalar_t>(0.5);
+    for (int i = 0; i < ni; ++i) {
+      const scalar_t s = static_cast<scalar_t>(k[i]) * h;  // (as from int64: k < 2^31 is exact or rounds the same)
+      const scalar_t rest = L - s;
+      const scalar_t dl = rest < scalar_t(0) ? scalar_t(0) : (rest > h ? h : rest);
+      start[i] = s;
+      length[i] = dl;
+      midpoint[i] = (entry + s) + half * dl;
+    }
+    const scalar_t bx = base[0], by = base[1], bz = base[2], dx = d[0], dy = d[1], dz = d[2];
+    for (int j = 0; j < K; ++j) {
+      const scalar_t fj = f[j];
+      scalar_t* __restrict__ px = x + j * ni;
+      scalar_t* __restrict__ py = y + j * ni;
+      scalar_t* __restrict__ pz = z + j * ni;
+      for (int i = 0; i < ni; ++i) {
+        const scalar_t t = start[i] + fj * length[i];
+        px[i] = bx + t * dx;
+        py[i] = by + t * dy;
+        pz[i] = bz + t * dz;
+      }
+    }
+  }
+};
+
 // One ray's kept intervals and their constants, reused from ray to ray.
 template <typename scalar_t>
 struct RayScratch {
-  std::vector<int64_t> kept;  // k of each kept interval (walks that skip)
+  std::vector<int32_t> kept;  // k of each kept interval (walks that skip)
   std::vector<scalar_t> length, midpoint;  // per kept interval
   std::vector<scalar_t> values;  // per kept interval, nc side by side: density, then the C emission channels
   RayTerms<scalar_t> terms;
@@ -103,7 +145,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
     scalar_t* out_e = emitted.mutable_data_ptr<scalar_t>();
     scalar_t* out_tau = optical_depth.mutable_data_ptr<scalar_t>();
     scalar_t* out_depth = optical_depth_only ? nullptr : depth.mutable_data_ptr<scalar_t>();
-    const scalar_t h = static_cast<scalar_t>(step), half = static_cast<scalar_t>(0.5);
+    const scalar_t h = static_cast<scalar_t>(step);
     const std::vector<scalar_t> f(fractions.begin(), fractions.end()), w(weights.begin(), weights.end());
     const bool uniform = std::all_of(weights.begin(), weights.end(), [&](double x) { return x == weights[0]; });
     const int64_t per_block = kBlock / K;  // intervals whose nodes fill one block of lookups
@@ -116,7 +158,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
       parallel_for_dealt_blocks((R + rays_per_block - 1) / rays_per_block, [&](int64_t block) {
         RayScratch<scalar_t> ray;
         CornerBlock<scalar_t, index_t> corners;
-        scalar_t points[3 * kBlock];
+        NodeBlock<scalar_t> block_nodes;
         std::vector<scalar_t> nodes(K > 1 ? kBlock * nc : 0);  // the node values of a block (rules of K > 1 nodes)
         std::vector<double> acc(std::max<int64_t>(C, 1));
         for (int64_t r = block * rays_per_block; r < std::min(R, (block + 1) * rays_per_block); ++r) {
@@ -126,11 +168,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             n = walks.prefix_count(r);
           } else {
             ray.kept.clear();
-            n = walks.walk.walk(r, [&](int64_t k, int64_t) { ray.kept.push_back(k); });
+            n = walks.walk.walk(r, [&](int64_t k, int64_t) { ray.kept.push_back(static_cast<int32_t>(k)); });
           }
+          TORCH_CHECK(walks.walk.n_intervals(r) <= std::numeric_limits<int32_t>::max(),
+                      "march_rays: a ray of more than 2^31 - 1 intervals");
           ray.length.resize(n);
           ray.midpoint.resize(n);
-          ray.values.resize(n * nc);
+          ray.values.resize(n * nc + 1);  // (+ 1: ForwardInputs::padded)
           const scalar_t L = len[r], entry = tn[r];
           scalar_t base[3], d[3];
           for (int a = 0; a < 3; ++a) {
@@ -138,31 +182,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             base[a] = o[3 * r + a] + entry * d[a];
           }
           for (int64_t i0 = 0; i0 < n; i0 += per_block) {
-            const int64_t i1 = std::min(n, i0 + per_block);
-            for (int64_t i = i0; i < i1; ++i) {
-              const scalar_t start = static_cast<scalar_t>(walks.walk.dense ? i : ray.kept[i]) * h;
-              const scalar_t rest = L - start;
-              const scalar_t dl = rest < scalar_t(0) ? scalar_t(0) : (rest > h ? h : rest);
-              ray.length[i] = dl;
-              ray.midpoint[i] = (entry + start) + half * dl;
-              for (int64_t j = 0; j < K; ++j) {
-                const scalar_t t = start + f[j] * dl;
-                scalar_t* p = points + 3 * ((i - i0) * K + j);
-                for (int a = 0; a < 3; ++a) p[a] = base[a] + t * d[a];
-              }
-            }
-            const int count = static_cast<int>((i1 - i0) * K);
-            corners.fill(points, count, op, sp, D, H, W, st, false);
+            const int ni = static_cast<int>(std::min(n, i0 + per_block) - i0);
+            for (int i = 0; i < ni; ++i)
+              block_nodes.k[i] = walks.walk.dense ? static_cast<int32_t>(i0 + i) : ray.kept[i0 + i];
+            block_nodes.place(ni, static_cast<int>(K), f.data(), h, L, entry, base, d, ray.length.data() + i0,
+                              ray.midpoint.data() + i0);
+            const int count = ni * static_cast<int>(K);
+            corners.fill_soa(block_nodes.x, block_nodes.y, block_nodes.z, count, op, sp, D, H, W, st);
             if (K == 1) {  // the node's values are the interval's constants: blended in place
-              scalar_t* out = ray.values.data() + i0 * nc;
-              corners.blend_all(count, vp, st, nc, lanes, out, nc);
+              corners.blend_all(count, vp, st, nc, lanes, ray.values.data() + i0 * nc, nc);
               continue;
             }
             corners.blend_all(count, vp, st, nc, lanes, nodes.data(), nc);
-            for (int64_t i = i0; i < i1; ++i) {
-              const scalar_t* node_values = nodes.data() + (i - i0) * K * nc;
+            for (int i = 0; i < ni; ++i) {
               for (int64_t c = 0; c < nc; ++c)
-                ray.values[i * nc + c] = rule_mean(node_values + c, nc, K, w.data(), uniform);
+                ray.values[(i0 + i) * nc + c] = rule_mean(nodes.data() + i * nc + c, ni * nc, K, w.data(), uniform);
             }
           }
           if (optical_depth_only) {  // as segmented_sum(density * length): the products summed in double
@@ -172,7 +206,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             continue;
           }
           const ForwardInputs<scalar_t> args{ray.length.data(), ray.midpoint.data(), ray.values.data() + (C > 0 ? 1 : 0), nc, 1, C,
-                                             color};
+                                             color, true};
           double depth_sum;
           out_tau[r] = static_cast<scalar_t>(
               composite_ray(ray.terms, ray.values.data(), nc, args, 0, n, acc.data(), &depth_sum));

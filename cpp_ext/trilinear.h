@@ -77,15 +77,19 @@ inline void blend_lanes4(const scalar_t* q, const int64_t pair[4], int64_t x, sc
   typedef scalar_t Both __attribute__((vector_size(8 * sizeof(scalar_t))));
   const Half lo_w = {wx0, wx0, wx0, wx0}, hi_w = {tx, tx, tx, tx};
   const Both wx = __builtin_shufflevector(lo_w, hi_w, 0, 1, 2, 3, 4, 5, 6, 7);
-  Half a, b;
-  std::memcpy(&a, q + pair[0], sizeof(Half));
-  std::memcpy(&b, q + pair[0] + x, sizeof(Half));
-  Both acc = __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7) * (wx * wzy[0]);  // lanes: w_0 v_0 | w_1 v_1
-  for (int k = 1; k < 4; ++k) {
+  const auto corners = [&](int k) {  // the pair's x = 0 and x = 1 corners, 4 channels each
+    Both v;
+    if (x == 4) {  // side by side in memory (channels-last, 4 channels): one load
+      std::memcpy(&v, q + pair[k], sizeof(Both));
+      return v;
+    }
+    Half a, b;  // the border (x = 0: the same corner twice) or another layout
     std::memcpy(&a, q + pair[k], sizeof(Half));
     std::memcpy(&b, q + pair[k] + x, sizeof(Half));
-    acc = acc + __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7) * (wx * wzy[k]);
-  }
+    return Both(__builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7));
+  };
+  Both acc = corners(0) * (wx * wzy[0]);  // lanes: w_0 v_0 | w_1 v_1
+  for (int k = 1; k < 4; ++k) acc = acc + corners(k) * (wx * wzy[k]);
   const Half sum = __builtin_shufflevector(acc, acc, 0, 1, 2, 3) + __builtin_shufflevector(acc, acc, 4, 5, 6, 7);
   std::memcpy(out, &sum, sizeof(Half));
 }
@@ -105,31 +109,42 @@ struct CornerBlock {
   scalar_t tx[kBlock], ty[kBlock], tz[kBlock];
   scalar_t gx[kBlock], gy[kBlock], gz[kBlock];  // d index / d point (with_slopes only)
 
+  // The top index and element strides of the volume's axes.
+  struct Limits {
+    scalar_t topx, topy, topz;
+    index_t sw, sh, sd, lastx, lasty, lastz;
+    Limits(int64_t D, int64_t H, int64_t W, const Strides& st)
+        : topx(static_cast<scalar_t>(W - 1)), topy(static_cast<scalar_t>(H - 1)), topz(static_cast<scalar_t>(D - 1)),
+          sw(static_cast<index_t>(st.w)), sh(static_cast<index_t>(st.h)), sd(static_cast<index_t>(st.d)),
+          lastx(static_cast<index_t>(W - 1)), lasty(static_cast<index_t>(H - 1)), lastz(static_cast<index_t>(D - 1)) {}
+  };
+
+  // Point j's corners and weights from its continuous index (rx, ry, rz).
+  inline void corner(int j, scalar_t rx, scalar_t ry, scalar_t rz, const Limits& lim) {
+    scalar_t fx = rx > 0 ? rx : 0, fy = ry > 0 ? ry : 0, fz = rz > 0 ? rz : 0;  // also NaN
+    fx = fx < lim.topx ? fx : lim.topx;
+    fy = fy < lim.topy ? fy : lim.topy;
+    fz = fz < lim.topz ? fz : lim.topz;
+    const index_t x0 = static_cast<index_t>(fx), y0 = static_cast<index_t>(fy), z = static_cast<index_t>(fz);
+    tx[j] = fx - static_cast<scalar_t>(x0);
+    ty[j] = fy - static_cast<scalar_t>(y0);
+    tz[j] = fz - static_cast<scalar_t>(z);
+    z0[j] = z;
+    base[j] = z * lim.sd + y0 * lim.sh + x0 * lim.sw;
+    dx[j] = x0 < lim.lastx ? lim.sw : 0;
+    dy[j] = y0 < lim.lasty ? lim.sh : 0;
+    dz[j] = z < lim.lastz ? lim.sd : 0;
+  }
+
   // (Also compiled for AVX2, clones.h: 8 lanes where the CPU has them.)
   TORCHVOL_AVX2_CLONES void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale,
                                  int64_t D, int64_t H, int64_t W, const Strides& st, bool with_slopes) {
-    const scalar_t topx = static_cast<scalar_t>(W - 1), topy = static_cast<scalar_t>(H - 1),
-                   topz = static_cast<scalar_t>(D - 1);
-    const index_t sw = static_cast<index_t>(st.w), sh = static_cast<index_t>(st.h), sd = static_cast<index_t>(st.d);
-    const index_t lastx = static_cast<index_t>(W - 1), lasty = static_cast<index_t>(H - 1),
-                  lastz = static_cast<index_t>(D - 1);
+    const Limits lim(D, H, W, st);
     for (int j = 0; j < n; ++j) {  // branch-free: vectorised
-      const scalar_t rx = (points[3 * j] - origin[0]) * scale[0], ry = (points[3 * j + 1] - origin[1]) * scale[1],
-                     rz = (points[3 * j + 2] - origin[2]) * scale[2];
-      scalar_t fx = rx > 0 ? rx : 0, fy = ry > 0 ? ry : 0, fz = rz > 0 ? rz : 0;  // also NaN
-      fx = fx < topx ? fx : topx;
-      fy = fy < topy ? fy : topy;
-      fz = fz < topz ? fz : topz;
-      const index_t x0 = static_cast<index_t>(fx), y0 = static_cast<index_t>(fy), z = static_cast<index_t>(fz);
-      tx[j] = fx - static_cast<scalar_t>(x0);
-      ty[j] = fy - static_cast<scalar_t>(y0);
-      tz[j] = fz - static_cast<scalar_t>(z);
-      z0[j] = z;
-      base[j] = z * sd + y0 * sh + x0 * sw;
-      dx[j] = x0 < lastx ? sw : 0;
-      dy[j] = y0 < lasty ? sh : 0;
-      dz[j] = z < lastz ? sd : 0;
+      corner(j, (points[3 * j] - origin[0]) * scale[0], (points[3 * j + 1] - origin[1]) * scale[1],
+             (points[3 * j + 2] - origin[2]) * scale[2], lim);
     }
+    const scalar_t topx = lim.topx, topy = lim.topy, topz = lim.topz;
     if (with_slopes) {
       for (int j = 0; j < n; ++j) {
         const scalar_t rx = (points[3 * j] - origin[0]) * scale[0], ry = (points[3 * j + 1] - origin[1]) * scale[1],
@@ -138,6 +153,17 @@ struct CornerBlock {
         gy[j] = (ry > 0 && ry < topy) ? scale[1] : 0;
         gz[j] = (rz > 0 && rz < topz) ? scale[2] : 0;
       }
+    }
+  }
+
+  // fill for points given as coordinate arrays x, y, z (n each; without slopes): the same
+  // arithmetic, the same corners; the loads of a loop over arrays need no shuffles.
+  TORCHVOL_AVX2_CLONES void fill_soa(const scalar_t* x, const scalar_t* y, const scalar_t* z, int n,
+                                     const scalar_t* origin, const scalar_t* scale, int64_t D, int64_t H, int64_t W,
+                                     const Strides& st) {
+    const Limits lim(D, H, W, st);
+    for (int j = 0; j < n; ++j) {  // branch-free: vectorised
+      corner(j, (x[j] - origin[0]) * scale[0], (y[j] - origin[1]) * scale[1], (z[j] - origin[2]) * scale[2], lim);
     }
   }
 
@@ -229,7 +255,25 @@ struct CornerBlock {
   // AVX2, clones.h: the 8-lane multiply-adds in one instruction each where the CPU has them).
   TORCHVOL_AVX2_CLONES void blend_all(int n, const scalar_t* volume, const Strides& st, int64_t nc, bool lanes,
                                       scalar_t* out, int64_t out_stride) const {
-    for (int j = 0; j < n; ++j) blend(j, volume, st, nc, lanes, out + j * out_stride);
+    if (lanes) {  // (the choice out of the loop)
+      // The corners of the point `ahead` are asked for while this one blends: a march's
+      // lookups go across the volume's rows and planes, where the hardware prefetchers
+      // do not follow (dense 128³, 256² rays, one thread: ~10 % faster, 5 of 6 rounds).
+      constexpr int ahead = 8;
+      for (int j = 0; j < n; ++j) {
+        if (j + ahead < n) {
+          const scalar_t* q = volume + base[j + ahead];
+          const int64_t y = dy[j + ahead], z = dz[j + ahead];
+          __builtin_prefetch(q);
+          __builtin_prefetch(q + y);
+          __builtin_prefetch(q + z);
+          __builtin_prefetch(q + z + y);
+        }
+        blend(j, volume, st, 4, true, out + j * out_stride);
+      }
+      return;
+    }
+    for (int j = 0; j < n; ++j) blend(j, volume, st, nc, false, out + j * out_stride);
   }
 };
 
