@@ -28,7 +28,10 @@ inline float exp_neg_float(float x) {
   const float big = 87.0f;
   const float xc = x < big ? (x > -big ? x : -big) : big;
   const float v = xc * 1.44269504f;
-  const int n = static_cast<int>(v + (v >= 0.0f ? 0.5f : -0.5f));  // round(x / ln2), |n| <= 126
+  // round(x / ln2), |n| <= 126, halves away from 0: copysign, not a select on v's sign (GCC
+  // then computes what follows twice, once per side, in the vectorised loops: 69 -> 57 AVX2
+  // instructions per 8 values; the same n for every float, -0 included: checked on all 2^32).
+  const int n = static_cast<int>(v + std::copysign(0.5f, v));
   const float nf = static_cast<float>(n);
   const float r = (nf * 0.693145752f - xc) + nf * 1.42860677e-06f;  // n ln2 - x, ln2 split hi + lo
   float p = 1.0f / 5040;
