@@ -162,6 +162,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
         std::vector<scalar_t> nodes(K > 1 ? kBlock * nc : 0);  // the node values of a block (rules of K > 1 nodes)
         std::vector<double> acc(std::max<int64_t>(C, 1));
         for (int64_t r = block * rays_per_block; r < std::min(R, (block + 1) * rays_per_block); ++r) {
+          TORCH_CHECK(walks.walk.n_intervals(r) <= std::numeric_limits<int32_t>::max(), "march_rays: ray ", r,
+                      " has more than 2^31 - 1 intervals (path length ", len[r], ", step ", step, ")");
           // The kept intervals: each ray's first ones where every cell is occupied, else the walk's.
           int64_t n;
           if (walks.walk.dense) {
@@ -170,8 +172,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             ray.kept.clear();
             n = walks.walk.walk(r, [&](int64_t k, int64_t) { ray.kept.push_back(static_cast<int32_t>(k)); });
           }
-          TORCH_CHECK(walks.walk.n_intervals(r) <= std::numeric_limits<int32_t>::max(),
-                      "march_rays: a ray of more than 2^31 - 1 intervals");
           ray.length.resize(n);
           ray.midpoint.resize(n);
           ray.values.resize(n * nc + 1);  // (+ 1: ForwardInputs::padded)
