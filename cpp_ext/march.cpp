@@ -148,6 +148,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
     const scalar_t h = static_cast<scalar_t>(step);
     const std::vector<scalar_t> f(fractions.begin(), fractions.end()), w(weights.begin(), weights.end());
     const bool uniform = std::all_of(weights.begin(), weights.end(), [&](double x) { return x == weights[0]; });
+    // Interval indices are 32-bit inside (NodeBlock): checked for every ray before any is walked.
+    for (int64_t r = 0; r < R; ++r) {
+      TORCH_CHECK(walks.walk.n_intervals(r) <= std::numeric_limits<int32_t>::max(), "march_rays: ray ", r,
+                  " has more than 2^31 - 1 intervals (path length ", len[r], ", step ", step, ")");
+    }
     const int64_t per_block = kBlock / K;  // intervals whose nodes fill one block of lookups
     dispatch_layout(v, n_values, [&](auto index, auto channels) {
       using index_t = decltype(index);
@@ -162,8 +167,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
         std::vector<scalar_t> nodes(K > 1 ? kBlock * nc : 0);  // the node values of a block (rules of K > 1 nodes)
         std::vector<double> acc(std::max<int64_t>(C, 1));
         for (int64_t r = block * rays_per_block; r < std::min(R, (block + 1) * rays_per_block); ++r) {
-          TORCH_CHECK(walks.walk.n_intervals(r) <= std::numeric_limits<int32_t>::max(), "march_rays: ray ", r,
-                      " has more than 2^31 - 1 intervals (path length ", len[r], ", step ", step, ")");
           // The kept intervals: each ray's first ones where every cell is occupied, else the walk's.
           int64_t n;
           if (walks.walk.dense) {

@@ -203,3 +203,15 @@ def test_bad_inputs_name_the_argument():
     args[13] = args[13].double()
     with pytest.raises(RuntimeError, match="march_rays: the volume, its origin and scale must have dtype"):
         torch.ops.torchvol.march_rays(*args)
+
+
+@needs_extension
+def test_rays_of_too_many_intervals_are_refused():
+    # Interval indices are 32-bit inside the op: a batch with a ray of 2^31 or more intervals is
+    # refused, naming the ray, before any ray is walked.
+    args = list(op_args(torch.float32))
+    args[3] = args[3].clone()
+    args[3][args[3].argmax()] = 30.0
+    args[8] = 1e-8
+    with pytest.raises(RuntimeError, match=r"march_rays: ray \d+ has more than 2\^31 - 1 intervals"):
+        torch.ops.torchvol.march_rays(*args)
