@@ -250,6 +250,35 @@ def test_stacked_scratch_is_refilled_and_freed_with_the_density():
         assert graph.requires_grad and id(leaf) not in grid_module._SCRATCH
 
 
+def test_prepared_copies_go_into_the_kept_buffer_while_the_context_holds_it():
+    import threading
+
+    from torchvol.grid import stack_channels_last, stacked_scratch
+
+    density, emission = torch.rand(6, 7, 8), torch.rand(3, 6, 7, 8)
+    with stacked_scratch(density, emission) as kept:
+        pass
+    with tv.reuse_prepared_fields():
+        first = stack_channels_last(density, emission)
+        assert first.data_ptr() == kept.data_ptr()  # the kept buffer: no fresh pages
+        assert torch.equal(first, stack_channels_torch(density, emission))
+        # Held by the context: another thread's march gets its own copy and leaves it as it is.
+        other = []
+        worker = threading.Thread(target=lambda d, e: other.append(stacked_scratch(d, e).__enter__()),
+                                  args=(density, emission))
+        worker.start()
+        worker.join()
+        assert other[0].data_ptr() != kept.data_ptr()
+        with stacked_scratch(density, emission) as inner:  # (within the context: the context's copy)
+            assert inner is first
+        density.mul_(2.0)  # in place: a fresh copy, the held one untouched
+        again = stack_channels_last(density, emission)
+        assert again.data_ptr() != kept.data_ptr() and torch.equal(again, stack_channels_torch(density, emission))
+        assert torch.equal(first[..., 0], density / 2.0)
+    with stacked_scratch(density, emission) as after:  # released on leaving, refilled
+        assert after.data_ptr() == kept.data_ptr() and torch.equal(after, stack_channels_torch(density, emission))
+
+
 def test_fused_renders_see_writes_between_renders():
     # The fused march's stacked buffer is reused from render to render: a change of the fields in
     # between (here one no version counter sees) must show in the next render.

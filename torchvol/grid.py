@@ -382,8 +382,11 @@ def reuse_prepared_fields():
     """Within this context, renders of unchanged grids that need no gradient reuse the channels-last
     copy of density and emission they look up (:func:`stack_channels_last`) instead of making it anew
     each render: evaluation loops, turntables, ``render(..., tolerance=)``'s pilot marches. A copy is
-    reused while both tensors are the same objects, unmodified in place (version counters); the
-    copies (one per grid: (1 + C) x the density's bytes) are freed on leaving the outermost context.
+    reused while both tensors are the same objects, unmodified in place (version counters). The
+    first copy of a grid is written into its :func:`stacked_scratch` buffer (no fresh pages), which
+    the context holds until it is left; further copies (after in-place changes, or while another
+    thread holds the buffer) are fresh ones (each (1 + C) x the density's bytes), freed on leaving
+    the outermost context.
 
     Example:
         >>> import torchvol as tv
@@ -392,12 +395,24 @@ def reuse_prepared_fields():
         ...     stack_channels_last(grid.density, grid.emission) is stack_channels_last(grid.density, grid.emission)
         True
     """
-    token = _PREPARED.set({}) if _PREPARED.get() is None else None
+    token = _PREPARED.set(_PreparedFields()) if _PREPARED.get() is None else None
     try:
         yield
     finally:
         if token is not None:
+            prepared = _PREPARED.get()
             _PREPARED.reset(token)
+            for lock in prepared.held:
+                lock.release()
+
+
+class _PreparedFields(dict):
+    """What :func:`reuse_prepared_fields` keeps (entries by key) and the locks of the
+    :func:`stacked_scratch` buffers its copies were written into (``held``, released on leaving)."""
+
+    def __init__(self):
+        super().__init__()
+        self.held = []
 
 
 def preparing_fields() -> bool:
@@ -434,8 +449,13 @@ def stack_channels_last(density: Tensor, emission: Tensor) -> Tensor:
     hit = cache.get(key)
     if hit is not None and hit[0]() is density and hit[1]() is emission and hit[2] == versions:
         return hit[3]
+    claimed = _claim_scratch(density, emission)  # (a kept buffer: no fresh pages)
     with torch.no_grad():
-        volume = stack_channels(density, emission)
+        if claimed is None:
+            volume = stack_channels(density, emission)
+        else:
+            cache.held.append(claimed[0])
+            volume = stack_channels_into(density, emission, claimed[1])
     cache[key] = (weakref.ref(density), weakref.ref(emission), versions, volume)
     return volume
 
@@ -453,12 +473,26 @@ def stacked_scratch(density: Tensor, emission: Tensor):
     on every entry, so it is never stale (the same bits as a fresh copy). A fresh buffer of a large
     grid costs several times the copy in page faults (128³ with 3 emission channels: ~50 ms
     against ~7 ms, ``torchvol.ops.stack_channels_into``). The buffer is freed with ``density``.
-    Within :func:`reuse_prepared_fields`, with gradients, or while another thread holds the buffer,
-    the copy is :func:`stack_channels_last`'s."""
+    With gradients, or while another thread (or a :func:`reuse_prepared_fields` context) holds the
+    buffer, the copy is :func:`stack_channels_last`'s, and within such a context it is the
+    context's."""
     differentiable = torch.is_grad_enabled() and (density.requires_grad or emission.requires_grad)
-    if differentiable or preparing_fields() or density.dtype != emission.dtype:
+    claimed = None if differentiable or preparing_fields() else _claim_scratch(density, emission)
+    if claimed is None:
         yield stack_channels_last(density, emission)
         return
+    lock, buffer = claimed
+    try:
+        yield stack_channels_into(density, emission, buffer)
+    finally:
+        lock.release()
+
+
+def _claim_scratch(density: Tensor, emission: Tensor) -> Optional[Tuple[threading.Lock, Tensor]]:
+    """The kept buffer of ``density`` for :func:`stacked_scratch` (made on first use) and its lock,
+    acquired: the caller releases it. None where dtypes differ or another thread holds it."""
+    if density.dtype != emission.dtype:
+        return None
     shape = (*density.shape, 1 + emission.shape[0])
     key = id(density)
     with _SCRATCH_LOCK:
@@ -473,13 +507,7 @@ def stacked_scratch(density: Tensor, emission: Tensor):
             entry = (weakref.ref(density, forget), threading.Lock(), density.new_empty(shape))
             _SCRATCH[key] = entry
     _, lock, buffer = entry
-    if not lock.acquire(blocking=False):  # another thread's march reads it now
-        yield stack_channels_last(density, emission)
-        return
-    try:
-        yield stack_channels_into(density, emission, buffer)
-    finally:
-        lock.release()
+    return (lock, buffer) if lock.acquire(blocking=False) else None
 
 
 def _index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:
