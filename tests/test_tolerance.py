@@ -167,3 +167,37 @@ def test_shadow_modes_per_light_and_their_errors():
         tv.render(grid, batch, 0.05, lights=lights, shadow="soft")
     with pytest.raises(TypeError, match="shadow must be one of"):
         tv.render(grid, batch, 0.05, lights=lights, shadow=3)
+
+
+def _power_law_march(steps, coefficient, extra=lambda h: 0.0):
+    """A march whose value is 1 + c h^2 (+ extra(h)) on every ray, noting the steps it was asked for."""
+    def march(index, h):
+        steps.append(h)
+        return torch.full((len(index), 1), 1.0 + coefficient * h * h + extra(h), dtype=torch.float64)
+
+    return march
+
+
+def test_the_pilot_goes_from_coarse_to_fine_only_as_far_as_the_tolerance_needs():
+    """Richardson on a pure power law (order 2): the step meets the budget exactly; a loose ε
+    marches 4, 2 and 1 cells only, a tight one halves on until the step is no more than 2x below
+    the finest marched, and changes that do not shrink at the predicted rate refine as well."""
+    from torchvol.tolerance import SAFETY, step_for_tolerance
+
+    grid = smooth_medium()  # 16³ over [-1, 1]³: cells of 0.125
+    batch = rays(64)
+    origins, directions = batch.origins.reshape(-1, 3), batch.directions.reshape(-1, 3)
+    cell, c = 0.125, 0.01
+    t_near, t_far = tv.ops.ray_box_intersect(origins, directions, grid.bounds)
+    hit_share = float((t_far > t_near).double().mean())  # (rays that miss have no error)
+    for tolerance, finest in ((1e-3, cell), (1e-6, cell / 4)):
+        steps = []
+        step = step_for_tolerance(grid, origins, directions, tolerance, 2, _power_law_march(steps, c),
+                                  lambda index: torch.ones(len(index), 1, dtype=torch.float64))
+        assert steps[:3] == [4 * cell, 2 * cell, cell] and min(steps) == pytest.approx(finest)
+        assert hit_share ** 0.5 * c * step ** 2 == pytest.approx(SAFETY * tolerance, rel=1e-3)  # (values ~1)
+        assert step >= min(steps) / 2 or min(steps) == pytest.approx(cell / 4)
+    # Changes that shrink slower than order 2 predicts (a √h term): refined down to a quarter cell.
+    steps = []
+    step_for_tolerance(grid, origins, directions, 1e-2, 2, _power_law_march(steps, 0.0, extra=lambda h: 0.05 * h ** 0.5))
+    assert min(steps) == pytest.approx(cell / 4)

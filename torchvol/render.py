@@ -417,9 +417,12 @@ def _tolerance_steps(grid, origins, directions, tolerance, quadrature, scatterin
         return render(grid, rays, step, background=None if background is None else background[index],
                       **dict(settings, **shadows)).radiance
 
+    def miss(index: Tensor) -> Tensor:  # (rays that miss the box see the background)
+        return origins.new_zeros(len(index), 1) if background is None else background[index]
+
     given_step, given_spacing = settings.get("shadow_step"), settings.get("light_volume_spacing")
     if not scattering or given_step is not None or given_spacing is not None:
-        step = step_for_tolerance(grid, origins, directions, epsilon, order, pilot)
+        step = step_for_tolerance(grid, origins, directions, epsilon, order, pilot, miss)
         if not scattering:
             return ToleranceSteps(step, shadow=settings["shadow"])
         shadow_step = step if given_step is None else given_step
@@ -446,7 +449,7 @@ def _tolerance_steps(grid, origins, directions, tolerance, quadrature, scatterin
                      light_volume_spacing=scale * base_spacing)
 
     step, scale = steps_for_tolerance(grid, origins, directions, epsilon, order, shadow_order, march,
-                                      largest / max(base_step, base_spacing))
+                                      largest / max(base_step, base_spacing), miss)
     return ToleranceSteps(step, scale * base_step, scale * base_spacing, modes)
 
 

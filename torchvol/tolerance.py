@@ -3,24 +3,28 @@
 The caller states the error it accepts instead of a step: ε is the relative RMS error of the
 batch — the RMS over rays (and channels) of the radiance error, divided by the RMS of the
 converged radiance (for ``transmittance``, the same of T). The step is chosen by Richardson
-extrapolation on a pilot subset of the rays (at most ``PILOT_RAYS``, spread over the batch):
-they are marched at three steps h, h/2, h/4 (h = one cell of a voxel medium, else 1/32 of the
-box), the error at h/4 is estimated from the last two (``e ≈ ‖L(h/2) − L(h/4)‖ / (2^p − 1)``
-with p the rule's order for what is measured: the optical depth's for the transmittance, at
-most 2 for radiance with emission or lights, docs/physics.md), and the step follows from the
-error's power law, ``h* = (h/4) (ε / e)^(1/p)``. A homogeneous medium (e = 0 to rounding) gets
-the largest step the model allows. Rays that miss the box have no error but count in the
-batch's RMS: their share is taken from a few of them. The pilot marches ``PILOT_RAYS`` rays
-at h, h/2 and h/4 (7 times the lookups of one march at h) and as many misses, which cost none.
+extrapolation on a pilot subset of the rays (at most ``PILOT_RAYS``, spread over the batch), coarse
+to fine: they are marched at three steps h, h/2, h/4 (h = ``START_CELLS`` cells of a voxel medium,
+else as many 1/32 of the box), the error at the finest step f is estimated from the last two
+(``e ≈ ‖L(2f) − L(f)‖ / (2^p − 1)`` with p the rule's order for what is measured: the optical
+depth's for the transmittance, at most 2 for radiance with emission or lights, docs/physics.md),
+and the step follows from the error's power law, ``h* = f (ε / e)^(1/p)``. While h* lies below f/2
+(it would be extrapolated far down) or the changes shrink by less than half the rate p predicts
+(not yet asymptotic), one more march at f/2 refines it, down to a quarter cell. A homogeneous
+medium (e = 0 to rounding) gets the largest step the model allows. Rays that miss the box have no
+error but count in the batch's RMS with the value they have without a march (the background,
+T = 1). The pilot costs three marches of ``PILOT_RAYS`` rays at 4, 2 and 1 cells where ε needs
+no finer step than half a cell (one more per halving below), within one
+:func:`~torchvol.reuse_prepared_fields` context with the answer.
 
 With lights (single scattering) the camera march and the shadows (shadow rays, light volumes)
 get each their own resolution, so that shadows are no finer than the image's error requires
 (:func:`steps_for_tolerance`): the camera's error is estimated as above with the shadows held at
 a fine resolution, the shadows' by coarsening them 2x and 4x (shadow step and light-volume
-spacing together) with the camera held at h/4, and each pass gets ε/√2 (errors of the two
-passes add in quadrature when they are unrelated). The shadow method of each light ("volume" or
+spacing together) with the camera held at the finest pilot step, and each pass gets ε/√2
+(errors of the two passes add in quadrature when they are unrelated). The shadow method of each light ("volume" or
 "exact") is decided first, for the whole batch, and held: the pilot measures the error of the
-method the answer uses. Five pilot marches then, light volumes shared between them
+method the answer uses. Five pilot marches at least then, light volumes shared between them
 (:func:`torchvol.reuse_prepared_fields`).
 
 This chooses one step per batch (and one shadow resolution), which is exact to state and to
@@ -30,7 +34,7 @@ is the next lever (fewer samples where the field is smooth or the ray is already
 """
 import dataclasses
 import math
-from typing import Callable, Tuple
+from typing import Callable, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -41,6 +45,9 @@ __all__ = ["step_for_tolerance", "steps_for_tolerance", "pilot_step", "rule_orde
 
 #: Rays of the pilot marches (spread evenly over the rays that meet the box).
 PILOT_RAYS = 512
+
+#: The pilot's first step, in voxels of a voxel medium (else in 1/32 of the box's longest side).
+START_CELLS = 4
 
 #: The chosen step aims at this fraction of ε (the pilot's estimate scatters a little).
 SAFETY = 0.8
@@ -85,14 +92,17 @@ def pilot_step(medium, largest: bool = False) -> float:
 
 
 class _Pilot:
-    """The pilot of a batch: its first step h (one cell of a voxel medium, else 1/32 of the box), the
-    largest step, the rays it marches (``pick``, spread over those that meet the box) and the
-    batch's RMS of the values (from the fine values of ``pick`` and a few rays that miss)."""
+    """The pilot of a batch: its steps (from ``START_CELLS`` cells of a voxel medium, or as many
+    1/32 of the box, down to a quarter of that unit), the largest step, the rays it marches
+    (``pick``, spread over those that meet the box) and the batch's RMS of the values (from the
+    finest values of ``pick`` and a few rays that miss)."""
 
     def __init__(self, medium, origins: Tensor, directions: Tensor):
         bounds = medium.bounds.detach()
         self.extent = float((bounds[1] - bounds[0]).max())
-        self.h, self.largest = pilot_step(medium), pilot_step(medium, largest=True)
+        unit = pilot_step(medium)
+        self.largest = pilot_step(medium, largest=True)
+        self.start, self.finest = min(START_CELLS * unit, self.largest), unit / 4
         # Rays that meet the box, evenly spread (deterministic); those that miss have no error
         # but count in the batch's RMS, so a few of them give their share of the scale.
         meets = _meets_box(origins, directions, bounds)
@@ -101,12 +111,11 @@ class _Pilot:
         self.miss = torch.nonzero(~meets).reshape(-1)
         self.hit_share = hit.numel() / max(meets.numel(), 1)
 
-    def scale2(self, fine: Tensor, march_miss: Callable[[Tensor], Tensor]) -> float:
-        """The batch's mean square value, from the pilot's finest values (and ``march_miss(rays)``)."""
-        scale2 = self.hit_share * _mean_square(fine)
-        if self.miss.numel():
-            scale2 += (1 - self.hit_share) * _mean_square(march_miss(_spread(self.miss, PILOT_RAYS)))
-        return scale2
+    def miss_scale2(self, march_miss: Callable[[Tensor], Tensor]) -> float:
+        """The share of the rays that miss the box in the batch's mean square value."""
+        if not self.miss.numel():
+            return 0.0
+        return (1 - self.hit_share) * _mean_square(march_miss(_spread(self.miss, PILOT_RAYS)))
 
     def error(self, coarse: Tensor, mid: Tensor, fine: Tensor, scale2: float, order: float) -> float:
         """Richardson: the relative RMS error left at the finest of three resolutions 2x apart (0 where
@@ -116,18 +125,38 @@ class _Pilot:
             return 0.0
         return (change2 / max(scale2, 1e-300)) ** 0.5 / (2.0 ** float(order) - 1.0)
 
-    def step(self, error: float, budget: float, order: float) -> float:
-        """The step at which the error at h / 4 becomes ``budget`` (power law), within the limits."""
+    def step(self, finest: float, error: float, budget: float, order: float) -> float:
+        """The step at which the error at ``finest`` becomes ``budget`` (power law), within the limits."""
         if error == 0:
             return self.largest  # (a homogeneous medium)
-        step = (self.h / 4) * (budget / error) ** (1.0 / float(order))
+        step = finest * (budget / error) ** (1.0 / float(order))
         return float(min(max(step, self.extent * 1e-6), self.largest))
+
+    def converge(self, march: Callable[[float], Tensor], scale2_miss: float, budget: float, order: float):
+        """Marches ``pick`` at ``start``, ``start / 2``, ``start / 4`` and halves on while the
+        step for ``budget`` lies below half the finest marched (it would be extrapolated far
+        down) or the changes do not shrink by at least half the rate ``order`` predicts (not
+        yet asymptotic), down to ``finest``. Returns (step, finest step marched, its values,
+        the batch's mean square value)."""
+        h = self.start
+        values = [march(h), march(h / 2), march(h / 4)]
+        h /= 4
+        while True:
+            scale2 = self.hit_share * _mean_square(values[-1]) + scale2_miss
+            error = self.error(*values[-3:], scale2, order)
+            step = self.step(h, error, budget, order)
+            shrink2 = _mean_square(values[-3] - values[-2]) / max(_mean_square(values[-2] - values[-1]), 1e-300)
+            asymptotic = error == 0 or shrink2 >= 4.0 ** float(order) / 4
+            if (step >= h / 2 and asymptotic) or h / 2 < self.finest * (1 - 1e-9):
+                return step, h, values[-1], scale2
+            h /= 2
+            values.append(march(h))
 
 
 @torch.no_grad()
 def step_for_tolerance(
     medium, origins: Tensor, directions: Tensor, tolerance: float, order: float,
-    march: Callable[[Tensor, float], Tensor],
+    march: Callable[[Tensor, float], Tensor], miss: Optional[Callable[[Tensor], Tensor]] = None,
 ) -> float:
     """The step at which ``march`` reaches relative RMS error ``tolerance`` on these rays.
 
@@ -138,6 +167,8 @@ def step_for_tolerance(
         order: the convergence order of what ``march`` returns.
         march: ``(ray indices (R',), step) -> values`` of those rays (radiance `(R', C)` or
             transmittance `(R',)`).
+        miss: ``(ray indices) -> values`` of rays that miss the box, known without a march (the
+            background, T = 1); None: ``march`` at the first step.
 
     Returns:
         The step (world units), deterministic for the same arguments.
@@ -145,16 +176,17 @@ def step_for_tolerance(
     pilot = _Pilot(medium, origins, directions)
     if pilot.pick is None:
         return pilot.largest
-    h = pilot.h
-    coarse, mid, fine = (march(pilot.pick, h / scale) for scale in (1, 2, 4))
-    scale2 = pilot.scale2(fine, lambda rays: march(rays, h))
-    return pilot.step(pilot.error(coarse, mid, fine, scale2, order), SAFETY * tolerance, order)
+    miss_values = miss if miss is not None else (lambda rays: march(rays, pilot.start))
+    step, _, _, _ = pilot.converge(lambda h: march(pilot.pick, h), pilot.miss_scale2(miss_values),
+                                   SAFETY * tolerance, order)
+    return step
 
 
 @torch.no_grad()
 def steps_for_tolerance(
     medium, origins: Tensor, directions: Tensor, tolerance: float, order: float, shadow_order: float,
     march: Callable[[Tensor, float, float], Tensor], largest_shadow_scale: float = math.inf,
+    miss: Optional[Callable[[Tensor], Tensor]] = None,
 ) -> Tuple[float, float]:
     """The camera step and the shadow resolution at which ``march`` reaches relative RMS error
     ``tolerance`` on these rays, each pass with ε/√2 (see the module).
@@ -165,19 +197,19 @@ def steps_for_tolerance(
         march: ``(ray indices, step, shadow scale m) -> radiance`` with the shadows at m times the
             pilot's finest shadow resolution (m = 1, 2, 4 here).
         largest_shadow_scale: the largest m to return.
+        miss: as :func:`step_for_tolerance`'s.
 
     Returns:
         (step, m): the camera step and the shadow scale to render with.
     """
     pilot = _Pilot(medium, origins, directions)
     if pilot.pick is None:
-        return pilot.largest, min(largest_shadow_scale, pilot.largest / (pilot.h / 4))
-    h = pilot.h
-    coarse, mid, fine = (march(pilot.pick, h / scale, 1.0) for scale in (1, 2, 4))
-    shadow4, shadow2 = (march(pilot.pick, h / 4, m) for m in (4.0, 2.0))
-    scale2 = pilot.scale2(fine, lambda rays: march(rays, h, 1.0))
+        return pilot.largest, min(largest_shadow_scale, pilot.largest / pilot.finest)
     budget = SAFETY * tolerance / math.sqrt(2.0)
-    step = pilot.step(pilot.error(coarse, mid, fine, scale2, order), budget, order)
+    miss_values = miss if miss is not None else (lambda rays: march(rays, pilot.start, 1.0))
+    step, h, fine, scale2 = pilot.converge(lambda h: march(pilot.pick, h, 1.0), pilot.miss_scale2(miss_values),
+                                           budget, order)
+    shadow4, shadow2 = (march(pilot.pick, h, m) for m in (4.0, 2.0))
     shadow_error = pilot.error(shadow4, shadow2, fine, scale2, shadow_order)
     scale = largest_shadow_scale if shadow_error == 0 else (budget / shadow_error) ** (1.0 / float(shadow_order))
     return step, float(min(max(scale, MIN_SHADOW_SCALE), largest_shadow_scale))

@@ -172,7 +172,8 @@ def transmittance(
             pilot = pilot_policy(policy)
             step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
                                       rule_order(as_rule(quadrature), emission=False),
-                                      lambda index, h: march(origins[index], directions[index], h, pilot))
+                                      lambda index, h: march(origins[index], directions[index], h, pilot),
+                                      lambda index: origins.new_ones(len(index)))  # (misses: T = 1)
         return march(origins, directions, step).reshape(rays.shape)
     if majorant is None and not has_bounds_grid(grid):
         raise TypeError(f"tracking estimators need bounds of the density: a medium with bounds_grid (a DenseGrid), "
