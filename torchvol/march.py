@@ -79,10 +79,15 @@ def integrate_rays(
         grid, voxels, rule, (origins, directions, t_near, path_length, grid.bounds))
     # The fused op reads density and emission stacked channels-last (as DenseGrid.sampler does).
     stacks = emission and voxels is not None and voxels[1] is not None and not optical_depth_only
+    walk = None  # (the same for both paths, and for the rays in any order)
     if fused and stacks and not preparing_fields():
         # A render of few lookups per voxel costs less unfused than stacking the fields for the
         # fused op (PlacementPolicy.fuse_min_lookups_per_voxel): the same values, bit for bit.
-        lookups = float(torch.ceil(path_length.clamp_min(0) / step).sum()) * rule.size
+        # Its lookups: the full march's, times the share of (pooled) coarse cells it keeps.
+        walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
+                           majorant, policy)
+        kept = 1.0 if walk.prefixes else float(walk.occupancy.float().mean())
+        lookups = float(torch.ceil(path_length.clamp_min(0) / step).sum()) * rule.size * kept
         fused = lookups >= policy.fuse_min_lookups_per_voxel * voxels[0].numel()
     # Rays in no particular order (random training batches) are marched in a coherent one,
     # where the grid is too large for the cache to hold it anyway.
@@ -92,8 +97,9 @@ def integrate_rays(
         origins, directions, t_near, path_length = (x[order] for x in (origins, directions, t_near, path_length))
     back = _in_callers_order(order)
     if fused:
-        walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
-                           majorant, policy)
+        if walk is None:
+            walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
+                               majorant, policy)
         density, emission_grid = voxels
         # (The stacked copy in a buffer kept with the density and refilled: no fresh pages.)
         with stacked_scratch(density, emission_grid) if stacks else contextlib.nullcontext(density[..., None]) \
@@ -106,7 +112,7 @@ def integrate_rays(
         return (None if emitted is None else back([emitted])), back([optical_depth]), \
             (None if depth is None else back([depth]))
     placed = place_intervals(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
-                             majorant, ray_index=False, policy=policy)
+                             majorant, ray_index=False, policy=policy, walk=walk)
     # The ray of each interval, per chunk, where something needs it: the torch twins gather
     # with it (no host syncs on GPUs), the in-scattering callback takes it, and so does a
     # view-dependent medium (the direction of each point).

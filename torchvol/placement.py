@@ -15,7 +15,6 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .grid import STACK_MIN_POINTS_PER_CELL
 from .medium import has_bounds_grid, voxel_cell, voxel_fields
 from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
 from .ops._dispatch import use_cpp
@@ -81,13 +80,18 @@ class PlacementPolicy:
             chunks of packed samples, looked up through the medium's ``sampler``
             (benchmarks/bench_quadrature.py's ``fused`` part times both).
         fuse_min_lookups_per_voxel: the fused pass reads one channels-last copy of density and
-            emission, stacked for the render (a pass over the whole grid): a render of fewer
-            lookups than this many per voxel (at most ceil(length / step) nodes per ray) marches
-            unfused instead, where the sampler looks the fields up in place (the same values,
-            bit for bit; the default is the sampler's own threshold, STACK_MIN_POINTS_PER_CELL). Renders within :func:`torchvol.reuse_prepared_fields` share one copy
-            and always fuse; so do renders without emission. 128³ with 3 channels, 2 threads,
-            no-grad renders at step 2/16: 32² rays 31.7 ms fused, 5.1 ms unfused; 128² rays
-            42.8 ms and 19.2 ms (most of the fused time is the stack's pass over the grid).
+            emission, refilled for each render (a pass over the whole grid, into a buffer kept
+            with the density: :func:`torchvol.grid.stacked_scratch`): a render of fewer lookups
+            than this many per voxel (ceil(length / step) nodes per ray, times the share of
+            coarse cells the walk keeps) marches unfused instead, where the sampler looks the
+            fields up in place (the same values, bit for bit). Renders within
+            :func:`torchvol.reuse_prepared_fields` share one copy and always fuse; so do renders
+            without emission. 128³ with 3 channels (bench_tolerance.py's scenes), no-grad
+            renders, fused against unfused ms, 2 threads: 32² rays at 2/64 (0.008 lookups per
+            voxel) 8.7 / 7.8, 64² at 2/16 (0.009) 10.0 / 9.0, 128² at 2/16 (0.035) 15.6 / 17.7,
+            64² at 2/64 (0.034) 12.5 / 16.7; 1 thread: 0.035 20.6 / 19.9, 0.034 17.6 / 18.8,
+            0.135 39.1 / 48.3. The fresh buffer of a grid's first render costs several times a
+            refill (page faults).
     """
 
     skip_min_empty_fraction: float = 0.1
@@ -99,7 +103,7 @@ class PlacementPolicy:
     sort_rays_min_grid_bytes: int = 1 << 20
     recompute_chunks_in_backward: bool = True
     fuse_without_grad: bool = True
-    fuse_min_lookups_per_voxel: float = STACK_MIN_POINTS_PER_CELL
+    fuse_min_lookups_per_voxel: float = 0.03
 
 
 #: The policy a march uses unless told otherwise.
@@ -185,10 +189,12 @@ def place_intervals(
     majorant: Optional[MajorantGrid] = None,
     ray_index: bool = True,
     policy: PlacementPolicy = DEFAULT_POLICY,
+    walk: Optional[IntervalWalk] = None,
 ) -> PackedIntervals:
     """The kept intervals of flat rays `(R, 3)` with box entry ``t_near`` `(R,)` and length
     ``path_length`` `(R,)` in the box (``ray_index`` is written only where asked for: the
-    offsets tell the same).
+    offsets tell the same; ``walk``: :func:`choose_walk`'s for the same arguments, if the
+    caller has it).
 
     Chooses the walk: a full march when nothing can be skipped or stopped (or the
     medium has no bounds and no ``majorant`` is given, or fewer than
@@ -214,8 +220,9 @@ def place_intervals(
         >>> packed.offsets, packed.interval_index, packed.ray_index
         (tensor([0, 4]), None, tensor([0, 0, 0, 0]))
     """
-    walk = choose_walk(medium, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
-                       majorant, policy)
+    if walk is None:
+        walk = choose_walk(medium, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
+                           majorant, policy)
     ray_ids, interval_index, offsets = occupied_intervals(
         origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell, step,
         walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, ray_index=ray_index,

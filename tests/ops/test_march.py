@@ -164,9 +164,30 @@ def test_few_lookups_march_unfused_in_place(fused_calls):
         assert len(fused_calls) == 2
         tv.transmittance(grid, rays, step_size=0.05, policy=few)
         assert len(fused_calls) == 3
-        # The default policy: these 20 rays look up far fewer points than the grid has voxels.
-        tv.render(grid, rays, 0.05)
+        # The default policy: 2 rays look up far fewer points than 3 % of the grid's 24³ voxels.
+        tv.render(grid, hard_rays(torch.float32, n=2), 0.05)
         assert len(fused_calls) == 3
+        tv.render(grid, rays, 0.05)  # ... 20 rays, about 800 lookups, more
+        assert len(fused_calls) == 4
+
+@needs_extension
+def test_the_lookups_that_decide_count_only_the_kept_coarse_cells(fused_calls):
+    """Skipping keeps a small share of a sparse grid's intervals: the lookups measured against
+    fuse_min_lookups_per_voxel are the full march's times the share of coarse cells the walk keeps."""
+    grid = sparse_grid(torch.float32, emission=True)
+    rays = hard_rays(torch.float32)  # (enough samples for a majorant grid: small_march_samples_per_cell)
+    t_near, length = clip_rays(rays.origins, rays.directions, grid.bounds)
+    walk = choose_walk(grid, rays.origins, rays.directions, t_near, length, 0.03, True, 0.0, None, tv.PlacementPolicy())
+    share = float(walk.occupancy.float().mean())
+    assert 0 < share < 0.5
+    full = float(torch.ceil(length.clamp_min(0) / 0.03).sum()) / grid.density.numel()
+    with torch.no_grad():
+        for threshold, fuses in ((full * share ** 0.5, False), (full * share * 0.5, True)):
+            before = len(fused_calls)
+            policy = tv.PlacementPolicy(fuse_min_lookups_per_voxel=threshold)
+            tv.render(grid, rays, 0.03, stop_transmittance=0.0, policy=policy)
+            assert (len(fused_calls) > before) == fuses
+
 
 def op_args(dtype, rule="simpson", optical_depth_only=False):
     grid = sparse_grid(dtype, emission=True)
