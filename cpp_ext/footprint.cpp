@@ -151,15 +151,16 @@ inline scalar_t pick(scalar_t a, scalar_t b) {
 template <typename scalar_t, bool TakeMax>
 void window_axis(const scalar_t* in, scalar_t* out, int64_t outer, int64_t n, int64_t inner, int64_t span) {
   if (inner == 1) {  // the contiguous axis: whole lines per task (no index division per cell)
+    // Per line, the window's offsets in the outer loop: each pass a shifted comparison over the
+    // line, which vectorises; per cell the same picks in the same order (offset 1, 2, ...).
     at::parallel_for(0, outer, std::max<int64_t>(1, 8192 / n), [&](int64_t begin, int64_t end) {
       for (int64_t o = begin; o < end; ++o) {
         const scalar_t* __restrict__ src = in + o * n;
         scalar_t* __restrict__ dst = out + o * n;
-        for (int64_t i = 0; i < n; ++i) {
-          scalar_t v = src[i];
-          const int64_t last = std::min(i + span, n - 1);
-          for (int64_t j = i + 1; j <= last; ++j) v = pick<scalar_t, TakeMax>(src[j], v);
-          dst[i] = v;
+        std::copy(src, src + n, dst);
+        for (int64_t j = 1; j <= std::min(span, n - 1); ++j) {
+          const scalar_t* __restrict__ shifted = src + j;
+          for (int64_t i = 0; i < n - j; ++i) dst[i] = pick<scalar_t, TakeMax>(shifted[i], dst[i]);
         }
       }
     });
