@@ -99,6 +99,33 @@ def test_a_march_too_small_for_any_grid_builds_none(monkeypatch):
     assert built
 
 
+def test_a_small_march_pools_a_given_grid_only_where_it_already_is():
+    # A given majorant not yet pooled for the step: a small march (fewer samples than
+    # small_march_samples_per_cell of the voxels) marches every step, with the skipping walk's
+    # values (skipping is exact); once pooled (by a large march) the small one skips with it.
+    # An estimated OccupancyGrid (skipping not exact) is always used: values must not depend on size.
+    grid = sparse_grid(torch.float64, emission=True)
+    majorant = tv.MajorantGrid(grid)
+    rays, step = hard_rays(torch.float64, n=4), 0.05
+    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+    assert float((t_far - t_near).sum()) / step < grid.density.numel() / 8  # (the default policy: 1/8)
+    small = tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=majorant)
+    assert majorant._pooled == {}  # nothing pooled for it
+    full = tv.render(grid, rays, step, background=0.5, skip_empty=False, stop_transmittance=0.0)
+    skipped = tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=tv.MajorantGrid(grid),
+                        policy=tv.PlacementPolicy(small_march_samples_per_cell=0.0))
+    for a, b, c in zip(small, full, skipped):
+        assert torch.equal(a, b) and torch.equal(a, c)
+    tv.render(grid, hard_rays(torch.float64, n=2000), step, background=0.5, stop_transmittance=0.0, majorant=majorant)
+    pooled = dict(majorant._pooled)
+    assert pooled
+    tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=majorant)  # (reuses them)
+    assert majorant._pooled.keys() == pooled.keys()
+    estimated = tv.OccupancyGrid(grid, resolution=8)
+    tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=estimated)
+    assert estimated._pooled
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_stop_check_never_changes_the_placement(dtype):
     # Near the stop (max optical depth around -log(1e-5) = 11.5), placement with the pre-check
@@ -150,3 +177,15 @@ def test_render_skips_only_where_enough_cells_are_empty():
         torch.testing.assert_close(tracked_render(grid, rays, 0.01, background=1.0).radiance,
                                    tracked_render(grid, rays, 0.01, background=1.0, skip_empty=False).radiance,
                                    rtol=1e-12, atol=1e-14)
+
+
+def test_shared_majorant_is_built_only_where_something_can_be_skipped_or_stop():
+    from torchvol.placement import shared_majorant
+
+    positive = tv.DenseGrid(torch.rand(8, 8, 8, dtype=torch.float64) + 0.1, BOUNDS)
+    assert shared_majorant(positive, None, True, 0.0) is None  # density > 0 everywhere, no stop
+    assert isinstance(shared_majorant(positive, None, True, 1e-5), tv.MajorantGrid)  # rays may stop
+    assert isinstance(shared_majorant(sparse_grid(torch.float64), None, True, 0.0), tv.MajorantGrid)  # empty cells
+    assert shared_majorant(positive, None, False, 0.0) is None
+    given = tv.MajorantGrid(positive)
+    assert shared_majorant(positive, given, True, 0.0) is given

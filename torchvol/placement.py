@@ -56,7 +56,11 @@ class PlacementPolicy:
             this fraction of a voxel grid's cells: pooling costs ~2-3 ns per cell, a sample
             ~10-25 ns forward, so skipping every sample could not pay for the build (a 64³
             grid: ~0.9 ms of a 2 ms render of 36 rays). Every step is marched then, which is
-            exact (early termination only ever drops error).
+            exact (early termination only ever drops error). A given majorant that skips
+            exactly but is not yet pooled for the march's step is treated alike (as many
+            samples as this fraction of the voxels its coarse cells cover): the pilot
+            marches of ``tolerance=``, 512 rays at steps of their own, each pooled a 64³ grid
+            twice (~5 ms) for a march of ~1 ms.
         sort_rays_mean_gap: rays are reordered (and their results put back) when consecutive
             rays' paths are on average farther apart than this fraction of the box (per
             axis, entry and exit points): then lookups of consecutive rays share no cached
@@ -171,8 +175,12 @@ def shared_majorant(medium, majorant: Optional[MajorantGrid], skip_empty: bool,
                     stop_transmittance: float) -> Optional[MajorantGrid]:
     """``majorant`` if given; else, where skipping or a stop can act on a medium with bounds, one
     :class:`MajorantGrid` of it for several marches to share (a render's shadow rays, the pilot
-    marches of ``tolerance=``) instead of each building its own; else None."""
+    marches of ``tolerance=``) instead of each building its own; else None (so too for a voxel
+    grid whose density is > 0 everywhere when nothing can stop: nothing to skip)."""
     if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(medium):
+        voxels = voxel_fields(medium)
+        if stop_transmittance == 0 and voxels is not None and float(voxels[0].detach().min()) > 0:
+            return None  # density > 0 everywhere and no stop: nothing to skip (choose_walk's test)
         return MajorantGrid(medium)
     return majorant
 
@@ -285,11 +293,19 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
                     if not stop_reachable(*coarse):
                         return full_march()
                     checked = True
-        majorant = MajorantGrid(medium)
+        majorant, given = MajorantGrid(medium), False
     else:
         majorant.ensure_current(medium)
+        given = True
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
+    # A given grid not yet pooled for this step: a small march (the pilot of tolerance=, a few
+    # shadow rays) costs less in full than the pooling (small_march_samples_per_cell). Only
+    # where skipping is exact, so that the values do not depend on the march's size.
+    if given and majorant.skips_exactly and not majorant.is_pooled("occupancy", step, margin):
+        cells = majorant.cell_size ** 3 * majorant.occupancy.numel()
+        if float(path_length.sum()) < step * policy.small_march_samples_per_cell * cells:
+            return full_march()
     grid_lo, inv_cell = majorant.lo, 1.0 / majorant.cell
     occupancy = None
     if skip_empty and not majorant.all_occupied:
