@@ -10,7 +10,9 @@ fastest fixed step reaching its error (log-log interpolation of the sweep) and t
 
 A step per batch cannot beat the best fixed step for the same error (it is one of them, plus
 the pilot): the ratio says what the pilot costs and how well ε is met. Per-cell steps are what
-could beat it.
+could beat it, but no march beats the 'floor' row, a render of the same rays at the largest
+step (what every render pays: clip, bounds, the stacked copy, glue); 'floor / fixed' is the
+least ratio reachable at each error.
 
 Part ``scattering``: single scattering on the scene of ``bench_scattering.py`` / ``bench_peer.py``
 (64³ lumpy medium, albedo 0.8, HG g = 0.5, ``--width``² pinhole rays, a directional and a point
@@ -40,7 +42,7 @@ from scenes import (  # noqa: E402
 )
 
 import torchvol as tv  # noqa: E402
-from torchvol.tolerance import relative_rms  # noqa: E402
+from torchvol.tolerance import pilot_step, relative_rms  # noqa: E402
 
 PARTS = {"dense": "the dense 128³ scene", "sparse": "the sparse 128³ scene (skipping acts)",
          "scattering": "single scattering, bench_scattering's scene, two lights"}
@@ -69,6 +71,12 @@ def scene_rows(name, density, emission, width, repeats):
         for n in (16, 32, 64, 128, 256, 512):
             out, t = timed(lambda: tv.render(grid, rays, 2.0 / n, **SETTINGS), repeats)
             fixed.append({"what": f"step 2/{n}", "step": 2.0 / n, "error": relative_rms(out.radiance, reference), "t": t})
+        # What every render of these rays pays whatever its step (clip, bounds, the stacked copy,
+        # glue): one at the largest step a tolerance can choose, a few samples per ray.
+        largest = pilot_step(grid, largest=True)
+        out, t = timed(lambda: tv.render(grid, rays, largest, **SETTINGS), repeats)
+        floor = {"what": f"floor: step {largest:g}", "step": largest, "error": relative_rms(out.radiance, reference),
+                 "t": t, "floor": True}
         for eps in (1e-2, 1e-3, 1e-4, 1e-5):
             out, t = timed(lambda: tv.render(grid, rays, tolerance=eps, **SETTINGS), repeats)
             step = tv.tolerance_step(grid, rays, eps, **SETTINGS)
@@ -76,7 +84,8 @@ def scene_rows(name, density, emission, width, repeats):
                              "error": relative_rms(out.radiance, reference), "t": t})
     for row in adaptive:
         row["t_fixed"] = fixed_time_at(fixed, row["error"])
-    return fixed, adaptive
+        row["t_floor"] = floor["t"]
+    return fixed + [floor], adaptive
 
 
 def scattering_rows(light_name, width, repeats):
@@ -149,30 +158,39 @@ def main(argv=None):
         f"RMS radiance against float64 at step 2/4096; time = median of {repeats} (tolerance runs include the "
         "pilot); 'fixed at same error' interpolates the fixed-step sweep (log-log).", "",
     ]
-    header = ["scene", "run", "step", "shadows (2/n)", "error", "ms", "fixed at same error ms", "ratio"]
+    header = ["scene", "run", "step", "shadows (2/n)", "error", "ms", "fixed at same error ms", "ratio",
+              "floor / fixed"]
     rows = []
     for name, (fixed, adaptive) in results.items():
         lit = name.startswith("scattering")
         for r in fixed:
             rows.append([name, r["what"], f"{r['step']:.4f}", "auto, as the step" if lit else "", f"{r['error']:.2e}",
-                         f"{1e3 * r['t']:.1f}", "", ""])
+                         f"{1e3 * r['t']:.1f}", "", "", ""])
         for r in adaptive:
             same = r["t_fixed"]
             rows.append([name, f"{r['what']} (achieved / ε {r['error'] / r['eps']:.2f})", f"{r['step']:.4f}",
                          r.get("shadows", ""), f"{r['error']:.2e}", f"{1e3 * r['t']:.1f}",
-                         "" if same is None else f"{1e3 * same:.1f}", "" if same is None else f"{r['t'] / same:.2f}×"])
+                         "" if same is None else f"{1e3 * same:.1f}", "" if same is None else f"{r['t'] / same:.2f}×",
+                         "" if same is None or "t_floor" not in r else f"{r['t_floor'] / same:.2f}×"])
     if any(name.startswith("scattering") for name in results):
         lines += ["Single scattering: 64³ scene of bench_scattering.py, defaults (shadow='auto', early termination "
                   "1e-5), pixel images against a float64 exact-shadow reference at 2/256; 'shadows' of a tolerance "
                   "run: each light's method and its resolution (light-volume spacing or shadow step) as 2/n.", ""]
-    lines += markdown_table(header, rows, ["l", "l", "r", "l", "r", "r", "r", "r"]) + ["", f"`{command_line()}`"]
+    lines += ["'floor': a render of the same rays at the largest step a tolerance can choose (a few samples per "
+              "ray): what every render pays whatever its step. 'floor / fixed' is the least ratio any render could "
+              "reach at that error, pilot or not.", ""]
+    lines += markdown_table(header, rows, ["l", "l", "r", "l", "r", "r", "r", "r", "r"]) + ["", f"`{command_line()}`"]
     out = output_dir(args.out_dir, args.quick, "tolerance")
     write_markdown(out / ("tolerance_quick.md" if args.quick else "tolerance.md"), lines)
     try:
         plt = pyplot()
         fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
         for ax, (name, (fixed, adaptive)) in zip(axes[0], results.items()):
-            ax.loglog([r["error"] for r in fixed], [1e3 * r["t"] for r in fixed], "o-", label="fixed steps")
+            steps = [r for r in fixed if not r.get("floor")]
+            ax.loglog([r["error"] for r in steps], [1e3 * r["t"] for r in steps], "o-", label="fixed steps")
+            for r in fixed:
+                if r.get("floor"):
+                    ax.axhline(1e3 * r["t"], ls=":", color="gray", label="floor (any step)")
             ax.loglog([r["error"] for r in adaptive], [1e3 * r["t"] for r in adaptive], "s--", label="tolerance=ε")
             ax.set(xlabel="relative RMS radiance error", ylabel="ms", title=name)
             ax.legend()
