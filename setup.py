@@ -67,7 +67,7 @@ if build_extension:
             sorted(glob("cpp_ext/*.cpp")),
             # -fno-trapping-math: selects between floating-point values may be if-converted,
             # so that branch-free loops vectorise (composite.cpp); values are unchanged.
-            extra_compile_args=["-O3", "-std=c++17", "-fno-trapping-math"] + OPENMP,
+            extra_compile_args=["-O3", "-std=c++17", "-fno-trapping-math", "-ffp-contract=off"] + OPENMP,
             extra_link_args=OPENMP,
         )
     )

@@ -67,14 +67,14 @@ inline float one_minus_exp_neg_series(float x) {
 
 // Array forms of the float32 exponentials, also compiled for AVX2 (clones.h):
 // composite_rays forward 10-15 % faster where the CPU has it, the same bits.
-TORCHVOL_AVX2_CLONES void exp_neg_floats(const float* __restrict__ x, float* __restrict__ out, int64_t n) {
+TORCHVOL_AVX512_CLONES void exp_neg_floats(const float* __restrict__ x, float* __restrict__ out, int64_t n) {
   for (int64_t j = 0; j < n; ++j) out[j] = exp_neg_float(x[j]);
 }
 
 // 1 - e^{-x}: the series for |x| < 1/4, else 1 - exp_neg_float(x). Two loops, each a single
 // select, so that both vectorise (one loop with both selects does not: GCC leaves it scalar,
 // 4-5x the instructions).
-TORCHVOL_AVX2_CLONES void one_minus_exp_neg_floats(const float* __restrict__ x, float* __restrict__ out,
+TORCHVOL_AVX512_CLONES void one_minus_exp_neg_floats(const float* __restrict__ x, float* __restrict__ out,
                                                     int64_t n) {
   for (int64_t j = 0; j < n; ++j) out[j] = exp_neg_float(x[j]);
   for (int64_t j = 0; j < n; ++j) {

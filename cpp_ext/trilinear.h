@@ -137,7 +137,7 @@ struct CornerBlock {
   }
 
   // (Also compiled for AVX2, clones.h: 8 lanes where the CPU has them.)
-  TORCHVOL_AVX2_CLONES void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale,
+  TORCHVOL_AVX512_CLONES void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale,
                                  int64_t D, int64_t H, int64_t W, const Strides& st, bool with_slopes) {
     const Limits lim(D, H, W, st);
     for (int j = 0; j < n; ++j) {  // branch-free: vectorised
@@ -158,7 +158,7 @@ struct CornerBlock {
 
   // fill for points given as coordinate arrays x, y, z (n each; without slopes): the same
   // arithmetic, the same corners; the loads of a loop over arrays need no shuffles.
-  TORCHVOL_AVX2_CLONES void fill_soa(const scalar_t* x, const scalar_t* y, const scalar_t* z, int n,
+  TORCHVOL_AVX512_CLONES void fill_soa(const scalar_t* x, const scalar_t* y, const scalar_t* z, int n,
                                      const scalar_t* origin, const scalar_t* scale, int64_t D, int64_t H, int64_t W,
                                      const Strides& st) {
     const Limits lim(D, H, W, st);
