@@ -386,7 +386,8 @@ def reuse_prepared_fields():
     first copy of a grid is written into its :func:`stacked_scratch` buffer (no fresh pages), which
     the context holds until it is left; further copies (after in-place changes, or while another
     thread holds the buffer) are fresh ones (each (1 + C) x the density's bytes), freed on leaving
-    the outermost context.
+    the outermost context. What a render within the context looks up through (a grid's
+    ``sampler``) is valid until the context is left: the buffer is refilled afterwards.
 
     Example:
         >>> import torchvol as tv
