@@ -25,6 +25,7 @@
 #include <optional>
 #include <vector>
 
+#include "recycled.h"
 #include "trilinear.h"
 
 namespace torchvol {
@@ -92,8 +93,8 @@ at::Tensor skipped_splat_cpu(const at::Tensor& origins, const at::Tensor& direct
   const int64_t D = volume_shape[0], H = volume_shape[1], W = volume_shape[2];
   if (S == 0) return at::zeros({D, H, W, NC}, origins.options());
   // Zeroed by the tasks, each its own slab (first touch in parallel: a fresh 33 MB volume
-  // costs ~20 ms of page faults on one thread).
-  auto out = at::empty({D, H, W, NC}, origins.options());
+  // costs ~20 ms of page faults on one thread), in memory recycled where large (recycled.h).
+  auto out = recycled::empty({D, H, W, NC}, origins.options());
 
   const auto o = origins.contiguous(), d = directions.contiguous(), tn = t_near.contiguous(),
              len = path_length.contiguous(), st0 = start.contiguous(), sz = size.contiguous(),

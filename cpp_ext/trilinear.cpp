@@ -25,6 +25,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "recycled.h"
 #include "trilinear.h"
 
 namespace torchvol {
@@ -87,7 +88,8 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
   TORCH_CHECK(g.dim() == 2 && g.size(0) == P && g.size(1) == C, "trilinear_backward: grad must have shape (", P,
               ", ", C, "), got ", g.sizes());
   // Gradients not asked for come back empty (numel 0).
-  auto grad_volume = volume_grad ? at::zeros_like(v) : at::empty({0}, v.options());
+  // (Memory recycled from the previous chunks' volumes: recycled.h.)
+  auto grad_volume = volume_grad ? recycled::zeros_like(v) : at::empty({0}, v.options());
   auto grad_points = points_grad ? at::empty_like(p) : at::empty({0}, p.options());
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "trilinear_backward", [&] {
     const scalar_t* gp = g.const_data_ptr<scalar_t>();

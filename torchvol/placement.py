@@ -57,7 +57,7 @@ class PlacementPolicy:
             ~10-25 ns forward, so skipping every sample could not pay for the build (a 64³
             grid: ~0.9 ms of a 2 ms render of 36 rays). Every step is marched then, which is
             exact (early termination only ever drops error). A given majorant that skips
-            exactly but is not yet pooled for the march's step is treated alike (as many
+            exactly but is not yet pooled for skipping at the march's step is treated alike (as many
             samples as this fraction of the voxels its coarse cells cover): the pilot
             marches of ``tolerance=``, 512 rays at steps of their own, each pooled a 64³ grid
             twice (~5 ms) for a march of ~1 ms.
@@ -300,9 +300,10 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
     # A given grid not yet pooled for this step: a small march (the pilot of tolerance=, a few
-    # shadow rays) costs less in full than the pooling (small_march_samples_per_cell). Only
-    # where skipping is exact, so that the values do not depend on the march's size.
-    if given and majorant.skips_exactly and not majorant.is_pooled("occupancy", step, margin):
+    # shadow rays) costs less in full than the pooling for skipping (small_march_samples_per_cell).
+    # Only where skipping is exact, so that the values do not depend on the march's size.
+    if given and skip_empty and not majorant.all_occupied and majorant.skips_exactly \
+            and not majorant.is_pooled("occupancy", step, margin):
         cells = majorant.cell_size ** 3 * majorant.occupancy.numel()
         if float(path_length.sum()) < step * policy.small_march_samples_per_cell * cells:
             return full_march()

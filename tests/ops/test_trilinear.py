@@ -57,6 +57,31 @@ def test_trilinear_volume_gradient_by_slabs_matches_twin_and_is_thread_independe
 
 
 @needs_extension
+def test_large_volume_gradients_reuse_their_memory_zeroed():
+    """Volume gradients of 4 MB and more come from recycled memory (cpp_ext/recycled.h): a second
+    backward after the first's gradient died gets the same memory, zeroed (points in a corner only,
+    so stale values elsewhere would show), in the layout of the volume (channels-first too)."""
+    g = torch.Generator().manual_seed(5)
+    origin, scale = torch.zeros(3), torch.full((3,), 63.0)
+    for volume in (torch.rand(64, 64, 64, 4, generator=g),
+                   torch.rand(4, 64, 64, 64, generator=g).permute(1, 2, 3, 0)):
+        everywhere = torch.rand(100000, 3, generator=g)
+        corner = torch.rand(500, 3, generator=g) * 0.1
+        first, _ = torch.ops.torchvol.trilinear_backward(torch.rand(100000, 4, generator=g), volume, everywhere,
+                                                         origin, scale, True, False)
+        assert first.stride() == volume.stride() and bool((first != 0).float().mean() > 0.5)
+        address = first.data_ptr()
+        del first
+        grad = torch.rand(500, 4, generator=g)
+        second, _ = torch.ops.torchvol.trilinear_backward(grad, volume, corner, origin, scale, True, False)
+        assert second.data_ptr() == address and second.stride() == volume.stride()
+        leaf = volume.clone().requires_grad_()
+        (trilinear_torch(leaf, corner, origin, scale) * grad).sum().backward()
+        torch.testing.assert_close(second, leaf.grad, rtol=1e-5, atol=1e-6)
+        assert int((second != 0).sum()) < 0.01 * second.numel()
+
+
+@needs_extension
 def test_trilinear_reads_channels_first_grids_in_place():
     """A (C, D, H, W) grid permuted to (D, H, W, C) is read with its strides: same values
     and gradients as a contiguous copy, the volume gradient in the volume's layout."""
