@@ -21,7 +21,7 @@ namespace recycled {
 
 constexpr size_t kMinBytes = size_t(4) << 20;         // smaller ones: at::zeros (faults are cheap)
 constexpr size_t kMaxPooledBytes = size_t(256) << 20;  // held in all, at most
-constexpr int kKeepPerSize = 2;                        // a march's running sum and one chunk's
+constexpr int kKeepPerSize = 3;  // a training step's stacked fields, the running sum, one chunk's
 
 struct Pool {
   std::mutex mutex;

@@ -11,6 +11,8 @@
 
 #include <vector>
 
+#include "recycled.h"
+
 namespace torchvol {
 namespace {
 
@@ -56,7 +58,10 @@ void fill_stacked(const at::Tensor& density, const at::Tensor& emission, at::Ten
 
 at::Tensor stack_channels_cpu(const at::Tensor& density, const at::Tensor& emission) {
   check_fields("stack_channels", density, emission);
-  auto out = at::empty({density.size(0), density.size(1), density.size(2), 1 + emission.size(0)}, density.options());
+  // (Every element is written; memory recycled where large, recycled.h: a training step stacks
+  // its fields afresh.)
+  auto out = recycled::empty({density.size(0), density.size(1), density.size(2), 1 + emission.size(0)},
+                             density.options());
   fill_stacked(density, emission, out);
   return out;
 }
