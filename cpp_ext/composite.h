@@ -65,8 +65,8 @@ inline float one_minus_exp_neg_series(float x) {
   return p * x;
 }
 
-// Array forms of the float32 exponentials, also compiled for AVX2 (clones.h):
-// composite_rays forward 10-15 % faster where the CPU has it, the same bits.
+// Array forms of the float32 exponentials, also compiled for AVX2 and AVX-512 (clones.h):
+// composite_rays forward 10-15 % faster with AVX2 where the CPU has it, the same bits.
 TORCHVOL_AVX512_CLONES void exp_neg_floats(const float* __restrict__ x, float* __restrict__ out, int64_t n) {
   for (int64_t j = 0; j < n; ++j) out[j] = exp_neg_float(x[j]);
 }

@@ -60,7 +60,7 @@ struct NodeBlock {
 
   // From k[0 .. ni): start = k step, length = clamp(L - start, 0, step), midpoint = (entry +
   // start) + length / 2 (into length and midpoint), node t_j = start + f_j length and its point
-  // base + t_j direction; loops over arrays, vectorised (also compiled for AVX2, clones.h).
+  // base + t_j direction; loops over arrays, vectorised (also compiled for AVX2 and AVX-512, clones.h).
   TORCHVOL_AVX512_CLONES void place(int ni, int K, const scalar_t* f, scalar_t h, scalar_t L, scalar_t entry,
                                   const scalar_t* base, const scalar_t* d, scalar_t* __restrict__ length,
                                   scalar_t* __restrict__ midpoint) {

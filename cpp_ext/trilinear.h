@@ -136,7 +136,7 @@ struct CornerBlock {
     dz[j] = z < lim.lastz ? lim.sd : 0;
   }
 
-  // (Also compiled for AVX2, clones.h: 8 lanes where the CPU has them.)
+  // (Also compiled for AVX2 and AVX-512, clones.h: 8 or 16 lanes where the CPU has them.)
   TORCHVOL_AVX512_CLONES void fill(const scalar_t* points, int n, const scalar_t* origin, const scalar_t* scale,
                                  int64_t D, int64_t H, int64_t W, const Strides& st, bool with_slopes) {
     const Limits lim(D, H, W, st);

@@ -217,9 +217,22 @@ def test_renders_within_reuse_prepared_fields_are_unchanged():
                 assert torch.equal(a, b)
 
 
+def _scratch_in_another_thread(density, emission):
+    """What stacked_scratch yields to another thread (entered there, never left: a fresh copy
+    where this thread holds the buffer)."""
+    import threading
+
+    from torchvol.grid import stacked_scratch
+
+    got = []
+    worker = threading.Thread(target=lambda d, e: got.append(stacked_scratch(d, e).__enter__()), args=(density, emission))
+    worker.start()
+    worker.join()
+    return got[0]
+
+
 def test_stacked_scratch_is_refilled_and_freed_with_the_density():
     import gc
-    import threading
 
     from torchvol import grid as grid_module
     from torchvol.grid import stacked_scratch
@@ -228,12 +241,8 @@ def test_stacked_scratch_is_refilled_and_freed_with_the_density():
     with stacked_scratch(density, emission) as first:
         assert torch.equal(first, stack_channels_torch(density, emission))
         # Another thread's march while this one holds the buffer: a copy of its own.
-        other = []
-        worker = threading.Thread(target=lambda d, e: other.append(stacked_scratch(d, e).__enter__()),
-                                  args=(density, emission))
-        worker.start()
-        worker.join()
-        assert other[0] is not first and torch.equal(other[0], first)
+        other = _scratch_in_another_thread(density, emission)
+        assert other is not first and torch.equal(other, first)
     # Writes no version counter sees (.data) are there on the next entry: refilled every time.
     density.data[2, 3, 4] = 7.0
     emission.data[1, 0, 0, 0] = -1.0
@@ -251,8 +260,6 @@ def test_stacked_scratch_is_refilled_and_freed_with_the_density():
 
 
 def test_prepared_copies_go_into_the_kept_buffer_while_the_context_holds_it():
-    import threading
-
     from torchvol.grid import stack_channels_last, stacked_scratch
 
     density, emission = torch.rand(6, 7, 8), torch.rand(3, 6, 7, 8)
@@ -263,12 +270,7 @@ def test_prepared_copies_go_into_the_kept_buffer_while_the_context_holds_it():
         assert first.data_ptr() == kept.data_ptr()  # the kept buffer: no fresh pages
         assert torch.equal(first, stack_channels_torch(density, emission))
         # Held by the context: another thread's march gets its own copy and leaves it as it is.
-        other = []
-        worker = threading.Thread(target=lambda d, e: other.append(stacked_scratch(d, e).__enter__()),
-                                  args=(density, emission))
-        worker.start()
-        worker.join()
-        assert other[0].data_ptr() != kept.data_ptr()
+        assert _scratch_in_another_thread(density, emission).data_ptr() != kept.data_ptr()
         with stacked_scratch(density, emission) as inner:  # (within the context: the context's copy)
             assert inner is first
         density.mul_(2.0)  # in place: a fresh copy, the held one untouched

@@ -183,9 +183,12 @@ def test_shared_majorant_is_built_only_where_something_can_be_skipped_or_stop():
     from torchvol.placement import shared_majorant
 
     positive = tv.DenseGrid(torch.rand(8, 8, 8, dtype=torch.float64) + 0.1, BOUNDS)
-    assert shared_majorant(positive, None, True, 0.0) is None  # density > 0 everywhere, no stop
-    assert isinstance(shared_majorant(positive, None, True, 1e-5), tv.MajorantGrid)  # rays may stop
-    assert isinstance(shared_majorant(sparse_grid(torch.float64), None, True, 0.0), tv.MajorantGrid)  # empty cells
-    assert shared_majorant(positive, None, False, 0.0) is None
+    # Density > 0 everywhere and no stop: nothing to skip, and the marches are told so.
+    assert shared_majorant(positive, None, True, 0.0) == (None, False)
+    majorant, skip = shared_majorant(positive, None, True, 1e-5)  # rays may stop
+    assert isinstance(majorant, tv.MajorantGrid) and skip
+    majorant, skip = shared_majorant(sparse_grid(torch.float64), None, True, 0.0)  # empty cells
+    assert isinstance(majorant, tv.MajorantGrid) and skip
+    assert shared_majorant(positive, None, False, 0.0) == (None, False)
     given = tv.MajorantGrid(positive)
-    assert shared_majorant(positive, given, True, 0.0) is given
+    assert shared_majorant(positive, given, True, 0.0) == (given, True)

@@ -86,8 +86,7 @@ def integrate_rays(
         # Its lookups: the full march's, times the share of (pooled) coarse cells it keeps.
         walk = choose_walk(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
                            majorant, policy)
-        kept = 1.0 if walk.prefixes else float(walk.occupancy.float().mean())
-        lookups = float(torch.ceil(path_length.clamp_min(0) / step).sum()) * rule.size * kept
+        lookups = float(torch.ceil(path_length.clamp_min(0) / step).sum()) * rule.size * walk.occupied_fraction
         fused = lookups >= policy.fuse_min_lookups_per_voxel * voxels[0].numel()
     # Rays in no particular order (random training batches) are marched in a coherent one,
     # where the grid is too large for the cache to hold it anyway.

@@ -10,7 +10,7 @@ error bounds, only the time it takes.
 """
 import dataclasses
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -121,6 +121,8 @@ class IntervalWalk(NamedTuple):
     Attributes:
         prefixes: whether every ray keeps its first intervals (``occupancy`` is true everywhere:
             a full march, or one stopped early), so that no ``interval_index`` is needed.
+        occupied_fraction: the share of ``occupancy``'s cells that are occupied (1 without
+            skipping; the pooled grid's, which the majorant grid keeps with it).
     """
 
     occupancy: Tensor
@@ -132,6 +134,7 @@ class IntervalWalk(NamedTuple):
     lookup_every: int = 1
     group_occupancy: Optional[Tensor] = None
     prefixes: bool = False
+    occupied_fraction: float = 1.0
 
 
 class PackedIntervals(NamedTuple):
@@ -172,17 +175,19 @@ class PackedIntervals(NamedTuple):
 
 
 def shared_majorant(medium, majorant: Optional[MajorantGrid], skip_empty: bool,
-                    stop_transmittance: float) -> Optional[MajorantGrid]:
-    """``majorant`` if given; else, where skipping or a stop can act on a medium with bounds, one
-    :class:`MajorantGrid` of it for several marches to share (a render's shadow rays, the pilot
-    marches of ``tolerance=``) instead of each building its own; else None (so too for a voxel
-    grid whose density is > 0 everywhere when nothing can stop: nothing to skip)."""
+                    stop_transmittance: float) -> Tuple[Optional[MajorantGrid], bool]:
+    """(majorant, skip_empty) for several marches of ``medium`` to share (a render's shadow rays,
+    the pilot marches of ``tolerance=``): ``majorant`` if given; else, where skipping or a stop
+    can act on a medium with bounds, one :class:`MajorantGrid` of it instead of each march
+    building its own; else None. ``skip_empty`` comes back False where a voxel grid's density is
+    > 0 everywhere and nothing can stop (nothing to skip: the same marches, whose walks then need
+    not test the density again)."""
     if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(medium):
         voxels = voxel_fields(medium)
         if stop_transmittance == 0 and voxels is not None and float(voxels[0].detach().min()) > 0:
-            return None  # density > 0 everywhere and no stop: nothing to skip (choose_walk's test)
-        return MajorantGrid(medium)
-    return majorant
+            return None, False  # (choose_walk's own test, once for all the marches)
+        return MajorantGrid(medium), skip_empty
+    return majorant, skip_empty
 
 
 def place_intervals(
@@ -303,10 +308,11 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
     # shadow rays) costs less in full than the pooling for skipping (small_march_samples_per_cell).
     # Only where skipping is exact, so that the values do not depend on the march's size.
     if given and skip_empty and not majorant.all_occupied and majorant.skips_exactly \
-            and not majorant.is_pooled("occupancy", step, margin):
-        cells = majorant.cell_size ** 3 * majorant.occupancy.numel()
-        if float(path_length.sum()) < step * policy.small_march_samples_per_cell * cells:
-            return full_march()
+            and not majorant.is_pooled("occupancy", step, margin) \
+            and float(path_length.sum()) < step * policy.small_march_samples_per_cell * majorant.cell_size ** 3 \
+            * majorant.occupancy.numel():
+        return full_march()  # (the test above, against the voxels its coarse cells cover; inline: a helper's
+        # frame would cost torch.compile one more graph, docs/compile.md)
     grid_lo, inv_cell = majorant.lo, 1.0 / majorant.cell
     occupancy = None
     if skip_empty and not majorant.all_occupied:
@@ -330,4 +336,4 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
     per_group = max(1, int(policy.skip_group_cells * float(majorant.cell.min()) // step))
     groups = majorant.pooled_groups(step, margin, per_group) if per_group > 1 else None
     return IntervalWalk(occupancy, minorant, grid_lo, inv_cell, margin, stop_optical_depth, lookup_every=per_group,
-                        group_occupancy=groups)
+                        group_occupancy=groups, occupied_fraction=majorant.pooled_occupied_fraction(step, margin))

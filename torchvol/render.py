@@ -280,7 +280,7 @@ def render(
     background = _background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
     if tolerance is not None or scattering:  # one majorant grid for the pilot, the camera and the shadow rays
-        majorant = shared_majorant(grid, majorant, skip_empty, stop_transmittance)
+        majorant, skip_empty = shared_majorant(grid, majorant, skip_empty, stop_transmittance)
     if tolerance is not None:
         chosen = _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
             lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,

@@ -168,7 +168,7 @@ def transmittance(
             return torch.exp(-optical_depth)
 
         if tolerance is not None:
-            majorant = shared_majorant(grid, majorant, skip_empty, stop_transmittance)  # pilot and answer
+            majorant, skip_empty = shared_majorant(grid, majorant, skip_empty, stop_transmittance)  # pilot, answer
             pilot = pilot_policy(policy)
             step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
                                       rule_order(as_rule(quadrature), emission=False),

@@ -179,6 +179,7 @@ def test_the_lookups_that_decide_count_only_the_kept_coarse_cells(fused_calls):
     t_near, length = clip_rays(rays.origins, rays.directions, grid.bounds)
     walk = choose_walk(grid, rays.origins, rays.directions, t_near, length, 0.03, True, 0.0, None, tv.PlacementPolicy())
     share = float(walk.occupancy.float().mean())
+    assert walk.occupied_fraction == pytest.approx(share, rel=1e-12)  # (kept with the majorant grid)
     assert 0 < share < 0.5
     full = float(torch.ceil(length.clamp_min(0) / 0.03).sum()) / grid.density.numel()
     with torch.no_grad():
