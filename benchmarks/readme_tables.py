@@ -125,6 +125,11 @@ old behaviour, run up to 512² only:
 
 {memory_table}
 
+Memory is kept in two places, both described in docs/design.md §6: the fused march's
+channels-last copy (per density tensor), and a pool of large gradient volumes (3 per size, 256 MB
+at most), which a training process holds once it has stepped (a 256² fwd+bwd step on 128³ faulted
+in ~200 MB of fresh pages each time before the pool, ~9 MB with it); the table includes both.
+
 {memory_pairs} What still grows with the image is per-ray state (a few hundred bytes a ray),
 not samples. The first recomputing backward in a process also imports torch's compiler stack
 (about 3 s, once).
