@@ -141,10 +141,11 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
         ref, t_ref = scattering_reference(grid64, rays64, 2.0 / ref_steps, light64, phase, 1 << 20, device,
                                           light_name)
 
-        def tv_run(h, **kw):
+        # (This light's own, bound now, here and in the jobs below: the timed rounds run after the loop.)
+        def tv_run(h, light=light, **kw):
             return render_image(grid, rays, h, light, phase, **kw)
 
-        def peer_run(h):
+        def peer_run(h, spec=spec):
             with torch.no_grad():
                 radiance, _ = in_chunks(peer_single_scattering, origins, directions, chunk, density,
                                         ALBEDO, bounds, h, spec, G)
@@ -179,7 +180,8 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
         for key, label, row in rows:
             row["d_peer"] = float((row["image"] - peer_row["image"]).abs().max())
             h = row["step"]
-            jobs[(light_name, key)] = (lambda h=h: peer_run(h)) if key == "peer" else (lambda h=h: tv_run(h))
+            run = peer_run if key == "peer" else tv_run
+            jobs[(light_name, key)] = lambda h=h, run=run: run(h)
         for _, _, row in rows:
             row.pop("image", None)
         results.append(dict(light=light_name, spec=spec, t_ref=t_ref, rows=[(k, lab, r) for k, lab, r in rows],
