@@ -341,18 +341,18 @@ class InScattering:
                 cos_theta = -(ray_directions @ light.direction.to(ray_directions))  # (R,)
                 phase = self.phase(cos_theta).index_select(0, ray_of_point)
                 irradiance = light.irradiance.to(points.dtype)[None]  # (1, C)
-                distance = None
-                towards_light = -light.direction.to(points).expand_as(points)
+                distance, propagation = None, light.direction.to(points)  # (3,): one for every point
             else:
                 illumination = light.illuminate(points)
                 view = ray_directions.index_select(0, ray_of_point)
                 phase = self.phase(-torch.linalg.vecdot(illumination.propagation, view))
                 irradiance, distance = illumination.irradiance, illumination.distance
-                towards_light = -illumination.propagation
+                propagation = illumination.propagation
             if volume is None:
                 if distance is None:
                     distance = torch.full_like(phase, math.inf)
-                tau = self.shadow_optical_depth(points, towards_light, distance)
+                # (Negated before it is expanded: a direction per point only where there is one.)
+                tau = self.shadow_optical_depth(points, (-propagation).expand_as(points), distance)
             else:
                 tau = volume.optical_depth(points)
             term = (phase * torch.exp(-tau))[:, None] * irradiance
