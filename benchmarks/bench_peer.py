@@ -134,7 +134,7 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
     grid = tv.DenseGrid(density, bounds, albedo=torch.tensor(ALBEDO, device=device))
     grid64 = tv.DenseGrid(density64, bounds64, albedo=torch.tensor(ALBEDO, dtype=torch.float64,
                                                                      device=device))
-    results, jobs = [], {}
+    results, jobs, expected = [], {}, {}
     for light_name, spec in LIGHTS.items():
         light, light64 = tv_light(spec, torch.float32, device), tv_light(spec, torch.float64,
                                                                                                 device)
@@ -182,11 +182,16 @@ def scattering_part(n_grid, width, steps, peer_steps, ref_steps, chunk, device, 
             h = row["step"]
             run = peer_run if key == "peer" else tv_run
             jobs[(light_name, key)] = lambda h=h, run=run: run(h)
+            expected[(light_name, key)] = row["image"]
         for _, _, row in rows:
             row.pop("image", None)
         results.append(dict(light=light_name, spec=spec, t_ref=t_ref, rows=[(k, lab, r) for k, lab, r in rows],
                             sweeps={m: [dict((k, v) for k, v in r.items() if k != "image") for r in s]
                                     for m, s in sweeps.items()}, ref=ref, **check))
+    # Each timed job once first (the rounds' warm-up): it must give the image its row reports.
+    for key, job in jobs.items():
+        if not torch.equal(job(), expected[key]):
+            raise RuntimeError(f"bench_peer: the timed job {key} does not render its row's image")
     times = time_rounds(jobs, device, repeats, "scattering", warmup=False)
     for res in results:
         t_peer = times[(res["light"], "peer")]

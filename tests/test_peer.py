@@ -178,3 +178,23 @@ def test_in_chunks_is_the_unchunked_render():
     torch.testing.assert_close(chunked[0], radiance.detach(), rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(chunked[1], transmittance.detach(), rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(d2.grad, d1.grad, rtol=1e-10, atol=1e-13)
+
+
+def test_bench_peer_times_each_lights_own_renders(tmp_path):
+    """bench_peer's single-scattering part on its quick scenes: every timed job renders the image
+    its row reports (the script checks it before the rounds; jobs that a later light's loop pass
+    rebound timed the point light under the directional rows), and both lights get their rows."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "peer_quick.md"
+    proc = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "bench_peer.py"), "--quick", "--parts", "scattering",
+         "--repeats", "1", "--skip-mitsuba", "--out", str(out)],
+        capture_output=True, text=True, cwd=root, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    table = out.read_text()
+    for light in ("directional", "point"):
+        assert f"| {light} | peer (one shadow ray per sample) |" in table
+        assert f"| {light} | torchvol defaults (shadow='auto') |" in table
