@@ -17,7 +17,7 @@ from torchvol.dataset import load_dataset
 from torchvol.demo import write_demo_dataset
 from torchvol.fitting import (
     CHECKPOINT_NAME, FitConfig, Fitter, fit, grid_shape, level_resolutions, level_starts, load_checkpoint,
-    save_checkpoint,
+    save_checkpoint, total_variation_3d,
 )
 
 pytest.importorskip("kornia")
@@ -327,3 +327,29 @@ def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path):
     one, two = grid_of(tmp_path / "one"), grid_of(tmp_path / "two")
     assert np.abs(one - two).max() <= 1e-4 * np.abs(one).max(), np.abs(one - two).max()
     assert json.loads((tmp_path / "two" / "metrics.json").read_text())["processes"] == 2
+
+
+@pytest.mark.parametrize("shape", [(5, 6, 7), (2, 3, 4, 5), (2, 2, 2)])
+def test_total_variation_is_the_plain_expression_with_its_gradient(shape):
+    """The TV prior's value is the plain slice expression's, bitwise; its gradient (written into
+    one volume) is autograd's of that expression up to the order of the sums (equal neighbours
+    included: abs' subgradient 0 there, as torch's), and passes gradcheck and gradgradcheck.
+    Fails if the hand-written backward drops a slice, a sign or the mean's count."""
+    def plain(v):
+        return ((v[..., 1:, :, :] - v[..., :-1, :, :]).abs().mean() + (v[..., :, 1:, :] - v[..., :, :-1, :]).abs().mean()
+                + (v[..., :, :, 1:] - v[..., :, :, :-1]).abs().mean())
+
+    smooth = torch.randn(*shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    assert torch.autograd.gradcheck(total_variation_3d, (smooth.clone().requires_grad_(),))
+    assert torch.autograd.gradgradcheck(total_variation_3d, (smooth.clone().requires_grad_(),))
+    volume = smooth.clone()
+    volume[..., 0, :, :] = volume[..., 1, :, :]  # some equal neighbours (a kink: first order only)
+    ours, theirs = volume.clone().requires_grad_(), volume.clone().requires_grad_()
+    value = total_variation_3d(ours)
+    assert torch.equal(value, plain(theirs))
+    (0.7 * value).backward()
+    (0.7 * plain(theirs)).backward()
+    torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-12, atol=1e-15)
+    flat = torch.zeros(4, 4, 4, dtype=torch.float64, requires_grad=True)
+    total_variation_3d(flat).backward()
+    assert torch.equal(flat.grad, torch.zeros_like(flat))
