@@ -5,14 +5,12 @@
 // every allocation of that size afresh. So the memory of large volumes goes back to a small
 // pool when the tensor dies (at most kKeepPerSize buffers of each size, kMaxPooledBytes in
 // all: it stays held by the process while the pool holds it, as a caching allocator's does),
-// and recycled_zeros hands it out again, zeroed by the threads.
+// and zeros_like / empty hand it out again.
 #pragma once
 
 #include <ATen/ATen.h>
-#include <ATen/Parallel.h>
 
 #include <cstdlib>
-#include <cstring>
 #include <mutex>
 #include <vector>
 
@@ -79,24 +77,17 @@ inline at::Tensor pooled(at::IntArrayRef sizes, at::IntArrayRef strides, const a
 
 // Uninitialised, contiguous (the caller writes every element).
 inline at::Tensor empty(at::IntArrayRef sizes, const at::TensorOptions& options) {
-  int64_t numel = 1;
-  for (const int64_t n : sizes) numel *= n;
-  const size_t bytes = static_cast<size_t>(numel) * options.dtype().itemsize();
+  const size_t bytes = static_cast<size_t>(c10::multiply_integers(sizes)) * options.dtype().itemsize();
   at::Tensor out = pooled(sizes, c10::contiguous_strides(sizes), options, bytes);
   return out.defined() ? out : at::empty(sizes, options);
 }
 
-// Zeros with the sizes and strides of `like` (a dense tensor), zeroed by the threads.
+// Zeros with the sizes and strides of `like` (a dense tensor; zero_ fills it on the threads).
 inline at::Tensor zeros_like(const at::Tensor& like) {
   const size_t bytes = static_cast<size_t>(like.numel()) * like.element_size();
   at::Tensor out = like.is_non_overlapping_and_dense() ? pooled(like.sizes(), like.strides(), like.options(), bytes)
                                                        : at::Tensor();
-  if (!out.defined()) return at::zeros_like(like);
-  char* base = static_cast<char*>(out.data_ptr());
-  at::parallel_for(0, static_cast<int64_t>(bytes), int64_t(1) << 20, [&](int64_t begin, int64_t end) {
-    std::memset(base + begin, 0, static_cast<size_t>(end - begin));
-  });
-  return out;
+  return out.defined() ? out.zero_() : at::zeros_like(like);
 }
 
 }  // namespace recycled
