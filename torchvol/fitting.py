@@ -136,24 +136,27 @@ def total_variation_3d(volume: Tensor) -> Tensor:
     return _TotalVariation3d.apply(volume)
 
 
+def _neighbour_differences(volume: Tensor):
+    """(axis, next cell − this cell along it) for the last three axes of ``volume``."""
+    for axis in (-3, -2, -1):
+        n = volume.shape[axis]
+        yield axis, volume.narrow(axis, 1, n - 1) - volume.narrow(axis, 0, n - 1)
+
+
 class _TotalVariation3d(torch.autograd.Function):
     @staticmethod
     def forward(ctx, volume: Tensor) -> Tensor:
         ctx.save_for_backward(volume)
-        return (
-            (volume[..., 1:, :, :] - volume[..., :-1, :, :]).abs().mean()
-            + (volume[..., :, 1:, :] - volume[..., :, :-1, :]).abs().mean()
-            + (volume[..., :, :, 1:] - volume[..., :, :, :-1]).abs().mean()
-        )
+        return sum(difference.abs().mean() for _, difference in _neighbour_differences(volume))
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:
         (volume,) = ctx.saved_tensors
         out = torch.zeros_like(volume)
-        for axis in (-3, -2, -1):  # (torch ops: differentiable again where a graph is asked for)
+        # (torch ops: differentiable again where a graph is asked for; in place: no more volumes)
+        for axis, difference in _neighbour_differences(volume):
+            term = difference.sign_().mul_(grad / difference.numel())
             n = volume.shape[axis]
-            difference = volume.narrow(axis, 1, n - 1) - volume.narrow(axis, 0, n - 1)
-            term = difference.sign_().mul_(grad / difference.numel())  # (in place: no more volumes)
             out.narrow(axis, 1, n - 1).add_(term)
             out.narrow(axis, 0, n - 1).sub_(term)
         return out
