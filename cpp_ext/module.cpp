@@ -112,6 +112,16 @@ TORCH_LIBRARY(torchvol, m) {
       "Tensor size, Tensor slot_ray, Tensor along, Tensor? slope, Tensor? transmittance, Tensor? grad_emitted, "
       "float step, float[] fractions, float[] weights, int[] volume_shape, Tensor volume_origin, "
       "Tensor volume_scale, bool density) -> Tensor");
+  // The slots skipped_splat takes, from a chunk's kept intervals (skipped.cpp): per ray r, the
+  // stretch of skipped intervals before each kept one and after the last (slots offsets[r] + r
+  // ... offsets[r + 1] + r), and their coefficients from the kept intervals' scans and the
+  // incoming gradients -> (start, size, slot_ray, along, slope, transmittance), S = M + R
+  // slots; slope and transmittance (0,) where optical_depth_only. Not differentiable.
+  m.def(
+      "skipped_coefficients(Tensor density, Tensor length, Tensor? midpoint, Tensor? source, "
+      "Tensor optical_depth, Tensor interval_index, Tensor offsets, Tensor path_length, Tensor grad_tau, "
+      "Tensor? grad_depth, Tensor? grad_emitted, float step, float stop_optical_depth, bool color, "
+      "bool optical_depth_only) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   // Density (D, H, W) and emission (C, D, H, W) as one channels-last volume (D, H, W, 1 + C)
   // (stack.cpp): torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], -1), in one
   // pass. Not differentiable (torchvol.ops.stack_channels is).

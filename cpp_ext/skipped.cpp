@@ -15,6 +15,10 @@
 // Parallel over slabs of z as trilinear_backward: every task walks all slots (passing those
 // whose nodes lie outside its slab) and adds only the corners in its slab, so each cell
 // sums its nodes in order, whatever the thread count.
+//
+// skipped_coefficients gives skipped_splat its slots from a chunk's kept intervals, one pass
+// per ray: the stretch before each kept interval and the one after the last, and each
+// stretch's coefficients from the kept intervals' scans (torchvol/skipped.py).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -23,9 +27,13 @@
 #include <algorithm>
 #include <cmath>
 #include <optional>
+#include <tuple>
+#include <type_traits>
 #include <vector>
 
+#include "composite.h"
 #include "recycled.h"
+#include "segments.h"
 #include "trilinear.h"
 
 namespace torchvol {
@@ -221,8 +229,209 @@ at::Tensor skipped_splat_cpu(const at::Tensor& origins, const at::Tensor& direct
   return out;
 }
 
+
+// T = e^-before and alpha = 1 - e^-tau over arrays, as RayTerms (composite.h) computes them:
+// float32 in its branch-free vectorised forms, float64 by std::exp / std::expm1 (alpha may be
+// null: T alone).
+template <typename scalar_t>
+void exponentials(const scalar_t* before, const scalar_t* tau, scalar_t* T, scalar_t* alpha, int64_t n) {
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    exp_neg_floats(before, T, n);
+    if (alpha != nullptr) one_minus_exp_neg_floats(tau, alpha, n);
+  } else {
+    for (int64_t j = 0; j < n; ++j) T[j] = std::exp(-before[j]);
+    if (alpha != nullptr) {
+      for (int64_t j = 0; j < n; ++j) alpha[j] = -std::expm1(-tau[j]);
+    }
+  }
+}
+
+// The slots of a chunk (R rays, M kept intervals packed by offsets, interval k of a ray at
+// interval_index): ray r's slots are offsets[r] + r + j, j = 0 .. n_r; slot j < n_r is the
+// stretch just before its kept interval j, slot n_r the one after its last (to the end of
+// its path, or nothing after it where the ray may have stopped: optical_depth >=
+// stop_optical_depth). Coefficients (eq. G1-G4 of docs/physics.md), with T the transmittance
+// before the stretch and D, B the depth sum and emitted radiance of the kept intervals
+// behind it (all per-ray sums in double, rounded once):
+//   along = g_tau - g_depth D - sum_c g_E,c B_c,  slope = g_depth T,  transmittance = T
+// (optical_depth_only: along = g_tau, no slope nor transmittance).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> skipped_coefficients_cpu(
+    const at::Tensor& density, const at::Tensor& length, const std::optional<at::Tensor>& midpoint,
+    const std::optional<at::Tensor>& source, const at::Tensor& optical_depth, const at::Tensor& interval_index,
+    const at::Tensor& offsets, const at::Tensor& path_length, const at::Tensor& grad_tau,
+    const std::optional<at::Tensor>& grad_depth, const std::optional<at::Tensor>& grad_emitted, double step,
+    double stop_optical_depth, bool color, bool optical_depth_only) {
+  const char* op = "skipped_coefficients";
+  TORCH_CHECK(density.dim() == 1, op, ": density must have shape (M,), got ", density.sizes());
+  const int64_t M = density.size(0);
+  TORCH_CHECK(length.dim() == 1 && length.size(0) == M, op, ": length must have shape (", M, ",), got ",
+              length.sizes());
+  TORCH_CHECK(interval_index.dim() == 1 && interval_index.size(0) == M && interval_index.scalar_type() == at::kLong,
+              op, ": interval_index must be an int64 tensor (", M, ",), got ", interval_index.scalar_type(), " ",
+              interval_index.sizes());
+  TORCH_CHECK(offsets.dim() == 1 && offsets.size(0) >= 1 && offsets.scalar_type() == at::kLong, op,
+              ": offsets must be an int64 tensor (R + 1,), got ", offsets.scalar_type(), " ", offsets.sizes());
+  const int64_t R = offsets.size(0) - 1;
+  for (const auto* t : {&optical_depth, &path_length, &grad_tau}) {
+    TORCH_CHECK(t->dim() == 1 && t->size(0) == R, op, ": optical_depth, path_length and grad_tau must have shape (",
+                R, ",), got ", t->sizes());
+  }
+  const bool with_midpoint = !optical_depth_only && midpoint.has_value() && midpoint->defined();
+  const bool with_depth = !optical_depth_only && grad_depth.has_value() && grad_depth->defined();
+  TORCH_CHECK(optical_depth_only || (with_midpoint && with_depth), op,
+              ": midpoint and grad_depth are needed unless optical_depth_only");
+  if (with_midpoint) {
+    TORCH_CHECK(midpoint->sizes() == length.sizes(), op, ": midpoint must have shape (", M, ",), got ",
+                midpoint->sizes());
+    TORCH_CHECK(grad_depth->dim() == 1 && grad_depth->size(0) == R, op, ": grad_depth must have shape (", R,
+                ",), got ", grad_depth->sizes());
+  }
+  // The emitted radiance behind a stretch matters only with both the kept intervals' source and its gradient.
+  const bool emitting = !optical_depth_only && source.has_value() && source->defined() && grad_emitted.has_value() &&
+                        grad_emitted->defined();
+  const int64_t C = emitting ? source->size(1) : 0;
+  if (emitting) {
+    TORCH_CHECK(source->dim() == 2 && source->size(0) == M, op, ": source must have shape (", M, ", C), got ",
+                source->sizes());
+    TORCH_CHECK(grad_emitted->dim() == 2 && grad_emitted->size(0) == R && grad_emitted->size(1) == C, op,
+                ": grad_emitted must have shape (", R, ", ", C, "), got ", grad_emitted->sizes());
+  }
+  TORCH_CHECK(step > 0, op, ": step must be > 0, got ", step);
+  const auto dtype = density.scalar_type();
+  for (const auto* t : {&length, &optical_depth, &path_length, &grad_tau}) {
+    TORCH_CHECK(t->scalar_type() == dtype, op, ": all float inputs must have dtype ", dtype, ", got ",
+                t->scalar_type());
+  }
+  for (const auto* t : {&midpoint, &source, &grad_depth, &grad_emitted}) {
+    if (t->has_value() && (*t)->defined()) {
+      TORCH_CHECK((*t)->scalar_type() == dtype, op, ": all float inputs must have dtype ", dtype, ", got ",
+                  (*t)->scalar_type());
+    }
+  }
+  const auto off = offsets.contiguous();
+  const int64_t* off_p = off.const_data_ptr<int64_t>();
+  TORCH_CHECK(off_p[0] == 0 && off_p[R] == M, op, ": offsets must run from 0 to M = ", M, ", got ", off_p[0], " to ",
+              off_p[R]);
+  const int64_t S = M + R;
+  const auto long_options = offsets.options();
+  auto start = at::empty({S}, long_options), size = at::empty({S}, long_options), ray = at::empty({S}, long_options);
+  auto along = at::empty({S}, density.options());
+  auto slope = at::empty({optical_depth_only ? 0 : S}, density.options());
+  auto transmittance = at::empty({optical_depth_only ? 0 : S}, density.options());
+  // density and source keep their strides (columns of one stacked lookup, usually: no copy).
+  const auto d_in = length.contiguous(), k_in = interval_index.contiguous(),
+             od_in = optical_depth.contiguous(), len_in = path_length.contiguous(), gt_in = grad_tau.contiguous();
+  const at::Tensor m_in = with_midpoint ? midpoint->contiguous() : at::Tensor();
+  const at::Tensor gd_in = with_depth ? grad_depth->contiguous() : at::Tensor();
+  const at::Tensor e_in = emitting ? *source : at::Tensor();
+  const int64_t ds = density.stride(0), es0 = emitting ? e_in.stride(0) : 0, es1 = emitting ? e_in.stride(1) : 0;
+  const at::Tensor ge_in = emitting ? grad_emitted->contiguous() : at::Tensor();
+  AT_DISPATCH_FLOATING_TYPES(dtype, "skipped_coefficients", [&] {
+    const scalar_t* sp = density.const_data_ptr<scalar_t>();
+    const scalar_t* dp = d_in.const_data_ptr<scalar_t>();
+    const int64_t* kp = k_in.const_data_ptr<int64_t>();
+    const scalar_t* odp = od_in.const_data_ptr<scalar_t>();
+    const scalar_t* lp = len_in.const_data_ptr<scalar_t>();
+    const scalar_t* gtp = gt_in.const_data_ptr<scalar_t>();
+    const scalar_t* mp = with_midpoint ? m_in.const_data_ptr<scalar_t>() : nullptr;
+    const scalar_t* gdp = with_depth ? gd_in.const_data_ptr<scalar_t>() : nullptr;
+    const scalar_t* ep = emitting ? e_in.const_data_ptr<scalar_t>() : nullptr;
+    const scalar_t* gep = emitting ? ge_in.const_data_ptr<scalar_t>() : nullptr;
+    int64_t* start_p = start.mutable_data_ptr<int64_t>();
+    int64_t* size_p = size.mutable_data_ptr<int64_t>();
+    int64_t* ray_p = ray.mutable_data_ptr<int64_t>();
+    scalar_t* along_p = along.mutable_data_ptr<scalar_t>();
+    scalar_t* slope_p = optical_depth_only ? nullptr : slope.mutable_data_ptr<scalar_t>();
+    scalar_t* tr_p = optical_depth_only ? nullptr : transmittance.mutable_data_ptr<scalar_t>();
+    const scalar_t h = static_cast<scalar_t>(step);
+    const bool stops = std::isfinite(stop_optical_depth);
+    const scalar_t stop_at = static_cast<scalar_t>(stop_optical_depth);
+    parallel_for_segments(off_p, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
+      // T before each kept interval of the task's rays and its alpha = 1 - e^-tau, as composite_rays
+      // has them (composite.h: the scan in double rounded once, the float32 exponentials over whole
+      // arrays), so that the slots' T are the march's.
+      const int64_t base = off_p[begin], count = off_p[end] - base;
+      std::vector<scalar_t> tau(count), before(count), T(count), alpha(count);
+      for (int64_t r = begin; r < end; ++r) {
+        double running = 0.0;
+        for (int64_t i = off_p[r]; i < off_p[r + 1]; ++i) {
+          tau[i - base] = sp[i * ds] * dp[i];
+          before[i - base] = static_cast<scalar_t>(running);
+          running += static_cast<double>(tau[i - base]);
+        }
+      }
+      if (!optical_depth_only) exponentials(before.data(), tau.data(), T.data(), alpha.data(), count);
+      std::vector<double> emitted_behind(C);
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t first = off_p[r], last = off_p[r + 1], n = last - first, slot0 = first + r;
+        TORCH_CHECK(n >= 0, op, ": offsets must be non-decreasing");
+        // Geometry: the stretch before each kept interval, then the one after the last.
+        int64_t previous = -1;
+        for (int64_t j = 0; j < n; ++j) {
+          const int64_t k = kp[first + j];
+          TORCH_CHECK(k > previous, op, ": interval_index must increase within each ray, got ", k, " after ",
+                      previous, " (ray ", r, ")");
+          start_p[slot0 + j] = previous + 1;
+          size_p[slot0 + j] = k - previous - 1;
+          ray_p[slot0 + j] = r;
+          previous = k;
+        }
+        const scalar_t steps = std::ceil(lp[r] / h);  // (as the twin: the path's intervals, in scalar_t)
+        int64_t n_full = std::max<int64_t>(steps > 0 ? static_cast<int64_t>(steps) : 0, previous + 1);
+        if (stops && odp[r] >= stop_at) n_full = previous + 1;
+        start_p[slot0 + n] = previous + 1;
+        size_p[slot0 + n] = n_full - previous - 1;
+        ray_p[slot0 + n] = r;
+        const double g_tau = static_cast<double>(gtp[r]);
+        if (optical_depth_only) {
+          for (int64_t j = 0; j <= n; ++j) along_p[slot0 + j] = static_cast<scalar_t>(g_tau);
+          continue;
+        }
+        // What lies behind each stretch, from the ray's end (sums in double): the depth sum
+        // D = sum w m and the emitted radiance B = sum f L (f = w in colour mode, else T delta
+        // (1 - e^-tau) / tau), w = T alpha.
+        const double g_depth = static_cast<double>(gdp[r]);
+        const scalar_t* g_e = emitting ? gep + r * C : nullptr;
+        double total = 0.0;
+        for (int64_t i = first; i < last; ++i) total += static_cast<double>(tau[i - base]);
+        const scalar_t total_rounded = static_cast<scalar_t>(total);
+        scalar_t T_end;
+        exponentials<scalar_t>(&total_rounded, &total_rounded, &T_end, nullptr, 1);
+        along_p[slot0 + n] = static_cast<scalar_t>(g_tau);
+        slope_p[slot0 + n] = static_cast<scalar_t>(g_depth * static_cast<double>(T_end));
+        tr_p[slot0 + n] = T_end;
+        double depth_behind = 0.0;
+        std::fill(emitted_behind.begin(), emitted_behind.end(), 0.0);
+        for (int64_t j = n - 1; j >= 0; --j) {
+          const int64_t i = first + j, t = i - base;
+          const double Tj = static_cast<double>(T[t]), w = Tj * static_cast<double>(alpha[t]);
+          depth_behind += w * static_cast<double>(mp[i]);
+          double a = g_tau - g_depth * depth_behind;
+          if (C > 0) {
+            const double x = static_cast<double>(tau[t]), a_t = static_cast<double>(alpha[t]);
+            const double exprel = x < 1e-8 ? 1.0 - 0.5 * x : a_t / x;  // (1 - e^-tau) / tau
+            const double factor = color ? w : Tj * static_cast<double>(dp[i]) * exprel;
+            const scalar_t* e = ep + i * es0;
+            for (int64_t c = 0; c < C; ++c) {
+              emitted_behind[c] += factor * static_cast<double>(e[c * es1]);
+              a -= static_cast<double>(g_e[c]) * emitted_behind[c];
+            }
+          }
+          along_p[slot0 + j] = static_cast<scalar_t>(a);
+          slope_p[slot0 + j] = static_cast<scalar_t>(g_depth * Tj);
+          tr_p[slot0 + j] = T[t];
+        }
+      }
+    });
+  });
+  return {start, size, ray, along, slope, transmittance};
+}
+
 }  // namespace
 
-TORCH_LIBRARY_IMPL(torchvol, CPU, m) { m.impl("skipped_splat", &skipped_splat_cpu); }
+TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
+  m.impl("skipped_splat", &skipped_splat_cpu);
+  m.impl("skipped_coefficients", &skipped_coefficients_cpu);
+}
 
 }  // namespace torchvol

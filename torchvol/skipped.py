@@ -41,12 +41,11 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops import segment_ids, segmented_cumsum, segmented_sum
 from .ops._dispatch import use_cpp
-from .ops.skipped import skipped_nodes, skipped_splat, skipped_values, splat
+from .ops.skipped import skipped_coefficients, skipped_nodes, skipped_splat, skipped_values, splat
 from .grid import _index_map
 from .medium import field_sampler, view_dependent, voxel_fields
-from .quadrature import as_rule, interval_emission
+from .quadrature import as_rule
 
 __all__ = ["SkippedIntervals", "splat"]
 
@@ -125,94 +124,27 @@ class SkippedIntervals:
 
     # ---------------------------------------------------------------- backward
 
-    def _behind(self, kept: _Kept) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
-        """Per-ray-extended constants: entry j of ray r at ``offsets[r] + r + j`` holds, for the
-        stretch just before kept interval j (j = count: after the last one), the optical depth
-        before it `(M + R,)`, the emitted radiance `(M + R, C)` and depth sum `(M + R,)` behind it."""
-        offsets = self.offsets
-        n_rays = offsets.shape[0] - 1
-        tau = kept.density * kept.length
-        before = segmented_cumsum(tau, offsets)
-        ids = segment_ids(offsets, tau.shape[0])
-        kept_slot = torch.arange(tau.shape[0], device=tau.device) + ids
-        end_slot = offsets[1:] + torch.arange(n_rays, device=tau.device)
-        tau_ext = tau.new_empty(tau.shape[0] + n_rays)
-        tau_ext[kept_slot], tau_ext[end_slot] = before, segmented_sum(tau, offsets)
-        if self.optical_depth_only:
-            return tau_ext, None, None
-        transmittance_before = torch.exp(-before)
-        weights = transmittance_before * -torch.expm1(-tau)
-
-        def behind(values: Tensor) -> Tensor:  # Σ_{i >= j} within the ray, extended with 0
-            inclusive = segmented_cumsum(values, offsets, reverse=True) + values
-            out = values.new_zeros(values.shape[0] + n_rays)
-            out[kept_slot] = inclusive
-            return out
-
-        depth_ext = behind(weights * kept.midpoint)
-        emitted_ext = None
-        if kept.source is not None:
-            per_interval = interval_emission(transmittance_before, weights, tau, kept.length, kept.source,
-                                             self.emission_mode)
-            emitted_ext = torch.stack([behind(c) for c in per_interval.unbind(1)], dim=1)
-        return tau_ext, emitted_ext, depth_ext
-
-    def _stretches(self, optical_depth: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        """The empty stretches, one per slot of the extended layout (see :meth:`_behind`): the
-        stretch before kept interval j of ray r and, at the ray's end slot, the one after its
-        last kept interval. Returns their first interval index `(M + R,)`, their length in
-        intervals `(M + R,)` (0 where kept intervals touch) and the ray of each slot `(M + R,)`.
-
-        A ray's trailing stretch ends where its path does — unless the ray may have stopped
-        (T <= stop_transmittance: then what follows its last kept interval lies behind the
-        stop, which is dropped, not empty; a ray with T above it cannot have stopped)."""
-        _, _, _, path_length = self.rays
-        offsets, kept_k = self.offsets, self.interval_index
-        n_rays, n_kept = offsets.shape[0] - 1, kept_k.shape[0]
-        device = offsets.device
-        counts = offsets[1:] - offsets[:-1]
-        kept_ray = segment_ids(offsets, n_kept)
-        position = torch.arange(n_kept, device=device)
-        first_of_ray = position == offsets[:-1][kept_ray]
-        previous = torch.where(first_of_ray, -1, kept_k[(position - 1).clamp_min(0)])
-        last = torch.where(counts > 0, kept_k[(offsets[1:] - 1).clamp(0, max(n_kept - 1, 0))], -1) \
-            if n_kept else torch.full_like(counts, -1)
-        n_full = torch.maximum(torch.ceil(path_length / self.step).to(torch.int64).clamp_min(0), last + 1)
-        if self.stop_transmittance > 0:
-            dark = optical_depth >= -math.log(self.stop_transmittance)
-            n_full = torch.where(dark, last + 1, n_full)
-        ray_range = torch.arange(n_rays, device=device)
-        kept_slot, end_slot = position + kept_ray, offsets[1:] + ray_range
-        start = torch.empty(n_kept + n_rays, dtype=torch.int64, device=device)
-        size = torch.empty_like(start)
-        ray = torch.empty_like(start)
-        start[kept_slot], size[kept_slot], ray[kept_slot] = previous + 1, kept_k - previous - 1, kept_ray
-        start[end_slot], size[end_slot], ray[end_slot] = last + 1, n_full - last - 1, ray_range
-        return start, size, ray
-
     def backward(self, kept: _Kept, grad_emitted: Optional[Tensor], grad_tau: Tensor, grad_depth: Tensor,
                  want_density: bool, want_emission: bool) -> Tuple[Optional[Tensor], Optional[Tensor]]:
         origins, directions, t_near, path_length = self.rays
         grid = self.grid
         voxel_density, voxel_emission = self.voxels
         origin, scale = _index_map(grid.bounds, voxel_density.shape)
-        tau_ext, emitted_ext, depth_ext = self._behind(kept)
         # (The gradients of a sum arrive expanded, stride 0, where gathers are ~50x slower.)
         grad_tau, grad_depth = grad_tau.contiguous(), grad_depth.contiguous()
         grad_emitted = None if grad_emitted is None else grad_emitted.contiguous()
-        if grad_emitted is not None and emitted_ext is None:
+        if grad_emitted is not None and kept.source is None:
             grad_emitted = None  # nothing emitted anywhere: B = 0 and no channels
-        start, size, slot_ray = self._stretches(kept.optical_depth)
-        # Per stretch: ∂/∂σ̄_k = δ_k (A + G t_k) (eq. G1–G3), ∂/∂L̄_k = δ_k T g_E (eq. G4).
-        along = grad_tau.to(tau_ext.dtype)[slot_ray]
-        slope, transmittance = None, None
-        if not self.optical_depth_only:
-            transmittance = torch.exp(-tau_ext)
-            g_depth = grad_depth.to(tau_ext.dtype)[slot_ray]
-            along = along - g_depth * depth_ext
-            slope = g_depth * transmittance
-            if grad_emitted is not None:
-                along = along - (grad_emitted.to(tau_ext.dtype)[slot_ray] * emitted_ext).sum(-1)
+        # Per stretch: ∂/∂σ̄_k = δ_k (along + slope t_k) (eq. G1–G3), ∂/∂L̄_k = δ_k T g_E (eq. G4).
+        stop = -math.log(self.stop_transmittance) if self.stop_transmittance > 0 else math.inf
+        dtype = kept.density.dtype
+        slots = skipped_coefficients(
+            kept.density, kept.length, kept.midpoint, kept.source, kept.optical_depth, self.interval_index,
+            self.offsets, path_length.to(dtype), grad_tau.to(dtype), grad_depth.to(dtype),
+            None if grad_emitted is None else grad_emitted.to(dtype), self.step, stop, self.emission_mode == "color",
+            self.optical_depth_only)
+        start, size, slot_ray, along = slots.start, slots.size, slots.ray, slots.along
+        slope, transmittance = slots.slope, slots.transmittance
         nodes_per_interval = self.rule.size
         needs_u = grad_emitted is not None and (
             self.scatter is not None or (self.emission_mode == "color" and voxel_emission is not None))

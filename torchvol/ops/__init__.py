@@ -25,7 +25,9 @@ formula (``register_autograd``) side by side:
   lookup and compositing in one pass; its twin is the unfused march of
   :func:`torchvol.march.integrate_rays`, which calls it where nothing needs a gradient).
 - :mod:`~torchvol.ops.skipped`: ``skipped_splat`` (the gradient volume of the intervals that
-  skipping dropped, one pass: :mod:`torchvol.skipped`'s backward on CPU) and its twin.
+  skipping dropped, one pass: :mod:`torchvol.skipped`'s backward on CPU) and
+  ``skipped_coefficients`` (its stretches and their coefficients from the kept intervals,
+  one pass per ray), with their twins.
 - :mod:`~torchvol.ops.light_space`: ``light_coordinates`` (where camera samples look up a light
   volume) and its twin.
 - :mod:`~torchvol.ops.stack`: ``stack_channels`` (density and emission as one channels-last
@@ -59,7 +61,7 @@ from .light_space import light_coordinates, light_coordinates_torch
 from .march import march_rays
 from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
-from .skipped import skipped_splat, skipped_splat_torch
+from .skipped import skipped_coefficients, skipped_coefficients_torch, skipped_splat, skipped_splat_torch
 from .stack import stack_channels, stack_channels_into, stack_channels_torch
 from .reach import optical_depth_reaches, optical_depth_reaches_torch
 from .segmented import (
@@ -110,11 +112,13 @@ __all__ = [
     "optical_depth_reaches",
     "optical_depth_reaches_torch",
     "march_rays",
+    "skipped_coefficients",
     "skipped_splat",
     "light_coordinates",
     "light_coordinates_torch",
     "stack_channels",
     "stack_channels_into",
     "stack_channels_torch",
+    "skipped_coefficients_torch",
     "skipped_splat_torch",
 ]
