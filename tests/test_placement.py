@@ -4,6 +4,7 @@ Skipping and early termination keep the full march's answer (or stay within its 
 tests check the walk choices themselves: the stop search by blocks, the pre-checks that avoid
 the search or the majorant grid when they cannot pay, and the empty-fraction threshold.
 """
+import dataclasses
 import math
 import sys
 
@@ -177,6 +178,50 @@ def test_render_skips_only_where_enough_cells_are_empty():
         torch.testing.assert_close(tracked_render(grid, rays, 0.01, background=1.0).radiance,
                                    tracked_render(grid, rays, 0.01, background=1.0, skip_empty=False).radiance,
                                    rtol=1e-12, atol=1e-14)
+
+
+def test_marches_with_gradients_skip_only_where_most_cells_are_empty(monkeypatch):
+    # Where the skipped intervals' gradients are restored, skipping needs
+    # skip_min_empty_fraction_with_gradient of the cells empty (the backward still visits every
+    # skipped node); render tells placement whether it restores them.
+    import torchvol.march as march
+
+    policy = tv.PlacementPolicy(small_march_samples_per_cell=0.0)
+    least = policy.skip_min_empty_fraction_with_gradient
+    assert policy.skip_min_empty_fraction < 0.5 < least < 0.9
+    rays = hard_rays(torch.float64, n=300)
+    seen = []
+
+    def spy(*args, **kwargs):
+        packed = placement.place_intervals(*args, **kwargs)
+        seen.append((kwargs["restores_gradients"], packed.interval_index is not None))
+        return packed
+
+    monkeypatch.setattr(march, "place_intervals", spy)
+    for empty_fraction in (0.5, 0.9):
+        density = torch.ones(32, 32, 32, dtype=torch.float64)
+        density[:, :, :int(round(32 * empty_fraction))] = 0.0  # an empty slab of that width
+        grid = tv.DenseGrid(density.requires_grad_(), BOUNDS)
+        tracker = tv.MajorantGrid(grid)
+        pooled_empty = 1.0 - float(tracker.pooled("occupancy", 0.01, 1e-3 * float(tracker.cell.min())).float().mean())
+        assert (pooled_empty >= least) == (empty_fraction > least)
+        t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
+        args = (rays.origins, rays.directions, t_near, t_far - t_near, 0.01, True, 0.0, tracker)
+        full = int(placement.place_intervals(grid, *args[:5], False, 0.0, tracker).offsets[-1])
+        assert int(placement.place_intervals(grid, *args, policy=policy).offsets[-1]) < full
+        kept = int(placement.place_intervals(grid, *args, policy=policy, restores_gradients=True).offsets[-1])
+        assert (kept < full) == (pooled_empty >= least)
+        seen.clear()
+        out = tv.render(grid, rays, 0.01, background=1.0, policy=policy)
+        assert seen == [(True, pooled_empty >= least)]
+        with torch.no_grad():
+            tv.render(grid, rays, 0.01, background=1.0, policy=dataclasses.replace(policy, fuse_without_grad=False))
+        assert seen[1] == (False, True)
+        # Either way the full march's gradient.
+        ours = torch.autograd.grad(out.radiance.sum(), density)[0]
+        full_march = tv.render(grid, rays, 0.01, background=1.0, skip_empty=False, stop_transmittance=0.0)
+        torch.testing.assert_close(ours, torch.autograd.grad(full_march.radiance.sum(), density)[0],
+                                   rtol=1e-10, atol=1e-12)
 
 
 def test_shared_majorant_is_built_only_where_something_can_be_skipped_or_stop():

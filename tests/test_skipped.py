@@ -17,8 +17,9 @@ BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 FULL_MARCH = dict(skip_empty=False, stop_transmittance=0.0)
 
 
-#: Small test marches would otherwise march every step (no majorant grid): nothing skipped.
-ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0)
+#: Small test marches would otherwise march every step (no majorant grid): nothing skipped; nor
+#: would marches with gradients through grids of fewer than 80 % empty cells.
+ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0, skip_min_empty_fraction_with_gradient=0.1)
 
 
 def tracked_render(*args, **kwargs):

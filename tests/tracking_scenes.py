@@ -10,8 +10,9 @@ from conftest import random_rays
 BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 #: These tests are about the skipping and termination machinery: render must not skip it
-#: for marches too small to pay for a majorant grid (tested on its own in test_tracking.py).
-ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0)
+#: for marches too small to pay for a majorant grid (tested on its own in test_tracking.py),
+#: nor, with gradients, for grids of fewer than 80 % empty cells (test_placement.py).
+ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0, skip_min_empty_fraction_with_gradient=0.1)
 
 
 def tracked_render(*args, **kwargs):

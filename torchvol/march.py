@@ -110,8 +110,15 @@ def integrate_rays(
             )
         return (None if emitted is None else back([emitted])), back([optical_depth]), \
             (None if depth is None else back([depth]))
+    # Skipped intervals still have derivatives (torchvol.skipped): restored in the backward
+    # unless the march keeps every ray's first intervals (nothing empty was dropped then) or
+    # the caller's occupancy treats its empty cells as empty by name. Only a voxel grid's are
+    # restored: a medium's own bounds promise zero derivatives where it says empty.
+    emission_mode = grid.emission_mode
+    exact_skipping = majorant is None or majorant.skips_exactly
+    restores = voxels is not None and exact_skipping and any(SkippedIntervals.fields_needing_grad(grid, emission_mode))
     placed = place_intervals(grid, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
-                             majorant, ray_index=False, policy=policy, walk=walk)
+                             majorant, ray_index=False, policy=policy, walk=walk, restores_gradients=restores)
     # The ray of each interval, per chunk, where something needs it: the torch twins gather
     # with it (no host syncs on GPUs), the in-scattering callback takes it, and so does a
     # view-dependent medium (the direction of each point).
@@ -120,15 +127,7 @@ def integrate_rays(
     nodes_per_interval = rule.size
     offsets_host = placed.offsets.cpu()
     sample = field_sampler(grid, emission, expected_points=int(offsets_host[-1]) * nodes_per_interval)
-    emission_mode = grid.emission_mode
-
-    # Skipped intervals still have derivatives (torchvol.skipped): restored in the backward
-    # unless the march keeps every ray's first intervals (nothing empty was dropped then) or
-    # the caller's occupancy treats its empty cells as empty by name. Only a voxel grid's are
-    # restored: a medium's own bounds promise zero derivatives where it says empty.
-    exact_skipping = majorant is None or majorant.skips_exactly
-    restore_skipped = (placed.interval_index is not None and voxels is not None and exact_skipping
-                       and any(SkippedIntervals.fields_needing_grad(grid, emission_mode)))
+    restore_skipped = placed.interval_index is not None and restores
 
     def march(r0: int, r1: int) -> Tuple[Optional[Tensor], Tensor, Optional[Tensor]]:
         """(emitted `(R', C)` or None, optical depth `(R',)`, depth `(R',)` or None) of rays r0:r1."""

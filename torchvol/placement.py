@@ -35,6 +35,15 @@ class PlacementPolicy:
             of what a kept interval costs downstream (bench_tracking.py: ~6 vs ~85 ns per
             interval on 2 CPU cores), so with fewer empty cells the full march is faster,
             and gives the same values.
+        skip_min_empty_fraction_with_gradient: the same where the skipped intervals'
+            gradients are restored in the backward (:mod:`torchvol.skipped`: a voxel grid's
+            fields require grad): then each skipped node is still visited once (scattered,
+            not looked up) and each kept interval pays its stretch's coefficients, so skipping
+            saves less. Fwd+bwd of 128² rays at 2 cells a step, sparse blobs, skipping against
+            the full march (time ratio), 1 thread: 16³ 0.64 at 9 % of the cells occupied,
+            1.02 at 48 %, 1.36 at 72 %; 32³ 0.47 at 3 %, 0.81 at 17 %, 0.95 at 42 %; 64³ 0.74
+            at 21 %; 128³ 0.71 at 12 % (2 threads: 0.89, 1.00, 1.03, 0.89); a fit's first
+            steps (16³, 65-87 % occupied) 1.40-1.55.
         skip_group_cells: the skipping walk passes empty stretches of about this many coarse
             cells with one lookup (an occupancy pooled over groups of intervals); the kept
             intervals are the same.
@@ -99,6 +108,7 @@ class PlacementPolicy:
     """
 
     skip_min_empty_fraction: float = 0.1
+    skip_min_empty_fraction_with_gradient: float = 0.8
     skip_group_cells: int = 4
     stop_search_block_cells: int = 2
     stop_check_cells: int = 8
@@ -203,11 +213,13 @@ def place_intervals(
     ray_index: bool = True,
     policy: PlacementPolicy = DEFAULT_POLICY,
     walk: Optional[IntervalWalk] = None,
+    restores_gradients: bool = False,
 ) -> PackedIntervals:
     """The kept intervals of flat rays `(R, 3)` with box entry ``t_near`` `(R,)` and length
     ``path_length`` `(R,)` in the box (``ray_index`` is written only where asked for: the
     offsets tell the same; ``walk``: :func:`choose_walk`'s for the same arguments, if the
-    caller has it).
+    caller has it; ``restores_gradients``: the skipped intervals' gradients will be restored,
+    see :func:`choose_walk`).
 
     Chooses the walk: a full march when nothing can be skipped or stopped (or the
     medium has no bounds and no ``majorant`` is given, or fewer than
@@ -235,7 +247,7 @@ def place_intervals(
     """
     if walk is None:
         walk = choose_walk(medium, origins, directions, t_near, path_length, step, skip_empty, stop_transmittance,
-                           majorant, policy)
+                           majorant, policy, restores_gradients)
     ray_ids, interval_index, offsets = occupied_intervals(
         origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell, step,
         walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, ray_index=ray_index,
@@ -248,10 +260,13 @@ def place_intervals(
 
 def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, step: float,
                 skip_empty: bool = True, stop_transmittance: float = 0.0, majorant: Optional[MajorantGrid] = None,
-                policy: PlacementPolicy = DEFAULT_POLICY) -> IntervalWalk:
+                policy: PlacementPolicy = DEFAULT_POLICY, restores_gradients: bool = False) -> IntervalWalk:
     """The walk :func:`place_intervals` takes for these rays (see there for the choice), as the
     arguments of :func:`~torchvol.ops.occupied_intervals` (which the fused march,
-    :func:`~torchvol.ops.march_rays`, takes too)."""
+    :func:`~torchvol.ops.march_rays`, takes too). Where the march will restore the skipped
+    intervals' gradients (``restores_gradients``), skipping needs
+    ``policy.skip_min_empty_fraction_with_gradient`` of the coarse cells empty instead of
+    ``policy.skip_min_empty_fraction``."""
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
     bounds = medium.bounds.detach()
     origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
@@ -318,8 +333,9 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
     if skip_empty and not majorant.all_occupied:
         occupancy = majorant.pooled("occupancy", step, margin)
         # (With a threshold > 0 skipping changes values, so it is not switched off.)
-        if (majorant.threshold == 0
-                and majorant.pooled_occupied_fraction(step, margin) > 1.0 - policy.skip_min_empty_fraction):
+        least_empty = policy.skip_min_empty_fraction_with_gradient if restores_gradients \
+            else policy.skip_min_empty_fraction
+        if majorant.threshold == 0 and majorant.pooled_occupied_fraction(step, margin) > 1.0 - least_empty:
             occupancy = None  # too little to skip: the walk would cost more than it saves
     if occupancy is None:  # nothing (worth) skipping
         if stop_optical_depth == math.inf:
