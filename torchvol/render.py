@@ -212,10 +212,11 @@ def render(
             so forward+backward memory is three chunks' plus per-ray state at any number of
             rays. Default :data:`DEFAULT_MAX_SAMPLES`.
         skip_empty: drop the intervals in coarse cells where the field is exactly 0
-            (when at least ``policy.skip_min_empty_fraction`` = 10 % of the cells are empty;
-            with fewer, skipping costs more than it saves and every step is marched; so it
-            is, without a given ``majorant``, for marches of fewer samples than
-            ``policy.small_march_samples_per_cell`` = 1/8 of the grid's cells).
+            (when at least ``policy.skip_min_empty_fraction`` = 10 % of the cells are empty,
+            ``policy.skip_min_empty_fraction_with_gradient`` = 80 % where the skipped
+            intervals' gradients are restored; with fewer, skipping costs more than it saves
+            and every step is marched; so it is, without a given ``majorant``, for marches of
+            fewer samples than ``policy.small_march_samples_per_cell`` = 1/8 of the grid's cells).
             Neither values nor gradients change: the skipped intervals' derivatives
             (not 0: raising a zero density dims what lies behind) are restored in the
             backward without looking anything up (:mod:`torchvol.skipped`), so a grid of
