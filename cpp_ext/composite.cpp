@@ -112,17 +112,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> composite_rays_cpu(const at::Tens
       double stack[kStackChannels];
       std::vector<double> heap(C > kStackChannels ? C : 0);
       double* acc = C > kStackChannels ? heap.data() : stack;
+      for (int64_t r = begin; r < end; ++r) {
+        TORCH_CHECK(off[r] <= off[r + 1], "composite_rays: offsets must be non-decreasing");
+      }
+      // The terms of a block of rays at once (the exponentials in one pass over its
+      // intervals), then each ray's sums: the values of composite_ray, ray by ray.
       RayTerms<scalar_t> terms;
       const ForwardInputs<scalar_t> args{d, mid, e, es0, es1, C, color};
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t first = off[r], last = off[r + 1];
-        TORCH_CHECK(first <= last, "composite_rays: offsets must be non-decreasing");
-        double depth_sum;
-        const double optical = composite_ray(terms, s + first * ds, ds, args, first, last, acc, &depth_sum);
-        for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
-        out_tau[r] = static_cast<scalar_t>(optical);
-        out_depth[r] = static_cast<scalar_t>(depth_sum);
-      }
+      for_segment_blocks(off, begin, end, kTermsBlock, [&](int64_t b0, int64_t b1) {
+        terms.compute_rays(s, ds, d, off, b0, b1);
+        if (C > 0 && !color) terms.source_factors(off[b1] - off[b0]);
+        for (int64_t r = b0; r < b1; ++r) {
+          double depth_sum;
+          ray_outputs(terms, args, off[r], off[r + 1], acc, &depth_sum);
+          for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
+          out_tau[r] = static_cast<scalar_t>(terms.totals[r - b0]);
+          out_depth[r] = static_cast<scalar_t>(depth_sum);
+        }
+      });
     });
   });
   return {emitted, optical_depth, depth};
@@ -177,9 +184,9 @@ inline void ray_backward(const RayTerms<scalar_t>& terms, const BackwardArgs<sca
   const scalar_t* __restrict__ d = a.length + first;
   const scalar_t* __restrict__ mid = a.midpoint + first;
   const scalar_t* __restrict__ e = a.emission + first * a.emission_stride0;
-  const scalar_t* __restrict__ tau_p = terms.tau.data();
-  const scalar_t* __restrict__ T_p = terms.T.data();
-  const scalar_t* __restrict__ alpha_p = terms.alpha.data();
+  const scalar_t* __restrict__ tau_p = terms.tau.data() + (first - terms.base);
+  const scalar_t* __restrict__ T_p = terms.T.data() + (first - terms.base);
+  const scalar_t* __restrict__ alpha_p = terms.alpha.data() + (first - terms.base);
   scalar_t* __restrict__ out_e = a.grad_emission + first * C;
   const int64_t es0 = a.emission_stride0, es1 = a.emission_stride1;
   const bool color = a.color;
@@ -266,22 +273,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> composite_rays_backwa
     const scalar_t* gt = g_tau.const_data_ptr<scalar_t>();
     const scalar_t* gd = g_depth.const_data_ptr<scalar_t>();
     parallel_for_segments(off, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        TORCH_CHECK(off[r] <= off[r + 1], "composite_rays_backward: offsets must be non-decreasing");
+      }
+      // The terms of a block of rays at once, as the forward has them (see there).
       RayTerms<scalar_t> terms;
       BackwardScratch scratch;
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t first = off[r], last = off[r + 1];
-        TORCH_CHECK(first <= last, "composite_rays_backward: offsets must be non-decreasing");
-        terms.compute(args.density + first * args.density_stride, args.density_stride, args.length + first,
-                      last - first);
-        const scalar_t* ge_r = ge + r * C;
-        switch (C) {  // the usual channel counts with their gradients in registers
-          case 0: ray_backward<scalar_t, 0>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
-          case 1: ray_backward<scalar_t, 1>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
-          case 3: ray_backward<scalar_t, 3>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
-          case 4: ray_backward<scalar_t, 4>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
-          default: ray_backward<scalar_t, -1>(terms, args, ge_r, gt[r], gd[r], first, last, scratch);
+      for_segment_blocks(off, begin, end, kTermsBlock, [&](int64_t b0, int64_t b1) {
+        terms.compute_rays(args.density, args.density_stride, args.length, off, b0, b1);
+        for (int64_t r = b0; r < b1; ++r) {
+          const int64_t first = off[r], last = off[r + 1];
+          const scalar_t* ge_r = ge + r * C;
+          switch (C) {  // the usual channel counts with their gradients in registers
+            case 0: ray_backward<scalar_t, 0>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+            case 1: ray_backward<scalar_t, 1>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+            case 3: ray_backward<scalar_t, 3>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+            case 4: ray_backward<scalar_t, 4>(terms, args, ge_r, gt[r], gd[r], first, last, scratch); break;
+            default: ray_backward<scalar_t, -1>(terms, args, ge_r, gt[r], gd[r], first, last, scratch);
+          }
         }
-      }
+      });
     });
   });
   return {grad_density, grad_length, grad_midpoint, grad_emission};

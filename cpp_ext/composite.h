@@ -83,6 +83,20 @@ TORCHVOL_AVX512_CLONES void one_minus_exp_neg_floats(const float* __restrict__ x
   }
 }
 
+// e^{-x} as RayTerms computes T: exp_neg_float for float32, std::exp for float64.
+template <typename scalar_t>
+inline scalar_t exp_neg(scalar_t x) {
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    return exp_neg_float(x);
+  } else {
+    return std::exp(-x);
+  }
+}
+
+// Intervals whose terms (RayTerms::compute_rays) are computed in one pass: whole rays, about
+// this many intervals (a few short rays share one vectorised pass; the arrays stay in cache).
+constexpr int64_t kTermsBlock = 2048;
+
 // Per interval of one ray (n intervals): T = exp(-before) with `before` the exclusive
 // optical depth scanned in double and rounded once (never a product of (1 - alpha)),
 // and alpha = 1 - exp(-tau). float32: the branch-free forms above over whole arrays
@@ -90,21 +104,33 @@ TORCHVOL_AVX512_CLONES void one_minus_exp_neg_floats(const float* __restrict__ x
 template <typename scalar_t>
 struct RayTerms {
   std::vector<scalar_t> tau, before, T, alpha, rel;
+  std::vector<double> totals;  // each ray's optical depth (compute_rays)
+  int64_t base = 0;            // the packed index of entry 0 (compute_rays; compute: 0)
 
   // Fills the per-interval terms; returns the ray's optical depth (the scan's total).
   double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
-    tau.resize(n);
-    before.resize(n);
-    T.resize(n);
-    alpha.resize(n);
-    double running = 0.0;
-    for (int64_t j = 0; j < n; ++j) {
-      tau[j] = s[j * ds] * d[j];
-      before[j] = static_cast<scalar_t>(running);
-      running += static_cast<double>(tau[j]);
-    }
+    base = 0;
+    resize(n);
+    const double running = scan(s, ds, d, 0, n);
     exponentials(n);
     return running;
+  }
+
+  // The terms of every interval of rays begin .. end - 1, packed by off (interval k of the
+  // packed arrays s (stride ds) and d at entry k - base), each ray scanned on its own: per
+  // interval the values compute() gives ray by ray, with the exponentials over the whole
+  // range in one pass (rays of a few intervals pay no per-ray pass). totals[r - begin] is
+  // ray r's optical depth.
+  void compute_rays(const scalar_t* s, int64_t ds, const scalar_t* d, const int64_t* off, int64_t begin,
+                    int64_t end) {
+    base = off[begin];
+    const int64_t n = off[end] - base;
+    resize(n);
+    totals.resize(end - begin);
+    for (int64_t r = begin; r < end; ++r) {
+      totals[r - begin] = scan(s + off[r] * ds, ds, d + off[r], off[r] - base, off[r + 1] - off[r]);
+    }
+    exponentials(n);
   }
 
   // rel = (1 - exp(-tau)) / tau (exprel_neg) after compute: the source factor of "source"
@@ -125,6 +151,25 @@ struct RayTerms {
   }
 
  private:
+  void resize(int64_t n) {
+    tau.resize(n);
+    before.resize(n);
+    T.resize(n);
+    alpha.resize(n);
+  }
+
+  // One ray's n intervals into entries at .. at + n - 1: tau and the exclusive scan `before`
+  // (in double, rounded once); returns the total.
+  double scan(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t at, int64_t n) {
+    double running = 0.0;
+    for (int64_t j = 0; j < n; ++j) {
+      tau[at + j] = s[j * ds] * d[j];
+      before[at + j] = static_cast<scalar_t>(running);
+      running += static_cast<double>(tau[at + j]);
+    }
+    return running;
+  }
+
   void exponentials(int64_t n) {
     scalar_t* __restrict__ t = T.data();
     scalar_t* __restrict__ a = alpha.data();
@@ -200,7 +245,7 @@ inline double ray_forward(const RayTerms<scalar_t>& terms, const ForwardInputs<s
   const scalar_t* __restrict__ e = in.emission;
   const int64_t es0 = in.emission_stride0, es1 = in.emission_stride1;
   for (int64_t k = first; k < last; ++k) {
-    const int64_t j = k - first;
+    const int64_t j = k - terms.base;
     const double dk = d[k];
     const double T = terms.T[j], alpha = terms.alpha[j], w = T * alpha;
     if (NC != 0) {
@@ -217,22 +262,22 @@ inline double ray_forward(const RayTerms<scalar_t>& terms, const ForwardInputs<s
 // Stack accumulators for up to this many channels (a heap vector beyond).
 constexpr int64_t kStackChannels = 16;
 
-// One ray's compositing (composite_rays' forward, per ray): density s (stride ds), lengths,
-// midpoints and emission of its intervals first .. last - 1 in `args` -> its emitted radiance
-// into acc[0 .. C) (C = args.channels), its depth sum into *depth; returns its optical depth.
+// One ray's emitted radiance (into acc[0 .. C), C = args.channels) and depth sum (into
+// *depth) from its terms (intervals first .. last - 1 in `args`, at entries first - terms.base
+// ... of `terms`, filled by compute or compute_rays, with source_factors where "source"
+// emission needs them).
 template <typename scalar_t>
-inline double composite_ray(RayTerms<scalar_t>& terms, const scalar_t* s, int64_t ds,
-                            const ForwardInputs<scalar_t>& args, int64_t first, int64_t last, double* acc,
-                            double* depth) {
-  const double optical = terms.compute(s, ds, args.length + first, last - first);
-  if (args.channels > 0 && !args.color) terms.source_factors(last - first);
+inline void ray_outputs(const RayTerms<scalar_t>& terms, const ForwardInputs<scalar_t>& args, int64_t first,
+                        int64_t last, double* acc, double* depth) {
 #if defined(__GNUC__) || defined(__clang__)
   if constexpr (std::is_same_v<scalar_t, float>) {
     if (args.channels == 3 && args.padded && args.emission_stride1 == 1) {
-      *depth = ray_forward_rgb(terms.T.data(), terms.alpha.data(), args.color ? terms.alpha.data() : terms.rel.data(),
-                               args.length + first, args.midpoint + first, args.emission + first * args.emission_stride0,
+      const int64_t j = first - terms.base;
+      *depth = ray_forward_rgb(terms.T.data() + j, terms.alpha.data() + j,
+                               (args.color ? terms.alpha.data() : terms.rel.data()) + j, args.length + first,
+                               args.midpoint + first, args.emission + first * args.emission_stride0,
                                args.emission_stride0, last - first, args.color, acc);
-      return optical;
+      return;
     }
   }
 #endif
@@ -243,6 +288,19 @@ inline double composite_ray(RayTerms<scalar_t>& terms, const scalar_t* s, int64_
     case 4: *depth = ray_forward<scalar_t, 4>(terms, args, first, last, acc); break;
     default: *depth = ray_forward<scalar_t, -1>(terms, args, first, last, acc);
   }
+}
+
+// One ray's compositing (composite_rays' forward, per ray): density s (stride ds), lengths,
+// midpoints and emission of its intervals first .. last - 1 in `args` -> its emitted radiance
+// into acc[0 .. C) (C = args.channels), its depth sum into *depth; returns its optical depth.
+template <typename scalar_t>
+inline double composite_ray(RayTerms<scalar_t>& terms, const scalar_t* s, int64_t ds,
+                            const ForwardInputs<scalar_t>& args, int64_t first, int64_t last, double* acc,
+                            double* depth) {
+  const double optical = terms.compute(s, ds, args.length + first, last - first);
+  terms.base = first;  // (entry 0 is interval first)
+  if (args.channels > 0 && !args.color) terms.source_factors(last - first);
+  ray_outputs(terms, args, first, last, acc, depth);
   return optical;
 }
 

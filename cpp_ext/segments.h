@@ -55,6 +55,19 @@ void parallel_for_segments(const int64_t* offsets, int64_t n_segments, int64_t g
   });
 }
 
+// Calls f(b0, b1) for consecutive ranges of the segments begin .. end - 1 that hold about
+// `items` items each (whole segments: one longer than that alone), in order.
+template <typename F>
+void for_segment_blocks(const int64_t* offsets, int64_t begin, int64_t end, int64_t items, const F& f) {
+  int64_t b0 = begin;
+  while (b0 < end) {
+    int64_t b1 = b0 + 1;
+    while (b1 < end && offsets[b1 + 1] - offsets[b0] <= items) ++b1;
+    f(b0, b1);
+    b0 = b1;
+  }
+}
+
 // Calls f(b) once for every block b in [0, n_blocks), in parallel: a few tasks per thread,
 // task t taking blocks t, t + T, t + 2T, ... (not a contiguous range), so that a run of
 // costly or of empty blocks is shared out.

@@ -28,7 +28,6 @@
 #include <cmath>
 #include <optional>
 #include <tuple>
-#include <type_traits>
 #include <vector>
 
 #include "composite.h"
@@ -230,22 +229,6 @@ at::Tensor skipped_splat_cpu(const at::Tensor& origins, const at::Tensor& direct
 }
 
 
-// T = e^-before and alpha = 1 - e^-tau over arrays, as RayTerms (composite.h) computes them:
-// float32 in its branch-free vectorised forms, float64 by std::exp / std::expm1 (alpha may be
-// null: T alone).
-template <typename scalar_t>
-void exponentials(const scalar_t* before, const scalar_t* tau, scalar_t* T, scalar_t* alpha, int64_t n) {
-  if constexpr (std::is_same_v<scalar_t, float>) {
-    exp_neg_floats(before, T, n);
-    if (alpha != nullptr) one_minus_exp_neg_floats(tau, alpha, n);
-  } else {
-    for (int64_t j = 0; j < n; ++j) T[j] = std::exp(-before[j]);
-    if (alpha != nullptr) {
-      for (int64_t j = 0; j < n; ++j) alpha[j] = -std::expm1(-tau[j]);
-    }
-  }
-}
-
 // The slots of a chunk (R rays, M kept intervals packed by offsets, interval k of a ray at
 // interval_index): ray r's slots are offsets[r] + r + j, j = 0 .. n_r; slot j < n_r is the
 // stretch just before its kept interval j, slot n_r the one after its last (to the end of
@@ -347,81 +330,75 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     const bool stops = std::isfinite(stop_optical_depth);
     const scalar_t stop_at = static_cast<scalar_t>(stop_optical_depth);
     parallel_for_segments(off_p, R, kSegmentGrain, [&](int64_t begin, int64_t end) {
-      // T before each kept interval of the task's rays and its alpha = 1 - e^-tau, as composite_rays
-      // has them (composite.h: the scan in double rounded once, the float32 exponentials over whole
-      // arrays), so that the slots' T are the march's.
-      const int64_t base = off_p[begin], count = off_p[end] - base;
-      std::vector<scalar_t> tau(count), before(count), T(count), alpha(count);
       for (int64_t r = begin; r < end; ++r) {
-        double running = 0.0;
-        for (int64_t i = off_p[r]; i < off_p[r + 1]; ++i) {
-          tau[i - base] = sp[i * ds] * dp[i];
-          before[i - base] = static_cast<scalar_t>(running);
-          running += static_cast<double>(tau[i - base]);
-        }
+        TORCH_CHECK(off_p[r] <= off_p[r + 1], op, ": offsets must be non-decreasing");
       }
-      if (!optical_depth_only) exponentials(before.data(), tau.data(), T.data(), alpha.data(), count);
+      // T before each kept interval and its alpha = 1 - e^-tau as composite_rays has them
+      // (composite.h), so that the slots' T are the march's; a block of rays at a time.
+      RayTerms<scalar_t> terms;
       std::vector<double> emitted_behind(C);
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t first = off_p[r], last = off_p[r + 1], n = last - first, slot0 = first + r;
-        TORCH_CHECK(n >= 0, op, ": offsets must be non-decreasing");
-        // Geometry: the stretch before each kept interval, then the one after the last.
-        int64_t previous = -1;
-        for (int64_t j = 0; j < n; ++j) {
-          const int64_t k = kp[first + j];
-          TORCH_CHECK(k > previous, op, ": interval_index must increase within each ray, got ", k, " after ",
-                      previous, " (ray ", r, ")");
-          start_p[slot0 + j] = previous + 1;
-          size_p[slot0 + j] = k - previous - 1;
-          ray_p[slot0 + j] = r;
-          previous = k;
-        }
-        const scalar_t steps = std::ceil(lp[r] / h);  // (as the twin: the path's intervals, in scalar_t)
-        int64_t n_full = std::max<int64_t>(steps > 0 ? static_cast<int64_t>(steps) : 0, previous + 1);
-        if (stops && odp[r] >= stop_at) n_full = previous + 1;
-        start_p[slot0 + n] = previous + 1;
-        size_p[slot0 + n] = n_full - previous - 1;
-        ray_p[slot0 + n] = r;
-        const double g_tau = static_cast<double>(gtp[r]);
-        if (optical_depth_only) {
-          for (int64_t j = 0; j <= n; ++j) along_p[slot0 + j] = static_cast<scalar_t>(g_tau);
-          continue;
-        }
-        // What lies behind each stretch, from the ray's end (sums in double): the depth sum
-        // D = sum w m and the emitted radiance B = sum f L (f = w in colour mode, else T delta
-        // (1 - e^-tau) / tau), w = T alpha.
-        const double g_depth = static_cast<double>(gdp[r]);
-        const scalar_t* g_e = emitting ? gep + r * C : nullptr;
-        double total = 0.0;
-        for (int64_t i = first; i < last; ++i) total += static_cast<double>(tau[i - base]);
-        const scalar_t total_rounded = static_cast<scalar_t>(total);
-        scalar_t T_end;
-        exponentials<scalar_t>(&total_rounded, &total_rounded, &T_end, nullptr, 1);
-        along_p[slot0 + n] = static_cast<scalar_t>(g_tau);
-        slope_p[slot0 + n] = static_cast<scalar_t>(g_depth * static_cast<double>(T_end));
-        tr_p[slot0 + n] = T_end;
-        double depth_behind = 0.0;
-        std::fill(emitted_behind.begin(), emitted_behind.end(), 0.0);
-        for (int64_t j = n - 1; j >= 0; --j) {
-          const int64_t i = first + j, t = i - base;
-          const double Tj = static_cast<double>(T[t]), w = Tj * static_cast<double>(alpha[t]);
-          depth_behind += w * static_cast<double>(mp[i]);
-          double a = g_tau - g_depth * depth_behind;
-          if (C > 0) {
-            const double x = static_cast<double>(tau[t]), a_t = static_cast<double>(alpha[t]);
-            const double exprel = x < 1e-8 ? 1.0 - 0.5 * x : a_t / x;  // (1 - e^-tau) / tau
-            const double factor = color ? w : Tj * static_cast<double>(dp[i]) * exprel;
-            const scalar_t* e = ep + i * es0;
-            for (int64_t c = 0; c < C; ++c) {
-              emitted_behind[c] += factor * static_cast<double>(e[c * es1]);
-              a -= static_cast<double>(g_e[c]) * emitted_behind[c];
-            }
+      for_segment_blocks(off_p, begin, end, kTermsBlock, [&](int64_t b0, int64_t b1) {
+        terms.compute_rays(sp, ds, dp, off_p, b0, b1);
+        const int64_t base = terms.base;
+        const scalar_t* tau = terms.tau.data();
+        const scalar_t* T = terms.T.data();
+        const scalar_t* alpha = terms.alpha.data();
+        for (int64_t r = b0; r < b1; ++r) {
+          const int64_t first = off_p[r], last = off_p[r + 1], n = last - first, slot0 = first + r;
+          // Geometry: the stretch before each kept interval, then the one after the last.
+          int64_t previous = -1;
+          for (int64_t j = 0; j < n; ++j) {
+            const int64_t k = kp[first + j];
+            TORCH_CHECK(k > previous, op, ": interval_index must increase within each ray, got ", k, " after ",
+                        previous, " (ray ", r, ")");
+            start_p[slot0 + j] = previous + 1;
+            size_p[slot0 + j] = k - previous - 1;
+            ray_p[slot0 + j] = r;
+            previous = k;
           }
-          along_p[slot0 + j] = static_cast<scalar_t>(a);
-          slope_p[slot0 + j] = static_cast<scalar_t>(g_depth * Tj);
-          tr_p[slot0 + j] = T[t];
+          const scalar_t steps = std::ceil(lp[r] / h);  // (as the twin: the path's intervals, in scalar_t)
+          int64_t n_full = std::max<int64_t>(steps > 0 ? static_cast<int64_t>(steps) : 0, previous + 1);
+          if (stops && odp[r] >= stop_at) n_full = previous + 1;
+          start_p[slot0 + n] = previous + 1;
+          size_p[slot0 + n] = n_full - previous - 1;
+          ray_p[slot0 + n] = r;
+          const double g_tau = static_cast<double>(gtp[r]);
+          if (optical_depth_only) {
+            for (int64_t j = 0; j <= n; ++j) along_p[slot0 + j] = static_cast<scalar_t>(g_tau);
+            continue;
+          }
+          // What lies behind each stretch, from the ray's end (sums in double): the depth sum
+          // D = sum w m and the emitted radiance B = sum f L (f = w in colour mode, else T delta
+          // (1 - e^-tau) / tau), w = T alpha.
+          const double g_depth = static_cast<double>(gdp[r]);
+          const scalar_t* g_e = emitting ? gep + r * C : nullptr;
+          const scalar_t T_end = exp_neg(static_cast<scalar_t>(terms.totals[r - b0]));
+          along_p[slot0 + n] = static_cast<scalar_t>(g_tau);
+          slope_p[slot0 + n] = static_cast<scalar_t>(g_depth * static_cast<double>(T_end));
+          tr_p[slot0 + n] = T_end;
+          double depth_behind = 0.0;
+          std::fill(emitted_behind.begin(), emitted_behind.end(), 0.0);
+          for (int64_t j = n - 1; j >= 0; --j) {
+            const int64_t i = first + j, t = i - base;
+            const double Tj = static_cast<double>(T[t]), w = Tj * static_cast<double>(alpha[t]);
+            depth_behind += w * static_cast<double>(mp[i]);
+            double a = g_tau - g_depth * depth_behind;
+            if (C > 0) {
+              const double x = static_cast<double>(tau[t]), a_t = static_cast<double>(alpha[t]);
+              const double exprel = x < 1e-8 ? 1.0 - 0.5 * x : a_t / x;  // (1 - e^-tau) / tau
+              const double factor = color ? w : Tj * static_cast<double>(dp[i]) * exprel;
+              const scalar_t* e = ep + i * es0;
+              for (int64_t c = 0; c < C; ++c) {
+                emitted_behind[c] += factor * static_cast<double>(e[c * es1]);
+                a -= static_cast<double>(g_e[c]) * emitted_behind[c];
+              }
+            }
+            along_p[slot0 + j] = static_cast<scalar_t>(a);
+            slope_p[slot0 + j] = static_cast<scalar_t>(g_depth * Tj);
+            tr_p[slot0 + j] = T[t];
+          }
         }
-      }
+      });
     });
   });
   return {start, size, ray, along, slope, transmittance};
