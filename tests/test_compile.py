@@ -36,6 +36,10 @@ SETTINGS = {
     "skip_empty=False, stop_transmittance=0": {"skip_empty": False, "stop_transmittance": 0.0},
 }
 
+#: Every step skips as a forward would (the sparse scene's pooled cells are ~70 % occupied: with
+#: the default skip_min_empty_fraction_with_gradient, 0.8, its training step marches in full).
+SKIPPING = tv.PlacementPolicy(skip_min_empty_fraction_with_gradient=0.1)
+
 #: The scenes of docs/compile.md's table (16³ grid, 3 emission channels, 256 rays from one point).
 SCENES = ("dense", "sparse", "dense + sun", "sparse + sun")
 
@@ -71,7 +75,8 @@ def make_step(lights, albedo, target, settings):
     def step(density, emission, rays_o, rays_d):
         grid = tv.DenseGrid(density, BOUNDS, emission=emission, albedo=albedo, validate=False)
         rays = tv.Rays(rays_o, rays_d, validate=False)
-        out = tv.render(grid, rays, STEP_SIZE, lights=lights, background=1.0, validate=False, **settings)
+        out = tv.render(grid, rays, STEP_SIZE, lights=lights, background=1.0, validate=False, policy=SKIPPING,
+                        **settings)
         return ((out.radiance - target) ** 2).mean()
 
     return step
