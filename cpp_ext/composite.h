@@ -1,6 +1,6 @@
-// The forward terms of compositing rays (composite.cpp's composite_rays), shared with the
-// fused march (march.cpp), which composites the rays as it walks them, and with
-// skipped_coefficients (skipped.cpp): the same arithmetic, so the same bits. In an anonymous namespace, as they were in composite.cpp: each
+// The forward terms of compositing one ray (composite.cpp's composite_rays), shared with the
+// fused march (march.cpp), which composites each ray as it walks it: the same arithmetic,
+// so the same bits. In an anonymous namespace, as they were in composite.cpp: each
 // translation unit gets its own copy (the AVX2 clones of clones.h need internal linkage).
 #pragma once
 
@@ -97,7 +97,7 @@ inline scalar_t exp_neg(scalar_t x) {
 // this many intervals (a few short rays share one vectorised pass; the arrays stay in cache).
 constexpr int64_t kTermsBlock = 2048;
 
-// Per interval of a ray: T = exp(-before) with `before` the exclusive
+// Per interval of one ray (n intervals): T = exp(-before) with `before` the exclusive
 // optical depth scanned in double and rounded once (never a product of (1 - alpha)),
 // and alpha = 1 - exp(-tau). float32: the branch-free forms above over whole arrays
 // (they vectorise); float64: std::exp / std::expm1.
@@ -105,13 +105,22 @@ template <typename scalar_t>
 struct RayTerms {
   std::vector<scalar_t> tau, before, T, alpha, rel;
   std::vector<double> totals;  // each ray's optical depth (compute_rays)
-  int64_t base = 0;            // the packed index of entry 0
+  int64_t base = 0;            // the packed index of entry 0 (compute_rays; compute: 0)
+
+  // Fills the per-interval terms; returns the ray's optical depth (the scan's total).
+  double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
+    base = 0;
+    resize(n);
+    const double running = scan(s, ds, d, 0, n);
+    exponentials(n);
+    return running;
+  }
 
   // The terms of every interval of rays begin .. end - 1, packed by off (interval k of the
-  // packed arrays s (stride ds) and d at entry k - base), each ray scanned on its own (so
-  // each interval's terms do not depend on which rays share the pass), with the
-  // exponentials over the whole range in one pass (rays of a few intervals pay no per-ray
-  // pass). totals[r - begin] is ray r's optical depth.
+  // packed arrays s (stride ds) and d at entry k - base), each ray scanned on its own: per
+  // interval the values compute() gives ray by ray, with the exponentials over the whole
+  // range in one pass (rays of a few intervals pay no per-ray pass). totals[r - begin] is
+  // ray r's optical depth.
   void compute_rays(const scalar_t* s, int64_t ds, const scalar_t* d, const int64_t* off, int64_t begin,
                     int64_t end) {
     base = off[begin];
@@ -279,6 +288,20 @@ inline void ray_outputs(const RayTerms<scalar_t>& terms, const ForwardInputs<sca
     case 4: *depth = ray_forward<scalar_t, 4>(terms, args, first, last, acc); break;
     default: *depth = ray_forward<scalar_t, -1>(terms, args, first, last, acc);
   }
+}
+
+// One ray's compositing (composite_rays' forward, per ray): density s (stride ds), lengths,
+// midpoints and emission of its intervals first .. last - 1 in `args` -> its emitted radiance
+// into acc[0 .. C) (C = args.channels), its depth sum into *depth; returns its optical depth.
+template <typename scalar_t>
+inline double composite_ray(RayTerms<scalar_t>& terms, const scalar_t* s, int64_t ds,
+                            const ForwardInputs<scalar_t>& args, int64_t first, int64_t last, double* acc,
+                            double* depth) {
+  const double optical = terms.compute(s, ds, args.length + first, last - first);
+  terms.base = first;  // (entry 0 is interval first)
+  if (args.channels > 0 && !args.color) terms.source_factors(last - first);
+  ray_outputs(terms, args, first, last, acc, depth);
+  return optical;
 }
 
 }  // namespace

@@ -1,9 +1,8 @@
 // A march with nothing to differentiate, fused: per ray, the intervals occupied_intervals
 // keeps (its walk, intervals.h), their quadrature nodes as interval_nodes places them, the
 // trilinear lookup of the fields at the nodes (trilinear.h), the rule's means and the
-// compositing of composite_rays (composite.h), a ray at a time with nothing but the
-// intervals of the last few rays in memory (composited together once they hold about
-// kTermsBlock intervals): no packed intervals, nodes, points or field values of the batch.
+// compositing of composite_rays (composite.h), one ray at a time with nothing but that
+// ray's intervals in memory: no packed intervals, nodes, points or field values.
 //
 // Each step is the unfused march's arithmetic in the same order (torchvol/march.py, the
 // twin: tests/ops/test_march.py compares them bit for bit):
@@ -90,15 +89,12 @@ struct NodeBlock {
   }
 };
 
-// The kept intervals and their constants of a few consecutive rays (packed by offsets: up to
-// about kTermsBlock intervals, composited together), reused.
+// One ray's kept intervals and their constants, reused from ray to ray.
 template <typename scalar_t>
 struct RayScratch {
-  std::vector<int32_t> kept;  // k of each kept interval of the ray being walked (walks that skip)
+  std::vector<int32_t> kept;  // k of each kept interval (walks that skip)
   std::vector<scalar_t> length, midpoint;  // per kept interval
   std::vector<scalar_t> values;  // per kept interval, nc side by side: density, then the C emission channels
-  std::vector<int64_t> offsets{0};  // of the rays held
-  std::vector<int64_t> rays;        // their indices
   RayTerms<scalar_t> terms;
 };
 
@@ -170,25 +166,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
         NodeBlock<scalar_t> block_nodes;
         std::vector<scalar_t> nodes(K > 1 ? kBlock * nc : 0);  // the node values of a block (rules of K > 1 nodes)
         std::vector<double> acc(std::max<int64_t>(C, 1));
-        // Composites the rays held (their terms in one pass: RayTerms::compute_rays) and empties the scratch.
-        const auto composite_held = [&]() {
-          const int64_t held = static_cast<int64_t>(ray.rays.size());
-          if (held == 0) return;
-          ray.terms.compute_rays(ray.values.data(), nc, ray.length.data(), ray.offsets.data(), 0, held);
-          if (C > 0 && !color) ray.terms.source_factors(ray.offsets[held]);
-          const ForwardInputs<scalar_t> args{ray.length.data(), ray.midpoint.data(), ray.values.data() + (C > 0 ? 1 : 0),
-                                             nc, 1, C, color, true};
-          for (int64_t i = 0; i < held; ++i) {
-            const int64_t r = ray.rays[i];
-            double depth_sum;
-            ray_outputs(ray.terms, args, ray.offsets[i], ray.offsets[i + 1], acc.data(), &depth_sum);
-            out_tau[r] = static_cast<scalar_t>(ray.terms.totals[i]);
-            out_depth[r] = static_cast<scalar_t>(depth_sum);
-            for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
-          }
-          ray.offsets.resize(1);
-          ray.rays.clear();
-        };
         for (int64_t r = block * rays_per_block; r < std::min(R, (block + 1) * rays_per_block); ++r) {
           // The kept intervals: each ray's first ones where every cell is occupied, else the walk's.
           int64_t n;
@@ -198,13 +175,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             ray.kept.clear();
             n = walks.walk.walk(r, [&](int64_t k, int64_t) { ray.kept.push_back(static_cast<int32_t>(k)); });
           }
-          const int64_t at = ray.offsets.back();  // (the ray's intervals follow those of the rays held)
-          ray.length.resize(at + n);
-          ray.midpoint.resize(at + n);
-          ray.values.resize((at + n) * nc + 1);  // (+ 1: ForwardInputs::padded)
-          scalar_t* length = ray.length.data() + at;
-          scalar_t* midpoint = ray.midpoint.data() + at;
-          scalar_t* values = ray.values.data() + at * nc;
+          ray.length.resize(n);
+          ray.midpoint.resize(n);
+          ray.values.resize(n * nc + 1);  // (+ 1: ForwardInputs::padded)
           const scalar_t L = len[r], entry = tn[r];
           scalar_t base[3], d[3];
           for (int a = 0; a < 3; ++a) {
@@ -215,30 +188,34 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> march_rays_cpu(
             const int ni = static_cast<int>(std::min(n, i0 + per_block) - i0);
             for (int i = 0; i < ni; ++i)
               block_nodes.k[i] = walks.walk.dense ? static_cast<int32_t>(i0 + i) : ray.kept[i0 + i];
-            block_nodes.place(ni, static_cast<int>(K), f.data(), h, L, entry, base, d, length + i0, midpoint + i0);
+            block_nodes.place(ni, static_cast<int>(K), f.data(), h, L, entry, base, d, ray.length.data() + i0,
+                              ray.midpoint.data() + i0);
             const int count = ni * static_cast<int>(K);
             corners.fill_soa(block_nodes.x, block_nodes.y, block_nodes.z, count, op, sp, D, H, W, st);
             if (K == 1) {  // the node's values are the interval's constants: blended in place
-              corners.blend_all(count, vp, st, nc, lanes, values + i0 * nc, nc);
+              corners.blend_all(count, vp, st, nc, lanes, ray.values.data() + i0 * nc, nc);
               continue;
             }
             corners.blend_all(count, vp, st, nc, lanes, nodes.data(), nc);
             for (int i = 0; i < ni; ++i) {
               for (int64_t c = 0; c < nc; ++c)
-                values[(i0 + i) * nc + c] = rule_mean(nodes.data() + i * nc + c, ni * nc, K, w.data(), uniform);
+                ray.values[(i0 + i) * nc + c] = rule_mean(nodes.data() + i * nc + c, ni * nc, K, w.data(), uniform);
             }
           }
           if (optical_depth_only) {  // as segmented_sum(density * length): the products summed in double
             double running = 0.0;
-            for (int64_t i = 0; i < n; ++i) running += static_cast<double>(values[i * nc] * length[i]);
+            for (int64_t i = 0; i < n; ++i) running += static_cast<double>(ray.values[i * nc] * ray.length[i]);
             out_tau[r] = static_cast<scalar_t>(running);
-            continue;  // (nothing held: the scratch is reused by the next ray)
+            continue;
           }
-          ray.offsets.push_back(at + n);
-          ray.rays.push_back(r);
-          if (at + n >= kTermsBlock) composite_held();
+          const ForwardInputs<scalar_t> args{ray.length.data(), ray.midpoint.data(), ray.values.data() + (C > 0 ? 1 : 0), nc, 1, C,
+                                             color, true};
+          double depth_sum;
+          out_tau[r] = static_cast<scalar_t>(
+              composite_ray(ray.terms, ray.values.data(), nc, args, 0, n, acc.data(), &depth_sum));
+          out_depth[r] = static_cast<scalar_t>(depth_sum);
+          for (int64_t c = 0; c < C; ++c) out_e[r * C + c] = static_cast<scalar_t>(acc[c]);
         }
-        composite_held();
       });
     });
   });
