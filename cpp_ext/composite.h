@@ -105,11 +105,12 @@ template <typename scalar_t>
 struct RayTerms {
   std::vector<scalar_t> tau, before, T, alpha, rel;
   std::vector<double> totals;  // each ray's optical depth (compute_rays)
-  int64_t base = 0;            // the packed index of entry 0 (compute_rays; compute: 0)
+  int64_t base = 0;            // the packed index of entry 0
 
-  // Fills the per-interval terms; returns the ray's optical depth (the scan's total).
-  double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n) {
-    base = 0;
+  // Fills the per-interval terms of one ray's n intervals (s, d point at its first, the
+  // packed interval `first`); returns its optical depth (the scan's total).
+  double compute(const scalar_t* s, int64_t ds, const scalar_t* d, int64_t n, int64_t first = 0) {
+    base = first;
     resize(n);
     const double running = scan(s, ds, d, 0, n);
     exponentials(n);
@@ -297,8 +298,7 @@ template <typename scalar_t>
 inline double composite_ray(RayTerms<scalar_t>& terms, const scalar_t* s, int64_t ds,
                             const ForwardInputs<scalar_t>& args, int64_t first, int64_t last, double* acc,
                             double* depth) {
-  const double optical = terms.compute(s, ds, args.length + first, last - first);
-  terms.base = first;  // (entry 0 is interval first)
+  const double optical = terms.compute(s, ds, args.length + first, last - first, first);
   if (args.channels > 0 && !args.color) terms.source_factors(last - first);
   ray_outputs(terms, args, first, last, acc, depth);
   return optical;

@@ -333,16 +333,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
       for (int64_t r = begin; r < end; ++r) {
         TORCH_CHECK(off_p[r] <= off_p[r + 1], op, ": offsets must be non-decreasing");
       }
-      // T before each kept interval and its alpha = 1 - e^-tau as composite_rays has them
-      // (composite.h), so that the slots' T are the march's; a block of rays at a time.
+      // T before each kept interval, its alpha = 1 - e^-tau and source factor (1 - e^-tau) / tau
+      // as composite_rays has them (composite.h), so that the slots' T are the march's; a block
+      // of rays at a time (the optical depth alone needs none of them).
       RayTerms<scalar_t> terms;
       std::vector<double> emitted_behind(C);
       for_segment_blocks(off_p, begin, end, kTermsBlock, [&](int64_t b0, int64_t b1) {
-        terms.compute_rays(sp, ds, dp, off_p, b0, b1);
+        if (!optical_depth_only) {
+          terms.compute_rays(sp, ds, dp, off_p, b0, b1);
+          if (C > 0 && !color) terms.source_factors(off_p[b1] - off_p[b0]);
+        }
         const int64_t base = terms.base;
-        const scalar_t* tau = terms.tau.data();
         const scalar_t* T = terms.T.data();
         const scalar_t* alpha = terms.alpha.data();
+        const scalar_t* rel = terms.rel.data();
         for (int64_t r = b0; r < b1; ++r) {
           const int64_t first = off_p[r], last = off_p[r + 1], n = last - first, slot0 = first + r;
           // Geometry: the stretch before each kept interval, then the one after the last.
@@ -384,9 +388,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
             depth_behind += w * static_cast<double>(mp[i]);
             double a = g_tau - g_depth * depth_behind;
             if (C > 0) {
-              const double x = static_cast<double>(tau[t]), a_t = static_cast<double>(alpha[t]);
-              const double exprel = x < 1e-8 ? 1.0 - 0.5 * x : a_t / x;  // (1 - e^-tau) / tau
-              const double factor = color ? w : Tj * static_cast<double>(dp[i]) * exprel;
+              const double factor = color ? w : Tj * static_cast<double>(dp[i]) * static_cast<double>(rel[t]);
               const scalar_t* e = ep + i * es0;
               for (int64_t c = 0; c < C; ++c) {
                 emitted_behind[c] += factor * static_cast<double>(e[c * es1]);
