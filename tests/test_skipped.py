@@ -13,18 +13,12 @@ import torch
 
 import torchvol as tv
 
+# (Small test marches skip: see ALWAYS_TRACK.)
+from tracking_scenes import ALWAYS_TRACK, tracked_render
+
 BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 FULL_MARCH = dict(skip_empty=False, stop_transmittance=0.0)
 
-
-#: Small test marches would otherwise march every step (no majorant grid): nothing skipped; nor
-#: would marches with gradients through grids of fewer than 80 % empty cells.
-ALWAYS_TRACK = tv.PlacementPolicy(small_march_samples_per_cell=0.0, skip_min_empty_fraction_with_gradient=0.1)
-
-
-def tracked_render(*args, **kwargs):
-    """``tv.render`` under ``ALWAYS_TRACK``."""
-    return tv.render(*args, policy=ALWAYS_TRACK, **kwargs)
 
 
 def tracked_transmittance(*args, **kwargs):
