@@ -12,7 +12,8 @@ A step per batch cannot beat the best fixed step for the same error (it is one o
 the pilot): the ratio says what the pilot costs and how well ε is met. Per-cell steps are what
 could beat it, but no march beats the 'floor' row, a render of the same rays at the largest
 step (what every render pays: clip, bounds, the stacked copy, glue); 'floor / fixed' is the
-least ratio reachable at each error.
+least ratio reachable at each error. How far per-cell steps could go even with an oracle that
+knows each segment's error: ``bench_step_bound.py``.
 
 Part ``scattering``: single scattering on the scene of ``bench_scattering.py`` / ``bench_peer.py``
 (64³ lumpy medium, albedo 0.8, HG g = 0.5, ``--width``² pinhole rays, a directional and a point
