@@ -10,9 +10,15 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <optional>
 
+#include "clones.h"
+
 namespace torchvol {
+
+// Intervals whose cells IntervalWalk::walk computes at once (see cells_of).
+constexpr int kWalkChunk = 32;
 
 template <typename scalar_t>
 struct IntervalWalk {
@@ -66,52 +72,135 @@ struct IntervalWalk {
     // runs of intervals per coarse cell, whose exit computations cost more than they
     // save when a cell holds only a few steps (the default: 2 fine cells).
     // Locals, not members, in the loop: emit's stores could alias the members.
-    scalar_t u0[3], du[3], top[3];
+    Axes axes;
     for (int a = 0; a < 3; ++a) {
       const scalar_t d = directions[3 * r + a];
       const scalar_t entry = origins[3 * r + a] + t_near[r] * d;
-      u0[a] = (entry - lo[a]) * inv_cell[a];
-      du[a] = d * inv_cell[a];
-      top[a] = static_cast<scalar_t>(dims[a] - 1);
+      axes.u0[a] = (entry - lo[a]) * inv_cell[a];
+      axes.du[a] = d * inv_cell[a];
+      axes.top[a] = static_cast<scalar_t>(dims[a] - 1);
     }
-    const auto index = [](scalar_t u, scalar_t top_a) {  // clamp, then truncate = floor (see cell_index)
-      return static_cast<int64_t>(std::min(std::max(u, scalar_t(0)), top_a));
-    };
-    const bool back_x = du[0] < 0, back_y = du[1] < 0, back_z = du[2] < 0;
-    const int64_t stride_y = dims[0], stride_z = dims[0] * dims[1];
+    axes.back[0] = axes.du[0] < 0, axes.back[1] = axes.du[1] < 0, axes.back[2] = axes.du[2] < 0;
+    axes.stride_y = dims[0], axes.stride_z = dims[0] * dims[1];
     const bool* const occ = occupancy;
     const scalar_t* const lower = minorant;
     const scalar_t h = step, m = margin;
     const double stop = stop_optical_depth;
     // The pooled cell of [a, b] along the ray: the index of the end the ray comes from.
-    const auto cell_of = [&](scalar_t a, scalar_t b) {
-      return index(u0[0] + (back_x ? b : a) * du[0], top[0]) + index(u0[1] + (back_y ? b : a) * du[1], top[1]) * stride_y +
-             index(u0[2] + (back_z ? b : a) * du[2], top[2]) * stride_z;
-    };
+    const auto cell_of = [&axes](scalar_t a, scalar_t b) { return axes.cell_of(a, b); };
     double optical_depth = 0.0;
     int64_t count = 0;
     // Groups of G intervals whose (pooled) window is empty are passed with one lookup;
     // that window covers every window of its intervals, so the same intervals are kept.
     const int64_t G = group_occupancy ? group_every : n_intervals;
-    for (int64_t k0 = 0; k0 < n_intervals; k0 += G) {
-      const int64_t k1 = std::min(n_intervals, k0 + G);
-      if (group_occupancy) {
-        const scalar_t start = static_cast<scalar_t>(k0) * h;
-        const scalar_t end = std::min(static_cast<scalar_t>(k1) * h, length);
-        if (!group_occupancy[cell_of(start - m, end + m)]) continue;
+    const auto group_is_empty = [&](int64_t k0, int64_t k1) {
+      const scalar_t start = static_cast<scalar_t>(k0) * h;
+      const scalar_t end = std::min(static_cast<scalar_t>(k1) * h, length);
+      return !group_occupancy[cell_of(start - m, end + m)];
+    };
+    if (n_intervals >= std::numeric_limits<int32_t>::max() - kWalkChunk ||
+        dims[0] * dims[1] * dims[2] > std::numeric_limits<int32_t>::max()) {
+      // (Indices beyond int32: one interval at a time.)
+      for (int64_t k0 = 0; k0 < n_intervals; k0 += G) {
+        const int64_t k1 = std::min(n_intervals, k0 + G);
+        if (group_occupancy && group_is_empty(k0, k1)) continue;
+        for (int64_t k = k0; k < k1; ++k) {
+          const scalar_t start = static_cast<scalar_t>(k) * h;
+          const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
+          const int64_t flat = cell_of(start - m, start + delta + m);
+          if (!occ[flat]) continue;
+          emit(k, count);
+          ++count;
+          optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
+          if (optical_depth >= stop) return count;
+        }
       }
-      for (int64_t k = k0; k < k1; ++k) {
-        const scalar_t start = static_cast<scalar_t>(k) * h;
-        const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
-        const int64_t flat = cell_of(start - m, start + delta + m);
+      return count;
+    }
+    // The same walk, kWalkChunk intervals at a time: their cells and lengths first (cells_of:
+    // the same arithmetic over arrays, vectorised), then the lookups, with the optical depth
+    // and the kept intervals in locals (no call in that loop), then emit for each kept one.
+    int32_t cells[kWalkChunk], kept[kWalkChunk];
+    scalar_t lengths[kWalkChunk];
+    int64_t k = 0, group_end = 0;  // group_end: the end of the last group checked occupied
+    while (k < n_intervals) {
+      while (k == group_end && k < n_intervals) {  // a group starts at k: pass it if empty
+        const int64_t k1 = std::min(n_intervals, k + G);
+        if (group_occupancy && group_is_empty(k, k1)) k = k1;
+        group_end = k1;
+      }
+      if (k >= n_intervals) break;
+      const int64_t chunk_start = k, chunk_end = std::min(n_intervals, k + kWalkChunk);
+      cells_of(static_cast<int32_t>(k), static_cast<int>(chunk_end - k), h, m, length, axes, cells, lengths);
+      double depth = optical_depth;
+      int n_kept = 0;
+      bool stopped = false;
+      for (; k < chunk_end; ++k) {
+        if (k == group_end) {  // the next group, within the chunk
+          const int64_t k1 = std::min(n_intervals, k + G);
+          const bool empty = group_occupancy && group_is_empty(k, k1);
+          group_end = k1;
+          if (empty) {
+            k = k1 - 1;
+            continue;
+          }
+        }
+        const int64_t j = k - chunk_start;
+        const int32_t flat = cells[j];
         if (!occ[flat]) continue;
-        emit(k, count);
-        ++count;
-        optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
-        if (optical_depth >= stop) return count;
+        kept[n_kept++] = static_cast<int32_t>(k);
+        depth += static_cast<double>(lower[flat]) * static_cast<double>(lengths[j]);
+        if (depth >= stop) {
+          stopped = true;
+          break;
+        }
       }
+      optical_depth = depth;
+      for (int i = 0; i < n_kept; ++i) emit(static_cast<int64_t>(kept[i]), count++);
+      if (stopped) return count;
     }
     return count;
+  }
+
+  // One ray's cell geometry: u(s) = u0 + s du per axis (cell coordinates), the last cell
+  // index top, whether the ray runs backwards, the flat strides.
+  struct Axes {
+    scalar_t u0[3], du[3], top[3];
+    bool back[3];
+    int64_t stride_y, stride_z;
+
+    static int64_t index(scalar_t u, scalar_t top_a) {  // clamp, then truncate = floor (see cell_index)
+      return static_cast<int64_t>(std::min(std::max(u, scalar_t(0)), top_a));
+    }
+    int64_t cell_of(scalar_t a, scalar_t b) const {
+      return index(u0[0] + (back[0] ? b : a) * du[0], top[0]) + index(u0[1] + (back[1] ? b : a) * du[1], top[1]) * stride_y +
+             index(u0[2] + (back[2] ? b : a) * du[2], top[2]) * stride_z;
+    }
+  };
+
+  // The cells (as Axes::cell_of of its margin-widened ends) and lengths of intervals k0 .. k0 +
+  // n - 1, in loops over arrays that vectorise (clones.h): the same arithmetic as the walk one
+  // interval at a time, so the same bits (indices are clamped before the int32 conversion).
+  TORCHVOL_AVX512_CLONES static void cells_of(int32_t k0, int n, scalar_t h, scalar_t m, scalar_t length,
+                                             const Axes& axes, int32_t* __restrict__ cells,
+                                             scalar_t* __restrict__ lengths) {
+    const scalar_t u0x = axes.u0[0], u0y = axes.u0[1], u0z = axes.u0[2];
+    const scalar_t dux = axes.du[0], duy = axes.du[1], duz = axes.du[2];
+    const scalar_t tx = axes.top[0], ty = axes.top[1], tz = axes.top[2];
+    const bool bx = axes.back[0], by = axes.back[1], bz = axes.back[2];
+    const int32_t sy = static_cast<int32_t>(axes.stride_y), sz = static_cast<int32_t>(axes.stride_z);
+    const scalar_t zero = 0;
+    for (int i = 0; i < n; ++i) {
+      const scalar_t start = static_cast<scalar_t>(k0 + i) * h;
+      const scalar_t rest = length - start;
+      const scalar_t delta = std::min(std::max(rest, zero), h);
+      const scalar_t a = start - m, b = start + delta + m;
+      const int32_t ix = static_cast<int32_t>(std::min(std::max(u0x + (bx ? b : a) * dux, zero), tx));
+      const int32_t iy = static_cast<int32_t>(std::min(std::max(u0y + (by ? b : a) * duy, zero), ty));
+      const int32_t iz = static_cast<int32_t>(std::min(std::max(u0z + (bz ? b : a) * duz, zero), tz));
+      cells[i] = ix + iy * sy + iz * sz;
+      lengths[i] = delta;
+    }
   }
 };
 
