@@ -9,6 +9,7 @@ order (a random training batch) is marched in one, for the cache's sake, and its
 are put back in the caller's order (``PlacementPolicy.sort_rays_mean_gap``).
 """
 import contextlib
+import math
 from typing import Callable, List, Optional, Tuple
 
 import torch
@@ -266,6 +267,8 @@ def coherent_order(
     (a Morton order of their entry and exit points: two segments whose end points are close are
     close everywhere), or None where consecutive rays already are (judged on the first
     ``_SORT_CHECK_RAYS``; see ``PlacementPolicy.sort_rays_mean_gap``). Rays that miss go last."""
+    if policy.sort_rays_mean_gap == math.inf:  # (never reordered: the pilot marches of a tolerance)
+        return None
     bounds = bounds.detach()
     origins, directions, t_near, path_length = (x.detach() for x in (origins, directions, t_near, path_length))
     n = _SORT_CHECK_RAYS
