@@ -78,6 +78,38 @@ def test_occupied_intervals_cpp_matches_torch_twin(dtype, step, stop):
         assert torch.all(got[2].diff() >= per_interval)
 
 
+@needs_extension
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("stop", [math.inf, 0.5, 3.0])
+def test_the_walk_in_chunks_keeps_the_twins_intervals_across_chunk_and_group_ends(dtype, stop):
+    # The C++ walk computes the cells of 32 intervals at once and passes empty groups of G
+    # intervals with one lookup: groups shorter than, as long as and longer than a chunk, on
+    # rays of up to a few hundred intervals through random occupancies, stopping or not.
+    generator = torch.Generator().manual_seed(3)
+    for trial in range(6):
+        n = 8 + 3 * trial
+        keep = torch.rand(n, n, n, generator=generator, dtype=torch.float64) < 0.15 + 0.15 * trial
+        density = keep * torch.rand(n, n, n, generator=generator, dtype=torch.float64) * 4
+        grid = tv.DenseGrid(density.to(dtype), BOUNDS)
+        origins = torch.randn(200, 3, generator=generator, dtype=torch.float64) * 2
+        directions = torch.nn.functional.normalize(torch.randn(200, 3, generator=generator, dtype=torch.float64)
+                                                   - origins * 0.3, dim=1)
+        origins, directions = origins.to(dtype), directions.to(dtype)
+        t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+        tracker = tv.MajorantGrid(grid, cell_size=1 + trial % 3)
+        step = 0.004 + 0.01 * trial
+        margin = 1e-3 * float(tracker.cell.min())
+        args = (origins, directions, t_near, (t_far - t_near).clamp_min(0), tracker.pooled("occupancy", step, margin),
+                tracker.pooled("minorant", step, margin), tracker.lo, 1 / tracker.cell)
+        want = occupied_intervals_torch(*args, step, margin, stop, max_elements=1 << 20)
+        assert int(want[2][-1]) > 0
+        for every in (1, 31, 32, 33, 40, 100):
+            groups = () if every == 1 else (every, tracker.pooled_groups(step, margin, every))
+            got = torch.ops.torchvol.occupied_intervals(*args, step, margin, stop, *groups)
+            for g, w in zip(got, want):
+                assert torch.equal(g, w), (trial, every)
+
+
 @pytest.mark.parametrize("stop", [math.inf, 2.0])
 def test_occupied_intervals_without_ray_index_and_segment_ids(stop):
     # ray_index=False drops only the first output (C++ and twin paths alike); segment_ids
