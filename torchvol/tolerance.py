@@ -35,8 +35,9 @@ errors of the cells differ a lot: with an oracle that knows each segment's error
 step for the same error on the dense scene and 0.52–0.91 on the sparse one (segments of 4–16
 voxels; 8 at most on the sparse one, whose blobs longer segments straddle), so even that oracle,
 with no pilot, would take at least 0.68x the fixed step's time; the transmittance reached alone
-needs more intervals than one step, not fewer (the midpoint errors of neighbouring intervals
-cancel along a ray, and weights that only know where light is lost do not know where).
+needs about as many intervals as one step or more (0.95-1.70x: the midpoint errors of
+neighbouring intervals cancel along a ray, and weights that only know where light is lost do
+not know where).
 """
 import dataclasses
 import math
