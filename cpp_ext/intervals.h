@@ -98,26 +98,10 @@ struct IntervalWalk {
       const scalar_t end = std::min(static_cast<scalar_t>(k1) * h, length);
       return !group_occupancy[cell_of(start - m, end + m)];
     };
-    if (n_intervals >= std::numeric_limits<int32_t>::max() - kWalkChunk ||
-        dims[0] * dims[1] * dims[2] > std::numeric_limits<int32_t>::max()) {
-      // (Indices beyond int32: one interval at a time.)
-      for (int64_t k0 = 0; k0 < n_intervals; k0 += G) {
-        const int64_t k1 = std::min(n_intervals, k0 + G);
-        if (group_occupancy && group_is_empty(k0, k1)) continue;
-        for (int64_t k = k0; k < k1; ++k) {
-          const scalar_t start = static_cast<scalar_t>(k) * h;
-          const scalar_t delta = std::min(std::max(length - start, scalar_t(0)), h);
-          const int64_t flat = cell_of(start - m, start + delta + m);
-          if (!occ[flat]) continue;
-          emit(k, count);
-          ++count;
-          optical_depth += static_cast<double>(lower[flat]) * static_cast<double>(delta);
-          if (optical_depth >= stop) return count;
-        }
-      }
-      return count;
-    }
-    // The same walk, kWalkChunk intervals at a time: their cells and lengths first (cells_of:
+    TORCH_CHECK(n_intervals < std::numeric_limits<int32_t>::max() - kWalkChunk, "a ray of ", n_intervals,
+                " intervals (path length ", length, ", step ", h, "): at most 2^31 - ", kWalkChunk + 1,
+                " intervals a ray can be walked");
+    // The walk, kWalkChunk intervals at a time: their cells and lengths first (cells_of:
     // the same arithmetic over arrays, vectorised), then the lookups, with the optical depth
     // and the kept intervals in locals (no call in that loop), then emit for each kept one.
     int32_t cells[kWalkChunk], kept[kWalkChunk];
@@ -266,6 +250,8 @@ struct KeptIntervals {
     walk.dims[0] = occ.size(2);
     walk.dims[1] = occ.size(1);
     walk.dims[2] = occ.size(0);
+    TORCH_CHECK(occ.numel() <= std::numeric_limits<int32_t>::max(), op, ": at most 2^31 - 1 coarse cells, got ",
+                occ.sizes(), " (the walk's cell indices are int32)");
     walk.step = static_cast<scalar_t>(step);
     walk.margin = static_cast<scalar_t>(margin);
     walk.stop_optical_depth = stop_optical_depth;

@@ -110,6 +110,17 @@ def test_the_walk_in_chunks_keeps_the_twins_intervals_across_chunk_and_group_end
                 assert torch.equal(g, w), (trial, every)
 
 
+@needs_extension
+def test_a_ray_of_more_intervals_than_int32_holds_is_an_error_not_a_crash():
+    occupancy = torch.zeros(2, 2, 2, dtype=torch.bool)
+    occupancy[0, 0, 0] = True  # (not every cell: the walk looks at each interval)
+    with pytest.raises(RuntimeError, match="at most 2\\^31"):
+        torch.ops.torchvol.occupied_intervals(
+            torch.tensor([[-2.0, 0.1, 0.1]]), torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([1.0]), torch.tensor([2.0]),
+            occupancy, torch.zeros(2, 2, 2), torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0]), 1e-10, 0.0,
+            math.inf)
+
+
 @pytest.mark.parametrize("stop", [math.inf, 2.0])
 def test_occupied_intervals_without_ray_index_and_segment_ids(stop):
     # ray_index=False drops only the first output (C++ and twin paths alike); segment_ids
