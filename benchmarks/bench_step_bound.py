@@ -73,11 +73,16 @@ class Rays64:
         self.direction, self.length = directions[hit], length[hit]
 
 
+def segments_per_ray(length: torch.Tensor, segment: float) -> torch.Tensor:
+    """`(R,)` segments of ``segment`` from each ray's entry (the last shorter; at least one)."""
+    return torch.ceil(length / segment).long().clamp_min(1)
+
+
 def intervals(length: torch.Tensor, segment: float, pieces=None):
     """Packed intervals of rays of ``length`` `(R,)`: segments of ``segment`` from the entry (the last
     shorter), segment k cut into ``pieces[k]`` equal intervals (None: 1). Returns (start, length,
     ray of each, offsets `(R + 1,)`, segments per ray)."""
-    n_seg = torch.ceil(length / segment).long().clamp_min(1)
+    n_seg = segments_per_ray(length, segment)
     ray = torch.repeat_interleave(torch.arange(length.numel()), n_seg)
     first = torch.cumsum(n_seg, 0) - n_seg
     k = torch.arange(ray.numel()) - first[ray]
@@ -191,14 +196,13 @@ def scene_rows(name, density, emission, width, segments, repeats):
         segment = cells * 2.0 / density.shape[-1]
         oracle, light = segment_weights(grid64, rays, segment)
         sweeps = {"uniform": uniform}
+        # Pieces are in segment order over all rays; each chunk of rays takes its own.
+        seg_first = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(segments_per_ray(rays.length, segment), 0)])
         for what, w in (("oracle", oracle), ("transmittance", light)):
             w = (w / w.max()).pow(1.0 / 3.0)
             sweeps[what] = []
             for lam in LAMBDAS:
                 pieces = torch.clamp(torch.ceil(lam * w), min=1).long()
-                # pieces are in segment order over all rays; each chunk takes its own.
-                n_seg = torch.ceil(rays.length / segment).long().clamp_min(1)
-                seg_first = torch.cat([n_seg.new_zeros(1), torch.cumsum(n_seg, 0)])
 
                 def plan(rows, pieces=pieces):
                     return intervals(rays.length[rows], segment, pieces[seg_first[rows[0]]:seg_first[rows[-1] + 1]])

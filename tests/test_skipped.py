@@ -20,7 +20,6 @@ BOUNDS = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 FULL_MARCH = dict(skip_empty=False, stop_transmittance=0.0)
 
 
-
 def tracked_transmittance(*args, **kwargs):
     """``tv.transmittance`` under ``ALWAYS_TRACK``."""
     return tv.transmittance(*args, policy=ALWAYS_TRACK, **kwargs)
