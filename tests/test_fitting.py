@@ -135,7 +135,7 @@ def test_softplus_parametrisation_fits_from_a_constant(demo, tmp_path):
 
 def test_max_seconds_stops_and_writes_outputs(demo, tmp_path):
     dataset = load_dataset(demo)
-    config = FitConfig(resolution=16, start_resolution=8, steps=100000, batch_rays=256, max_seconds=1.0,
+    config = FitConfig(resolution=16, start_resolution=8, steps=100000, batch_rays=256, max_seconds=1.0, lr=1.0,
                        eval_every=0, checkpoint_every=0)
     metrics = fit(dataset, config, tmp_path, progress=False)
     assert metrics["stopped_by_time"] and 0 < metrics["steps"] < 100000
@@ -262,7 +262,7 @@ def test_resume_refuses_a_checkpoint_of_other_settings(demo, tmp_path):
     run_command("fit", demo, *TINY, "--steps", "4", "--eval-every", "0", "--out", tmp_path)
     result = run_command("fit", demo, *TINY, "--steps", "4", "--lr", "0.01", "--resume", "--out", tmp_path,
                          check=False)
-    assert result.returncode != 0 and "lr 1.0 (now 0.01)" in result.stderr
+    assert result.returncode != 0 and "lr None (now 0.01)" in result.stderr
 
 
 def test_resume_refuses_other_data_and_unreadable_checkpoints(demo, tmp_path):

@@ -43,12 +43,16 @@ def _fit_parser(commands) -> None:
                         help="final grid cells along the box's longest side")
     parser.add_argument("--start-resolution", type=int, default=defaults.start_resolution,
                         help="cells along the longest side at the first (coarsest) level; doubled until --resolution")
-    parser.add_argument("--steps", type=int, default=defaults.steps, help="optimiser steps in all")
+    parser.add_argument("--steps", type=int, default=defaults.steps,
+                        help="optimiser steps in all; None: 1000, or, with --max-seconds, as many as the budget "
+                             "holds (timed at every level before the fit: the schedule fills the budget)")
     parser.add_argument("--max-seconds", type=float, default=None,
-                        help="stop after this many seconds of fitting (evaluations excluded), then write every "
-                             "output as at a normal end")
+                        help="the fitting time (evaluations excluded) to plan for when --steps is not given; the fit "
+                             "stops there in any case and writes every output as at a normal end")
     parser.add_argument("--batch-rays", type=int, default=defaults.batch_rays, help="rays per step, over all processes")
-    parser.add_argument("--lr", type=float, default=defaults.lr, help="initial Adam learning rate (units of the fields)")
+    parser.add_argument("--lr", type=float, default=defaults.lr,
+                        help="initial Adam learning rate, in density per step; None: the largest rate that does about "
+                             "as well as the best in short probe runs at the coarsest level (docs/fitting.md)")
     parser.add_argument("--lr-decay", type=float, default=defaults.lr_decay,
                         help="learning rate at the last step, as a fraction of --lr (exponential decay)")
     parser.add_argument("--field-lr-scale", type=float, default=defaults.field_lr_scale,
@@ -73,7 +77,8 @@ def _fit_parser(commands) -> None:
                              "and on a machine shared with other jobs more threads stall")
     parser.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt if it is there")
     parser.add_argument("--eval-every", type=int, default=defaults.eval_every,
-                        help="evaluate the held-out views (PSNR, SSIM) every this many steps (0: at the end only)")
+                        help="evaluate the held-out views (PSNR, SSIM) every this many steps (0: at the end only; "
+                             "None: four times in all)")
     parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every,
                         help="write checkpoint.pt every this many steps (0: at the end only)")
     parser.add_argument("--holdout-every", type=int, default=defaults.holdout_every,

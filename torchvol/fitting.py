@@ -47,8 +47,10 @@ from ._io import atomic_open
 from .dataset import Dataset, Physics, Views
 from .distributed import ProcessGroup
 from .grid import DenseGrid
+from .plan import Plan, describe_plan, make_plan
 from .rays import Rays
 from .render import render
+from .watch import Watch
 
 __all__ = [
     "FitConfig", "Fitter", "total_variation_3d", "level_resolutions", "grid_shape", "render_views",
@@ -62,7 +64,7 @@ START_EMISSION, START_COLOR, START_ALBEDO = 0.01, 0.5, 0.5
 
 #: File name of the checkpoint in the output folder.
 CHECKPOINT_NAME = "checkpoint.pt"
-_CHECKPOINT_FORMAT = 1
+_CHECKPOINT_FORMAT = 2
 
 
 @dataclass
@@ -70,11 +72,11 @@ class FitConfig:
     """Settings of a fit (the options of ``torchvol fit``; defaults are the command's)."""
 
     resolution: int = 64  #: final cells along the box's longest side
-    steps: int = 1000  #: optimiser steps in all
-    max_seconds: Optional[float] = None  #: stop after this much fitting time, then write every output
+    steps: Optional[int] = None  #: optimiser steps in all (None: 1000, or planned to fill ``max_seconds``)
+    max_seconds: Optional[float] = None  #: the fitting time to plan for (without ``steps``) and stop at
     batch_rays: int = 4096  #: rays per step, over all processes
-    lr: float = 1.0  #: initial Adam learning rate, in units of the fields
-    lr_decay: float = 0.01  #: learning rate at the last step / ``lr``
+    lr: Optional[float] = None  #: initial Adam learning rate in units of the fields (None: chosen by a probe)
+    lr_decay: float = 0.01  #: learning rate at the last step / the initial one
     field_lr_scale: float = 0.1  #: learning rate of emission and albedo / that of density
     tv_weight: float = 1e-4  #: weight of the 3-D total variation of the fields
     sparsity_weight: float = 0.0  #: weight of the mean density
@@ -82,7 +84,7 @@ class FitConfig:
     cell_step: float = 0.5  #: render step in cells of the current level
     parametrisation: str = "projected"  #: "projected" or "softplus" (see the module)
     init_density: Optional[float] = None  #: the constant density the fit starts from (None: 0 projected, 0.05 softplus)
-    eval_every: int = 500  #: held-out evaluation every this many steps (0: at the end only)
+    eval_every: Optional[int] = None  #: held-out evaluation every this many steps (0: at the end only; None: 4 in all)
     checkpoint_every: int = 250  #: checkpoint every this many steps (0: at the end only)
     holdout_every: int = 8  #: without a test / val split, every n-th training view is held out
     seed: int = 0
@@ -92,12 +94,18 @@ class FitConfig:
         positive = ("resolution", "steps", "batch_rays", "start_resolution")
         for name in positive:
             value = getattr(self, name)
+            if value is None and name == "steps":
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         for name in ("lr", "lr_decay", "cell_step", "field_lr_scale"):
+            if name == "lr" and self.lr is None:
+                continue
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
         for name in ("tv_weight", "sparsity_weight", "eval_every", "checkpoint_every"):
+            if name == "eval_every" and self.eval_every is None:
+                continue
             if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if self.holdout_every < 2:
@@ -229,10 +237,12 @@ class Fitter:
         config: the settings.
         device: where the fields live and the renders run.
         group: the processes sharing the fit (:mod:`torchvol.distributed`).
+        plan: the learning rate and length (:class:`torchvol.plan.Plan`); None: made now
+            (:func:`torchvol.plan.make_plan`: the probe, the time plan), its time counted as fitting.
     """
 
     def __init__(self, dataset: Dataset, config: FitConfig, device: torch.device,
-                 group: Optional[ProcessGroup] = None):
+                 group: Optional[ProcessGroup] = None, plan: Optional[Plan] = None):
         config.check()
         self.config, self.device = config, device
         self.group = group or ProcessGroup()
@@ -252,13 +262,16 @@ class Fitter:
         #: What a checkpoint must have been fitted to: the rays, channels and physics.
         self.data_signature = {"training_rays": int(self.train_pixels.shape[0]), "channels": self.channels,
                                "physics": physics.to_json()}
+        made_here = plan is None
+        self.plan = make_plan(dataset, config, device, self.group) if made_here else plan
         self.levels = level_resolutions(config.start_resolution, config.resolution)
-        self.starts = level_starts(len(self.levels), config.steps)
+        self.starts = level_starts(len(self.levels), self.plan.steps)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
-        self.seconds = 0.0  # fitting time so far (evaluations and writes excluded)
+        self.seconds = self.plan.seconds if made_here else 0.0  # fitting time so far (evaluations excluded)
         self.history: List[Dict[str, float]] = []  # (step, seconds, loss) every few steps
         self.evaluations: List[Dict[str, object]] = []
+        self.watch = Watch(self.plan.steps)
         self.shapes = [grid_shape(physics.bounds, n) for n in self.levels]  # (D, H, W) per level, once
         self.fields = self._initial_fields(self.shapes[0])
         self.optimizer = self._optimizer()
@@ -310,7 +323,17 @@ class Fitter:
         ``field_lr_scale`` (their values are smaller than a density's)."""
         groups = [{"params": [p], "name": name, "scale": 1.0 if name == "density" else self.config.field_lr_scale}
                   for name, p in self.fields.items()]
-        return torch.optim.Adam(groups, lr=self.config.lr)
+        return torch.optim.Adam(groups, lr=self.plan.lr)
+
+    @property
+    def steps(self) -> int:
+        """Optimiser steps of the whole fit (the plan's)."""
+        return self.plan.steps
+
+    @property
+    def eval_every(self) -> int:
+        """Held-out evaluation every this many steps: the setting, else the plan's."""
+        return self.config.eval_every if self.config.eval_every is not None else self.plan.eval_every
 
     @property
     def level(self) -> int:
@@ -370,7 +393,7 @@ class Fitter:
         shape = self.shapes[self.level]
         if tuple(self.fields["density"].shape) != shape:
             self._resize(shape)
-        lr = config.lr * config.lr_decay ** (self.step / config.steps)
+        lr = self.plan.lr * config.lr_decay ** (self.step / self.plan.steps)
         for param_group in self.optimizer.param_groups:
             param_group["lr"] = lr * param_group["scale"]
         index = torch.randint(self.train_pixels.shape[0], (config.batch_rays,), generator=self.generator)
@@ -396,7 +419,7 @@ class Fitter:
         self.step += 1
         mse = float(group.sum(squared_error.detach().reshape(1)))  # the same number on every rank
         if not math.isfinite(mse):
-            raise FloatingPointError(f"the loss became {mse} at step {self.step}: lower --lr (now {config.lr})")
+            raise FloatingPointError(f"the loss became {mse} at step {self.step}: lower --lr (now {self.plan.lr:g})")
         return mse
 
     # ------------------------------------------------------------------ evaluation
@@ -411,6 +434,14 @@ class Fitter:
         grid = self.grid(fields)
         return DenseGrid(grid.density, grid.bounds, emission=grid.emission, albedo=grid.albedo,
                          emission_mode=grid.emission_mode)  # validated
+
+    def empty_grid(self) -> DenseGrid:
+        """A grid with no density (what the fit scores against: it shows only the background)."""
+        grid = self.grid()
+        zeros = lambda value: None if value is None else torch.zeros_like(value.detach())  # noqa: E731
+        albedo = None if grid.albedo is None else grid.albedo.detach()
+        return DenseGrid(zeros(grid.density), grid.bounds, emission=zeros(grid.emission), albedo=albedo,
+                         emission_mode=grid.emission_mode)
 
     @torch.no_grad()
     def evaluate(self, grid: Optional[DenseGrid] = None) -> Dict[str, object]:
@@ -448,6 +479,7 @@ class Fitter:
         return {
             "format": _CHECKPOINT_FORMAT,
             "config": asdict(self.config),
+            "plan": self.plan.to_dict(),
             "step": self.step,
             "seconds": self.seconds,
             "fields": {name: p.detach().cpu() for name, p in self.fields.items()},
@@ -455,6 +487,7 @@ class Fitter:
             "generator": self.generator.get_state(),
             "history": self.history,
             "evaluations": self.evaluations,
+            "watch": self.watch.to_dict(),
             "data": self.data_signature,
         }
 
@@ -471,12 +504,15 @@ class Fitter:
         if state.get("data") != self.data_signature:
             raise ValueError(f"the checkpoint was written by a fit of other data: {state.get('data')} "
                              f"(now {self.data_signature})")
+        self.plan = Plan.from_dict(state["plan"])
+        self.starts = level_starts(len(self.levels), self.plan.steps)
         self.step, self.seconds = int(state["step"]), float(state["seconds"])
         self.fields = {name: value.to(self.device).requires_grad_() for name, value in state["fields"].items()}
         self.optimizer = self._optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.history, self.evaluations = list(state["history"]), list(state["evaluations"])
+        self.watch = Watch.from_dict(state["watch"])
 
 
 def save_checkpoint(path: "os.PathLike", state: dict) -> None:
@@ -555,11 +591,14 @@ def fit(
     if group.is_writer:
         out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    fitter = Fitter(dataset, config, device, group)
     checkpoint = out / CHECKPOINT_NAME
+    state = load_checkpoint(checkpoint) if resume and checkpoint.exists() else None
+    # A resumed fit continues the plan it made (no new probe, no new timing).
+    plan = Plan.from_dict(state["plan"]) if state is not None and isinstance(state.get("plan"), dict) else None
+    fitter = Fitter(dataset, config, device, group, plan=plan)
     resumed_from = None
-    if resume and checkpoint.exists():
-        fitter.restore(load_checkpoint(checkpoint))
+    if state is not None:
+        fitter.restore(state)
         resumed_from = fitter.step
     if group.world > 1:  # every rank must continue from the same step (a file system they all see)
         steps = group.sum(torch.tensor([float(fitter.step)], device=device))
@@ -567,11 +606,15 @@ def fit(
             raise ValueError(f"rank {group.rank} resumed at step {fitter.step}, the ranks together at "
                              f"{float(steps) / group.world:g} on average: --out must be on a file system every "
                              "process sees")
-    bar = tqdm(total=config.steps, initial=fitter.step, disable=not (progress and group.is_writer),
+    if progress and group.is_writer and resumed_from is None and (fitter.plan.probe or fitter.plan.seconds_per_step):
+        print(describe_plan(fitter.plan), flush=True)
+    total = fitter.steps
+    bar = tqdm(total=total, initial=fitter.step, disable=not (progress and group.is_writer),
                desc="fit", unit="step", dynamic_ncols=True, mininterval=0.5)
     evaluate_now = lambda: group.is_writer and fitter.heldout is not None  # noqa: E731
+    watch = fitter.watch
     stopped_by_time = False
-    while fitter.step < config.steps:
+    while fitter.step < total:
         if config.max_seconds is not None:  # before the step: a resumed fit that ran out of time takes none
             over = torch.tensor([float(group.is_writer and fitter.seconds >= config.max_seconds)], device=device)
             stopped_by_time = bool(group.sum(over) > 0)  # rank 0's clock decides for all
@@ -582,16 +625,21 @@ def fit(
         elapsed = time.perf_counter() - started
         fitter.seconds += elapsed
         step = fitter.step
-        if step % 10 == 0 or step == config.steps or step == 1:
+        if step % 10 == 0 or step == total or step == 1:
             fitter.history.append({"step": step, "seconds": round(fitter.seconds, 4), "loss": mse})
+        said = watch.loss(step, mse, fitter.level)
         bar.update(1)
         bar.set_postfix(loss=f"{mse:.3g}", psnr=f"{psnr_from_mse(mse):.2f}",
                         rays_s=f"{config.batch_rays / max(elapsed, 1e-9):.3g}", res=fitter.levels[fitter.level])
-        last = step == config.steps
-        if config.eval_every and step % config.eval_every == 0 and not last and evaluate_now():
+        last = step == total
+        every = fitter.eval_every
+        if every and step % every == 0 and not last and evaluate_now():
             fitter.evaluations.append(fitter.evaluate())
+            said = said or watch.heldout(step, fitter.evaluations)
             if progress:
                 bar.write(f"step {step}: held-out PSNR {fitter.evaluations[-1]['psnr']:.2f} dB")
+        if said and group.is_writer:
+            bar.write(f"torchvol fit: warning: {said}")
         if config.checkpoint_every and step % config.checkpoint_every == 0 and not last and group.is_writer:
             save_checkpoint(checkpoint, fitter.state())
     bar.close()
@@ -602,6 +650,13 @@ def fit(
     final = fitter.evaluate(grid) if fitter.heldout is not None else {"step": fitter.step, "psnr": None}
     if not fitter.evaluations or fitter.evaluations[-1]["step"] != fitter.step:
         fitter.evaluations.append(final)
+        said = watch.heldout(fitter.step, fitter.evaluations)
+        if said:
+            print(f"torchvol fit: warning: {said}", flush=True)
+    empty = fitter.evaluate(fitter.empty_grid())["psnr"] if fitter.heldout is not None else None
+    said = watch.final(fitter.step, final.get("psnr"), empty)
+    if said:
+        print(f"torchvol fit: warning: {said}", flush=True)
     save_checkpoint(checkpoint, fitter.state())
     physics = dataset.physics.to_json()
     grid.save(out / "grid.npz", metadata={"physics": physics, "config": asdict(config), "steps": fitter.step,
@@ -623,6 +678,9 @@ def fit(
         "fitting_seconds": round(fitter.seconds, 3),
         "processes": group.world,
         "final": {key: value for key, value in final.items() if key != "psnr_per_view"},
+        "empty_grid_psnr": empty,
+        "warnings": watch.warnings,
+        "plan": fitter.plan.to_dict(),
         "final_psnr_per_view": final.get("psnr_per_view"),
         "evaluations": [{key: value for key, value in e.items() if key != "psnr_per_view"}
                         for e in fitter.evaluations],

@@ -1,0 +1,131 @@
+"""What a fit decides before its first step (torchvol.plan) and what it warns about (torchvol.watch)."""
+import json
+import math
+
+import pytest
+import torch
+
+from torchvol import plan as plan_module
+from torchvol.dataset import load_dataset
+from torchvol.demo import write_demo_dataset
+from torchvol.fitting import CHECKPOINT_NAME, FitConfig, Fitter, fit, load_checkpoint, save_checkpoint
+from torchvol.plan import NEAR_BEST, Plan, make_plan, probe_learning_rate
+from torchvol.watch import HELDOUT_DROP, MIN_PATIENCE, Watch
+
+pytest.importorskip("kornia")
+pytest.importorskip("tqdm")
+pytest.importorskip("matplotlib")
+
+CPU = torch.device("cpu")
+#: Small enough for tests: 8³ then 16³, 256 rays a step.
+SMALL = dict(resolution=16, start_resolution=8, batch_rays=256, checkpoint_every=0)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("demo")
+    write_demo_dataset(folder, views=12, image_size=24, truth_resolution=32)
+    return load_dataset(folder)
+
+
+def test_probe_keeps_the_largest_rate_near_the_best(demo):
+    """Every candidate is scored on the same rays; the choice is the largest within NEAR_BEST of the
+    best score, and a rate that sends the grid opaque (10 per step on the demo) scores far worse."""
+    lr, probe, fitter = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
+    rates = [p["lr"] for p in probe]
+    scores = {p["lr"]: p["score"] for p in probe}
+    assert rates == sorted(rates) and set(plan_module.PROBE_RATES) <= set(rates)
+    best = min(scores.values())
+    assert lr == max(r for r in rates if scores[r] <= NEAR_BEST * best)
+    assert scores[max(rates)] > 10 * best  # too large shows at once
+    assert fitter.plan.lr == lr and fitter.step == plan_module.PROBE_STEPS
+    again, probe_again, _ = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
+    assert again == lr and probe_again == probe  # deterministic (one thread)
+
+
+def test_given_rate_and_steps_skip_the_plan(demo):
+    plan = make_plan(demo, FitConfig(lr=0.5, steps=40, **SMALL), CPU)
+    assert (plan.lr, plan.steps, plan.probe, plan.seconds_per_step) == (0.5, 40, [], [])
+    assert plan.eval_every == 10  # four evaluations in all
+    assert make_plan(demo, FitConfig(lr=0.5, **SMALL), CPU).steps == plan_module.DEFAULT_STEPS
+
+
+def test_a_longer_budget_plans_more_steps(demo):
+    """Without --steps the schedule is sized to the budget: every level timed, the steps filling it."""
+    short = make_plan(demo, FitConfig(lr=1.0, max_seconds=3.0, **SMALL), CPU)
+    long = make_plan(demo, FitConfig(lr=1.0, max_seconds=12.0, **SMALL), CPU)
+    assert len(short.seconds_per_step) == 2 and all(c > 0 for c in short.seconds_per_step)
+    assert long.steps > 2 * short.steps, (short, long)
+    mean_cost = 0.5 * short.seconds_per_step[0] + 0.5 * short.seconds_per_step[1]
+    assert short.steps * mean_cost <= 3.0
+
+
+def test_a_planned_fit_fills_its_budget_and_resumes_its_own_plan(demo, tmp_path):
+    """The plan is recorded in the checkpoint: a resumed fit continues it (no new probe, no new
+    timing) and ends with the grid of the fit that was never stopped."""
+    config = FitConfig(max_seconds=6.0, **SMALL)
+    whole = Fitter(demo, config, CPU)  # probes and plans
+    planned = whole.plan
+    assert planned.probe and planned.seconds_per_step and whole.seconds == planned.seconds
+    half = planned.steps // 2
+    for _ in range(half):
+        whole.train_step()
+    save_checkpoint(tmp_path / CHECKPOINT_NAME, whole.state())
+    while whole.step < planned.steps:
+        whole.train_step()
+
+    state = load_checkpoint(tmp_path / CHECKPOINT_NAME)
+    assert Plan.from_dict(state["plan"]) == planned
+    resumed = Fitter(demo, config, CPU, plan=Plan.from_dict(state["plan"]))
+    resumed.restore(state)
+    assert resumed.step == half
+    while resumed.step < planned.steps:
+        resumed.train_step()
+    assert torch.equal(resumed.fields["density"], whole.fields["density"])
+
+    # Through fit(): the resumed run takes the recorded plan even with another budget.
+    metrics = fit(demo, FitConfig(max_seconds=60.0, **SMALL), tmp_path, resume=True, progress=False)
+    assert metrics["resumed_from_step"] == half and metrics["steps"] == planned.steps
+    assert metrics["plan"]["steps"] == planned.steps and metrics["plan"]["lr"] == planned.lr
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert written["plan"]["probe"] == planned.probe
+
+
+def test_a_planned_fit_uses_its_budget(demo, tmp_path):
+    metrics = fit(demo, FitConfig(max_seconds=5.0, eval_every=0, **SMALL), tmp_path, progress=False)
+    assert metrics["steps"] == metrics["plan"]["steps"] or metrics["stopped_by_time"]
+    assert metrics["fitting_seconds"] >= 0.5 * 5.0  # planned to fill 90 %; the machine's noise aside
+    assert metrics["fitting_seconds"] <= 5.0 + 1.0
+    assert metrics["warnings"] == [] and metrics["final"]["psnr"] > metrics["empty_grid_psnr"] + 8
+
+
+def test_watch_warns_once_when_the_loss_rises_for_long():
+    watch = Watch(steps=100)
+    for step in range(1, 21):
+        assert watch.loss(step, 1.0) is None
+    said = [watch.loss(step, 10.0) for step in range(21, 21 + 3 * MIN_PATIENCE)]
+    messages = [m for m in said if m]
+    assert len(messages) == 1 and "risen" in messages[0]
+    assert [w["kind"] for w in watch.warnings] == ["loss_rising"]
+
+
+def test_watch_forgives_a_new_level_and_noise():
+    watch = Watch(steps=1000)
+    for step in range(1, 200):  # noisy but flat: never a warning
+        assert watch.loss(step, 1.0 + 0.5 * math.sin(step)) is None
+    for step in range(200, 240):  # a new level starts higher: its own reference
+        assert watch.loss(step, 5.0, level=1) is None
+    assert watch.warnings == []
+    assert watch.loss(300, float("nan"), level=1) is None
+
+
+def test_watch_warns_when_the_heldout_psnr_falls_or_ends_below_empty():
+    watch = Watch(steps=10)
+    evaluations = [{"step": 1, "psnr": 30.0}, {"step": 2, "psnr": 30.0 - HELDOUT_DROP + 0.1}]
+    assert watch.heldout(2, evaluations) is None
+    evaluations.append({"step": 3, "psnr": 30.0 - HELDOUT_DROP - 0.1})
+    assert "fell" in watch.heldout(3, evaluations)
+    assert watch.final(10, 12.0, 11.0) is None
+    assert "no better than an empty grid" in watch.final(10, 10.0, 11.0)
+    restored = Watch.from_dict(json.loads(json.dumps(watch.to_dict())))
+    assert restored == watch

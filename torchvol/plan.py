@@ -1,0 +1,232 @@
+"""What a fit decides before its first step: its learning rate and, given only a time budget, its length.
+
+**The learning rate is measured, not assumed.** The right Adam step for a density grid depends
+on what the images are made of — the same density scale wants ~1 per step for an absorbing
+volume and ~0.3 for a lit, scattering one, where larger first steps grow walls of density on the
+faces the light and cameras see, which the fit never removes — so a constant default holds only
+on the data it was tuned on. :func:`probe_learning_rate` runs the fit's first ``PROBE_STEPS``
+steps at the coarsest level (cheap: a few seconds) once per candidate rate, a factor √10 apart,
+all on the same ray batches, and scores each by the squared error of a fixed batch of
+``PROBE_RAYS`` training rays. A rate too large shows at once (a grid gone opaque or into walls
+scores 10–100× worse); the best short-run rate is a little smaller than the best rate for the
+whole fit (the decay tames a larger one later), so the probe keeps the *largest* candidate
+whose score is within ``NEAR_BEST`` of the best. The candidates extend beyond ``PROBE_RATES``
+while the best is at an end. Only training rays are used: the held-out views only score.
+
+**A time budget is a plan.** With ``max_seconds`` and no ``steps``, :func:`plan_steps` times a few
+steps at every level (on the probe's grid, resampled) and picks the number of steps whose
+schedule — levels, decay, evaluations — fills ``BUDGET_SHARE`` of the budget, so a longer budget
+gives a longer, better fit rather than an early stop. The plan (:class:`Plan`) is stored in the
+checkpoint: a resumed fit continues the plan it made instead of timing again, and so takes the
+same steps as one never stopped.
+"""
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING, Dict, List, Optional
+
+import torch
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .dataset import Dataset
+    from .distributed import ProcessGroup
+    from .fitting import FitConfig
+
+__all__ = ["Plan", "make_plan", "describe_plan", "probe_learning_rate", "plan_steps", "PROBE_RATES"]
+
+#: The candidate learning rates, in density per step (√10 apart); extended while the best is at an end.
+PROBE_RATES = (0.03, 0.1, 0.3, 1.0, 3.0)
+#: Steps per candidate, at the coarsest level, constant rate.
+PROBE_STEPS = 60
+#: Training rays of the fixed batch that scores the candidates.
+PROBE_RAYS = 8192
+#: The largest candidate whose score is at most this times the best one's is chosen.
+NEAR_BEST = 2.0
+#: The probe extends its candidates no further than these rates.
+RATE_LIMITS = (1e-4, 100.0)
+#: Steps with the full default schedule when there is neither ``steps`` nor a time budget.
+DEFAULT_STEPS = 1000
+#: The share of a time budget the planned steps should fill (step costs drift as the grid fills).
+BUDGET_SHARE = 0.9
+#: Timed steps per level for the time plan (after one untimed step).
+TIMED_STEPS = 3
+#: Held-out evaluations per fit (the last at the end) when ``eval_every`` is not given.
+EVALUATIONS = 4
+
+
+@dataclass
+class Plan:
+    """The decided schedule of a fit.
+
+    Attributes:
+        lr: the initial learning rate (density per step).
+        steps: optimiser steps in all.
+        eval_every: held-out evaluation every this many steps (0: at the end only).
+        probe: what the probe measured, ``[{"lr": ..., "score": ...}, ...]`` (empty when ``lr`` was given).
+        seconds_per_step: the timed cost of a step per level (empty when ``steps`` was given).
+        seconds: the time the planning took (counted as fitting time).
+    """
+
+    lr: float
+    steps: int
+    eval_every: int
+    probe: List[Dict[str, float]] = field(default_factory=list)
+    seconds_per_step: List[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, value: dict) -> "Plan":
+        return cls(**value)
+
+
+def _score(fitter, index: torch.Tensor) -> float:
+    """Mean squared error of the training rays ``index`` (this rank's share), summed over ranks."""
+    from .fitting import _render
+
+    group = fitter.group
+    mine = group.slice(index).to(fitter.device)
+    with torch.no_grad():
+        predicted = _render(fitter.grid(), fitter.physics, fitter.train_rays[mine], fitter.step_size)
+        total = (predicted - fitter.train_pixels[mine]).square().sum().reshape(1)
+    value = float(group.sum(total)) / (index.numel() * fitter.channels)
+    return value if math.isfinite(value) else math.inf
+
+
+def _probe_config(config: "FitConfig", lr: float) -> "FitConfig":
+    """The settings of one probe run: the coarsest level only, ``lr`` held constant."""
+    return replace(config, lr=lr, steps=PROBE_STEPS, resolution=min(config.start_resolution, config.resolution),
+                   lr_decay=1.0, max_seconds=None, eval_every=0, checkpoint_every=0)
+
+
+def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.device,
+                        group: Optional["ProcessGroup"] = None):
+    """Choose the initial learning rate by short runs at the coarsest level (see the module).
+
+    Returns:
+        ``(lr, probe, fitter)``: the chosen rate, every candidate's ``{"lr", "score"}`` in
+        increasing ``lr``, and the chosen candidate's :class:`~torchvol.fitting.Fitter` after
+        its probe steps (its grid stands in for an early fit when the steps are timed).
+    """
+    from .fitting import Fitter
+
+    scores: Dict[float, float] = {}
+    fitters = {}
+    count = None
+
+    def run(lr: float) -> float:
+        nonlocal count
+        probe = _probe_config(config, lr)
+        fitter = Fitter(dataset, probe, device, group, plan=Plan(lr=lr, steps=PROBE_STEPS, eval_every=0))
+        if count is None:
+            count = fitter.train_pixels.shape[0]
+        index = torch.randint(count, (min(PROBE_RAYS, count),), generator=torch.Generator().manual_seed(config.seed + 1))
+        started = time.perf_counter()
+        try:
+            for _ in range(PROBE_STEPS):
+                fitter.train_step()
+            score = _score(fitter, index)
+        except FloatingPointError:  # the loss became inf or NaN: too large a rate
+            score = math.inf
+        fitter.probe_seconds_per_step = (time.perf_counter() - started) / PROBE_STEPS
+        scores[lr], fitters[lr] = score, fitter
+        return score
+
+    for lr in PROBE_RATES:
+        run(lr)
+    # Extend while the best candidate is at an end (and, upwards, while larger rates stay near it).
+    while True:
+        rates = sorted(scores)
+        best = min(rates, key=lambda r: scores[r])
+        if best == rates[0] and rates[0] / math.sqrt(10) >= RATE_LIMITS[0] and math.isfinite(scores[best]):
+            run(rates[0] / math.sqrt(10))
+        elif scores[rates[-1]] <= NEAR_BEST * scores[best] and rates[-1] * math.sqrt(10) <= RATE_LIMITS[1]:
+            run(rates[-1] * math.sqrt(10))
+        else:
+            break
+    rates = sorted(scores)
+    best = min(scores.values())
+    if not math.isfinite(best):
+        raise FloatingPointError(f"every learning rate from {rates[0]:g} to {rates[-1]:g} made the loss "
+                                 "inf or NaN in the first steps; check the data, or give --lr")
+    chosen = max(r for r in rates if scores[r] <= NEAR_BEST * best)
+    probe = [{"lr": round(r, 6), "score": scores[r]} for r in rates]
+    return chosen, probe, fitters[chosen]
+
+
+def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left: float, device: torch.device,
+               group: Optional["ProcessGroup"] = None, start=None) -> tuple:
+    """The number of steps whose schedule fills ``BUDGET_SHARE`` of ``seconds_left`` of fitting
+    (less the time of the timing itself).
+
+    Times ``TIMED_STEPS`` steps per level of a throwaway fit from ``start`` (a Fitter at the
+    coarsest level, e.g. the probe's, else a fresh one), its fields resampled to each level.
+
+    Returns:
+        ``(steps, seconds_per_step)``: steps (at least one per level) and the timed cost per level.
+    """
+    from .fitting import Fitter, level_starts
+
+    started = time.perf_counter()
+    timer = Fitter(dataset, replace(config, lr=lr, steps=DEFAULT_STEPS, max_seconds=None), device, group,
+                   plan=Plan(lr=lr, steps=DEFAULT_STEPS, eval_every=0))
+    if start is not None:
+        with torch.no_grad():
+            for name, value in start.fields.items():
+                timer.fields[name].copy_(value.detach())
+    costs = []
+    for level, shape in enumerate(timer.shapes):
+        timer.step = timer.starts[level]  # the level's first step (the fit resizes to the level of its step)
+        timer._resize(shape)
+        timer.train_step()  # untimed: allocations of the new size
+        started = time.perf_counter()
+        for _ in range(TIMED_STEPS):
+            timer.train_step()
+        elapsed = (time.perf_counter() - started) / TIMED_STEPS
+        # rank 0's clock decides for all (the ranks must agree on the plan)
+        costs.append(float(timer.group.sum(torch.tensor([elapsed if timer.group.is_writer else 0.0]))))
+    levels = len(costs)
+    # The schedule's mix of levels (level_starts): the coarse levels share the first half evenly.
+    mean_cost = costs[0] if levels == 1 else 0.5 * sum(costs[:-1]) / (levels - 1) + 0.5 * costs[-1]
+    seconds_left -= time.perf_counter() - started
+    steps = max(levels, int(BUDGET_SHARE * seconds_left / mean_cost))
+    group = timer.group  # rank 0's plan is every rank's
+    steps = int(group.sum(torch.tensor([float(steps if group.is_writer else 0)], device=timer.device)))
+    assert len(level_starts(levels, steps)) == levels
+    return steps, costs
+
+
+def make_plan(dataset: "Dataset", config: "FitConfig", device: torch.device,
+              group: Optional["ProcessGroup"] = None) -> Plan:
+    """The :class:`Plan` of a fit: ``config.lr`` or the probe's, ``config.steps`` or the budget's."""
+    started = time.perf_counter()
+    probe, start = [], None
+    lr = config.lr
+    if lr is None:
+        lr, probe, start = probe_learning_rate(dataset, config, device, group)
+    costs: List[float] = []
+    steps = config.steps
+    if steps is None:
+        if config.max_seconds is None:
+            steps = DEFAULT_STEPS
+        else:
+            steps, costs = plan_steps(dataset, config, lr, config.max_seconds - (time.perf_counter() - started),
+                                      device, group, start)
+    eval_every = config.eval_every if config.eval_every is not None else max(1, math.ceil(steps / EVALUATIONS))
+    return Plan(lr=lr, steps=steps, eval_every=eval_every, probe=probe, seconds_per_step=costs,
+                seconds=time.perf_counter() - started)
+
+
+def describe_plan(plan: Plan) -> str:
+    """One line for the log: the probe's choice and the planned length."""
+    parts = []
+    if plan.probe:
+        scores = ", ".join(f"{p['lr']:g}: {p['score']:.3g}" for p in plan.probe)
+        parts.append(f"learning rate {plan.lr:g} (probe, squared error after {PROBE_STEPS} steps: {scores})")
+    if plan.seconds_per_step:
+        costs = ", ".join(f"{1000 * c:.0f}" for c in plan.seconds_per_step)
+        parts.append(f"{plan.steps} steps planned (ms per step by level: {costs})")
+    parts.append(f"planning took {plan.seconds:.1f} s")
+    return "plan: " + "; ".join(parts)
