@@ -109,6 +109,17 @@ def test_watch_warns_once_when_the_loss_rises_for_long():
     assert [w["kind"] for w in watch.warnings] == ["loss_rising"]
 
 
+def test_watch_tells_a_recovering_bump_from_a_stuck_fit():
+    """A loss that jumps and comes back down (a finer level's first steps) is no warning; one that
+    jumps and stays up is."""
+    recovering, stuck = Watch(steps=1000), Watch(steps=1000)
+    for step in range(1, 301):
+        bump = 1.0 if step < 100 else 20.0 * 0.98 ** (step - 100) + 1.0
+        assert recovering.loss(step, bump) is None
+        stuck.loss(step, 1.0 if step < 100 else 20.0)
+    assert recovering.warnings == [] and [w["kind"] for w in stuck.warnings] == ["loss_rising"]
+
+
 def test_watch_forgives_a_new_level_and_noise():
     watch = Watch(steps=1000)
     for step in range(1, 200):  # noisy but flat: never a warning

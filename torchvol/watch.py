@@ -3,10 +3,13 @@
 :class:`Watch` follows the training loss and the held-out evaluations of ``torchvol fit`` and
 says, once each, when
 
-* the training loss has been rising for long: its moving average (``SMOOTHING``) stays above
-  ``RISE`` times its lowest value at the current level for ``PATIENCE`` of the fit's steps (at
-  least ``MIN_PATIENCE``) — a fit diverging or stuck after a bad step (a finer level starts
-  afresh: its first steps may raise the loss for a while);
+* the training loss has risen for long: its moving average (``SMOOTHING``) has stayed above
+  ``RISE`` times its lowest value at the current level, and not fallen to ``RECOVERY`` of its
+  highest value in the last ``PATIENCE`` of the fit's steps (at least ``MIN_PATIENCE``), for that
+  many steps —
+  a fit diverging, or stuck after a bad step. A bump that the fit is recovering from is not
+  one, and a finer level is judged only after its first window of steps: its first steps
+  often raise the loss several-fold for a while;
 * a held-out PSNR falls more than ``HELDOUT_DROP`` dB below the best one so far;
 * the final grid is no better than an empty one on the held-out views.
 
@@ -24,9 +27,11 @@ __all__ = ["Watch"]
 SMOOTHING = 0.02
 #: The moving average above this times its lowest value counts as rising.
 RISE = 2.0
-#: Rising for this share of the fit's steps (at least MIN_PATIENCE) is a warning.
+#: Rising for this share of the fit's steps (at least MIN_PATIENCE) is a warning; it is also the window
+#: from whose highest moving average a recovering loss has fallen to RECOVERY of it.
 PATIENCE = 0.1
 MIN_PATIENCE = 50
+RECOVERY = 0.9
 #: A held-out PSNR this many dB below the best one so far is a warning.
 HELDOUT_DROP = 3.0
 
@@ -41,6 +46,8 @@ class Watch:
     lowest_step: int = 0
     rising: int = 0
     level: int = 0
+    judged_from: int = 0  #: the step from which the current level's loss is judged
+    recent: List[float] = field(default_factory=list)  #: the moving average over the last window
     said: List[str] = field(default_factory=list)  #: the kinds already warned about
     warnings: List[Dict[str, object]] = field(default_factory=list)  #: ``{"step", "kind", "message"}``
 
@@ -55,13 +62,21 @@ class Watch:
         """Take the training loss of ``step`` at ``level``; returns a new warning, if any."""
         if not math.isfinite(value):
             return None
+        window = max(MIN_PATIENCE, int(PATIENCE * self.steps))
         if level != self.level:
-            self.level, self.average, self.lowest, self.rising = level, None, math.inf, 0
+            self.level, self.lowest, self.rising, self.recent = level, math.inf, 0, []
+            self.judged_from = step + window
         self.average = value if self.average is None else (1 - SMOOTHING) * self.average + SMOOTHING * value
+        if step < self.judged_from:
+            return None
         if self.average < self.lowest:
             self.lowest, self.lowest_step = self.average, step
-        self.rising = self.rising + 1 if self.average > RISE * self.lowest else 0
-        if self.rising >= max(MIN_PATIENCE, PATIENCE * self.steps):
+        self.recent.append(self.average)
+        if len(self.recent) > window:
+            del self.recent[0]
+        recovering = self.average < RECOVERY * max(self.recent)  # down from the window's peak
+        self.rising = self.rising + 1 if self.average > RISE * self.lowest and not recovering else 0
+        if self.rising >= window:
             return self._say(step, "loss_rising",
                              f"the training loss has risen for {self.rising} steps, to {self.average:.3g} from "
                              f"{self.lowest:.3g} at step {self.lowest_step}: the fit may be diverging "
