@@ -21,7 +21,9 @@ its coarse cell's gradient, r = cells per coarse cell: the first moment is divid
 the second by r²; carried over unscaled, the coarse second moment throttled the fine
 level's steps by ~1/r for the ~1/(1 − β₂) steps Adam remembers, and the final level
 learned nothing). The render step is ``cell_step`` cells of the current level. The
-learning rate decays exponentially by ``lr_decay`` over the run (emission and albedo
+initial learning rate is ``lr``, or chosen by short probe runs at the coarsest level, and
+the number of steps is ``steps``, or sized to fill ``max_seconds`` (:mod:`torchvol.plan`);
+the rate decays exponentially by ``lr_decay`` over the run (emission and albedo
 steps are ``field_lr_scale`` of the density's). Loss: the mean squared pixel error of a
 batch of ``batch_rays`` rays drawn uniformly from all training views, plus ``tv_weight``
 times a 3-D total variation of the fields and ``sparsity_weight`` times the mean
@@ -225,8 +227,12 @@ def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tenso
     # Lights and phase are modules: .to moves them in place, once; the background is a copy (C,) per call.
     lights = [light.to(device) for light in physics.lights] if physics.model == "single_scattering" else []
     phase = physics.phase.to(device) if physics.phase is not None else None
+    # Light volumes as fine as the grid's cells: the renderer's default is no coarser than 1/64 of the
+    # box, which on the coarse levels of a fit costs most of a step (a point light's 32³ step: 182 ms
+    # against 42 ms) for shadows finer than the density they are of.
+    spacing = float(grid.cell_size.min()) if lights else None
     return render(grid, rays, step, lights=lights, phase=phase, background=physics.background.to(device),
-                  validate=False).radiance
+                  light_volume_spacing=spacing, validate=False).radiance
 
 
 class Fitter:

@@ -14,13 +14,14 @@ whose score is within ``NEAR_BEST`` of the best. The candidates extend beyond ``
 while the best is at an end. Only training rays are used: the held-out views only score.
 
 **A time budget is a plan.** With ``max_seconds`` and no ``steps``, :func:`plan_steps` times a few
-steps at every level (on the probe's grid, resampled) and picks the number of steps whose
+steps at every level (the median of five, on the probe's grid resampled) and picks the number of steps whose
 schedule — levels, decay, evaluations — fills ``BUDGET_SHARE`` of the budget, so a longer budget
 gives a longer, better fit rather than an early stop. The plan (:class:`Plan`) is stored in the
 checkpoint: a resumed fit continues the plan it made instead of timing again, and so takes the
 same steps as one never stopped.
 """
 import math
+import statistics
 import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING, Dict, List, Optional
@@ -48,8 +49,8 @@ RATE_LIMITS = (1e-4, 100.0)
 DEFAULT_STEPS = 1000
 #: The share of a time budget the planned steps should fill (step costs drift as the grid fills).
 BUDGET_SHARE = 0.9
-#: Timed steps per level for the time plan (after one untimed step).
-TIMED_STEPS = 3
+#: Steps per level for the time plan: the median of TIMED_STEPS after UNTIMED_STEPS.
+UNTIMED_STEPS, TIMED_STEPS = 2, 5
 #: Held-out evaluations per fit (the last at the end) when ``eval_every`` is not given.
 EVALUATIONS = 4
 
@@ -123,14 +124,12 @@ def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.d
         if count is None:
             count = fitter.train_pixels.shape[0]
         index = torch.randint(count, (min(PROBE_RAYS, count),), generator=torch.Generator().manual_seed(config.seed + 1))
-        started = time.perf_counter()
         try:
             for _ in range(PROBE_STEPS):
                 fitter.train_step()
             score = _score(fitter, index)
         except FloatingPointError:  # the loss became inf or NaN: too large a rate
             score = math.inf
-        fitter.probe_seconds_per_step = (time.perf_counter() - started) / PROBE_STEPS
         scores[lr], fitters[lr] = score, fitter
         return score
 
@@ -180,11 +179,12 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
     for level, shape in enumerate(timer.shapes):
         timer.step = timer.starts[level]  # the level's first step (the fit resizes to the level of its step)
         timer._resize(shape)
-        timer.train_step()  # untimed: allocations of the new size
-        started = time.perf_counter()
-        for _ in range(TIMED_STEPS):
+        times = []
+        for _ in range(UNTIMED_STEPS + TIMED_STEPS):  # the first ones allocate for the new size
+            started = time.perf_counter()
             timer.train_step()
-        elapsed = (time.perf_counter() - started) / TIMED_STEPS
+            times.append(time.perf_counter() - started)
+        elapsed = statistics.median(times[UNTIMED_STEPS:])
         # rank 0's clock decides for all (the ranks must agree on the plan)
         costs.append(float(timer.group.sum(torch.tensor([elapsed if timer.group.is_writer else 0.0]))))
     levels = len(costs)
