@@ -49,7 +49,7 @@ from ._io import atomic_open
 from .dataset import Dataset, Physics, Views
 from .distributed import ProcessGroup
 from .grid import DenseGrid
-from .plan import Plan, describe_plan, make_plan
+from .plan import Plan, describe_plan, level_fractions, make_plan, replan
 from .rays import Rays
 from .render import render
 from .watch import Watch
@@ -188,10 +188,9 @@ def level_resolutions(start: int, final: int) -> List[int]:
 
 
 def level_starts(n_levels: int, steps: int) -> List[int]:
-    """The step at which each level begins: the coarse levels share the first half evenly."""
-    if n_levels == 1:
-        return [0]
-    return [round(0.5 * steps * level / (n_levels - 1)) for level in range(n_levels)]
+    """The step at which each level begins: the coarse levels share the first half evenly
+    (the layout of :class:`torchvol.plan.Plan` before any replan)."""
+    return [round(fraction * steps) for fraction in level_fractions(n_levels)]
 
 
 def grid_shape(bounds: Tensor, resolution: int) -> Tuple[int, int, int]:
@@ -271,10 +270,11 @@ class Fitter:
         made_here = plan is None
         self.plan = make_plan(dataset, config, device, self.group) if made_here else plan
         self.levels = level_resolutions(config.start_resolution, config.resolution)
-        self.starts = level_starts(len(self.levels), self.plan.steps)
+        self.plan.begin(len(self.levels))
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.seconds = self.plan.seconds if made_here else 0.0  # fitting time so far (evaluations excluded)
+        self.level_started_seconds = self.seconds  # fitting time when the current level began
         self.history: List[Dict[str, float]] = []  # (step, seconds, loss) every few steps
         self.evaluations: List[Dict[str, object]] = []
         self.watch = Watch(self.plan.steps)
@@ -344,7 +344,7 @@ class Fitter:
     @property
     def level(self) -> int:
         """The level the next step runs at."""
-        return max(i for i, start in enumerate(self.starts) if start <= self.step)
+        return max(i for i, start in enumerate(self.plan.starts) if start <= self.step)
 
     @property
     def step_size(self) -> float:
@@ -399,7 +399,7 @@ class Fitter:
         shape = self.shapes[self.level]
         if tuple(self.fields["density"].shape) != shape:
             self._resize(shape)
-        lr = self.plan.lr * config.lr_decay ** (self.step / self.plan.steps)
+        lr = self.plan.lr * config.lr_decay ** self.plan.progress(self.step)
         for param_group in self.optimizer.param_groups:
             param_group["lr"] = lr * param_group["scale"]
         index = torch.randint(self.train_pixels.shape[0], (config.batch_rays,), generator=self.generator)
@@ -488,6 +488,7 @@ class Fitter:
             "plan": self.plan.to_dict(),
             "step": self.step,
             "seconds": self.seconds,
+            "level_started_seconds": self.level_started_seconds,
             "fields": {name: p.detach().cpu() for name, p in self.fields.items()},
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
@@ -511,8 +512,8 @@ class Fitter:
             raise ValueError(f"the checkpoint was written by a fit of other data: {state.get('data')} "
                              f"(now {self.data_signature})")
         self.plan = Plan.from_dict(state["plan"])
-        self.starts = level_starts(len(self.levels), self.plan.steps)
         self.step, self.seconds = int(state["step"]), float(state["seconds"])
+        self.level_started_seconds = float(state["level_started_seconds"])
         self.fields = {name: value.to(self.device).requires_grad_() for name, value in state["fields"].items()}
         self.optimizer = self._optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
@@ -614,13 +615,12 @@ def fit(
                              "process sees")
     if progress and group.is_writer and resumed_from is None and (fitter.plan.probe or fitter.plan.seconds_per_step):
         print(describe_plan(fitter.plan), flush=True)
-    total = fitter.steps
-    bar = tqdm(total=total, initial=fitter.step, disable=not (progress and group.is_writer),
+    bar = tqdm(total=fitter.steps, initial=fitter.step, disable=not (progress and group.is_writer),
                desc="fit", unit="step", dynamic_ncols=True, mininterval=0.5)
     evaluate_now = lambda: group.is_writer and fitter.heldout is not None  # noqa: E731
     watch = fitter.watch
     stopped_by_time = False
-    while fitter.step < total:
+    while fitter.step < fitter.steps:
         if config.max_seconds is not None:  # before the step: a resumed fit that ran out of time takes none
             over = torch.tensor([float(group.is_writer and fitter.seconds >= config.max_seconds)], device=device)
             stopped_by_time = bool(group.sum(over) > 0)  # rank 0's clock decides for all
@@ -631,6 +631,11 @@ def fit(
         elapsed = time.perf_counter() - started
         fitter.seconds += elapsed
         step = fitter.step
+        if replan(fitter):  # a time-planned fit at a level change: the rest of it resized to the time left
+            bar.total = fitter.steps
+        if fitter.step == fitter.plan.starts[fitter.level]:
+            fitter.level_started_seconds = fitter.seconds
+        total = fitter.steps
         if step % 10 == 0 or step == total or step == 1:
             fitter.history.append({"step": step, "seconds": round(fitter.seconds, 4), "loss": mse})
         said = watch.loss(step, mse, fitter.level)

@@ -16,9 +16,13 @@ while the best is at an end. Only training rays are used: the held-out views onl
 **A time budget is a plan.** With ``max_seconds`` and no ``steps``, :func:`plan_steps` times a few
 steps at every level (the median of five, on the probe's grid resampled) and picks the number of steps whose
 schedule — levels, decay, evaluations — fills ``BUDGET_SHARE`` of the budget, so a longer budget
-gives a longer, better fit rather than an early stop. The plan (:class:`Plan`) is stored in the
-checkpoint: a resumed fit continues the plan it made instead of timing again, and so takes the
-same steps as one never stopped.
+gives a longer, better fit rather than an early stop. Timings of a few steps on a machine shared
+with other work are rough (seen here: off by up to 2× either way), so at every level change the
+fit plans again (:func:`replan`): the level just finished tells how far off the timings were,
+and the rest of the schedule is resized to the time left — the later levels and the learning
+rate's decay stretched or shrunk to it, without a jump. The plan (:class:`Plan`), with every such
+decision, is stored in the checkpoint: a resumed fit continues the plan it made instead of timing
+again, and so takes the same steps as one never stopped.
 """
 import math
 import statistics
@@ -33,7 +37,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .distributed import ProcessGroup
     from .fitting import FitConfig
 
-__all__ = ["Plan", "make_plan", "describe_plan", "probe_learning_rate", "plan_steps", "PROBE_RATES"]
+__all__ = ["Plan", "make_plan", "describe_plan", "replan", "level_fractions", "probe_learning_rate", "plan_steps", "PROBE_RATES"]
 
 #: The candidate learning rates, in density per step (√10 apart); extended while the best is at an end.
 PROBE_RATES = (0.03, 0.1, 0.3, 1.0, 3.0)
@@ -66,6 +70,9 @@ class Plan:
         probe: what the probe measured, ``[{"lr": ..., "score": ...}, ...]`` (empty when ``lr`` was given).
         seconds_per_step: the timed cost of a step per level (empty when ``steps`` was given).
         seconds: the time the planning took (counted as fitting time).
+        starts: the step at which each level begins (:meth:`begin` fills it).
+        segments: ``[step, steps]``: from ``step`` on the fit is ``steps`` long; the first is
+            ``[0, steps]``, each replan adds one (:func:`replan`).
     """
 
     lr: float
@@ -74,6 +81,39 @@ class Plan:
     probe: List[Dict[str, float]] = field(default_factory=list)
     seconds_per_step: List[float] = field(default_factory=list)
     seconds: float = 0.0
+    starts: List[int] = field(default_factory=list)
+    segments: List[List[int]] = field(default_factory=list)
+
+    @property
+    def timed(self) -> bool:
+        """Whether the length was planned from a time budget (and is planned again at level changes)."""
+        return bool(self.seconds_per_step)
+
+    def begin(self, levels: int) -> None:
+        """Lay out ``levels`` levels over ``steps`` (once; a restored plan keeps its layout)."""
+        if not self.segments:
+            self.segments = [[0, self.steps]]
+            self.starts = [round(fraction * self.steps) for fraction in level_fractions(levels)]
+
+    def progress(self, step: int) -> float:
+        """How far through the schedule ``step`` is, 0 to 1 (``step / steps`` until a replan)."""
+        done, start, total = 0.0, 0, self.segments[0][1]
+        for at, steps in self.segments[1:]:
+            if at > step:
+                break
+            done += (1.0 - done) * (at - start) / max(total - start, 1)
+            start, total = at, steps
+        return min(1.0, done + (1.0 - done) * (step - start) / max(total - start, 1))
+
+    def stretch(self, step: int, steps: int, level: int) -> None:
+        """From ``step`` (where ``level`` begins) on, the fit is ``steps`` long: the later levels
+        and the rest of the decay are laid out anew over the steps left."""
+        done = self.progress(step)
+        self.segments.append([step, steps])
+        fractions = level_fractions(len(self.starts))
+        for later in range(level + 1, len(self.starts)):
+            self.starts[later] = step + max(1, round((fractions[later] - done) / (1.0 - done) * (steps - step)))
+        self.steps = steps
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -81,6 +121,34 @@ class Plan:
     @classmethod
     def from_dict(cls, value: dict) -> "Plan":
         return cls(**value)
+
+
+def level_fractions(levels: int) -> List[float]:
+    """Where each level begins, as a fraction of the schedule: the coarse levels share the first half."""
+    return [0.0] if levels == 1 else [0.5 * level / (levels - 1) for level in range(levels)]
+
+
+def replan(fitter) -> bool:
+    """At the first step of a level of a time-planned fit, resize the rest of the schedule to the
+    time left (see the module); returns whether it did. Rank 0's clock decides for all."""
+    plan, config, level = fitter.plan, fitter.config, fitter.level
+    step = fitter.step
+    if (not plan.timed or config.max_seconds is None or level == 0 or step != plan.starts[level]
+            or any(at == step for at, _ in plan.segments)):
+        return False
+    finished = plan.starts[level] - plan.starts[level - 1]
+    actual = (fitter.seconds - fitter.level_started_seconds) / max(finished, 1)
+    correction = actual / plan.seconds_per_step[level - 1]
+    fractions = level_fractions(len(plan.starts)) + [1.0]
+    done = plan.progress(step)
+    mean_cost = sum((fractions[j + 1] - max(fractions[j], done)) / (1.0 - done) * plan.seconds_per_step[j]
+                    for j in range(level, len(plan.starts))) * correction
+    left = config.max_seconds - fitter.seconds
+    steps = step + max(len(plan.starts) - level, int(BUDGET_SHARE * left / mean_cost))
+    group = fitter.group  # rank 0's plan is every rank's
+    steps = int(group.sum(torch.tensor([float(steps if group.is_writer else 0)], device=fitter.device)))
+    plan.stretch(step, steps, level)
+    return True
 
 
 def _score(fitter, index: torch.Tensor) -> float:
@@ -166,7 +234,7 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
     Returns:
         ``(steps, seconds_per_step)``: steps (at least one per level) and the timed cost per level.
     """
-    from .fitting import Fitter, level_starts
+    from .fitting import Fitter
 
     started = time.perf_counter()
     timer = Fitter(dataset, replace(config, lr=lr, steps=DEFAULT_STEPS, max_seconds=None), device, group,
@@ -177,7 +245,7 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
                 timer.fields[name].copy_(value.detach())
     costs = []
     for level, shape in enumerate(timer.shapes):
-        timer.step = timer.starts[level]  # the level's first step (the fit resizes to the level of its step)
+        timer.step = timer.plan.starts[level]  # the level's first step (the fit resizes to the level of its step)
         timer._resize(shape)
         times = []
         for _ in range(UNTIMED_STEPS + TIMED_STEPS):  # the first ones allocate for the new size
@@ -188,13 +256,12 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
         # rank 0's clock decides for all (the ranks must agree on the plan)
         costs.append(float(timer.group.sum(torch.tensor([elapsed if timer.group.is_writer else 0.0]))))
     levels = len(costs)
-    # The schedule's mix of levels (level_starts): the coarse levels share the first half evenly.
+    # The schedule's mix of levels (level_fractions): the coarse levels share the first half evenly.
     mean_cost = costs[0] if levels == 1 else 0.5 * sum(costs[:-1]) / (levels - 1) + 0.5 * costs[-1]
     seconds_left -= time.perf_counter() - started
     steps = max(levels, int(BUDGET_SHARE * seconds_left / mean_cost))
     group = timer.group  # rank 0's plan is every rank's
     steps = int(group.sum(torch.tensor([float(steps if group.is_writer else 0)], device=timer.device)))
-    assert len(level_starts(levels, steps)) == levels
     return steps, costs
 
 
