@@ -14,7 +14,8 @@ at a time by default):
 * **plain loop** — frozen, do not tune: the loop a user writes around ``tv.render`` (the recipe
   of issue 25): density 8·softplus(raw) from raw −4, emission softplus(raw) from −4 (a colour
   from 0.5), a fitted albedo sigmoid(raw) from 0.5, Adam at 0.05 on the raw values, a 48³ grid,
-  step half a cell, 4096 rays a step, the plain squared error, until the budget;
+  step half a cell, 4096 rays a step, the plain squared error, ``tv.render``'s defaults (its
+  shadows, skipping), until the budget;
 * **empty** — the held-out PSNR of a grid with no density (what a failed fit is no better than);
 * **truth** — the true field (128³) rendered by torchvol: the ceiling (Mitsuba's noise,
   8-bit quantisation and the pixel integral against a centre ray all show there).
@@ -104,7 +105,7 @@ def run_fit(name, config: dict, seconds: float) -> dict:
 
 def run_plain(name, seconds: float) -> dict:
     """The frozen plain loop (see the module docstring)."""
-    from torchvol.fitting import _render, grid_shape
+    from torchvol.fitting import grid_shape
 
     dataset = _dataset(name)
     physics = dataset.physics
@@ -132,11 +133,17 @@ def run_plain(name, seconds: float) -> dict:
                             emission=F.softplus(raw["emission"]) if "emission" in raw else None, albedo=albedo,
                             emission_mode=physics.emission_mode, validate=False)
 
+    lights = list(physics.lights) if physics.model == "single_scattering" else []
+
+    def render(rays):  # tv.render with its defaults: what a user's loop calls
+        return tv.render(grid(), rays, step_size, lights=lights, phase=physics.phase,
+                         background=physics.background).radiance
+
     elapsed, steps = 0.0, 0
     while elapsed < seconds:
         started = time.perf_counter()
         index = torch.randint(pixels.shape[0], (PLAIN["batch"],), generator=generator)
-        loss = (_render(grid(), physics, rays[index], step_size) - pixels[index]).square().mean()
+        loss = (render(rays[index]) - pixels[index]).square().mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -205,6 +212,7 @@ def _run(job: dict, fresh: bool) -> dict:
         print(f"  {job} failed: {proc.stderr.strip()[-600:]}", file=sys.stderr, flush=True)
         return {"psnr": None, "failed": True}
     result = json.loads(proc.stdout.strip().splitlines()[-1])
+    result["job"] = job
     RUNS.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result) + "\n")
     return result
