@@ -63,7 +63,7 @@ def measure(dataset, resolution: int, rays: int, repeats: int) -> dict:
 
     def render_backward():
         index = torch.randint(fitter.train_pixels.shape[0], (rays,), generator=generator)
-        predicted = _render(fitter.grid(), fitter.physics, fitter.train_rays[index], fitter.step_size)
+        predicted = _render(fitter.grid(), fitter.physics, fitter.train_rays[index], fitter.step_size, fitter.cell)
         (predicted - fitter.train_pixels[index]).square().mean().backward()
         density.grad = None
 

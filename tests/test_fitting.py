@@ -305,7 +305,7 @@ def test_a_non_finite_loss_stops_the_fit_with_a_message(demo, monkeypatch):
 
     fitter = Fitter(load_dataset(demo), FitConfig(resolution=8, start_resolution=8, steps=3, batch_rays=64),
                     torch.device("cpu"))
-    monkeypatch.setattr(fitting, "_render", lambda grid, physics, rays, step: torch.full(
+    monkeypatch.setattr(fitting, "_render", lambda grid, physics, rays, step, cell: torch.full(
         (rays.shape[0], 3), float("nan")) + 0 * grid.density.sum())
     with pytest.raises(FloatingPointError, match="the loss became nan at step 1: lower --lr"):
         fitter.train_step()

@@ -31,14 +31,15 @@ def demo(tmp_path_factory):
 def test_probe_keeps_the_largest_rate_near_the_best(demo):
     """Every candidate is scored on the same rays; the choice is the largest within NEAR_BEST of the
     best score, and a rate that sends the grid opaque (10 per step on the demo) scores far worse."""
-    lr, probe, fitter = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
+    lr, probe, fields = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
     rates = [p["lr"] for p in probe]
     scores = {p["lr"]: p["score"] for p in probe}
     assert rates == sorted(rates) and set(plan_module.PROBE_RATES) <= set(rates)
     best = min(scores.values())
     assert lr == max(r for r in rates if scores[r] <= NEAR_BEST * best)
     assert scores[max(rates)] > 10 * best  # too large shows at once
-    assert fitter.plan.lr == lr and fitter.step == plan_module.PROBE_STEPS
+    # the chosen run's fields after its steps, at the coarsest level (what the time plan starts from)
+    assert fields["density"].shape == (8, 8, 8) and float(fields["density"].max()) > 0
     again, probe_again, _ = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
     assert again == lr and probe_again == probe  # deterministic (one thread)
 
@@ -50,8 +51,11 @@ def test_given_rate_and_steps_skip_the_plan(demo):
     assert make_plan(demo, FitConfig(lr=0.5, **SMALL), CPU).steps == plan_module.DEFAULT_STEPS
 
 
-def test_a_longer_budget_plans_more_steps(demo):
-    """Without --steps the schedule is sized to the budget: every level timed, the steps filling it."""
+def test_a_longer_budget_plans_more_steps(demo, monkeypatch):
+    """Without --steps the schedule is sized to the budget: every level timed, the steps filling it.
+    (A clock that moves 10 ms per reading: the machine's load must not decide a test.)"""
+    ticks = iter(range(10**9))
+    monkeypatch.setattr(plan_module.time, "perf_counter", lambda: 0.01 * next(ticks))
     short = make_plan(demo, FitConfig(lr=1.0, max_seconds=3.0, **SMALL), CPU)
     long = make_plan(demo, FitConfig(lr=1.0, max_seconds=12.0, **SMALL), CPU)
     assert len(short.seconds_per_step) == 2 and all(c > 0 for c in short.seconds_per_step)

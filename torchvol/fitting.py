@@ -218,10 +218,12 @@ def _upsample(volume: Tensor, shape: Sequence[int]) -> Tensor:
 @torch.no_grad()
 def render_views(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tensor:
     """Images `(..., C)` of ``grid`` along ``rays`` `(...)` with the physics of a dataset, no graph."""
-    return _render(grid, physics, rays, step)
+    return _render(grid, physics, rays, step, float(grid.cell_size.min()))
 
 
-def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tensor:
+def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float, cell: float) -> Tensor:
+    """The images of ``grid`` along ``rays`` with the dataset's physics; ``cell``: the grid's smallest
+    cell, given by the caller (on the host: no device sync per step)."""
     device = rays.device
     # Lights and phase are modules: .to moves them in place, once; the background is a copy (C,) per call.
     lights = [light.to(device) for light in physics.lights] if physics.model == "single_scattering" else []
@@ -229,7 +231,7 @@ def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float) -> Tenso
     # Light volumes as fine as the grid's cells: the renderer's default is no coarser than 1/64 of the
     # box, which on the coarse levels of a fit costs most of a step (a point light's 32³ step: 182 ms
     # against 42 ms) for shadows finer than the density they are of.
-    spacing = float(grid.cell_size.min()) if lights else None
+    spacing = cell if lights else None
     return render(grid, rays, step, lights=lights, phase=phase, background=physics.background.to(device),
                   light_volume_spacing=spacing, validate=False).radiance
 
@@ -347,10 +349,15 @@ class Fitter:
         return max(i for i, start in enumerate(self.plan.starts) if start <= self.step)
 
     @property
+    def cell(self) -> float:
+        """The smallest cell of the current fields, world units (from host values: no sync)."""
+        shape = self.fields["density"].shape  # (D, H, W)
+        return min(e / n for e, n in zip(self.extent, shape[::-1]))
+
+    @property
     def step_size(self) -> float:
         """Render step of the current fields: ``cell_step`` of their smallest cell."""
-        shape = self.fields["density"].shape  # (D, H, W)
-        return self.config.cell_step * min(e / n for e, n in zip(self.extent, shape[::-1]))
+        return self.config.cell_step * self.cell
 
     def grid(self, fields: Optional[Dict[str, Tensor]] = None) -> DenseGrid:
         """The physical fields as a grid (differentiable: gradients reach the parameters)."""
@@ -406,7 +413,7 @@ class Fitter:
         index = group.slice(index).to(self.device)
         physical = self.physical_fields()
         grid = self.grid(physical)
-        predicted = _render(grid, self.physics, self.train_rays[index], self.step_size)
+        predicted = _render(grid, self.physics, self.train_rays[index], self.step_size, self.cell)
         # Summed over this rank's rays, divided by the global count: the all-reduced gradient is
         # that of the mean over the global batch.
         squared_error = (predicted - self.train_pixels[index]).square().sum() / (config.batch_rays * self.channels)

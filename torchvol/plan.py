@@ -158,7 +158,7 @@ def _score(fitter, index: torch.Tensor) -> float:
     group = fitter.group
     mine = group.slice(index).to(fitter.device)
     with torch.no_grad():
-        predicted = _render(fitter.grid(), fitter.physics, fitter.train_rays[mine], fitter.step_size)
+        predicted = _render(fitter.grid(), fitter.physics, fitter.train_rays[mine], fitter.step_size, fitter.cell)
         total = (predicted - fitter.train_pixels[mine]).square().sum().reshape(1)
     value = float(group.sum(total)) / (index.numel() * fitter.channels)
     return value if math.isfinite(value) else math.inf
@@ -175,14 +175,14 @@ def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.d
     """Choose the initial learning rate by short runs at the coarsest level (see the module).
 
     Returns:
-        ``(lr, probe, fitter)``: the chosen rate, every candidate's ``{"lr", "score"}`` in
-        increasing ``lr``, and the chosen candidate's :class:`~torchvol.fitting.Fitter` after
-        its probe steps (its grid stands in for an early fit when the steps are timed).
+        ``(lr, probe, fields)``: the chosen rate, every candidate's ``{"lr", "score"}`` in
+        increasing ``lr``, and the chosen candidate's fields after its probe steps (they stand
+        in for an early fit when the steps are timed).
     """
     from .fitting import Fitter
 
     scores: Dict[float, float] = {}
-    fitters = {}
+    fields = {}  # lr -> the candidate's fields after its steps (only these are kept)
     count = None
 
     def run(lr: float) -> float:
@@ -198,7 +198,8 @@ def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.d
             score = _score(fitter, index)
         except FloatingPointError:  # the loss became inf or NaN: too large a rate
             score = math.inf
-        scores[lr], fitters[lr] = score, fitter
+        scores[lr] = score
+        fields[lr] = {name: value.detach() for name, value in fitter.fields.items()}
         return score
 
     for lr in PROBE_RATES:
@@ -220,7 +221,7 @@ def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.d
                                  "inf or NaN in the first steps; check the data, or give --lr")
     chosen = max(r for r in rates if scores[r] <= NEAR_BEST * best)
     probe = [{"lr": round(r, 6), "score": scores[r]} for r in rates]
-    return chosen, probe, fitters[chosen]
+    return chosen, probe, fields[chosen]
 
 
 def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left: float, device: torch.device,
@@ -228,8 +229,8 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
     """The number of steps whose schedule fills ``BUDGET_SHARE`` of ``seconds_left`` of fitting
     (less the time of the timing itself).
 
-    Times ``TIMED_STEPS`` steps per level of a throwaway fit from ``start`` (a Fitter at the
-    coarsest level, e.g. the probe's, else a fresh one), its fields resampled to each level.
+    Times ``TIMED_STEPS`` steps per level of a throwaway fit from ``start`` (fields at the
+    coarsest level, e.g. the probe's, else a fresh fit's), resampled to each level.
 
     Returns:
         ``(steps, seconds_per_step)``: steps (at least one per level) and the timed cost per level.
@@ -241,7 +242,7 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
                    plan=Plan(lr=lr, steps=DEFAULT_STEPS, eval_every=0))
     if start is not None:
         with torch.no_grad():
-            for name, value in start.fields.items():
+            for name, value in start.items():
                 timer.fields[name].copy_(value.detach())
     costs = []
     for level, shape in enumerate(timer.shapes):
