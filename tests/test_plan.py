@@ -115,10 +115,13 @@ def test_a_planned_fit_fills_its_budget_and_resumes_its_own_plan(demo, tmp_path)
         resumed.train_step()
     assert torch.equal(resumed.fields["density"], whole.fields["density"])
 
-    # Through fit(): the resumed run takes the recorded plan even with another budget.
-    metrics = fit(demo, FitConfig(max_seconds=60.0, **SMALL), tmp_path, resume=True, progress=False)
-    assert metrics["resumed_from_step"] == half and metrics["steps"] == planned.steps
-    assert metrics["plan"]["steps"] == planned.steps and metrics["plan"]["lr"] == planned.lr
+    # Through fit(): the resumed run takes the recorded plan (no new probe, no new timing); at a
+    # level change still ahead of it, it resizes the rest from its own clock.
+    metrics = fit(demo, config, tmp_path, resume=True, progress=False)
+    assert metrics["resumed_from_step"] == half and metrics["plan"]["lr"] == planned.lr
+    assert metrics["plan"]["segments"][0] == [0, planned.segments[0][1]]
+    assert metrics["plan"]["seconds_per_step"] == planned.seconds_per_step
+    assert metrics["steps"] == metrics["plan"]["steps"] or metrics["stopped_by_time"]
     written = json.loads((tmp_path / "metrics.json").read_text())
     assert written["plan"]["probe"] == planned.probe
 
