@@ -129,6 +129,11 @@ TORCH_LIBRARY(torchvol, m) {
   // The same volume written into out (D, H, W, 1 + C), contiguous: a buffer reused from render
   // to render (torchvol.grid.stacked_scratch).
   m.def("stack_channels_into(Tensor density, Tensor emission, Tensor(a!) out) -> ()");
+  // The 3-D total variation of a volume (..., D, H, W) (total_variation.cpp): the sum over the
+  // last three axes of the mean |difference| of neighbouring cells, accumulated in double; and
+  // its gradient times grad (a one-element tensor), in one pass each.
+  m.def("total_variation_3d(Tensor volume) -> Tensor");
+  m.def("total_variation_3d_backward(Tensor grad, Tensor volume) -> Tensor");
   // Light-space coordinates of points (P, 3) (light_space.cpp): with frame (3, 3) = rows u, v, w,
   // (p·u, p·v, p·w) for a directional light (no origin), (q·u / q·w, q·v / q·w, |q|) with
   // q = p - origin for a point light. Not differentiable (the torch twin is).

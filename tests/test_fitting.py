@@ -15,6 +15,7 @@ import torch
 import torchvol as tv
 from torchvol.dataset import load_dataset
 from torchvol.demo import write_demo_dataset
+from torchvol.ops.total_variation import total_variation_3d_backward_torch, total_variation_3d_torch
 from torchvol.fitting import (
     CHECKPOINT_NAME, FitConfig, Fitter, fit, grid_shape, level_resolutions, level_starts, load_checkpoint,
     save_checkpoint, total_variation_3d,
@@ -329,27 +330,36 @@ def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path):
     assert json.loads((tmp_path / "two" / "metrics.json").read_text())["processes"] == 2
 
 
-@pytest.mark.parametrize("shape", [(5, 6, 7), (2, 3, 4, 5), (2, 2, 2)])
-def test_total_variation_is_the_plain_expression_with_its_gradient(shape):
-    """The TV prior's value is the plain slice expression's, bitwise; its gradient (written into
-    one volume) is autograd's of that expression up to the order of the sums (equal neighbours
-    included: abs' subgradient 0 there, as torch's), and passes gradcheck and gradgradcheck.
-    Fails if the hand-written backward drops a slice, a sign or the mean's count."""
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("shape", [(5, 6, 7), (2, 3, 4, 5), (2, 2, 2), (1, 4, 5), (3, 1, 1)])
+def test_total_variation_is_the_plain_expression_with_its_gradient(shape, dtype):
+    """The TV prior (the C++ op where the extension is loaded) is the plain slice expression: its
+    value up to rounding (an axis of one cell adds nothing, where the expression's empty mean is
+    NaN), its gradient bitwise the twin's (the sums in the same order) and autograd's of the
+    expression up to the order of the sums (equal neighbours included: abs' subgradient 0 there,
+    as torch's); it passes gradcheck and gradgradcheck. Fails if the backward drops a slice, a
+    sign, the mean's count or an edge cell."""
     def plain(v):
-        return ((v[..., 1:, :, :] - v[..., :-1, :, :]).abs().mean() + (v[..., :, 1:, :] - v[..., :, :-1, :]).abs().mean()
-                + (v[..., :, :, 1:] - v[..., :, :, :-1]).abs().mean())
+        return sum(((v.narrow(a, 1, v.shape[a] - 1) - v.narrow(a, 0, v.shape[a] - 1)).abs().mean()
+                    for a in (-3, -2, -1) if v.shape[a] > 1), v.new_zeros(()))
 
-    smooth = torch.randn(*shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    assert torch.autograd.gradcheck(total_variation_3d, (smooth.clone().requires_grad_(),))
-    assert torch.autograd.gradgradcheck(total_variation_3d, (smooth.clone().requires_grad_(),))
+    smooth = torch.randn(*shape, dtype=dtype, generator=torch.Generator().manual_seed(3))
+    if dtype == torch.float64:
+        assert torch.autograd.gradcheck(total_variation_3d, (smooth.clone().requires_grad_(),))
+        assert torch.autograd.gradgradcheck(total_variation_3d, (smooth.clone().requires_grad_(),))
     volume = smooth.clone()
-    volume[..., 0, :, :] = volume[..., 1, :, :]  # some equal neighbours (a kink: first order only)
-    ours, theirs = volume.clone().requires_grad_(), volume.clone().requires_grad_()
+    volume[..., 0, :, :] = volume[..., -1, :, :]  # some equal neighbours (a kink: first order only)
+    volume[..., :, :, 0] = 0.0
+    ours, twin, theirs = (volume.clone().requires_grad_() for _ in range(3))
     value = total_variation_3d(ours)
-    assert torch.equal(value, plain(theirs))
+    torch.testing.assert_close(value, plain(theirs), rtol=1e-6 if dtype == torch.float32 else 1e-13, atol=0)
     (0.7 * value).backward()
+    (0.7 * total_variation_3d_torch(twin)).backward()
     (0.7 * plain(theirs)).backward()
-    torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-12, atol=1e-15)
-    flat = torch.zeros(4, 4, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.equal(ours.grad, total_variation_3d_backward_torch(torch.tensor(0.7, dtype=dtype), volume))
+    tight = dict(rtol=1e-12, atol=1e-15) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(twin.grad, theirs.grad, **tight)
+    torch.testing.assert_close(ours.grad, theirs.grad, **tight)
+    flat = torch.zeros(4, 4, 4, dtype=dtype, requires_grad=True)
     total_variation_3d(flat).backward()
     assert torch.equal(flat.grad, torch.zeros_like(flat))

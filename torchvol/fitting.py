@@ -49,6 +49,7 @@ from ._io import atomic_open
 from .dataset import Dataset, Physics, Views
 from .distributed import ProcessGroup
 from .grid import DenseGrid
+from .ops.total_variation import total_variation_3d
 from .plan import Plan, describe_plan, level_fractions, make_plan, replan
 from .rays import Rays
 from .render import render
@@ -128,48 +129,6 @@ class FitConfig:
         if self.init_density is not None:
             return float(self.init_density)
         return 0.05 if self.parametrisation == "softplus" else 0.0
-
-
-def total_variation_3d(volume: Tensor) -> Tensor:
-    """Sum over the last three axes of `(..., D, H, W)` of the mean absolute difference between
-    neighbouring cells along the axis (kornia's total variation is 2-D only); differentiable.
-
-    Its gradient, Σ_axes ±sign(difference) / count on both cells of each pair, is written into one
-    volume: autograd's own would add each of the 6 slices into a fresh volume of its own (on 64³,
-    ~9 of a fit step's ~80 ms). The same value as the plain expression; the same gradient up to
-    the order of the sums.
-
-    Example:
-        >>> total_variation_3d(torch.arange(8.0).reshape(2, 2, 2))
-        tensor(7.)
-    """
-    return _TotalVariation3d.apply(volume)
-
-
-def _neighbour_differences(volume: Tensor):
-    """(axis, next cell − this cell along it) for the last three axes of ``volume``."""
-    for axis in (-3, -2, -1):
-        n = volume.shape[axis]
-        yield axis, volume.narrow(axis, 1, n - 1) - volume.narrow(axis, 0, n - 1)
-
-
-class _TotalVariation3d(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, volume: Tensor) -> Tensor:
-        ctx.save_for_backward(volume)
-        return sum(difference.abs().mean() for _, difference in _neighbour_differences(volume))
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> Tensor:
-        (volume,) = ctx.saved_tensors
-        out = torch.zeros_like(volume)
-        # (torch ops: differentiable again where a graph is asked for; in place: no more volumes)
-        for axis, difference in _neighbour_differences(volume):
-            term = difference.sign_().mul_(grad / difference.numel())
-            n = volume.shape[axis]
-            out.narrow(axis, 1, n - 1).add_(term)
-            out.narrow(axis, 0, n - 1).sub_(term)
-        return out
 
 
 def level_resolutions(start: int, final: int) -> List[int]:
@@ -331,7 +290,9 @@ class Fitter:
         ``field_lr_scale`` (their values are smaller than a density's)."""
         groups = [{"params": [p], "name": name, "scale": 1.0 if name == "density" else self.config.field_lr_scale}
                   for name, p in self.fields.items()]
-        return torch.optim.Adam(groups, lr=self.plan.lr)
+        # Fused: one pass over each field per step (at 256³, 16 ms against 140 for the per-op form;
+        # the same update up to rounding).
+        return torch.optim.Adam(groups, lr=self.plan.lr, fused=self.device.type in ("cpu", "cuda"))
 
     @property
     def steps(self) -> int:

@@ -33,13 +33,15 @@ formula (``register_autograd``) side by side:
 - :mod:`~torchvol.ops.stack`: ``stack_channels`` (density and emission as one channels-last
   volume, what one lookup of every field reads) and its twin; ``stack_channels_into`` (the
   same, written into a buffer the caller keeps).
+- :mod:`~torchvol.ops.total_variation`: ``total_variation_3d`` (a fit's prior, with its own
+  backward op) and its twin.
 - :mod:`~torchvol.ops._dispatch`: ``use_cpp``, the one choice every wrapper makes between
   its op and its twin.
 
 Most ops are discrete and non-differentiable (tracking decisions), and values that carry
 gradients are computed by torch ops on what they return. Some are fused and carry gradients
 through their registered formulas: the scans, sums and broadcasts, ``ray_points``,
-``trilinear``, ``stack_channels`` and ``composite_rays``. Every op has a pure-torch twin with the same
+``trilinear``, ``stack_channels``, ``total_variation_3d`` and ``composite_rays``. Every op has a pure-torch twin with the same
 semantics, used where the extension is not loaded or the tensors live on a device (or have
 a dtype) the C++ kernels do not cover, and tested against it (``tests/ops/``).
 ``interval_nodes`` and ``composite_rays`` are not re-exported here but from
@@ -63,6 +65,7 @@ from .ray_box import ray_box_intersect, ray_box_intersect_torch, ray_end_points
 from .ray_order import ray_order_keys, ray_order_keys_torch
 from .skipped import skipped_coefficients, skipped_coefficients_torch, skipped_splat, skipped_splat_torch
 from .stack import stack_channels, stack_channels_into, stack_channels_torch
+from .total_variation import total_variation_3d, total_variation_3d_torch
 from .reach import optical_depth_reaches, optical_depth_reaches_torch
 from .segmented import (
     ray_points,
@@ -119,6 +122,8 @@ __all__ = [
     "stack_channels",
     "stack_channels_into",
     "stack_channels_torch",
+    "total_variation_3d",
+    "total_variation_3d_torch",
     "skipped_coefficients_torch",
     "skipped_splat_torch",
 ]
