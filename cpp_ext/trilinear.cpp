@@ -131,7 +131,10 @@ std::tuple<at::Tensor, at::Tensor> trilinear_backward_cpu(const at::Tensor& grad
             for (int64_t i0 = 0; i0 < P; i0 += kBlock) {
               const int n = static_cast<int>(std::min<int64_t>(kBlock, P - i0));
               b.fill(pp + 3 * i0, n, op, sp, D, H, W, st, false);
-              for (int j = 0; j < n; ++j) b.scatter(j, gp + (i0 + j) * nc, gv, st, nc, lanes, z_lo, z_hi);
+              for (int j = 0; j < n; ++j) {
+                if (j + b.kAhead < n) b.prefetch(j + b.kAhead, gv, true);
+                b.scatter(j, gp + (i0 + j) * nc, gv, st, nc, lanes, z_lo, z_hi);
+              }
             }
           }
         });

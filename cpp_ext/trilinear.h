@@ -255,25 +255,38 @@ struct CornerBlock {
   // AVX2, clones.h: the 8-lane multiply-adds in one instruction each where the CPU has them).
   TORCHVOL_AVX2_CLONES void blend_all(int n, const scalar_t* volume, const Strides& st, int64_t nc, bool lanes,
                                       scalar_t* out, int64_t out_stride) const {
+    // The corners of the point kAhead on are asked for while this one blends: a march's
+    // lookups go across the volume's rows and planes, where the hardware prefetchers do not follow.
     if (lanes) {  // (the choice out of the loop)
-      // The corners of the point `ahead` are asked for while this one blends: a march's
-      // lookups go across the volume's rows and planes, where the hardware prefetchers
-      // do not follow (dense 128³, 256² rays, one thread: ~10 % faster, 5 of 6 rounds).
-      constexpr int ahead = 8;
       for (int j = 0; j < n; ++j) {
-        if (j + ahead < n) {
-          const scalar_t* q = volume + base[j + ahead];
-          const int64_t y = dy[j + ahead], z = dz[j + ahead];
-          __builtin_prefetch(q);
-          __builtin_prefetch(q + y);
-          __builtin_prefetch(q + z);
-          __builtin_prefetch(q + z + y);
-        }
+        if (j + kAhead < n) prefetch(j + kAhead, volume, false);
         blend(j, volume, st, 4, true, out + j * out_stride);
       }
       return;
     }
-    for (int j = 0; j < n; ++j) blend(j, volume, st, nc, false, out + j * out_stride);
+    for (int j = 0; j < n; ++j) {
+      if (j + kAhead < n) prefetch(j + kAhead, volume, false);
+      blend(j, volume, st, nc, false, out + j * out_stride);
+    }
+  }
+
+  static constexpr int kAhead = 8;
+
+  // Asks for the cache lines of point j's corners (its first channel's), to read or to write.
+  void prefetch(int j, const scalar_t* volume, bool write) const {
+    const scalar_t* q = volume + base[j];
+    const int64_t y = dy[j], z = dz[j];
+    if (write) {
+      __builtin_prefetch(q, 1);
+      __builtin_prefetch(q + y, 1);
+      __builtin_prefetch(q + z, 1);
+      __builtin_prefetch(q + z + y, 1);
+    } else {
+      __builtin_prefetch(q);
+      __builtin_prefetch(q + y);
+      __builtin_prefetch(q + z);
+      __builtin_prefetch(q + z + y);
+    }
   }
 };
 
