@@ -5,7 +5,7 @@ single-threaded, at one level of ``R``³ cells (64 … 256, and 384 with ``--lar
 from the demo's true density resampled to R (the rays then see what a fit in progress sees:
 skipping where it is empty, full marches where it is not). Per configuration: the whole step,
 and its parts timed separately on the same grid — the render of the batch with its backward,
-the total-variation prior (forward and backward), Adam's update, the projection and the skip
+the total-variation prior (its gradient added to the step's), Adam's update, the projection and the skip
 structures (``bounds_grid``, built from the whole density every render) — median of
 ``--repeats`` steps after two untimed ones, and the peak resident memory of the process.
 
@@ -34,7 +34,8 @@ from harness import (  # noqa: E402
 )
 from torchvol.dataset import load_dataset  # noqa: E402
 from torchvol.demo import procedural_density, write_demo_dataset  # noqa: E402
-from torchvol.fitting import FitConfig, Fitter, _render, total_variation_3d  # noqa: E402
+from torchvol.fitting import FitConfig, Fitter, _render  # noqa: E402
+from torchvol.ops.total_variation import total_variation_3d_accumulate_  # noqa: E402
 
 
 def _median_ms(run, repeats: int) -> float:
@@ -67,9 +68,10 @@ def measure(dataset, resolution: int, rays: int, repeats: int) -> dict:
         (predicted - fitter.train_pixels[index]).square().mean().backward()
         density.grad = None
 
+    buffer = torch.zeros_like(density)
+
     def prior():
-        total_variation_3d(density).backward()
-        density.grad = None
+        total_variation_3d_accumulate_(buffer, density.detach(), config.tv_weight)
 
     def adam():
         density.grad = torch.zeros_like(density) if density.grad is None else density.grad

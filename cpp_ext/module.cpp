@@ -134,6 +134,9 @@ TORCH_LIBRARY(torchvol, m) {
   // its gradient times grad (a one-element tensor), in one pass each.
   m.def("total_variation_3d(Tensor volume) -> Tensor");
   m.def("total_variation_3d_backward(Tensor grad, Tensor volume) -> Tensor");
+  // out += the gradient of weight * total_variation_3d(volume), in one pass (a fit's prior,
+  // added to the gradient of its data term).
+  m.def("total_variation_3d_accumulate_(Tensor(a!) out, Tensor volume, float weight) -> ()");
   // Light-space coordinates of points (P, 3) (light_space.cpp): with frame (3, 3) = rows u, v, w,
   // (p·u, p·v, p·w) for a directional light (no origin), (q·u / q·w, q·v / q·w, |q|) with
   // q = p - origin for a point light. Not differentiable (the torch twin is).

@@ -96,20 +96,21 @@ at::Tensor total_variation_3d_cpu(const at::Tensor& volume) {
   return at::scalar_tensor(value, v.options());
 }
 
-at::Tensor total_variation_3d_backward_cpu(const at::Tensor& grad, const at::Tensor& volume) {
-  const Extent e = extent_of("total_variation_3d_backward", volume);
-  TORCH_CHECK(grad.numel() == 1, "total_variation_3d_backward: grad must have one element, got ", grad.sizes());
+// out (the volume's shape, contiguous) = [out +] the gradient of grad_value * value: with
+// accumulate, each cell's gradient is summed first, then added to out (one pass, no volume of its own).
+template <bool accumulate>
+void total_variation_gradient(const at::Tensor& volume, const Extent& e, double grad_value, at::Tensor& out) {
   const auto v = volume.contiguous();
   const auto count = counts(v, e);
-  auto out = recycled::empty(v.sizes(), v.options());
   const int64_t HW = e.H * e.W;
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "total_variation_3d_backward", [&] {
-    const scalar_t g = grad.item<scalar_t>();
+    const scalar_t g = static_cast<scalar_t>(grad_value);
     scalar_t w[3];  // grad / count in the volume's precision, as the torch expression divides
     for (int a = 0; a < 3; ++a) w[a] = count[a] > 0 ? g / static_cast<scalar_t>(static_cast<double>(count[a])) : 0;
     const scalar_t* vp = v.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, e.planes, 1, [&](int64_t begin, int64_t end) {
+      std::vector<scalar_t> row_sum(accumulate ? e.W : 0);
       for (int64_t plane = begin; plane < end; ++plane) {
         const scalar_t* p = vp + plane * HW;
         scalar_t* o = op + plane * HW;
@@ -118,7 +119,7 @@ at::Tensor total_variation_3d_backward_cpu(const at::Tensor& grad, const at::Ten
         const int64_t W = e.W;
         for (int64_t j = 0; j < e.H; ++j) {
           const scalar_t* c = p + j * W;
-          scalar_t* acc = o + j * W;
+          scalar_t* acc = accumulate ? row_sum.data() : o + j * W;
           // One pass over the row per neighbour (each vectorises); per cell the terms come in the
           // torch expression's order: per axis z, y, x, the pair before it (+), then the pair after (-).
           for (int64_t i = 0; i < W; ++i) acc[i] = 0;
@@ -140,11 +141,32 @@ at::Tensor total_variation_3d_backward_cpu(const at::Tensor& grad, const at::Ten
           }
           for (int64_t i = 1; i < W; ++i) acc[i] += sign_of<scalar_t>(c[i] - c[i - 1]) * w[2];
           for (int64_t i = 0; i + 1 < W; ++i) acc[i] -= sign_of<scalar_t>(c[i + 1] - c[i]) * w[2];
+          if (accumulate) {
+            scalar_t* out_row = o + j * W;
+            for (int64_t i = 0; i < W; ++i) out_row[i] += acc[i];
+          }
         }
       }
     });
   });
+}
+
+at::Tensor total_variation_3d_backward_cpu(const at::Tensor& grad, const at::Tensor& volume) {
+  const Extent e = extent_of("total_variation_3d_backward", volume);
+  TORCH_CHECK(grad.numel() == 1, "total_variation_3d_backward: grad must have one element, got ", grad.sizes());
+  auto out = recycled::empty(volume.sizes(), volume.options());
+  total_variation_gradient<false>(volume, e, grad.item<double>(), out);
   return out;
+}
+
+void total_variation_3d_accumulate_cpu(at::Tensor out, const at::Tensor& volume, double weight) {
+  const Extent e = extent_of("total_variation_3d_accumulate_", volume);
+  TORCH_CHECK(out.sizes() == volume.sizes() && out.is_contiguous() && out.scalar_type() == volume.scalar_type() &&
+                  out.device() == volume.device(),
+              "total_variation_3d_accumulate_: out must be a contiguous ", volume.scalar_type(), " tensor of shape ",
+              volume.sizes(), ", got ", out.scalar_type(), " ", out.sizes(), out.is_contiguous() ? "" : " (not contiguous)");
+  TORCH_CHECK(!out.is_same(volume), "total_variation_3d_accumulate_: out must not be the volume");
+  total_variation_gradient<true>(volume, e, weight, out);
 }
 
 }  // namespace
@@ -152,6 +174,7 @@ at::Tensor total_variation_3d_backward_cpu(const at::Tensor& grad, const at::Ten
 TORCH_LIBRARY_IMPL(torchvol, CPU, m) {
   m.impl("total_variation_3d", &total_variation_3d_cpu);
   m.impl("total_variation_3d_backward", &total_variation_3d_backward_cpu);
+  m.impl("total_variation_3d_accumulate_", &total_variation_3d_accumulate_cpu);
 }
 
 }  // namespace torchvol

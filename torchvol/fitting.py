@@ -49,7 +49,7 @@ from ._io import atomic_open
 from .dataset import Dataset, Physics, Views
 from .distributed import ProcessGroup
 from .grid import DenseGrid
-from .ops.total_variation import total_variation_3d
+from .ops.total_variation import total_variation_3d, total_variation_3d_accumulate_
 from .plan import Plan, describe_plan, level_fractions, make_plan, replan
 from .rays import Rays
 from .render import render
@@ -192,7 +192,7 @@ def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float, cell: fl
     # against 42 ms) for shadows finer than the density they are of.
     spacing = cell if lights else None
     return render(grid, rays, step, lights=lights, phase=phase, background=physics.background.to(device),
-                  light_volume_spacing=spacing, validate=False).radiance
+                  light_volume_spacing=spacing, validate=False, max_samples=1 << 23).radiance
 
 
 class Fitter:
@@ -378,16 +378,10 @@ class Fitter:
         # Summed over this rank's rays, divided by the global count: the all-reduced gradient is
         # that of the mean over the global batch.
         squared_error = (predicted - self.train_pixels[index]).square().sum() / (config.batch_rays * self.channels)
-        loss = squared_error
-        if group.is_writer:  # the priors once, not once per rank
-            for name, value in physical.items():
-                if config.tv_weight > 0 and name != "albedo":
-                    loss = loss + config.tv_weight * total_variation_3d(value)
-            if config.sparsity_weight > 0:
-                loss = loss + config.sparsity_weight * physical["density"].mean()
         self.optimizer.zero_grad(set_to_none=False)
-        loss.backward()
-        group.sum_gradients(self.fields.values())
+        squared_error.backward()
+        group.sum_gradients(self.fields.values())  # the data term's, over ranks
+        self._add_prior_gradients()  # the same on every rank: the priors' never travel
         self.optimizer.step()
         self._project()
         self.step += 1
@@ -395,6 +389,31 @@ class Fitter:
         if not math.isfinite(mse):
             raise FloatingPointError(f"the loss became {mse} at step {self.step}: lower --lr (now {self.plan.lr:g})")
         return mse
+
+    @torch.no_grad()
+    def _add_prior_gradients(self) -> None:
+        """Adds the priors' gradients to the fields': ``tv_weight`` × the total variation of density and
+        emission (:func:`~torchvol.ops.total_variation.total_variation_3d`), ``sparsity_weight`` × the
+        mean density. In place, one pass per field; the priors' values are never computed (nothing
+        reads them)."""
+        config = self.config
+        for name, raw in self.fields.items():
+            tv_weight = config.tv_weight if name != "albedo" else 0.0
+            sparsity = config.sparsity_weight if name == "density" else 0.0
+            if tv_weight == 0 and sparsity == 0:
+                continue
+            if raw.grad is None:
+                raw.grad = torch.zeros_like(raw)
+            projected = config.parametrisation == "projected"
+            # (softplus: the physical field's gradient, then softplus' backward, as autograd would)
+            gradient = raw.grad if projected else torch.zeros_like(raw)
+            physical = raw if projected else self._physical(name, raw)
+            if tv_weight > 0:
+                total_variation_3d_accumulate_(gradient, physical, tv_weight)
+            if sparsity > 0:
+                gradient.add_(torch.tensor(sparsity, dtype=raw.dtype, device=raw.device) / raw.numel())
+            if not projected:
+                raw.grad.add_(torch.ops.aten.softplus_backward(gradient, raw, 1.0, 20.0))
 
     # ------------------------------------------------------------------ evaluation
 

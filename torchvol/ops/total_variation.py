@@ -1,5 +1,6 @@
 """The total-variation prior of a fit (``cpp_ext/total_variation.cpp``): ``total_variation_3d``,
-with its own backward op, and its torch twin."""
+with its own backward op, ``total_variation_3d_accumulate_`` (its gradient added to a buffer in
+one pass: what a fit step needs), and their torch twins."""
 import torch
 from torch import Tensor
 
@@ -73,6 +74,10 @@ if has_extension():
     torch.library.register_autograd("torchvol::total_variation_3d", _total_variation_backward,
                                     setup_context=_total_variation_setup)
 
+    @torch.library.register_fake("torchvol::total_variation_3d_accumulate_")
+    def _total_variation_3d_accumulate_fake(out, volume, weight):
+        return None
+
 
 def total_variation_3d(volume: Tensor) -> Tensor:
     """Sum over the last three axes of `(..., D, H, W)` of the mean absolute difference between
@@ -92,3 +97,25 @@ def total_variation_3d(volume: Tensor) -> Tensor:
     if use_cpp(volume):
         return torch.ops.torchvol.total_variation_3d(volume)
     return _TotalVariation3d.apply(volume)
+
+
+def total_variation_3d_accumulate_(out: Tensor, volume: Tensor, weight: float) -> Tensor:
+    """Adds the gradient of ``weight * total_variation_3d(volume)`` to ``out`` (contiguous, the volume's
+    shape and dtype, not the volume itself) in place, and returns ``out``: what a fit's prior adds to the
+    gradient of its data term, without the value and without a volume of its own (one pass over the
+    volume on CPU). Bit for bit ``out + total_variation_3d_backward_torch(weight, volume)``; no graph."""
+    if (tuple(out.shape) != tuple(volume.shape) or out.dtype != volume.dtype or not out.is_contiguous()
+            or out.device != volume.device):
+        raise ValueError(f"total_variation_3d_accumulate_: out must be a contiguous {volume.dtype} tensor of shape "
+                         f"{tuple(volume.shape)} on {volume.device}, got {out.dtype} {tuple(out.shape)} on {out.device}"
+                         f"{'' if out.is_contiguous() else ' (not contiguous)'}")
+    if volume.dim() < 3:
+        raise ValueError(f"total_variation_3d_accumulate_: volume must have shape (..., D, H, W), got "
+                         f"{tuple(volume.shape)}")
+    with torch.no_grad():
+        if use_cpp(volume, out):
+            torch.ops.torchvol.total_variation_3d_accumulate_(out, volume, float(weight))
+        else:
+            out.add_(total_variation_3d_backward_torch(torch.tensor(float(weight), dtype=volume.dtype,
+                                                                    device=volume.device), volume))
+    return out
