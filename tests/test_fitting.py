@@ -312,11 +312,16 @@ def test_a_non_finite_loss_stops_the_fit_with_a_message(demo, monkeypatch):
         fitter.train_step()
 
 
-def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path):
+@pytest.mark.parametrize("grid", ["tiny", "128"])
+def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path, grid):
     """torchrun with 2 gloo processes, each rendering half of every global batch, ends with the grid
     of one process with the same global batch (the summed gradient is the same up to the order
-    of the sums), and only rank 0 writes."""
-    args = ["fit", demo, *TINY, "--steps", "20", "--eval-every", "0", "--checkpoint-every", "0"]
+    of the sums), and only rank 0 writes. At 128³ with 512 rays a step the gradients are sparse
+    and travel as (index, value) pairs (tests/test_distributed.py); on the tiny grid, dense."""
+    size = TINY + ["--steps", "20"] if grid == "tiny" else [
+        "--resolution", "128", "--start-resolution", "128", "--batch-rays", "512", "--threads", "1", "--quiet",
+        "--steps", "4", "--lr", "0.3"]
+    args = ["fit", demo, *size, "--eval-every", "0", "--checkpoint-every", "0"]
     run_command(*args, "--out", tmp_path / "one")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     result = subprocess.run(
