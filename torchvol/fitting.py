@@ -80,7 +80,7 @@ class FitConfig:
     batch_rays: int = 4096  #: rays per step, over all processes
     lr: Optional[float] = None  #: initial Adam learning rate in units of the fields (None: chosen by a probe)
     lr_decay: float = 0.01  #: learning rate at the last step / the initial one
-    field_lr_scale: float = 0.1  #: learning rate of emission and albedo / that of density
+    field_lr_scale: float = 0.03  #: learning rate of emission and albedo / that of density
     tv_weight: float = 1e-4  #: weight of the 3-D total variation of the fields
     sparsity_weight: float = 0.0  #: weight of the mean density
     start_resolution: int = 16  #: cells along the longest side at the first level
