@@ -89,7 +89,7 @@ setup(
         "mitsuba": ["mitsuba==3.9.1"],
         "bench": FIT,
     },
-    entry_points={"console_scripts": ["torchvol = torchvol.cli:main"]},
+    entry_points={"console_scripts": ["torchvol = torchvol.fit.cli:main"]},
     ext_modules=ext_modules,
     cmdclass={"build_ext": OptionalBuildExtension.with_options(use_ninja=True)},
     zip_safe=False,

@@ -1,7 +1,7 @@
 """What the gradient all-reduce of a multi-process fit costs per step (gloo, this machine).
 
 ``torchrun -m torchvol fit`` sums every fitted value's gradient over the processes once per
-step, in one flat ``all_reduce`` of float32 (``torchvol.distributed``). This times that
+step, in one flat ``all_reduce`` of float32 (``torchvol.fit.distributed``). This times that
 all-reduce for grids of 64³ … 256³ cells, one channel (density) and four (density + 3
 emission channels), with 2 processes on this machine (gloo over loopback): median of
 ``--repeats`` after a warm-up. Usage::

@@ -10,7 +10,7 @@ same rays, with the same batch size, and are evaluated on the test views every
 with density ``softplus(raw)``, starting at density 0.05, Adam at learning rate 0.3 decaying
 tenfold over ``--steps``, a 3-D TV prior of weight 1e-4, the render step half a cell.
 
-*torchvol fit* — the command's defaults (:class:`torchvol.fitting.FitConfig`), from an
+*torchvol fit* — the command's defaults (:class:`torchvol.fit.fitting.FitConfig`), from an
 all-zero grid, coarse to fine.
 
 Writes ``benchmarks/results/fit.md`` and ``fit.png``. Usage::
@@ -34,9 +34,9 @@ from harness import (  # noqa: E402
     RESULTS, apply_machine_options, benchmark_parser, machine_info, markdown_header, markdown_table, pyplot,
     save_figure, torchvol_source, write_markdown,
 )
-from torchvol.dataset import load_dataset  # noqa: E402
-from torchvol.demo import write_demo_dataset  # noqa: E402
-from torchvol.fitting import FitConfig, Fitter, fit, grid_shape, render_views, total_variation_3d  # noqa: E402
+from torchvol.fit.dataset import load_dataset  # noqa: E402
+from torchvol.fit.demo import write_demo_dataset  # noqa: E402
+from torchvol.fit.fitting import FitConfig, Fitter, fit, grid_shape, render_views, total_variation_3d  # noqa: E402
 
 #: The frozen plain loop's recipe.
 PLAIN = {"lr": 0.3, "lr_decay": 0.1, "tv_weight": 1e-4, "init_density": 0.05, "cell_step": 0.5}

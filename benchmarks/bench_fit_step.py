@@ -1,6 +1,6 @@
 """What a fit step costs, and where, as the grid grows and as the batch grows.
 
-A step of ``torchvol fit`` (:meth:`torchvol.fitting.Fitter.train_step`) on the built-in demo,
+A step of ``torchvol fit`` (:meth:`torchvol.fit.fitting.Fitter.train_step`) on the built-in demo,
 single-threaded, at one level of ``R``³ cells (64 … 256, and 384 with ``--large``), starting
 from the demo's true density resampled to R (the rays then see what a fit in progress sees:
 skipping where it is empty, full marches where it is not). Per configuration: the whole step,
@@ -32,9 +32,9 @@ from harness import (  # noqa: E402
     RESULTS, command_line, machine_info, markdown_header, markdown_table, peak_rss_kb, pyplot, reset_peak_rss,
     save_figure, torchvol_source, write_markdown,
 )
-from torchvol.dataset import load_dataset  # noqa: E402
-from torchvol.demo import procedural_density, write_demo_dataset  # noqa: E402
-from torchvol.fitting import FitConfig, Fitter, _render  # noqa: E402
+from torchvol.fit.dataset import load_dataset  # noqa: E402
+from torchvol.fit.demo import procedural_density, write_demo_dataset  # noqa: E402
+from torchvol.fit.fitting import FitConfig, Fitter, _render  # noqa: E402
 from torchvol.ops.total_variation import total_variation_3d_accumulate_  # noqa: E402
 
 

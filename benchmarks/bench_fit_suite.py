@@ -66,14 +66,14 @@ PLAIN = {"scale": 8.0, "raw_start": -4.0, "lr": 0.05, "resolution": 48, "cell_st
 
 
 def _dataset(name):
-    from torchvol.dataset import load_dataset
+    from torchvol.fit.dataset import load_dataset
 
     return load_dataset(fit_suite.dataset_folder(name, verbose=False))
 
 
 def _scorer(dataset):
     """A Fitter used only for its held-out evaluation (no probe: a rate is given)."""
-    from torchvol.fitting import FitConfig, Fitter
+    from torchvol.fit.fitting import FitConfig, Fitter
 
     return Fitter(dataset, FitConfig(lr=1.0, steps=1, resolution=8, start_resolution=8), torch.device("cpu"))
 
@@ -91,7 +91,7 @@ def _albedo_error(name, grid) -> float:
 
 
 def run_fit(name, config: dict, seconds: float) -> dict:
-    from torchvol.fitting import FitConfig, fit
+    from torchvol.fit.fitting import FitConfig, fit
 
     dataset = _dataset(name)
     with tempfile.TemporaryDirectory() as out:
@@ -105,7 +105,7 @@ def run_fit(name, config: dict, seconds: float) -> dict:
 
 def run_plain(name, seconds: float) -> dict:
     """The frozen plain loop (see the module docstring)."""
-    from torchvol.fitting import grid_shape
+    from torchvol.fit.fitting import grid_shape
 
     dataset = _dataset(name)
     physics = dataset.physics

@@ -134,14 +134,14 @@ def make_rays(width: int, samples_per_axis: int, use_mitsuba: bool):
 class VolumeSpy:
     """Counts the light-space volumes a render builds, their lattice shape (what ``auto`` chose) and build time.
 
-    Wraps ``torchvol.scattering.LightSpaceVolume`` for the duration of a ``with`` block; if torchvol's
+    Wraps ``torchvol.march.scattering.LightSpaceVolume`` for the duration of a ``with`` block; if torchvol's
     internals have moved, it records nothing (``built`` stays None).
     """
 
     def __enter__(self):
         self.built, self.shapes, self.seconds = None, [], 0.0
         try:
-            import torchvol.scattering as scattering
+            import torchvol.march.scattering as scattering
 
             original = scattering.LightSpaceVolume
         except (ImportError, AttributeError):

@@ -46,9 +46,10 @@ from harness import benchmark_parser, command_line, machine_info, markdown_heade
 from scenes import BACKGROUND, BOUNDS, make_fields, make_rays, sparse_fields  # noqa: E402
 
 import torchvol as tv  # noqa: E402
-from torchvol.functional import clip_rays  # noqa: E402
-from torchvol.quadrature import composite_rays, segmented_cumsum, segmented_sum  # noqa: E402
-from torchvol.tolerance import pilot_step, relative_rms  # noqa: E402
+from torchvol.march.functional import clip_rays  # noqa: E402
+from torchvol.march.quadrature import composite_rays  # noqa: E402
+from torchvol.ops import segmented_cumsum, segmented_sum  # noqa: E402
+from torchvol.march.tolerance import pilot_step, relative_rms  # noqa: E402
 
 PARTS = {"dense": "the dense 128³ scene", "sparse": "the sparse 128³ scene"}
 #: Intervals per segment of the fine march the oracle compares against.

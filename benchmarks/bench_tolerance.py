@@ -43,7 +43,7 @@ from scenes import (  # noqa: E402
 )
 
 import torchvol as tv  # noqa: E402
-from torchvol.tolerance import pilot_step, relative_rms  # noqa: E402
+from torchvol.march.tolerance import pilot_step, relative_rms  # noqa: E402
 
 PARTS = {"dense": "the dense 128³ scene", "sparse": "the sparse 128³ scene (skipping acts)",
          "scattering": "single scattering, bench_scattering's scene, two lights"}

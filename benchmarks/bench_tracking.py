@@ -132,11 +132,11 @@ def lookups_per_hit_ray(grid, rays, step, hit_count, **kw):
 def interval_walk(grid, rays, step, settings, majorant):
     """A function running only the placement of the kept intervals (clip + occupied_intervals), or None.
 
-    Uses torchvol.placement.place_intervals (the walk render uses); with a prebuilt
+    Uses torchvol.march.placement.place_intervals (the walk render uses); with a prebuilt
     majorant, so the MajorantGrid build is not included.
     """
     try:
-        from torchvol.placement import place_intervals
+        from torchvol.march.placement import place_intervals
     except ImportError:
         return None
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)

@@ -1,6 +1,6 @@
 """The fit suite: datasets ``torchvol fit`` was not tuned on, generated reproducibly and cached.
 
-Eleven NeRF-layout folders (``torchvol.dataset``'s format) that differ in what a fit's defaults
+Eleven NeRF-layout folders (``torchvol.fit.dataset``'s format) that differ in what a fit's defaults
 could silently depend on: the model (absorption over white and grey backgrounds, RGB emission
 in both emission modes, single scattering lit by directional and point lights, a fitted albedo),
 the density scale (peaks 0.5 to 50 per unit length), the light's power (irradiance 1 to 60, a
@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT.parent / "tests"))
 
 import torchvol as tv  # noqa: E402
-from torchvol.dataset import physics_from_json, write_dataset  # noqa: E402
+from torchvol.fit.dataset import physics_from_json, write_dataset  # noqa: E402
 
 CACHE = ROOT / ".cache" / "fit_suite"
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))

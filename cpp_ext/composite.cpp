@@ -9,7 +9,7 @@
 //   f_k = w_k                                 ("color": the source is s_k e_k),
 //   emitted_r = sum_k f_k e_k,  optical_depth_r = sum_k tau_k,  depth_r = sum_k w_k m_k.
 //
-// This is torchvol/quadrature.py's `composite` plus the depth sum in one pass,
+// This is torchvol/march/quadrature.py's `composite` plus the depth sum in one pass,
 // which is its torch twin (tests/test_composite.py). Everything is accumulated in
 // double and rounded once. The backward walks each ray from its end, carrying
 // the suffix sum of what every later interval contributes (each depends on

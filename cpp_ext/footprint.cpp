@@ -2,7 +2,7 @@
 //
 // Coarse cell c (cell_size s fine cells per axis) is reached by the trilinear
 // field through fine indices c s - 1 ... (c + 1) s, clamped to the grid: the
-// cell's own s values and one neighbour on each side (torchvol/tracking.py).
+// cell's own s values and one neighbour on each side (torchvol/march/tracking.py).
 // Max and min over that box are separable: reduced along D, then H, then W, both
 // bounds at once, one coarse z-slab per task (footprint_slabs).
 //

@@ -5,7 +5,7 @@
 // nothing but the work: an interval is dropped only when every coarse cell it
 // can touch is empty, where the field is exactly 0. "Can touch" is the
 // per-axis index box of its (margin-widened) end points, looked up in grids
-// pooled over that box (torchvol/tracking.py), so one lookup per interval.
+// pooled over that box (torchvol/march/tracking.py), so one lookup per interval.
 // Early termination: a lower bound of the optical depth (the minorant of the
 // same box times the interval length, summed over kept intervals) is carried
 // along; the ray stops after the interval where it passes stop_optical_depth,

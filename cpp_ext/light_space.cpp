@@ -1,4 +1,4 @@
-// Light-space coordinates of points (torchvol/scattering.py's LightSpaceVolume), in one pass:
+// Light-space coordinates of points (torchvol/march/scattering.py's LightSpaceVolume), in one pass:
 // the lattice coordinates at which a camera sample looks up a light volume's optical depth.
 // frame (3, 3) holds the rows u, v, w of an orthonormal frame. Directional light (no origin):
 // (p·u, p·v, p·w). Point light at origin o: with q = p - o, (q·u / w', q·v / w', |q|) where

@@ -4,7 +4,7 @@
 // compositing of composite_rays (composite.h), one ray at a time with nothing but that
 // ray's intervals in memory: no packed intervals, nodes, points or field values.
 //
-// Each step is the unfused march's arithmetic in the same order (torchvol/march.py, the
+// Each step is the unfused march's arithmetic in the same order (torchvol/march/integrate.py, the
 // twin: tests/ops/test_march.py compares them bit for bit):
 //   base = origin + t_near direction, start_k = k step, length_k = clamp(L - start_k, 0, step),
 //   node_kj = start_k + f_j length_k, point = base + node direction, midpoint_k = (t_near +
@@ -36,7 +36,7 @@ namespace torchvol {
 namespace {
 
 // A rule's constant over an interval from its K node values v[0], v[stride], ... (the
-// per-interval constant of torchvol.rules.QuadratureRule.means).
+// per-interval constant of torchvol.ops.rules.QuadratureRule.means).
 template <typename scalar_t>
 inline scalar_t rule_mean(const scalar_t* v, int64_t stride, int64_t K, const scalar_t* weights, bool uniform) {
   if (K == 1) return v[0];

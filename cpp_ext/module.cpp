@@ -69,12 +69,12 @@ TORCH_LIBRARY(torchvol, m) {
   // Geometry of packed intervals: interval_index (M,) (None: each ray's first intervals,
   // k = m - offsets[r]) with per-ray offsets (R + 1,), path
   // lengths (R,), optional box entries t_near (R,), step and the rule's K node fractions in
-  // [0, 1] (torchvol/rules.py) -> (length (M,), nodes (M, K) distances from the entry, midpoint
+  // [0, 1] (torchvol/ops/rules.py) -> (length (M,), nodes (M, K) distances from the entry, midpoint
   // (M,) distances from the origin, or (0,) without t_near). Not differentiable (placement).
   m.def(
       "interval_nodes(Tensor? interval_index, Tensor offsets, Tensor path_length, Tensor? t_near, float step, "
       "float[] fractions) -> (Tensor, Tensor, Tensor)");
-  // Compositing of packed intervals along rays (torchvol/quadrature.py's composite and the
+  // Compositing of packed intervals along rays (torchvol/march/quadrature.py's composite and the
   // depth sum in one pass): density (M,), length (M,), midpoint (M,), offsets (R + 1,),
   // emission (M, C) or None; color: emission is a colour (source = density * colour), else
   // a source per unit length -> (emitted (R, C), optical_depth (R,), depth (R,)).
@@ -127,7 +127,7 @@ TORCH_LIBRARY(torchvol, m) {
   // pass. Not differentiable (torchvol.ops.stack_channels is).
   m.def("stack_channels(Tensor density, Tensor emission) -> Tensor");
   // The same volume written into out (D, H, W, 1 + C), contiguous: a buffer reused from render
-  // to render (torchvol.grid.stacked_scratch).
+  // to render (torchvol.core.grid.stacked_scratch).
   m.def("stack_channels_into(Tensor density, Tensor emission, Tensor(a!) out) -> ()");
   // The 3-D total variation of a volume (..., D, H, W) (total_variation.cpp): the sum over the
   // last three axes of the mean |difference| of neighbouring cells, accumulated in double; and

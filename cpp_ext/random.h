@@ -1,4 +1,4 @@
-// Counter-based random numbers, identical in C++ and in torch (torchvol/random.py):
+// Counter-based random numbers, identical in C++ and in torch (torchvol/ops/random.py):
 // a 32-bit integer hash ("lowbias32", Chris Wellons' hash-prospector) of the
 // (seed, ray, draw) triple, so each ray's stream is independent of threads and
 // of the other rays.

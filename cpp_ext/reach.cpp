@@ -1,7 +1,7 @@
 // Whether the integral of a piecewise-constant coarse field (a majorant of the
 // density) along each ray reaches a threshold: render's check that no ray's
 // optical depth can reach the early-termination stop, before it searches for
-// stops (torchvol/render.py). A DDA walk per ray (dda.h) that ends as soon as
+// stops (torchvol/march/render.py). A DDA walk per ray (dda.h) that ends as soon as
 // the answer is known: once the sum reaches the threshold, or once the sum plus
 // the field's maximum times the rest of the path stays below it.
 #include <ATen/ATen.h>

@@ -153,11 +153,11 @@ at::Tensor ray_points_cpu(const at::Tensor& base, const at::Tensor& directions, 
   return out;
 }
 
-// Geometry of packed intervals (torchvol/quadrature.py's interval_geometry and the
+// Geometry of packed intervals (torchvol/march/quadrature.py's interval_geometry and the
 // midpoint distances render needs, in one pass): interval k of ray r (path length L_r)
 // is [k step, min((k + 1) step, L_r)] from the box entry, its length min(max(L_r - k step,
 // 0), step) taken directly (docs/design.md §5); node j is start + fractions[j] * length (the
-// quadrature rule's nodes, torchvol/rules.py, passed as data); midpoint[m] = (t_near[r] + start)
+// quadrature rule's nodes, torchvol/ops/rules.py, passed as data); midpoint[m] = (t_near[r] + start)
 // + length / 2 where t_near is given. The same float operations as the torch twin, in the same order.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> interval_nodes_cpu(const std::optional<at::Tensor>& interval_index,
                                                                   const at::Tensor& offsets,

@@ -1,5 +1,5 @@
 // The gradient that the intervals dropped by empty-space skipping send to the grid
-// (torchvol/skipped.py), in one pass: each skipped interval's quadrature nodes are placed as
+// (torchvol/march/skipped.py), in one pass: each skipped interval's quadrature nodes are placed as
 // interval_nodes places them, given their derivative coefficients and scattered to the
 // gradient volume as trilinear_backward scatters (the adjoint of the lookup), with nothing
 // per node kept in memory. The torch twin (torchvol/ops/skipped.py) materialises the nodes
@@ -18,7 +18,7 @@
 //
 // skipped_coefficients gives skipped_splat its slots from a chunk's kept intervals, one pass
 // per ray: the stretch before each kept interval and the one after the last, and each
-// stretch's coefficients from the kept intervals' scans (torchvol/skipped.py).
+// stretch's coefficients from the kept intervals' scans (torchvol/march/skipped.py).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchvol.demo import ring_cameras  # noqa: F401  (the examples' camera ring)
-from torchvol.fitting import total_variation_3d  # noqa: F401  (a 3-D TV prior)
+from torchvol.fit.demo import ring_cameras  # noqa: F401  (the examples' camera ring)
+from torchvol.fit.fitting import total_variation_3d  # noqa: F401  (a 3-D TV prior)
 
 #: Frames in the turntable GIFs.
 TURNTABLE_FRAMES = 24

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchvol as tv
-from torchvol.demo import procedural_density
+from torchvol.fit.demo import procedural_density
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
 from _common import (  # noqa: E402
@@ -60,7 +60,7 @@ HOLDOUT_EVERY = 6
 
 
 # --------------------------------------------------------------------------- the scene
-# The procedural volume is the built-in demo's (torchvol.demo): three blobs and a tilted torus.
+# The procedural volume is the built-in demo's (torchvol.fit.demo): three blobs and a tilted torus.
 
 
 @torch.no_grad()

@@ -1,6 +1,6 @@
 """Fit a field that is no grid — a multiresolution hash encoding and a small MLP, in plain torch —
 to the built-in demo, through the same renderer as ``torchvol fit``, and compare held-out PSNR
-with the dense grid that ``torchvol.fitting.fit`` gets on the same data.
+with the dense grid that ``torchvol.fit.fitting.fit`` gets on the same data.
 
 The field is a :class:`torchvol.Medium`: ``bounds``, ``channels``, ``emission_mode`` and
 ``sample(points, directions)``. It has no ``bounds_grid`` (nothing bounds an MLP), so empty-space
@@ -24,9 +24,9 @@ import torch
 from torch import Tensor, nn
 
 import torchvol as tv
-from torchvol.dataset import load_dataset
-from torchvol.demo import write_demo_dataset
-from torchvol.fitting import FitConfig, fit, psnr_from_mse
+from torchvol.fit.dataset import load_dataset
+from torchvol.fit.demo import write_demo_dataset
+from torchvol.fit.fitting import FitConfig, fit, psnr_from_mse
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the examples' shared module
 from _common import run_with_threads  # noqa: E402

@@ -17,7 +17,7 @@ fitted by Adam to batches of random training pixels (one of each pixel's rays
 at random per step) rendered differentiably through ``tv.render``; albedo, phase function and lights are known, only the
 density is fitted. Gradients reach the density through the camera rays and
 through the shadow rays (here the light transmittance volume of the
-directional light, see :mod:`torchvol.scattering`): more matter scatters more
+directional light, see :mod:`torchvol.march.scattering`): more matter scatters more
 light towards the camera but also shadows the matter behind it.
 
 Every fourth view is held out of training; at the end the fitted grid renders

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import torchvol as tv
-from torchvol.cli import main
+from torchvol.fit.cli import main
 
 pytest.importorskip("imageio")
 pytest.importorskip("tqdm")
@@ -27,7 +27,7 @@ def test_fit_help_explains_every_option(capsys):
     for option in ("--out", "--resolution", "--steps", "--max-seconds", "--batch-rays", "--lr", "--tv-weight",
                    "--seed", "--device", "--threads", "--resume", "--eval-every", "--checkpoint-every"):
         assert option in text, option
-    parser_actions = __import__("torchvol.cli", fromlist=["build_parser"]).build_parser()._subparsers._group_actions[0]
+    parser_actions = __import__("torchvol.fit.cli", fromlist=["build_parser"]).build_parser()._subparsers._group_actions[0]
     for action in parser_actions.choices["fit"]._actions:
         assert action.help, action.dest
 
@@ -44,7 +44,7 @@ def test_python_m_torchvol_is_the_command():
 
 
 def test_demo_data_writes_a_dataset_the_loader_reads(tmp_path, capsys):
-    from torchvol.dataset import load_dataset
+    from torchvol.fit.dataset import load_dataset
 
     assert main(["demo-data", str(tmp_path), "--views", "6", "--image-size", "16", "--truth-resolution", "16"]) == 0
     transforms = json.loads((tmp_path / "transforms_train.json").read_text())
@@ -56,8 +56,8 @@ def test_demo_data_writes_a_dataset_the_loader_reads(tmp_path, capsys):
 def test_render_writes_a_png_per_view_and_a_turntable(tmp_path):
     """``torchvol render`` uses the physics stored in grid.npz: an absorbing grid renders over its
     coloured background (a pixel that misses the box is the background exactly)."""
-    from torchvol.dataset import physics_from_json
-    from torchvol.demo import procedural_density, write_demo_dataset
+    from torchvol.fit.dataset import physics_from_json
+    from torchvol.fit.demo import procedural_density, write_demo_dataset
 
     import imageio.v2 as imageio
 
@@ -79,8 +79,8 @@ def test_render_writes_a_png_per_view_and_a_turntable(tmp_path):
 def test_render_reads_the_channels_of_any_fitted_grid(tmp_path, model):
     """``torchvol render`` of an emission grid (C from emission) and of a grid with a fitted albedo
     field (C from the albedo's first axis, not its size)."""
-    from torchvol.dataset import physics_from_json
-    from torchvol.demo import procedural_density, write_demo_dataset
+    from torchvol.fit.dataset import physics_from_json
+    from torchvol.fit.demo import procedural_density, write_demo_dataset
 
     write_demo_dataset(tmp_path / "data", views=12, image_size=8, truth_resolution=8)
     density = procedural_density(8)
@@ -108,7 +108,7 @@ def test_bad_data_fails_before_fitting(tmp_path):
 
 
 def test_quiet_prints_no_progress(tmp_path, capsys):
-    from torchvol.demo import write_demo_dataset
+    from torchvol.fit.demo import write_demo_dataset
 
     write_demo_dataset(tmp_path / "data", views=12, image_size=8, truth_resolution=8)
     assert main(["fit", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--quiet", "--steps", "4",

@@ -1,4 +1,4 @@
-"""The dataset format of ``torchvol fit DATA`` (torchvol/dataset.py).
+"""The dataset format of ``torchvol fit DATA`` (torchvol/fit/dataset.py).
 
 Images here are tiny (a few pixels a side) and written by independent means where it
 matters: imageio (Pillow) for 8-bit and grey PNGs, ``np.save`` for .npy, and a PNG encoder
@@ -18,7 +18,7 @@ import pytest
 import torch
 
 import torchvol as tv
-from torchvol.dataset import (
+from torchvol.fit.dataset import (
     DatasetError,
     Physics,
     _decode_png,

@@ -1,4 +1,4 @@
-"""``torchvol.distributed.ProcessGroup.sum_gradients`` over 2 gloo processes: sparse gradients (a
+"""``torchvol.fit.distributed.ProcessGroup.sum_gradients`` over 2 gloo processes: sparse gradients (a
 step's rays touch a small part of a large grid) travel as (index, value) pairs, dense ones in one
 all-reduce; either way every rank gets the same sum, the sum of the ranks' gradients.
 (The fit over 2 processes against 1: tests/test_fitting.py.)"""
@@ -9,8 +9,8 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-import torchvol.distributed as distributed
-from torchvol.distributed import ProcessGroup
+import torchvol.fit.distributed as distributed
+from torchvol.fit.distributed import ProcessGroup
 
 
 def gradients(rank: int):

@@ -13,7 +13,7 @@ from conftest import REQUIRE_EXTENSION, REQUIRE_MITSUBA
 
 @pytest.mark.skipif(not REQUIRE_EXTENSION, reason="TORCHVOL_REQUIRE_EXTENSION is not set")
 def test_the_required_extension_is_loaded():
-    assert tv.has_extension(), f"torchvol._C did not load: {tv._ext._ERROR}"
+    assert tv.has_extension(), f"torchvol._C did not load: {tv.ops._ext._ERROR}"
 
 
 @pytest.mark.skipif(not REQUIRE_MITSUBA, reason="TORCHVOL_REQUIRE_MITSUBA is not set")

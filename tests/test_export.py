@@ -1,4 +1,4 @@
-"""torchvol.export: Mitsuba 3 ``gridvolume`` (.vol) files, written and read back, and read by Mitsuba.
+"""torchvol.fit.export: Mitsuba 3 ``gridvolume`` (.vol) files, written and read back, and read by Mitsuba.
 
 The first tests need only numpy: the exact bytes of the format, round trips, bad input, and
 atomic writes. The Mitsuba tests load the written file in Mitsuba 3 (``scalar_rgb``) and check
@@ -22,7 +22,7 @@ import torch
 import mitsuba_reference
 import torchvol as tv
 from conftest import skip_module_unless_mitsuba
-from torchvol.export import VOL_HEADER, VOL_HEADER_SIZE, read_mitsuba_vol, write_grid_vol, write_mitsuba_vol
+from torchvol.fit.export import VOL_HEADER, VOL_HEADER_SIZE, read_mitsuba_vol, write_grid_vol, write_mitsuba_vol
 
 BOUNDS = np.array([[-0.7, -0.5, -0.3], [0.9, 0.6, 0.5]])  # non-unit, non-cubic, off-centre
 

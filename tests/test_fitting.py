@@ -13,10 +13,10 @@ import pytest
 import torch
 
 import torchvol as tv
-from torchvol.dataset import load_dataset
-from torchvol.demo import write_demo_dataset
+from torchvol.fit.dataset import load_dataset
+from torchvol.fit.demo import write_demo_dataset
 from torchvol.ops.total_variation import total_variation_3d_backward_torch, total_variation_3d_torch
-from torchvol.fitting import (
+from torchvol.fit.fitting import (
     CHECKPOINT_NAME, FitConfig, Fitter, fit, grid_shape, level_resolutions, level_starts, load_checkpoint,
     save_checkpoint, total_variation_3d,
 )
@@ -93,7 +93,7 @@ def test_fit_from_all_zero_grid_writes_every_output(demo, tmp_path):
     assert grid.density.shape == (16, 16, 16) and float(grid.density.min()) >= 0.0
     metadata = tv.DenseGrid.load_metadata(tmp_path / "grid.npz")
     assert metadata["physics"]["model"] == "absorption" and metadata["torchvol_version"] == tv.__version__
-    from torchvol.export import read_mitsuba_vol
+    from torchvol.fit.export import read_mitsuba_vol
 
     volume, box = read_mitsuba_vol(tmp_path / "grid.vol")  # what Mitsuba reads (tests/test_export.py)
     assert np.array_equal(volume[0], grid.density.numpy()) and np.array_equal(box, grid.bounds.numpy())
@@ -151,8 +151,8 @@ def test_other_models_fit_from_zero(tmp_path, model):
     (density from zero, with a fitted albedo) fit images rendered by torchvol from a known grid."""
     emission_mode = "color" if model == "emission_color" else "source"
     model = "emission" if model == "emission_color" else model
-    from torchvol.dataset import physics_from_json, write_dataset
-    from torchvol.demo import procedural_density, ring_cameras
+    from torchvol.fit.dataset import physics_from_json, write_dataset
+    from torchvol.fit.demo import procedural_density, ring_cameras
 
     density = procedural_density(16)
     physics_json = {"bounds": [[-1, -1, -1], [1, 1, 1]], "model": model}
@@ -169,7 +169,7 @@ def test_other_models_fit_from_zero(tmp_path, model):
     physics = physics_from_json(physics_json, channels=3 if model == "emission" else 1)
     K, poses = ring_cameras(8, 20)
     rays = tv.rays_from_pinhole(K, poses, 20, 20)
-    images = tv.fitting.render_views(truth, physics, rays, 0.03).clamp(0, 1)
+    images = tv.fit.fitting.render_views(truth, physics, rays, 0.03).clamp(0, 1)
     folder = tmp_path / "data"
     write_dataset(folder, {"train": (K[1:], poses[1:], images[1:]), "test": (K[:1], poses[:1], images[:1])}, physics)
     dataset = load_dataset(folder)
@@ -232,7 +232,7 @@ def test_a_kill_during_a_checkpoint_write_leaves_a_readable_checkpoint(tmp_path)
     save_checkpoint(path, {"step": -1, "fields": {"density": torch.full((1,), -1.0)}})
     writer = (
         "import sys, torch\n"
-        "from torchvol.fitting import save_checkpoint\n"
+        "from torchvol.fit.fitting import save_checkpoint\n"
         "step = 0\n"
         "while True:\n"
         "    save_checkpoint(sys.argv[1], {'step': step, 'fields': {'density': torch.full((10_000_000,), float(step))}})\n"
@@ -302,7 +302,7 @@ def test_rays_dataset_with_five_channels_writes_every_output(tmp_path):
 def test_a_non_finite_loss_stops_the_fit_with_a_message(demo, monkeypatch):
     """A loss that is NaN (here a render patched to return NaN) stops the fit at that step with a
     FloatingPointError saying what to change, instead of writing NaN grids and checkpoints."""
-    import torchvol.fitting as fitting
+    import torchvol.fit.fitting as fitting
 
     fitter = Fitter(load_dataset(demo), FitConfig(resolution=8, start_resolution=8, steps=3, batch_rays=64),
                     torch.device("cpu"))

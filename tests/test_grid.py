@@ -188,7 +188,7 @@ def test_load_refuses_other_files(tmp_path):
 
 
 def test_prepared_fields_are_reused_only_where_safe():
-    from torchvol.grid import stack_channels_last
+    from torchvol.core.grid import stack_channels_last
 
     density, emission = torch.rand(6, 6, 6, dtype=torch.float64), torch.rand(2, 6, 6, 6, dtype=torch.float64)
     assert stack_channels_last(density, emission) is not stack_channels_last(density, emission)  # no context
@@ -222,7 +222,7 @@ def _scratch_in_another_thread(density, emission):
     where this thread holds the buffer)."""
     import threading
 
-    from torchvol.grid import stacked_scratch
+    from torchvol.core.grid import stacked_scratch
 
     got = []
     worker = threading.Thread(target=lambda d, e: got.append(stacked_scratch(d, e).__enter__()), args=(density, emission))
@@ -234,8 +234,8 @@ def _scratch_in_another_thread(density, emission):
 def test_stacked_scratch_is_refilled_and_freed_with_the_density():
     import gc
 
-    from torchvol import grid as grid_module
-    from torchvol.grid import stacked_scratch
+    from torchvol.core import grid as grid_module
+    from torchvol.core.grid import stacked_scratch
 
     density, emission = torch.rand(6, 7, 8), torch.rand(3, 6, 7, 8)
     with stacked_scratch(density, emission) as first:
@@ -260,7 +260,7 @@ def test_stacked_scratch_is_refilled_and_freed_with_the_density():
 
 
 def test_prepared_copies_go_into_the_kept_buffer_while_the_context_holds_it():
-    from torchvol.grid import stack_channels_last, stacked_scratch
+    from torchvol.core.grid import stack_channels_last, stacked_scratch
 
     density, emission = torch.rand(6, 7, 8), torch.rand(3, 6, 7, 8)
     with stacked_scratch(density, emission) as kept:

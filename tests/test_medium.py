@@ -203,7 +203,7 @@ def test_a_field_that_is_not_a_medium_is_refused():
 
 
 class VoxelView(BoundedView):
-    """... and the grid's voxels: skipping restores the skipped zeros' derivatives (torchvol.skipped)."""
+    """... and the grid's voxels: skipping restores the skipped zeros' derivatives (torchvol.march.skipped)."""
 
     view_dependent = False
 
@@ -232,7 +232,7 @@ def test_a_medium_that_declares_its_lookup_bytes_gets_incoherent_batches_reorder
     grid = blob_grid()
     rays = camera_rays(400)
     view = ProtocolView(grid)
-    march = sys.modules["torchvol.march"]
+    march = sys.modules["torchvol.march.integrate"]
     orders = []
     real = march.coherent_order
     monkeypatch.setattr(march, "coherent_order", lambda *a: orders.append(1) or real(*a))

@@ -1,4 +1,4 @@
-"""Placement (torchvol/placement.py): which intervals a march keeps, and the policy that picks the walk.
+"""Placement (torchvol/march/placement.py): which intervals a march keeps, and the policy that picks the walk.
 
 Skipping and early termination keep the full march's answer (or stay within its bound); these
 tests check the walk choices themselves: the stop search by blocks, the pre-checks that avoid
@@ -12,14 +12,14 @@ import pytest
 import torch
 
 import torchvol as tv
-from torchvol import placement
+from torchvol.march import placement
 from torchvol.ops import occupied_intervals, ray_box_intersect
 
 from tracking_scenes import ALWAYS_TRACK, BOUNDS, dense_grid, hard_rays, opaque_cube_walk_args, sparse_grid, tracked_render
 
 
 def place_intervals(*args, **kwargs):
-    """``torchvol.placement.place_intervals`` under ``ALWAYS_TRACK``."""
+    """``torchvol.march.placement.place_intervals`` under ``ALWAYS_TRACK``."""
     return placement.place_intervals(*args, policy=ALWAYS_TRACK, **kwargs)
 
 
@@ -45,7 +45,7 @@ def test_early_termination_that_cannot_act_costs_no_search(monkeypatch, majorant
     # Density > 0 everywhere and every ray's optical depth far below the stop: render marches
     # every step without building a majorant grid (or searching with the one it is given), and
     # the answer is the full march's; so does skipping alone. A thick medium still stops.
-    placement_module = sys.modules["torchvol.placement"]
+    placement_module = sys.modules["torchvol.march.placement"]
     rays = hard_rays(torch.float64, n=300)
     thin = tv.DenseGrid(dense_grid(torch.float64).density * 0.2, BOUNDS)  # optical depths < 6, stop at 11.5
     t_near, t_far = ray_box_intersect(rays.origins, rays.directions, thin.bounds)
@@ -79,7 +79,7 @@ def test_a_march_too_small_for_any_grid_builds_none(monkeypatch):
     # Fewer samples than small_march_samples_per_cell of the grid's cells: render marches every
     # step without building a majorant grid or bounding the density, and the answer is the full
     # march's (which early termination could only have approximated); a larger batch does build.
-    placement_module = sys.modules["torchvol.placement"]  # (the default policy: 1/8)
+    placement_module = sys.modules["torchvol.march.placement"]  # (the default policy: 1/8)
     grid = sparse_grid(torch.float64)
     cells = grid.density.numel()
     rays = hard_rays(torch.float64, n=4)
@@ -184,7 +184,7 @@ def test_marches_with_gradients_skip_only_where_most_cells_are_empty(monkeypatch
     # Where the skipped intervals' gradients are restored, skipping needs
     # skip_min_empty_fraction_with_gradient of the cells empty (the backward still visits every
     # skipped node); render tells placement whether it restores them.
-    import torchvol.march as march
+    import torchvol.march.integrate as march
 
     policy = tv.PlacementPolicy(small_march_samples_per_cell=0.0)
     least = policy.skip_min_empty_fraction_with_gradient
@@ -225,7 +225,7 @@ def test_marches_with_gradients_skip_only_where_most_cells_are_empty(monkeypatch
 
 
 def test_shared_majorant_is_built_only_where_something_can_be_skipped_or_stop():
-    from torchvol.placement import shared_majorant
+    from torchvol.march.placement import shared_majorant
 
     positive = tv.DenseGrid(torch.rand(8, 8, 8, dtype=torch.float64) + 0.1, BOUNDS)
     # Density > 0 everywhere and no stop: nothing to skip, and the marches are told so.

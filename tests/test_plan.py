@@ -1,16 +1,16 @@
-"""What a fit decides before its first step (torchvol.plan) and what it warns about (torchvol.watch)."""
+"""What a fit decides before its first step (torchvol.fit.plan) and what it warns about (torchvol.fit.watch)."""
 import json
 import math
 
 import pytest
 import torch
 
-from torchvol import plan as plan_module
-from torchvol.dataset import load_dataset
-from torchvol.demo import write_demo_dataset
-from torchvol.fitting import CHECKPOINT_NAME, FitConfig, Fitter, fit, load_checkpoint, save_checkpoint
-from torchvol.plan import NEAR_BEST, Plan, make_plan, probe_learning_rate
-from torchvol.watch import HELDOUT_DROP, MIN_PATIENCE, Watch
+from torchvol.fit import plan as plan_module
+from torchvol.fit.dataset import load_dataset
+from torchvol.fit.demo import write_demo_dataset
+from torchvol.fit.fitting import CHECKPOINT_NAME, FitConfig, Fitter, fit, load_checkpoint, save_checkpoint
+from torchvol.fit.plan import NEAR_BEST, Plan, make_plan, probe_learning_rate
+from torchvol.fit.watch import HELDOUT_DROP, MIN_PATIENCE, Watch
 
 pytest.importorskip("kornia")
 pytest.importorskip("tqdm")
@@ -31,7 +31,7 @@ def demo(tmp_path_factory):
 def test_probe_keeps_the_largest_rate_near_the_best(demo):
     """Every candidate is scored on the same rays; the choice is the largest within NEAR_BEST of the
     best score, and a rate that sends the grid opaque (10 per step on the demo) scores far worse."""
-    lr, probe, fields = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
+    lr, probe, fields = probe_learning_rate(demo, FitConfig(**SMALL), CPU, fitter_class=Fitter)
     rates = [p["lr"] for p in probe]
     scores = {p["lr"]: p["score"] for p in probe}
     assert rates == sorted(rates) and set(plan_module.PROBE_RATES) <= set(rates)
@@ -40,15 +40,15 @@ def test_probe_keeps_the_largest_rate_near_the_best(demo):
     assert scores[max(rates)] > 10 * best  # too large shows at once
     # the chosen run's fields after its steps, at the coarsest level (what the time plan starts from)
     assert fields["density"].shape == (8, 8, 8) and float(fields["density"].max()) > 0
-    again, probe_again, _ = probe_learning_rate(demo, FitConfig(**SMALL), CPU)
+    again, probe_again, _ = probe_learning_rate(demo, FitConfig(**SMALL), CPU, fitter_class=Fitter)
     assert again == lr and probe_again == probe  # deterministic (one thread)
 
 
 def test_given_rate_and_steps_skip_the_plan(demo):
-    plan = make_plan(demo, FitConfig(lr=0.5, steps=40, **SMALL), CPU)
+    plan = make_plan(demo, FitConfig(lr=0.5, steps=40, **SMALL), CPU, fitter_class=Fitter)
     assert (plan.lr, plan.steps, plan.probe, plan.seconds_per_step) == (0.5, 40, [], [])
     assert plan.eval_every == 10  # four evaluations in all
-    assert make_plan(demo, FitConfig(lr=0.5, **SMALL), CPU).steps == plan_module.DEFAULT_STEPS
+    assert make_plan(demo, FitConfig(lr=0.5, **SMALL), CPU, fitter_class=Fitter).steps == plan_module.DEFAULT_STEPS
 
 
 def test_a_longer_budget_plans_more_steps(demo, monkeypatch):
@@ -56,8 +56,8 @@ def test_a_longer_budget_plans_more_steps(demo, monkeypatch):
     (A clock that moves 10 ms per reading: the machine's load must not decide a test.)"""
     ticks = iter(range(10**9))
     monkeypatch.setattr(plan_module.time, "perf_counter", lambda: 0.01 * next(ticks))
-    short = make_plan(demo, FitConfig(lr=1.0, max_seconds=3.0, **SMALL), CPU)
-    long = make_plan(demo, FitConfig(lr=1.0, max_seconds=12.0, **SMALL), CPU)
+    short = make_plan(demo, FitConfig(lr=1.0, max_seconds=3.0, **SMALL), CPU, fitter_class=Fitter)
+    long = make_plan(demo, FitConfig(lr=1.0, max_seconds=12.0, **SMALL), CPU, fitter_class=Fitter)
     assert len(short.seconds_per_step) == 2 and all(c > 0 for c in short.seconds_per_step)
     assert long.steps > short.steps, (short, long)
     mean_cost = 0.5 * short.seconds_per_step[0] + 0.5 * short.seconds_per_step[1]

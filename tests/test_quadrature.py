@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from torchvol.quadrature import RULES, QuadratureRule, QUADRATURES, composite, exprel_neg, interval_geometry, interval_means
+from torchvol.march.quadrature import RULES, QuadratureRule, QUADRATURES, composite, exprel_neg, interval_geometry, interval_means
 
 
 def test_exprel_neg_values_and_gradients_are_finite_and_accurate():

@@ -178,7 +178,7 @@ def test_a_rule_given_as_data_runs_the_cpp_op_and_its_twin_alike(monkeypatch):
     grid = smooth_grid(torch.float64, emission=True)
     rays, _ = ray_batch(200, seed=3, dtype=torch.float64, spread=2.0)
     ours = tv.render(grid, rays, 0.05, quadrature=GAUSS2, background=0.5)
-    monkeypatch.setattr(tv._ext, "_LOADED", False)  # the torch twins
+    monkeypatch.setattr(tv.ops._ext, "_LOADED", False)  # the torch twins
     twins = tv.render(grid, rays, 0.05, quadrature=GAUSS2, background=0.5)
     for a, b in zip(ours, twins):
         torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-14)
@@ -209,7 +209,7 @@ def test_rays_in_any_order_give_the_same_answer(monkeypatch):
     # image order (bitwise: rays are independent), and so are the gradients.
     import sys
 
-    from torchvol.march import coherent_order
+    from torchvol.march.integrate import coherent_order
 
     policy = tv.PlacementPolicy(sort_rays_min_grid_bytes=0)  # sort even this small grid
 
@@ -234,7 +234,7 @@ def test_rays_in_any_order_give_the_same_answer(monkeypatch):
         ((out.radiance * w[:, None]).sum() + (out.depth * w).sum()).backward()
         return out, o.grad, d.grad, sigma.grad, emission.grad
 
-    march_module = sys.modules["torchvol.march"]
+    march_module = sys.modules["torchvol.march.integrate"]
     sorted_batches = []
     monkeypatch.setattr(march_module, "coherent_order",
                         lambda *a: sorted_batches.append(coherent_order(*a) is not None) or coherent_order(*a))
@@ -419,7 +419,7 @@ def test_nan_propagates_where_not_validated(dtype, field, twin, monkeypatch):
     # A NaN that gets past validation reaches the radiance of the rays that cross it, in float32
     # compositing (the C++ exponentials) as in the twins and float64; other rays are untouched.
     if twin:
-        monkeypatch.setattr(tv._ext, "_LOADED", False)
+        monkeypatch.setattr(tv.ops._ext, "_LOADED", False)
     density = torch.full((8, 8, 8), 0.5, dtype=dtype)
     emission = torch.ones(1, 8, 8, 8, dtype=dtype)
     background = torch.tensor([[1.0], [1.0]], dtype=dtype)
@@ -504,7 +504,7 @@ def test_no_recompute_without_a_graph(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("checkpoint used without a graph")
 
-    monkeypatch.setattr(sys.modules["torchvol.march"], "checkpoint", refuse)
+    monkeypatch.setattr(sys.modules["torchvol.march.integrate"], "checkpoint", refuse)
     grid = smooth_grid(torch.float32, n=16, emission=True)
     rays, _ = ray_batch(400, seed=6, dtype=torch.float32, spread=2.0)
     out = tv.render(grid, rays, 0.02, max_samples=1000, background=1.0)

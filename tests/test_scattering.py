@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchvol as tv
-import torchvol.scattering as scattering
+import torchvol.march.scattering as scattering
 
 from conftest import random_rays
 

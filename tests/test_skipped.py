@@ -1,4 +1,4 @@
-"""Gradients where skipping acts (torchvol/skipped.py): equal to the full march's.
+"""Gradients where skipping acts (torchvol/march/skipped.py): equal to the full march's.
 
 A skipped interval has value 0 but a derivative that is not 0, so these tests
 would fail for any renderer that drops skipped intervals from the backward: they
@@ -289,7 +289,7 @@ def test_splat_is_the_adjoint_of_the_lookup():
     volume = torch.rand(5, 6, 7, 2, generator=g, dtype=torch.float64)
     points = torch.rand(40, 3, generator=g, dtype=torch.float64) * 2 - 1
     weights = torch.rand(40, 2, generator=g, dtype=torch.float64)
-    origin, scale = tv.grid._index_map(torch.tensor(BOUNDS, dtype=torch.float64), volume.shape[:3])
+    origin, scale = tv.core.grid.index_map(torch.tensor(BOUNDS, dtype=torch.float64), volume.shape[:3])
     lhs = (tv.ops.trilinear(volume, points, origin, scale) * weights).sum()
     rhs = (volume * tv.skipped.splat(weights, points, volume, origin, scale)).sum()
     assert math.isclose(float(lhs), float(rhs), rel_tol=1e-12)

@@ -6,7 +6,7 @@ import torch
 import torchvol as tv
 from torchvol.ops import ray_box_intersect
 
-from torchvol import placement
+from torchvol.march import placement
 
 from tracking_scenes import (
     ALWAYS_TRACK,
@@ -26,7 +26,7 @@ def tracked_transmittance(*args, **kwargs):
 
 
 def place_intervals(*args, **kwargs):
-    """``torchvol.placement.place_intervals`` under ``ALWAYS_TRACK``."""
+    """``torchvol.march.placement.place_intervals`` under ``ALWAYS_TRACK``."""
     return placement.place_intervals(*args, policy=ALWAYS_TRACK, **kwargs)
 
 
@@ -180,11 +180,11 @@ def test_pooled_grids_are_cached_until_the_grids_change():
 
 @needs_extension
 def test_render_with_and_without_extension_agree(monkeypatch):
-    # Every module asks torchvol._ext.has_extension(), which reads _LOADED: patching that one flag
+    # Every module asks torchvol.ops._ext.has_extension(), which reads _LOADED: patching that one flag
     # sends render, quadrature and ops to the twins (spied on here: they must really be reached).
-    import torchvol._ext as ext
+    import torchvol.ops._ext as ext
     import torchvol.ops as ops
-    import torchvol.quadrature as quadrature
+    import torchvol.march.quadrature as quadrature
 
     grid = sparse_grid(torch.float64, emission=True)
     rays = hard_rays(torch.float64, n=300)

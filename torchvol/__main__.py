@@ -1,7 +1,7 @@
-"""``python -m torchvol``: the ``torchvol`` command (:mod:`torchvol.cli`)."""
+"""``python -m torchvol``: the ``torchvol`` command (:mod:`torchvol.fit.cli`)."""
 import sys
 
-from .cli import main
+from .fit.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

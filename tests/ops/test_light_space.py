@@ -4,7 +4,7 @@ import torch
 
 import torchvol as tv
 from torchvol.ops.light_space import light_coordinates, light_coordinates_torch
-from torchvol.scattering import _orthonormal_frame
+from torchvol.march.scattering import _orthonormal_frame
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 

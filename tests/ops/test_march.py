@@ -7,11 +7,11 @@ import pytest
 import torch
 
 import torchvol as tv
-import torchvol.march
-from torchvol.functional import clip_rays
-from torchvol.grid import _index_map
-from torchvol.placement import choose_walk
-from torchvol.rules import RULES
+import torchvol.march.integrate
+from torchvol.march.functional import clip_rays
+from torchvol.core.grid import index_map
+from torchvol.march.placement import choose_walk
+from torchvol.ops.rules import RULES
 
 from tracking_scenes import ALWAYS_TRACK, BOUNDS, dense_grid, hard_rays, sparse_grid
 
@@ -27,13 +27,13 @@ UNFUSED = dataclasses.replace(ALWAYS_TRACK, fuse_without_grad=False)
 def fused_calls(monkeypatch):
     """A list that gets one entry per call of the fused op from integrate_rays."""
     calls = []
-    op = torchvol.march.march_rays
+    op = torchvol.march.integrate.march_rays
 
     def counted(*args, **kwargs):
         calls.append(args[0].shape[0])
         return op(*args, **kwargs)
 
-    monkeypatch.setattr(torchvol.march, "march_rays", counted)
+    monkeypatch.setattr(torchvol.march.integrate, "march_rays", counted)
     return calls
 
 
@@ -199,7 +199,7 @@ def op_args(dtype, rule="simpson", optical_depth_only=False):
     volume = torch.cat([density[..., None], emission.permute(1, 2, 3, 0)], dim=-1)
     return (rays.origins, rays.directions, t_near, length, walk.occupancy, walk.minorant, walk.grid_lo,
             walk.inv_cell, 0.03, walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy,
-            volume, *_index_map(grid.bounds, density.shape), list(RULES[rule].nodes), list(RULES[rule].weights),
+            volume, *index_map(grid.bounds, density.shape), list(RULES[rule].nodes), list(RULES[rule].weights),
             True, False, optical_depth_only)
 
 

@@ -7,7 +7,7 @@ import torchvol as tv
 from torchvol.ops.collisions import sample_collisions_torch
 from torchvol.ops.ray_box import ray_box_intersect
 from torchvol.ops.reach import optical_depth_reaches, optical_depth_reaches_torch
-from torchvol.tracking import footprint_max
+from torchvol.march.tracking import footprint_max
 
 from tracking_scenes import BOUNDS, dense_grid, hard_rays, tracked_render
 

@@ -16,7 +16,8 @@ from torchvol.ops.segmented import (
     segmented_sum,
     segmented_sum_torch,
 )
-from torchvol.quadrature import QUADRATURES, RULES, interval_geometry
+from torchvol.ops.rules import QUADRATURES, RULES
+from torchvol.ops.segmented import interval_geometry
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 

@@ -4,7 +4,7 @@ import torch
 
 import torchvol as tv
 from torchvol.ops.skipped import skipped_splat, skipped_splat_torch
-from torchvol.rules import RULES
+from torchvol.ops.rules import RULES
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 

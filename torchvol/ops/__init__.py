@@ -23,9 +23,9 @@ formula (``register_autograd``) side by side:
 - :mod:`~torchvol.ops.reach`: ``optical_depth_reaches`` (render's early-termination check).
 - :mod:`~torchvol.ops.march`: ``march_rays`` (a march without gradient, fused per ray: walk,
   lookup and compositing in one pass; its twin is the unfused march of
-  :func:`torchvol.march.integrate_rays`, which calls it where nothing needs a gradient).
+  :func:`torchvol.march.integrate.integrate_rays`, which calls it where nothing needs a gradient).
 - :mod:`~torchvol.ops.skipped`: ``skipped_splat`` (the gradient volume of the intervals that
-  skipping dropped, one pass: :mod:`torchvol.skipped`'s backward on CPU) and
+  skipping dropped, one pass: :mod:`torchvol.march.skipped`'s backward on CPU) and
   ``skipped_coefficients`` (its stretches and their coefficients from the kept intervals,
   one pass per ray), with their twins.
 - :mod:`~torchvol.ops.light_space`: ``light_coordinates`` (where camera samples look up a light
@@ -45,7 +45,7 @@ through their registered formulas: the scans, sums and broadcasts, ``ray_points`
 semantics, used where the extension is not loaded or the tensors live on a device (or have
 a dtype) the C++ kernels do not cover, and tested against it (``tests/ops/``).
 ``interval_nodes`` and ``composite_rays`` are not re-exported here but from
-:mod:`torchvol.quadrature`, next to the torch maths they fuse (which imports
+:mod:`torchvol.march.quadrature`, next to the torch maths they fuse (which imports
 :mod:`~torchvol.ops.composite`, and so registers its op's fake kernel and autograd formula
 whenever torchvol is imported).
 """

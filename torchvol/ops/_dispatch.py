@@ -10,7 +10,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 
 #: The dtypes the floating-point kernels dispatch on.
 FLOATS = (torch.float32, torch.float64)

@@ -5,7 +5,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 
 
@@ -54,7 +54,7 @@ def sample_collisions_torch(
         grid_lo: `(3,)` coarse grid corner; cell: `(3,)` coarse cell size (x, y, z).
         seed: 32-bit seed.
     """
-    from ..random import ray_key, uniform53
+    from .random import ray_key, uniform53
 
     dtype, device = origins.dtype, origins.device
     n_rays = origins.shape[0]

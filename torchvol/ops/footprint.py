@@ -7,7 +7,7 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import FLOATS_AND_BOOL, use_cpp
 
 

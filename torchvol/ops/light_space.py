@@ -1,11 +1,11 @@
 """Light-space coordinates of points (``cpp_ext/light_space.cpp``): ``light_coordinates``, where a
-camera sample looks up a light volume (:class:`torchvol.scattering.LightSpaceVolume`)."""
+camera sample looks up a light volume (:class:`torchvol.march.scattering.LightSpaceVolume`)."""
 from typing import Optional
 
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 
 

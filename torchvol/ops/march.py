@@ -1,7 +1,7 @@
 """The fused march without gradient (``cpp_ext/march.cpp``): ``march_rays``, each ray's kept
 intervals walked, looked up and composited in one pass, nothing packed in between.
 
-Its twin is the unfused march of :func:`torchvol.march.integrate_rays` (placement, nodes,
+Its twin is the unfused march of :func:`torchvol.march.integrate.integrate_rays` (placement, nodes,
 lookup, compositing: :mod:`~torchvol.ops.intervals`, :mod:`~torchvol.ops.segmented`,
 :mod:`~torchvol.ops.trilinear`, :mod:`~torchvol.ops.composite`), which calls this op where
 nothing needs a gradient and gives the same values (``tests/ops/test_march.py``).
@@ -11,7 +11,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 
 if has_extension():
@@ -41,7 +41,7 @@ def march_rays(
         volume: `(D, H, W, 1 + C)` channels-last fields, density first then C emission channels
             (C = 0: none), looked up as :func:`~torchvol.ops.trilinear` does with ``volume_origin``,
             ``volume_scale`` `(3,)`.
-        rule: a :class:`~torchvol.rules.QuadratureRule`: its node fractions and weights.
+        rule: a :class:`~torchvol.ops.rules.QuadratureRule`: its node fractions and weights.
         emission_mode: ``"source"`` or ``"color"`` (docs/physics.md (9), (10)).
         optical_depth_only: the optical depth alone (emission not looked up).
 
@@ -52,7 +52,7 @@ def march_rays(
     """
     if not use_cpp(origins, volume):
         raise RuntimeError("march_rays needs the C++ extension and CPU float32 / float64 tensors; the unfused "
-                           "march (torchvol.march.integrate_rays with PlacementPolicy(fuse_without_grad=False)) "
+                           "march (torchvol.march.integrate.integrate_rays with PlacementPolicy(fuse_without_grad=False)) "
                            "gives the same values anywhere")
     if emission_mode not in ("source", "color"):
         raise ValueError(f"emission_mode must be 'source' or 'color', got {emission_mode!r}")

@@ -2,7 +2,7 @@
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 from .ray_box import ray_end_points
 

@@ -3,7 +3,7 @@ early-termination check (can a ray's optical depth reach the stop at all?)."""
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 from .collisions import sample_collisions_torch
 

@@ -5,15 +5,15 @@ Packed layout: the samples (or intervals) of all rays in one flat array, ray r's
 (``segmented_cumsum``, ``segmented_sum``, ``segment_broadcast``; differentiable, each the
 other's backward where they are transposes), sample positions (``ray_points``, with its own
 backward op) and the geometry of packed intervals (``interval_nodes``, not differentiable
-in the C++ op: the twin runs where rays carry gradients).
+in the C++ op: the twin runs where rays carry gradients; ``interval_geometry``, its torch maths).
 """
-from typing import Optional, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
-from ..rules import QuadratureRule, as_rule
+from ._ext import has_extension
+from .rules import QuadratureRule, as_rule
 from ._dispatch import use_cpp
 
 
@@ -237,9 +237,41 @@ def ray_points(base: Tensor, directions: Tensor, offsets: Tensor, distances: Ten
 # --------------------------------------------------------------------------
 # Geometry of packed intervals
 # --------------------------------------------------------------------------
-# The quadrature rules and the geometry of one interval are torchvol.quadrature's, imported
-# where they are used: torchvol.quadrature imports this module (its compositing scans and
-# sums with the ops above).
+class Intervals(NamedTuple):
+    """Packed intervals, distances measured from each ray's box entry.
+
+    Attributes:
+        start: interval starts `(M,)`.
+        length: interval lengths δ `(M,)`, > 0.
+        nodes: where the fields are looked up: `(M, K)`, the rule's K nodes per interval.
+    """
+
+    start: Tensor
+    length: Tensor
+    nodes: Tensor
+
+
+def interval_geometry(interval_index: Tensor, path_length: Tensor, step: float,
+                      rule: "str | QuadratureRule") -> Intervals:
+    """Start, length and quadrature nodes of interval k of rays of length ``path_length``.
+
+    Interval k is ``[k step, min((k + 1) step, L)]`` from the box entry. Its length
+    is taken as ``L - k step`` directly, so float32 does not lose a short last
+    step to large t values (docs/design.md §5). Node j is ``start + f_j length`` with
+    f_j the rule's node fractions.
+
+    Args:
+        interval_index: k per interval `(M,)`, int64.
+        path_length: L of each interval's ray `(M,)`.
+        step: interval length > 0.
+        rule: a :class:`~torchvol.ops.rules.QuadratureRule` or the name of one (``QUADRATURES``).
+    """
+    fractions = path_length.new_tensor(as_rule(rule).nodes)
+    start = interval_index.to(path_length.dtype) * step
+    length = (path_length - start).clamp(min=0.0, max=step)
+    nodes = start[:, None] + fractions * length[:, None]
+    return Intervals(start, length, nodes)
+
 
 
 def interval_nodes_torch(
@@ -252,22 +284,20 @@ def interval_nodes_torch(
     segment_ids: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
     """Pure-torch twin of ``torch.ops.torchvol.interval_nodes``:
-    :func:`~torchvol.quadrature.interval_geometry` of packed intervals and their midpoints'
+    :func:`interval_geometry` of packed intervals and their midpoints'
     distance from the ray origin.
 
     Args:
         interval_index: k per interval `(M,)`, or None where each ray's intervals are its
             first ones (k = m - offsets[r]); offsets: `(R + 1,)` per-ray starts.
         path_length: `(R,)` each ray's length in the box; t_near: `(R,)` its box entry, or None.
-        step, rule: as :func:`~torchvol.quadrature.interval_geometry`.
+        step, rule: as :func:`interval_geometry`.
         segment_ids: optional `(M,)` ray of each interval, to gather with (no host sync on GPUs).
 
     Returns:
         (length `(M,)`, nodes `(M, K)` from the box entry, midpoint `(M,)` = t_near + start +
         length / 2, or None without ``t_near``).
     """
-    from ..quadrature import interval_geometry
-
     if interval_index is None:
         ids = segment_ids if segment_ids is not None else _segment_ids_of(offsets)
         interval_index = torch.arange(ids.shape[0], device=offsets.device) - offsets[:-1][ids]

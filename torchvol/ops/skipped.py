@@ -6,7 +6,7 @@ intervals, one pass per ray.
 
 Its twin, :func:`skipped_splat_torch`, materialises the nodes (:func:`skipped_nodes`), their
 values (:func:`skipped_values`) and splats them (:func:`splat`, the adjoint of the trilinear
-lookup); :mod:`torchvol.skipped` uses those pieces itself where it needs more per node than
+lookup); :mod:`torchvol.march.skipped` uses those pieces itself where it needs more per node than
 the op computes (the in-scattering or colour at the skipped nodes), in chunks.
 """
 import math
@@ -15,9 +15,10 @@ from typing import List, NamedTuple, Optional, Sequence
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
-from ..rules import as_rule
-from .segmented import segment_ids, segmented_cumsum, segmented_sum
+from ._ext import has_extension
+from .rules import as_rule
+from .composite import interval_emission
+from .segmented import interval_geometry, segment_ids, segmented_cumsum, segmented_sum
 from ._dispatch import FLOATS, use_cpp
 from .trilinear import trilinear_torch
 
@@ -68,10 +69,8 @@ def skipped_nodes(origins: Tensor, directions: Tensor, t_near: Tensor, path_leng
                   size: Tensor, slot_ray: Tensor, step: float, rule) -> SkippedNodes:
     """The intervals of slots `(S,)`: slot s holds intervals ``start[s] .. start[s] + size[s] - 1``
     of ray ``slot_ray[s]`` (rays `(R, 3)`, box entry ``t_near`` and length ``path_length`` `(R,)`),
-    placed as :func:`~torchvol.quadrature.interval_nodes` places a march's intervals (``step``,
+    placed as :func:`~torchvol.ops.segmented.interval_nodes` places a march's intervals (``step``,
     the ``rule``'s node fractions)."""
-    from ..quadrature import interval_geometry
-
     n = int(size.sum())
     slot = torch.repeat_interleave(torch.arange(size.shape[0], device=size.device), size, output_size=n)
     running = torch.cumsum(size, 0) - size  # first row of each slot
@@ -138,7 +137,7 @@ def skipped_splat(origins: Tensor, directions: Tensor, t_near: Tensor, path_leng
                   transmittance: Optional[Tensor], grad_emitted: Optional[Tensor], step: float, rule,
                   volume_shape: Sequence[int], volume_origin: Tensor, volume_scale: Tensor,
                   density: bool = True) -> Tensor:
-    """The gradient volume of skipped intervals (:mod:`torchvol.skipped`), without gradient.
+    """The gradient volume of skipped intervals (:mod:`torchvol.march.skipped`), without gradient.
 
     Args:
         origins, directions: `(R, 3)` rays; t_near, path_length: `(R,)` box entry and length.
@@ -149,7 +148,7 @@ def skipped_splat(origins: Tensor, directions: Tensor, t_near: Tensor, path_leng
             distance m is ``along + slope m`` (slope None: 0).
         transmittance: `(S,)` and grad_emitted: `(R, C)`, or both None: the emission derivative
             per unit length is ``grad_emitted[ray] transmittance``.
-        step, rule: the march's (a :class:`~torchvol.rules.QuadratureRule` or its name).
+        step, rule: the march's (a :class:`~torchvol.ops.rules.QuadratureRule` or its name).
         volume_shape: `(D, H, W)`; volume_origin, volume_scale: `(3,)` the lookup's index map.
         density: whether the density column is computed.
 
@@ -197,8 +196,6 @@ def skipped_coefficients_torch(density: Tensor, length: Tensor, midpoint: Option
                                step: float, stop_optical_depth: float = math.inf, color: bool = False,
                                optical_depth_only: bool = False) -> SkippedSlots:
     """Pure-torch twin of ``torch.ops.torchvol.skipped_coefficients`` (see :func:`skipped_coefficients`)."""
-    from ..quadrature import interval_emission
-
     n_rays, n_kept = offsets.shape[0] - 1, density.shape[0]
     device = offsets.device
     # Per slot: the optical depth before it, and (below) what the kept intervals behind it emit.
@@ -264,7 +261,7 @@ def skipped_coefficients(density: Tensor, length: Tensor, midpoint: Optional[Ten
                          grad_tau: Tensor, grad_depth: Optional[Tensor], grad_emitted: Optional[Tensor], step: float,
                          stop_optical_depth: float = math.inf, color: bool = False,
                          optical_depth_only: bool = False) -> SkippedSlots:
-    """The slots of a chunk's skipped intervals and their coefficients (:mod:`torchvol.skipped`,
+    """The slots of a chunk's skipped intervals and their coefficients (:mod:`torchvol.march.skipped`,
     eq. G1–G4 of docs/physics.md), without gradient.
 
     Args:

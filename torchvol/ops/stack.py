@@ -4,7 +4,7 @@ the `(D, H, W, 1 + C)` volume that one trilinear lookup of every field reads, an
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 
 

@@ -4,7 +4,7 @@ one pass: what a fit step needs), and their torch twins."""
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import use_cpp
 
 

@@ -7,7 +7,7 @@
 import torch
 from torch import Tensor
 
-from .._ext import has_extension
+from ._ext import has_extension
 from ._dispatch import FLOATS, use_cpp
 
 

@@ -46,7 +46,7 @@ from typing import Callable, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .medium import finest_cell
+from ..core.medium import finest_cell
 
 __all__ = ["step_for_tolerance", "steps_for_tolerance", "pilot_step", "rule_order", "relative_rms", "check_tolerance", "pilot_policy", "PILOT_RAYS"]
 
@@ -233,7 +233,7 @@ def _mean_square(values: Tensor) -> float:
 
 def _meets_box(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tensor:
     """bool `(R,)`: whether each ray meets the box ahead of its origin."""
-    from .ops import ray_box_intersect
+    from ..ops import ray_box_intersect
 
     t_near, t_far = ray_box_intersect(origins, directions, bounds)
     return t_far > t_near

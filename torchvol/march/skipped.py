@@ -5,7 +5,7 @@ emission are exactly 0 (docs/physics.md, "Skipping"). Their values are 0, so the
 radiance does not change, but their derivatives are not: raising σ there dims
 everything behind, raising L_e adds light. For interval k of a ray (length δ_k,
 midpoint distance t_k) at σ = 0 and L = 0, the exact per-interval integral of
-:mod:`torchvol.quadrature` gives, to first order (docs/physics.md, eq. G1–G4):
+:mod:`torchvol.march.quadrature` gives, to first order (docs/physics.md, eq. G1–G4):
 
     ∂τ / ∂σ_k   = δ_k
     ∂E / ∂σ_k   = δ_k (T_k u_k − B_k)       (per channel)
@@ -41,10 +41,10 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops._dispatch import use_cpp
-from .ops.skipped import skipped_coefficients, skipped_nodes, skipped_splat, skipped_values, splat
-from .grid import _index_map
-from .medium import field_sampler, view_dependent, voxel_fields
+from ..ops._dispatch import use_cpp
+from ..ops.skipped import skipped_coefficients, skipped_nodes, skipped_splat, skipped_values, splat
+from ..core.grid import index_map
+from ..core.medium import field_sampler, view_dependent, voxel_fields
 from .quadrature import as_rule
 
 __all__ = ["SkippedIntervals", "splat"]
@@ -64,7 +64,7 @@ class _Kept(NamedTuple):
 class SkippedIntervals:
     """The derivatives of the skipped intervals of one chunk of a march (see the module docstring).
 
-    Built by :func:`~torchvol.render.integrate_rays` for each chunk of rays whose kept
+    Built by :func:`~torchvol.march.render.integrate_rays` for each chunk of rays whose kept
     intervals it looks up; :meth:`outputs` takes those kept intervals and returns the
     zeros whose backward is the skipped intervals' derivatives. The kept intervals are
     saved for the backward as autograd saves tensors (``save_for_backward``), so a chunk
@@ -129,7 +129,7 @@ class SkippedIntervals:
         origins, directions, t_near, path_length = self.rays
         grid = self.grid
         voxel_density, voxel_emission = self.voxels
-        origin, scale = _index_map(grid.bounds, voxel_density.shape)
+        origin, scale = index_map(grid.bounds, voxel_density.shape)
         # (The gradients of a sum arrive expanded, stride 0, where gathers are ~50x slower.)
         grad_tau, grad_depth = grad_tau.contiguous(), grad_depth.contiguous()
         grad_emitted = None if grad_emitted is None else grad_emitted.contiguous()

@@ -28,14 +28,14 @@ import math
 import statistics
 import time
 from dataclasses import asdict, dataclass, field, replace
-from typing import TYPE_CHECKING, Dict, List, Optional
+from typing import TYPE_CHECKING, Dict, List, Optional, Type
 
 import torch
 
 if TYPE_CHECKING:  # pragma: no cover
     from .dataset import Dataset
     from .distributed import ProcessGroup
-    from .fitting import FitConfig
+    from .fitting import FitConfig, Fitter
 
 __all__ = ["Plan", "make_plan", "describe_plan", "replan", "level_fractions", "probe_learning_rate", "plan_steps", "PROBE_RATES"]
 
@@ -153,12 +153,10 @@ def replan(fitter) -> bool:
 
 def _score(fitter, index: torch.Tensor) -> float:
     """Mean squared error of the training rays ``index`` (this rank's share), summed over ranks."""
-    from .fitting import _render
-
     group = fitter.group
     mine = group.slice(index).to(fitter.device)
     with torch.no_grad():
-        predicted = _render(fitter.grid(), fitter.physics, fitter.train_rays[mine], fitter.step_size, fitter.cell)
+        predicted = fitter.predict(fitter.train_rays[mine])
         total = (predicted - fitter.train_pixels[mine]).square().sum().reshape(1)
     value = float(group.sum(total)) / (index.numel() * fitter.channels)
     return value if math.isfinite(value) else math.inf
@@ -171,16 +169,15 @@ def _probe_config(config: "FitConfig", lr: float) -> "FitConfig":
 
 
 def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.device,
-                        group: Optional["ProcessGroup"] = None):
-    """Choose the initial learning rate by short runs at the coarsest level (see the module).
+                        group: Optional["ProcessGroup"] = None, *, fitter_class: Type["Fitter"]):
+    """Choose the initial learning rate by short runs at the coarsest level (see the module), each a
+    ``fitter_class`` (:class:`~torchvol.fit.fitting.Fitter`, whose construction plans with this).
 
     Returns:
         ``(lr, probe, fields)``: the chosen rate, every candidate's ``{"lr", "score"}`` in
         increasing ``lr``, and the chosen candidate's fields after its probe steps (they stand
         in for an early fit when the steps are timed).
     """
-    from .fitting import Fitter
-
     scores: Dict[float, float] = {}
     fields = {}  # lr -> the candidate's fields after its steps (only these are kept)
     count = None
@@ -188,7 +185,7 @@ def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.d
     def run(lr: float) -> float:
         nonlocal count
         probe = _probe_config(config, lr)
-        fitter = Fitter(dataset, probe, device, group, plan=Plan(lr=lr, steps=PROBE_STEPS, eval_every=0))
+        fitter = fitter_class(dataset, probe, device, group, plan=Plan(lr=lr, steps=PROBE_STEPS, eval_every=0))
         if count is None:
             count = fitter.train_pixels.shape[0]
         index = torch.randint(count, (min(PROBE_RAYS, count),), generator=torch.Generator().manual_seed(config.seed + 1))
@@ -225,7 +222,7 @@ def probe_learning_rate(dataset: "Dataset", config: "FitConfig", device: torch.d
 
 
 def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left: float, device: torch.device,
-               group: Optional["ProcessGroup"] = None, start=None) -> tuple:
+               group: Optional["ProcessGroup"] = None, start=None, *, fitter_class: Type["Fitter"]) -> tuple:
     """The number of steps whose schedule fills ``BUDGET_SHARE`` of ``seconds_left`` of fitting
     (less the time of the timing itself).
 
@@ -235,10 +232,8 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
     Returns:
         ``(steps, seconds_per_step)``: steps (at least one per level) and the timed cost per level.
     """
-    from .fitting import Fitter
-
     started = time.perf_counter()
-    timer = Fitter(dataset, replace(config, lr=lr, steps=DEFAULT_STEPS, max_seconds=None), device, group,
+    timer = fitter_class(dataset, replace(config, lr=lr, steps=DEFAULT_STEPS, max_seconds=None), device, group,
                    plan=Plan(lr=lr, steps=DEFAULT_STEPS, eval_every=0))
     if start is not None:
         with torch.no_grad():
@@ -247,7 +242,7 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
     costs = []
     for level, shape in enumerate(timer.shapes):
         timer.step = timer.plan.starts[level]  # the level's first step (the fit resizes to the level of its step)
-        timer._resize(shape)
+        timer.resize(shape)
         times = []
         for _ in range(UNTIMED_STEPS + TIMED_STEPS):  # the first ones allocate for the new size
             started = time.perf_counter()
@@ -267,13 +262,14 @@ def plan_steps(dataset: "Dataset", config: "FitConfig", lr: float, seconds_left:
 
 
 def make_plan(dataset: "Dataset", config: "FitConfig", device: torch.device,
-              group: Optional["ProcessGroup"] = None) -> Plan:
-    """The :class:`Plan` of a fit: ``config.lr`` or the probe's, ``config.steps`` or the budget's."""
+              group: Optional["ProcessGroup"] = None, *, fitter_class: Type["Fitter"]) -> Plan:
+    """The :class:`Plan` of a fit: ``config.lr`` or the probe's, ``config.steps`` or the budget's; the
+    probe's and the timing's short fits are ``fitter_class``'s."""
     started = time.perf_counter()
     probe, start = [], None
     lr = config.lr
     if lr is None:
-        lr, probe, start = probe_learning_rate(dataset, config, device, group)
+        lr, probe, start = probe_learning_rate(dataset, config, device, group, fitter_class=fitter_class)
     costs: List[float] = []
     steps = config.steps
     if steps is None:
@@ -281,7 +277,7 @@ def make_plan(dataset: "Dataset", config: "FitConfig", device: torch.device,
             steps = DEFAULT_STEPS
         else:
             steps, costs = plan_steps(dataset, config, lr, config.max_seconds - (time.perf_counter() - started),
-                                      device, group, start)
+                                      device, group, start, fitter_class=fitter_class)
     eval_every = config.eval_every if config.eval_every is not None else max(1, math.ceil(steps / EVALUATIONS))
     return Plan(lr=lr, steps=steps, eval_every=eval_every, probe=probe, seconds_per_step=costs,
                 seconds=time.perf_counter() - started)

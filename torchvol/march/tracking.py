@@ -25,8 +25,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .medium import field_sampler, has_bounds_grid, view_dependent, voxel_fields
-from .ops import footprint_bounds, window_reduce
+from ..core.medium import field_sampler, has_bounds_grid, view_dependent, voxel_fields
+from ..ops import footprint_bounds, window_reduce
 
 __all__ = ["MajorantGrid", "OccupancyGrid", "footprint_max", "footprint_min"]
 

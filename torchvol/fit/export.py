@@ -43,8 +43,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._io import atomic_open
-from .grid import DenseGrid
+from ..core.io import atomic_open
+from ..core.grid import DenseGrid
 
 __all__ = ["write_mitsuba_vol", "read_mitsuba_vol", "write_grid_vol", "VOL_HEADER", "VOL_HEADER_SIZE"]
 

@@ -4,7 +4,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from ._checks import check_finite, check_floating_tensor, check_same_float_dtype, check_shape
+from .checks import check_finite, check_floating_tensor, check_same_float_dtype, check_shape
 
 __all__ = ["Rays", "rays_from_pinhole"]
 

@@ -1,4 +1,4 @@
-"""``torchvol.functional``: the steps of a march, as functions on packed tensors.
+"""``torchvol.march.functional``: the steps of a march, as functions on packed tensors.
 
 ``render`` is these steps (docs/design.md §3)::
 
@@ -25,7 +25,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .ops import ray_box_intersect, ray_box_intersect_torch, ray_points, segment_ids, segmented_sum
+from ..ops import ray_box_intersect, ray_box_intersect_torch, ray_points, segment_ids, segmented_sum
 from .placement import PackedIntervals, PlacementPolicy, place_intervals
 from .quadrature import Composite, composite, composite_rays, interval_means
 from .quadrature import interval_nodes as _interval_nodes
@@ -66,7 +66,7 @@ def clip_rays(
         (t_near `(R,)`, path_length `(R,)` >= 0; 0 for rays that miss the box).
 
     Example:
-        >>> import torchvol.functional as F
+        >>> import torchvol.march.functional as F
         >>> F.clip_rays(torch.tensor([[0.0, 0, -3]]), torch.tensor([[0.0, 0, 1]]), torch.tensor([[-1.0] * 3, [1.0] * 3]))
         (tensor([2.]), tensor([2.]))
     """

@@ -46,7 +46,7 @@ Optional members, each a capability the renderer uses where present:
 ``voxel_fields() -> (density (D, H, W), emission (C, D, H, W) or None)``
     The medium's density and emission are the cell-centred trilinear interpolation of
     these tensors over ``bounds`` (docs/design.md §1). It lets skipping restore the
-    derivatives of skipped zero voxels exactly (:mod:`torchvol.skipped`), bound the
+    derivatives of skipped zero voxels exactly (:mod:`torchvol.march.skipped`), bound the
     density cheaply before building a majorant grid, and size light volumes.
 
 The helpers below are how torchvol reads a medium: they supply the defaults, so the

@@ -11,7 +11,7 @@ from typing import NamedTuple, Union
 import torch
 from torch import Tensor, nn
 
-from ._checks import as_floating_tensor, check_finite, check_nonnegative, check_shape
+from .checks import as_floating_tensor, check_finite, check_nonnegative, check_shape
 
 __all__ = ["Light", "DirectionalLight", "PointLight", "Illumination"]
 

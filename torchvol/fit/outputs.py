@@ -1,6 +1,6 @@
 """What a fit leaves in its folder, beside the grid: images, a turntable, curves, metrics.
 
-Every file is written atomically (:func:`torchvol._io.atomic_open`). Images are the
+Every file is written atomically (:func:`torchvol.core.io.atomic_open`). Images are the
 renderer's linear values, divided by the peak when it exceeds 1, written as 8-bit
 (no display curve: a ``"srgb"`` dataset is shown as it was fitted, linear).
 """
@@ -14,8 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._io import atomic_open
-from .cameras import look_at
+from ..core.io import atomic_open
+from ..core.cameras import look_at
 
 __all__ = ["to_uint8", "write_image", "write_gif", "write_heldout", "write_metrics", "write_curves",
            "turntable_cameras"]

@@ -17,10 +17,10 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from .functional import clip_rays, interval_points
-from .grid import _index_map, preparing_fields, stacked_scratch
-from .medium import field_sampler, view_dependent, voxel_fields
-from .ops import march_rays, ray_end_points, ray_order_keys, segment_ids, segmented_sum
-from .ops._dispatch import use_cpp
+from ..core.grid import index_map, preparing_fields, stacked_scratch
+from ..core.medium import field_sampler, view_dependent, voxel_fields
+from ..ops import march_rays, ray_end_points, ray_order_keys, segment_ids, segmented_sum
+from ..ops._dispatch import use_cpp
 from .placement import DEFAULT_POLICY, PlacementPolicy, choose_walk, place_intervals
 from .quadrature import QuadratureRule, as_rule, composite_rays, interval_nodes
 from .skipped import SkippedIntervals
@@ -107,11 +107,11 @@ def integrate_rays(
             emitted, optical_depth, depth = march_rays(
                 origins, directions, t_near, path_length, walk.occupancy, walk.minorant, walk.grid_lo, walk.inv_cell,
                 step, walk.margin, walk.stop_optical_depth, walk.lookup_every, walk.group_occupancy, volume,
-                *_index_map(grid.bounds, density.shape), rule, grid.emission_mode, optical_depth_only,
+                *index_map(grid.bounds, density.shape), rule, grid.emission_mode, optical_depth_only,
             )
         return (None if emitted is None else back([emitted])), back([optical_depth]), \
             (None if depth is None else back([depth]))
-    # Skipped intervals still have derivatives (torchvol.skipped): restored in the backward
+    # Skipped intervals still have derivatives (torchvol.march.skipped): restored in the backward
     # unless the march keeps every ray's first intervals (nothing empty was dropped then) or
     # the caller's occupancy treats its empty cells as empty by name. Only a voxel grid's are
     # restored: a medium's own bounds promise zero derivatives where it says empty.

@@ -15,7 +15,7 @@ if os.environ.get("TORCHVOL_DISABLE_EXTENSION", "0") == "1":
     _ERROR = "disabled by TORCHVOL_DISABLE_EXTENSION=1"
 else:
     try:
-        from . import _C  # noqa: F401  (registers torch.ops.torchvol.*)
+        from .. import _C  # noqa: F401  (registers torch.ops.torchvol.*)
 
         _LOADED = True
     except ImportError as error:  # not built: no compiler, or an install without it

@@ -22,7 +22,7 @@ the second by r²; carried over unscaled, the coarse second moment throttled the
 level's steps by ~1/r for the ~1/(1 − β₂) steps Adam remembers, and the final level
 learned nothing). The render step is ``cell_step`` cells of the current level. The
 initial learning rate is ``lr``, or chosen by short probe runs at the coarsest level, and
-the number of steps is ``steps``, or sized to fill ``max_seconds`` (:mod:`torchvol.plan`);
+the number of steps is ``steps``, or sized to fill ``max_seconds`` (:mod:`torchvol.fit.plan`);
 the rate decays exponentially by ``lr_decay`` over the run (emission and albedo
 steps are ``field_lr_scale`` of the density's). Loss: the mean squared pixel error of a
 batch of ``batch_rays`` rays drawn uniformly from all training views, plus ``tv_weight``
@@ -45,14 +45,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._io import atomic_open
+from ..core.io import atomic_open
 from .dataset import Dataset, Physics, Views
 from .distributed import ProcessGroup
-from .grid import DenseGrid
-from .ops.total_variation import total_variation_3d, total_variation_3d_accumulate_
+from ..core.grid import DenseGrid
+from ..ops.total_variation import total_variation_3d, total_variation_3d_accumulate_
 from .plan import Plan, describe_plan, level_fractions, make_plan, replan
-from .rays import Rays
-from .render import render
+from ..core.rays import Rays
+from ..march.render import render
 from .watch import Watch
 
 __all__ = [
@@ -148,7 +148,7 @@ def level_resolutions(start: int, final: int) -> List[int]:
 
 def level_starts(n_levels: int, steps: int) -> List[int]:
     """The step at which each level begins: the coarse levels share the first half evenly
-    (the layout of :class:`torchvol.plan.Plan` before any replan)."""
+    (the layout of :class:`torchvol.fit.plan.Plan` before any replan)."""
     return [round(fraction * steps) for fraction in level_fractions(n_levels)]
 
 
@@ -199,12 +199,12 @@ class Fitter:
     """A fit in progress: its fields, optimiser, batch generator and log.
 
     Args:
-        dataset: what to fit (:func:`torchvol.dataset.load_dataset`).
+        dataset: what to fit (:func:`torchvol.fit.dataset.load_dataset`).
         config: the settings.
         device: where the fields live and the renders run.
-        group: the processes sharing the fit (:mod:`torchvol.distributed`).
-        plan: the learning rate and length (:class:`torchvol.plan.Plan`); None: made now
-            (:func:`torchvol.plan.make_plan`: the probe, the time plan), its time counted as fitting.
+        group: the processes sharing the fit (:mod:`torchvol.fit.distributed`).
+        plan: the learning rate and length (:class:`torchvol.fit.plan.Plan`); None: made now
+            (:func:`torchvol.fit.plan.make_plan`: the probe, the time plan), its time counted as fitting.
     """
 
     def __init__(self, dataset: Dataset, config: FitConfig, device: torch.device,
@@ -229,7 +229,7 @@ class Fitter:
         self.data_signature = {"training_rays": int(self.train_pixels.shape[0]), "channels": self.channels,
                                "physics": physics.to_json()}
         made_here = plan is None
-        self.plan = make_plan(dataset, config, device, self.group) if made_here else plan
+        self.plan = make_plan(dataset, config, device, self.group, fitter_class=type(self)) if made_here else plan
         self.levels = level_resolutions(config.start_resolution, config.resolution)
         self.plan.begin(len(self.levels))
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -329,7 +329,11 @@ class Fitter:
         return DenseGrid(fields["density"], self.bounds, emission=fields.get("emission"), albedo=albedo,
                          emission_mode=physics.emission_mode, validate=False)
 
-    def _resize(self, shape: Tuple[int, int, int]) -> None:
+    def predict(self, rays: Rays) -> Tensor:
+        """Images `(..., C)` of the current fields along ``rays`` `(...)` (differentiable where grad is on)."""
+        return _render(self.grid(), self.physics, rays, self.step_size, self.cell)
+
+    def resize(self, shape: Tuple[int, int, int]) -> None:
         """Upsample the fields and Adam's moments to ``shape`` `(D, H, W)`."""
         old_state = {name: self.optimizer.state.get(p, {}) for name, p in self.fields.items()}
         # A fine cell collects about 1/ratio of its coarse cell's gradient (ratio = cells per old
@@ -366,7 +370,7 @@ class Fitter:
         config, group = self.config, self.group
         shape = self.shapes[self.level]
         if tuple(self.fields["density"].shape) != shape:
-            self._resize(shape)
+            self.resize(shape)
         lr = self.plan.lr * config.lr_decay ** self.plan.progress(self.step)
         for param_group in self.optimizer.param_groups:
             param_group["lr"] = lr * param_group["scale"]
@@ -576,7 +580,7 @@ def fit(
 
     from tqdm.auto import tqdm
 
-    from . import __version__
+    from ..core.version import __version__
     from .distributed import process_group
 
     device = torch.device(device)
@@ -696,7 +700,7 @@ def fit(
 def _write_images(fitter: Fitter, grid: DenseGrid, out) -> List[str]:
     """heldout.png (held-out views with images) and turntable.gif; returns the names written."""
     from .outputs import HELDOUT_MAX_VIEWS, to_uint8, turntable_cameras, write_gif, write_heldout
-    from .rays import rays_from_pinhole
+    from ..core.rays import rays_from_pinhole
 
     written = []
     physics, step = fitter.physics, fitter.config.cell_step * float(grid.cell_size.min())

@@ -1,6 +1,6 @@
 """The built-in demo: a procedural absorbing volume photographed from a ring of cameras.
 
-``torchvol demo-data DIR`` writes it as a dataset folder (:mod:`torchvol.dataset`'s
+``torchvol demo-data DIR`` writes it as a dataset folder (:mod:`torchvol.fit.dataset`'s
 format, so it doubles as an example of the format); ``torchvol fit`` without DATA fits
 it. The volume — three Gaussian blobs and a tilted torus in the box [-1, 1]³, peaks 3 to
 8 per unit length — only absorbs: each pixel is the transmittance along its ray times a
@@ -16,10 +16,10 @@ import os
 import torch
 from torch import Tensor
 
-from .cameras import orbit_cameras
-from .grid import DenseGrid
-from .rays import rays_from_pinhole
-from .render import render
+from ..core.cameras import orbit_cameras
+from ..core.grid import DenseGrid
+from ..core.rays import rays_from_pinhole
+from ..march.render import render
 
 __all__ = ["procedural_density", "demo_splits", "write_demo_dataset", "DEMO_BOUNDS", "DEMO_BACKGROUND"]
 
@@ -107,7 +107,7 @@ def demo_splits(
 
 
 def demo_physics():
-    """The demo's :class:`torchvol.dataset.Physics`: absorption in ``DEMO_BOUNDS`` over ``DEMO_BACKGROUND``."""
+    """The demo's :class:`torchvol.fit.dataset.Physics`: absorption in ``DEMO_BOUNDS`` over ``DEMO_BACKGROUND``."""
     from .dataset import physics_from_json
 
     return physics_from_json(
@@ -120,7 +120,7 @@ def demo_physics():
 def write_demo_dataset(folder: Union[str, "os.PathLike"], views: int = 24, image_size: int = 64,
                        truth_resolution: int = 64) -> None:
     """Write the demo (:func:`demo_splits`) to ``folder`` as a dataset (16-bit PNGs and
-    ``transforms_{train,test}.json``, :mod:`torchvol.dataset`)."""
+    ``transforms_{train,test}.json``, :mod:`torchvol.fit.dataset`)."""
     from .dataset import write_dataset
 
     write_dataset(folder, demo_splits(views, image_size, truth_resolution), demo_physics(), bit_depth=16)

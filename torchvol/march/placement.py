@@ -15,9 +15,9 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .medium import has_bounds_grid, voxel_cell, voxel_fields
-from .ops import footprint_bounds, occupied_intervals, optical_depth_reaches
-from .ops._dispatch import use_cpp
+from ..core.medium import has_bounds_grid, voxel_cell, voxel_fields
+from ..ops import footprint_bounds, occupied_intervals, optical_depth_reaches
+from ..ops._dispatch import use_cpp
 from .tracking import MajorantGrid
 
 __all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "IntervalWalk", "place_intervals", "choose_walk",
@@ -36,7 +36,7 @@ class PlacementPolicy:
             interval on 2 CPU cores), so with fewer empty cells the full march is faster,
             and gives the same values.
         skip_min_empty_fraction_with_gradient: the same where the skipped intervals'
-            gradients are restored in the backward (:mod:`torchvol.skipped`: a voxel grid's
+            gradients are restored in the backward (:mod:`torchvol.march.skipped`: a voxel grid's
             fields require grad): then each skipped node is still visited once (scattered,
             not looked up) and each kept interval pays its stretch's coefficients, so skipping
             saves less. Fwd+bwd of 128² rays at 2 cells a step, sparse blobs, skipping against
@@ -89,12 +89,12 @@ class PlacementPolicy:
         fuse_without_grad: whether a march that builds no autograd graph (and whose medium is
             a voxel grid, without lights) runs as one C++ pass per ray
             (:func:`torchvol.ops.march_rays`: the same values, without packed samples; see
-            :func:`torchvol.march.integrate_rays` for when it applies); False marches in
+            :func:`torchvol.march.integrate.integrate_rays` for when it applies); False marches in
             chunks of packed samples, looked up through the medium's ``sampler``
             (benchmarks/bench_quadrature.py's ``fused`` part times both).
         fuse_min_lookups_per_voxel: the fused pass reads one channels-last copy of density and
             emission, refilled for each render (a pass over the whole grid, into a buffer kept
-            with the density: :func:`torchvol.grid.stacked_scratch`): a render of fewer lookups
+            with the density: :func:`torchvol.core.grid.stacked_scratch`): a render of fewer lookups
             than this many per voxel (ceil(length / step) nodes per ray, times the share of
             coarse cells the walk keeps) marches unfused instead, where the sampler looks the
             fields up in place (the same values, bit for bit). Renders within
@@ -238,7 +238,7 @@ def place_intervals(
     does (one pass, no bounds).
 
     Example:
-        >>> import torchvol as tv, torchvol.functional as F
+        >>> import torchvol as tv, torchvol.march.functional as F
         >>> grid = tv.DenseGrid(torch.ones(2, 2, 2), [[0.0, 0, 0], [1, 1, 1]])
         >>> o, d = torch.tensor([[0.5, 0.5, -1.0]]), torch.tensor([[0.0, 0, 1]])
         >>> packed = F.place_intervals(grid, o, d, *F.clip_rays(o, d, grid.bounds), 0.3)

@@ -8,7 +8,7 @@
     torchrun --nproc_per_node N -m torchvol fit DATA --out DIR   # rays sharded over N processes
 
 ``python -m torchvol ...`` is the same command. ``torchvol fit --help`` explains every option;
-the dataset format is :mod:`torchvol.dataset`'s (a NeRF-synthetic folder with a
+the dataset format is :mod:`torchvol.fit.dataset`'s (a NeRF-synthetic folder with a
 ``"torchvol"`` object for the physics, or an ``.npz`` of rays and pixels).
 """
 import argparse
@@ -193,9 +193,9 @@ def _run_fit(args: argparse.Namespace) -> int:
 def _run_render(args: argparse.Namespace) -> int:
     from .dataset import DatasetError, load_cameras, physics_from_json
     from .fitting import render_views
-    from .grid import DenseGrid
+    from ..core.grid import DenseGrid
     from .outputs import to_uint8, turntable_cameras, write_gif, write_image
-    from .rays import rays_from_pinhole
+    from ..core.rays import rays_from_pinhole
 
     _set_threads(args.threads)
     device = torch.device(args.device)

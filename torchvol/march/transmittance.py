@@ -32,14 +32,14 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .medium import Medium, field_sampler, has_bounds_grid, view_dependent
-from .ops import ray_box_intersect, sample_collisions
-from .random import ray_key, seed_from, uniform53
-from .rays import Rays
-from .march import DEFAULT_MAX_SAMPLES, integrate_rays
+from ..core.medium import Medium, field_sampler, has_bounds_grid, view_dependent
+from ..ops import ray_box_intersect, sample_collisions
+from ..ops.random import ray_key, seed_from, uniform53
+from ..core.rays import Rays
+from .integrate import DEFAULT_MAX_SAMPLES, integrate_rays
 from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
 from .render import check_grid_and_rays, check_march_settings
-from .rules import as_rule
+from ..ops.rules import as_rule
 from .tolerance import check_tolerance, pilot_policy, rule_order, step_for_tolerance
 from .tracking import MajorantGrid
 
@@ -115,7 +115,7 @@ def transmittance(
     Args:
         grid: the medium.
         rays: rays of batch shape `(...)`.
-        estimator: one of ``ESTIMATORS`` (see :mod:`torchvol.transmittance`):
+        estimator: one of ``ESTIMATORS`` (see :mod:`torchvol.march.transmittance`):
             ``"quadrature"`` (deterministic, default), ``"ratio_tracking"``,
             ``"delta_tracking"``, ``"residual_ratio_tracking"`` (random, one sample per ray).
         step_size: interval length for quadrature, > 0.
@@ -133,7 +133,7 @@ def transmittance(
             collisions there) goes unnoticed.
         policy: the march's tuning constants (see :func:`~torchvol.render`).
         tolerance: ``"quadrature"`` only: the relative RMS error of T the caller accepts, instead
-            of ``step_size`` (:mod:`torchvol.tolerance`).
+            of ``step_size`` (:mod:`torchvol.march.tolerance`).
 
     Returns:
         `(...)` estimates (in [0, 1] except for residual ratio tracking, whose

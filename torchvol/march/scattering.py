@@ -40,12 +40,12 @@ from typing import Callable, Optional, Sequence
 import torch
 from torch import Tensor
 
-from .grid import prepared_cache
-from .medium import Medium, albedo_sampler, field_sampler, view_dependent, voxel_cell, voxel_fields
-from .ops import ray_box_intersect, trilinear
-from .ops.light_space import light_coordinates
-from .lights import DirectionalLight, Light, PointLight
-from .phase import Isotropic, PhaseFunction
+from ..core.grid import prepared_cache
+from ..core.medium import Medium, albedo_sampler, field_sampler, view_dependent, voxel_cell, voxel_fields
+from ..ops import ray_box_intersect, trilinear
+from ..ops.light_space import light_coordinates
+from ..core.lights import DirectionalLight, Light, PointLight
+from ..core.phase import Isotropic, PhaseFunction
 
 __all__ = ["SHADOW_MODES", "InScattering", "LightSpaceVolume", "check_shadow", "default_volume_spacing"]
 

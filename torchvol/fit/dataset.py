@@ -116,10 +116,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._io import atomic_open
-from .lights import DirectionalLight, Light, PointLight
-from .phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
-from .rays import Rays, rays_from_pinhole
+from ..core.io import atomic_open
+from ..core.lights import DirectionalLight, Light, PointLight
+from ..core.phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
+from ..core.rays import Rays, rays_from_pinhole
 
 __all__ = [
     "DatasetError",

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._checks import (
+from .checks import (
     as_floating_tensor,
     check_finite,
     check_floating_tensor,
@@ -26,9 +26,9 @@ from ._checks import (
     check_same_float_dtype,
     check_shape,
 )
-from ._io import atomic_open
+from .io import atomic_open
 from .medium import FieldBounds, Fields, voxel_cell
-from .ops import footprint_bounds, occupied_voxels, stack_channels, stack_channels_into, trilinear
+from ..ops import footprint_bounds, occupied_voxels, stack_channels, stack_channels_into, trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES", "reuse_prepared_fields"]
 
@@ -227,7 +227,7 @@ class DenseGrid(nn.Module):
             >>> DenseGrid.load_metadata(path)["model"]
             'emission'
         """
-        from . import __version__
+        from .version import __version__
 
         arrays = {
             "format": np.array(_FORMAT_VERSION),
@@ -306,7 +306,7 @@ class DenseGrid(nn.Module):
             ``sample(points (P, 3)) -> (density (P,), emission (P, C) or None)``.
         """
         with_emission = emission and self.emission is not None
-        origin, scale = _index_map(self.bounds, self.density.shape)
+        origin, scale = index_map(self.bounds, self.density.shape)
         stack = with_emission and (
             expected_points is None or expected_points >= STACK_MIN_POINTS_PER_CELL * self.density.numel()
         )
@@ -335,7 +335,7 @@ class DenseGrid(nn.Module):
             return None
         if albedo.dim() == 4:
             volume = albedo.permute(1, 2, 3, 0).contiguous()  # (D, H, W, C)
-            origin, scale = _index_map(bounds, albedo.shape[1:])
+            origin, scale = index_map(bounds, albedo.shape[1:])
             return lambda points: trilinear(volume, points, origin, scale)
         per_channel = albedo.reshape(1, -1)
         return lambda points: per_channel.expand(points.shape[0], -1)
@@ -511,7 +511,7 @@ def _claim_scratch(density: Tensor, emission: Tensor) -> Optional[Tuple[threadin
     return (lock, buffer) if lock.acquire(blocking=False) else None
 
 
-def _index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:
+def index_map(bounds: Tensor, shape) -> Tuple[Tensor, Tensor]:
     """(origin, scale) `(3,)` with cell-centre index ``(p - origin) * scale`` per axis (x, y, z)
     for a `(D, H, W)` grid over ``bounds``: index i at the centre of cell i (see the module)."""
     bounds = bounds.detach()

@@ -1,13 +1,13 @@
 """``render`` / ``VolumeRenderer``: rays through a medium, to radiance and transmittance.
 
-The pipeline (docs/design.md §3), each step a function of :mod:`torchvol.functional`:
+The pipeline (docs/design.md §3), each step a function of :mod:`torchvol.march.functional`:
 
     clip rays to the box -> place the intervals that touch occupied cells, up to early
-    termination (:mod:`torchvol.placement`) -> look up the medium -> light (single
-    scattering, :mod:`torchvol.scattering`) -> integrate (:mod:`torchvol.quadrature`)
+    termination (:mod:`torchvol.march.placement`) -> look up the medium -> light (single
+    scattering, :mod:`torchvol.march.scattering`) -> integrate (:mod:`torchvol.march.quadrature`)
     -> add the background
 
-run per chunk of rays by :func:`torchvol.march.integrate_rays`. Skipping only drops
+run per chunk of rays by :func:`torchvol.march.integrate.integrate_rays`. Skipping only drops
 intervals where the medium is exactly 0, so the answer is that of marching every step.
 Early termination drops what lies behind a point where a lower bound of the
 transmittance is below ``stop_transmittance``; the radiance error this admits is at most
@@ -21,16 +21,16 @@ from typing import NamedTuple, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from ._checks import as_floating_tensor, check_finite, check_positive_number, check_same_float_dtype
-from .lights import Light
-from .grid import preparing_fields, reuse_prepared_fields
-from .march import DEFAULT_MAX_SAMPLES, integrate_rays
-from .medium import Medium, albedo_channels, check_medium, scatters
-from .ops import ray_box_intersect
-from .phase import PhaseFunction
+from ..core.checks import as_floating_tensor, check_finite, check_positive_number, check_same_float_dtype
+from ..core.lights import Light
+from ..core.grid import preparing_fields, reuse_prepared_fields
+from .integrate import DEFAULT_MAX_SAMPLES, integrate_rays
+from ..core.medium import Medium, albedo_channels, check_medium, scatters
+from ..ops import ray_box_intersect
+from ..core.phase import PhaseFunction
 from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
-from .rules import QuadratureRule, as_rule
-from .rays import Rays
+from ..ops.rules import QuadratureRule, as_rule
+from ..core.rays import Rays
 from .scattering import InScattering, LightSpaceVolume, check_shadow, default_volume_spacing
 from .tolerance import (
     check_tolerance, pilot_policy, pilot_step, rule_order, step_for_tolerance, steps_for_tolerance,
@@ -204,7 +204,7 @@ def render(
         background: radiance entering from behind: a number, `(C,)` or `(..., C)`;
             None for black.
         quadrature: ``"midpoint"`` (default), ``"trapezoid"``, ``"simpson"`` or ``"left"``, or
-            any :class:`~torchvol.rules.QuadratureRule` (see :mod:`torchvol.rules`).
+            any :class:`~torchvol.ops.rules.QuadratureRule` (see :mod:`torchvol.ops.rules`).
         max_samples: at most this many field lookups per chunk of rays; lower it
             to save memory. It bounds the backward's memory too: a march of several
             chunks marches each again in the backward (``policy.recompute_chunks_in_backward``)
@@ -219,7 +219,7 @@ def render(
             fewer samples than ``policy.small_march_samples_per_cell`` = 1/8 of the grid's cells).
             Neither values nor gradients change: the skipped intervals' derivatives
             (not 0: raising a zero density dims what lies behind) are restored in the
-            backward without looking anything up (:mod:`torchvol.skipped`), so a grid of
+            backward without looking anything up (:mod:`torchvol.march.skipped`), so a grid of
             zeros gets the full march's gradient. Skipping that drops gradients is an
             opt-in by name: pass an :class:`OccupancyGrid` as ``majorant``.
         stop_transmittance: stop a ray once a lower bound of its transmittance is
@@ -237,7 +237,7 @@ def render(
             empty and get no gradient). By default one is built for each call (a pooling
             pass over the density, small next to the march).
         shadow: how shadow transmittance is computed, one of ``"auto"``, ``"exact"``,
-            ``"volume"`` (see :mod:`torchvol.scattering`), or a sequence of them, one per light.
+            ``"volume"`` (see :mod:`torchvol.march.scattering`), or a sequence of them, one per light.
         shadow_step: step of shadow rays (default ``step_size``).
         light_volume_spacing: lattice spacing of light transmittance volumes, world
             units (default: the grid's smallest cell, or 1/64 of the box's smallest
@@ -246,11 +246,11 @@ def render(
             validated hot loops. Non-finite values that get past validation (here or with
             ``DenseGrid(..., validate=False)``) propagate: a NaN density or emission makes
             the radiance of every ray that crosses it NaN, never a silent 0.
-        policy: the march's tuning constants (:class:`~torchvol.placement.PlacementPolicy`):
+        policy: the march's tuning constants (:class:`~torchvol.march.placement.PlacementPolicy`):
             when skipping, the stop search and ray reordering pay; time only.
         tolerance: the relative RMS radiance error ε the caller accepts, instead of a step:
             ``step_size`` is then ignored and the step chosen from pilot marches of a few
-            rays (:mod:`torchvol.tolerance`; :func:`tolerance_steps` gives the same steps without
+            rays (:mod:`torchvol.march.tolerance`; :func:`tolerance_steps` gives the same steps without
             rendering). With lights, the shadows get a resolution of their own (shadow step and
             light-volume spacing, each light's shadow method decided first), unless
             ``shadow_step`` or ``light_volume_spacing`` is given: then shadow rays take the given
@@ -349,7 +349,7 @@ def tolerance_steps(
 ) -> ToleranceSteps:
     """The steps ``render(grid, rays, lights=lights, phase=phase, background=background,
     tolerance=tolerance, **settings)`` marches with (deterministic: the same arguments give the
-    same steps; see :mod:`torchvol.tolerance`): ``render(grid, rays, s.step, lights, phase,
+    same steps; see :mod:`torchvol.march.tolerance`): ``render(grid, rays, s.step, lights, phase,
     background, shadow_step=s.shadow_step, light_volume_spacing=s.light_volume_spacing,
     shadow=s.shadow, **settings)`` is the same render.
 
@@ -403,9 +403,9 @@ PILOT_VOLUME_NODES = 1 << 20
 
 def _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, background,
                      settings) -> ToleranceSteps:
-    """The steps of ``render(..., tolerance=)`` (:func:`torchvol.tolerance.step_for_tolerance`, or with
+    """The steps of ``render(..., tolerance=)`` (:func:`torchvol.march.tolerance.step_for_tolerance`, or with
     scattering lights and neither ``shadow_step`` nor ``light_volume_spacing`` given,
-    :func:`~torchvol.tolerance.steps_for_tolerance`)."""
+    :func:`~torchvol.march.tolerance.steps_for_tolerance`)."""
     epsilon = check_tolerance(tolerance)
     rule = as_rule(quadrature)
     order = rule_order(rule, emission=grid.channels is not None or scattering)
