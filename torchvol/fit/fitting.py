@@ -433,11 +433,13 @@ class Fitter:
                          emission_mode=grid.emission_mode)  # validated
 
     def empty_grid(self) -> DenseGrid:
-        """A grid with no density (what the fit scores against: it shows only the background)."""
+        """A grid with no density and no emission over the same box (what the fit scores against: it
+        shows only the background). One cell: an empty grid is the same at any resolution."""
         grid = self.grid()
-        zeros = lambda value: None if value is None else torch.zeros_like(value.detach())  # noqa: E731
-        albedo = None if grid.albedo is None else grid.albedo.detach()
-        return DenseGrid(zeros(grid.density), grid.bounds, emission=zeros(grid.emission), albedo=albedo,
+        one_cell = lambda value: value.detach()[..., :1, :1, :1].clone()  # noqa: E731
+        albedo = None if grid.albedo is None else one_cell(grid.albedo) if grid.albedo.dim() == 4 else grid.albedo
+        emission = None if grid.emission is None else torch.zeros_like(one_cell(grid.emission))
+        return DenseGrid(torch.zeros_like(one_cell(grid.density)), grid.bounds, emission=emission, albedo=albedo,
                          emission_mode=grid.emission_mode)
 
     @torch.no_grad()
@@ -645,6 +647,7 @@ def fit(
         if config.checkpoint_every and step % config.checkpoint_every == 0 and not last and group.is_writer:
             save_checkpoint(checkpoint, fitter.state())
     bar.close()
+    fitter.optimizer.zero_grad(set_to_none=True)  # the gradients' memory, before the final renders
     if not group.is_writer:
         return {}
 
