@@ -1,4 +1,4 @@
-"""Copy the benchmark tables from benchmarks/results/*.md into README.md's Benchmarks section.
+"""Copy the renderer's benchmark tables from benchmarks/results/*.md into benchmarks/README.md.
 
 Run from the repository root after the renderer's benchmarks (bench_quadrature, bench_tracking,
 bench_scattering, bench_peer and bench_memory, all at one git commit, which it checks):
@@ -19,7 +19,7 @@ def table_after(text, marker):
 
 
 def main():
-    readme = open('README.md').read()
+    readme = open('benchmarks/README.md').read()
     q = open('benchmarks/results/quadrature.md').read()
     t = open('benchmarks/results/tracking.md').read()
     s = open('benchmarks/results/scattering.md').read()
@@ -56,11 +56,10 @@ def main():
     extra = {line.split(' | ')[0][2:]: (line.split(' | ')[3].split(' ')[0], line.split(' | ')[4].rstrip(' |'))
              for line in pair_lines}
     extra_skip, extra_et = extra['skipping'], extra['skipping + early termination']
-    start = readme.index('## Benchmarks')
-    end = readme.index('## Layout')
-    new = f'''## Benchmarks
-
-Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), the
+    # (the fitting sections after the renderer's tables are written by hand, from their results)
+    start = readme.index("Run on this project's")
+    end = readme.index('**Fitting data it was not tuned on**')
+    new = f'''Run on this project's 2-core CPU machine (torch 2.13 CPU, 2 threads, C++ extension built), the
 renderer's tables all at git {commit}; each script prints its table and writes it, with plots, to `benchmarks/results/`
 (where the scene, the reference and the timing protocol are spelled out). Times are medians of
 rounds over all configurations; speed-ups are ratios within one run (the dense tracking scene's
@@ -80,7 +79,9 @@ batch of 4096 rays and 1000-step schedule; held-out PSNR on the 4 test views):
 ![Held-out PSNR against fitting time](benchmarks/results/fit.png)
 
 **Gradient all-reduce of a multi-process fit** (`bench_allreduce.py`: gloo, 2 processes on
-this machine, one flat float32 `all_reduce` per step):
+this machine, one flat float32 `all_reduce` of the whole gradient: what a dense gradient costs; a
+step's gradient that its rays leave mostly zero travels as (index, value) pairs instead,
+docs/fitting.md §5):
 
 {allreduce_table}
 
@@ -184,7 +185,7 @@ The camera march alone, which any shadow method must pay, is already a large par
 time at 1 % (the "ceiling" above is the plain march's time over it).
 
 '''
-    open('README.md', 'w').write(readme[:start] + new + readme[end:])
+    open('benchmarks/README.md', 'w').write(readme[:start] + new + readme[end:])
     print("README benchmarks from", commit)
 
 
