@@ -26,85 +26,47 @@ __all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "IntervalWalk
 
 @dataclasses.dataclass(frozen=True)
 class PlacementPolicy:
-    """The tuning constants of a march (measured on CPU; see each field). Pass one as
-    ``render(..., policy=...)`` to change them; the defaults are :data:`DEFAULT_POLICY`.
+    """The tuning constants of a march. Pass one as ``render(..., policy=...)`` to change them; the
+    defaults are :data:`DEFAULT_POLICY`. They decide how an answer is computed, not what it is: the
+    same values (skipping, ordering, fusing, recomputing), or within early termination's bound (where
+    the stop search ends). The measurements
+    behind each default are in ``benchmarks/results/placement_policy.md``.
 
     Attributes:
-        skip_min_empty_fraction: empty-space skipping runs only where at least this fraction
-            of the (pooled) coarse cells is empty. The per-interval walk costs about a tenth
-            of what a kept interval costs downstream (bench_tracking.py: ~6 vs ~85 ns per
-            interval on 2 CPU cores), so with fewer empty cells the full march is faster,
-            and gives the same values.
-        skip_min_empty_fraction_with_gradient: the same where the skipped intervals'
-            gradients are restored in the backward (:mod:`torchvol.march.skipped`: a voxel grid's
-            fields require grad): then each skipped node is still visited once (scattered,
-            not looked up) and each kept interval pays its stretch's coefficients, so skipping
-            saves less. Fwd+bwd of 128² rays at 2 cells a step, sparse blobs, skipping against
-            the full march (time ratio), 1 thread: 16³ 0.64 at 9 % of the cells occupied,
-            1.02 at 48 %, 1.36 at 72 %; 32³ 0.47 at 3 %, 0.81 at 17 %, 0.95 at 42 %; 64³ 0.74
-            at 21 %; 128³ 0.71 at 12 % (2 threads: 0.89, 1.00, 1.03, 0.89); a fit's first
-            steps (16³, 65-87 % occupied) 1.40-1.55.
+        skip_min_empty_fraction: skip empty space only where at least this fraction of the
+            (pooled) coarse cells is empty: below it the walk costs more than it saves
+            (bench_tracking.py).
+        skip_min_empty_fraction_with_gradient: the same where the skipped intervals' gradients
+            are restored in the backward (:mod:`torchvol.march.skipped`), which costs a visit per
+            skipped node and a coefficient per kept interval (bench_tracking.py).
         skip_group_cells: the skipping walk passes empty stretches of about this many coarse
-            cells with one lookup (an occupancy pooled over groups of intervals); the kept
-            intervals are the same.
-        stop_search_block_cells: on fully occupied grids early termination searches each
-            ray's stop in blocks of about this many coarse cells (one minorant lookup per
-            block): the stop comes at most one block after the per-interval walk's. Larger
-            blocks make the search cheaper (~3 ms for 65536 rays on a 64³ coarse grid at 2,
-            ~1.5 at 4) but cost up to a block of extra samples (~85 ns each) on every ray
-            that does terminate.
-        stop_check_cells: before searching where rays stop, each ray's optical depth is
-            bounded from above on a grid of about this many cells along the longest axis (the
-            density's maximum over each cell's footprint): if no ray can reach the stop,
-            nothing can terminate early and every step is marched, without the search or
-            (when nothing can be skipped either) a majorant grid. At 8, a 128³ grid costs
-            ~0.5 ms to bound and ~1 ms per 65536 rays to walk (bench_tracking.py's dense
-            scene: bounds 9.9 against the stop's 11.5; 16.0 at 4).
-        small_march_samples_per_cell: without a given ``majorant``, no majorant grid is built
-            (nor the density bounded for the stop) when the march has fewer samples than
-            this fraction of a voxel grid's cells: pooling costs ~2-3 ns per cell, a sample
-            ~10-25 ns forward, so skipping every sample could not pay for the build (a 64³
-            grid: ~0.9 ms of a 2 ms render of 36 rays). Every step is marched then, which is
-            exact (early termination only ever drops error). A given majorant that skips
-            exactly but is not yet pooled for skipping at the march's step is treated alike (as many
-            samples as this fraction of the voxels its coarse cells cover): the pilot
-            marches of ``tolerance=``, 512 rays at steps of their own, each pooled a 64³ grid
-            twice (~5 ms) for a march of ~1 ms.
-        sort_rays_mean_gap: rays are reordered (and their results put back) when consecutive
-            rays' paths are on average farther apart than this fraction of the box (per
-            axis, entry and exit points): then lookups of consecutive rays share no cached
-            cells. Shuffled 256² camera rays through a 128³ grid with 3 emission channels
-            (bench_quadrature.py): forward 261 -> 155 ms, forward + backward 638 -> 424 ms;
-            rays in image order (~0.008 apart) are left as they are.
-        sort_rays_min_grid_bytes: ... and only for voxel grids of at least this many bytes
-            (density and emission): lookups into smaller ones hit the cache in any order
-            (one thread, 262144 lookups and their backward, random against sorted rays: 48³
-            1.08x, 64³ 1.26x, 96³ 1.35x, 128³ 1.71x faster sorted; sorting 4096 rays costs
-            ~0.8 ms, more than it saved at 48³ in examples/fit_density.py).
-        recompute_chunks_in_backward: whether a march of several chunks recomputes each
-            chunk in the backward (torch.utils.checkpoint) instead of keeping every chunk's
-            sample intermediates: backward memory then stays that of one chunk plus per-ray
-            state, like the forward's, for ~16 % more fwd+bwd time at 256² rays
-            (benchmarks/bench_memory.py measures both).
-        fuse_without_grad: whether a march that builds no autograd graph (and whose medium is
-            a voxel grid, without lights) runs as one C++ pass per ray
-            (:func:`torchvol.ops.march_rays`: the same values, without packed samples; see
-            :func:`torchvol.march.integrate.integrate_rays` for when it applies); False marches in
-            chunks of packed samples, looked up through the medium's ``sampler``
-            (benchmarks/bench_quadrature.py's ``fused`` part times both).
-        fuse_min_lookups_per_voxel: the fused pass reads one channels-last copy of density and
-            emission, refilled for each render (a pass over the whole grid, into a buffer kept
-            with the density: :func:`torchvol.core.grid.stacked_scratch`): a render of fewer lookups
-            than this many per voxel (ceil(length / step) nodes per ray, times the share of
-            coarse cells the walk keeps) marches unfused instead, where the sampler looks the
-            fields up in place (the same values, bit for bit). Renders within
-            :func:`torchvol.reuse_prepared_fields` share one copy and always fuse; so do renders
-            without emission. 128³ with 3 channels (bench_tolerance.py's scenes), no-grad
-            renders, fused against unfused ms, 2 threads: 32² rays at 2/64 (0.008 lookups per
-            voxel) 8.7 / 7.8, 64² at 2/16 (0.009) 10.0 / 9.0, 128² at 2/16 (0.035) 15.6 / 17.7,
-            64² at 2/64 (0.034) 12.5 / 16.7; 1 thread: 0.035 20.6 / 19.9, 0.034 17.6 / 18.8,
-            0.135 39.1 / 48.3. The fresh buffer of a grid's first render costs several times a
-            refill (page faults).
+            cells with one lookup (the kept intervals are the same; bench_tracking.py).
+        stop_search_block_cells: on fully occupied grids early termination searches each ray's
+            stop in blocks of about this many coarse cells (one minorant lookup per block; the
+            stop comes at most a block later; bench_tracking.py).
+        stop_check_cells: before searching where rays stop, each ray's optical depth is bounded
+            on a grid of about this many cells along the longest axis; if no ray can reach the
+            stop, every step is marched without the search (bench_tracking.py).
+        small_march_samples_per_cell: without a given ``majorant``, a march of fewer samples than
+            this fraction of the grid's cells builds no majorant grid and marches every step
+            (exact): the build would cost more than skipping could save (bench_tolerance.py's
+            pilot marches).
+        sort_rays_mean_gap: rays are reordered (their results put back) when consecutive rays'
+            entry and exit points are on average farther apart than this fraction of the box, so
+            that consecutive lookups share cached cells (bench_quadrature.py, shuffled rays).
+        sort_rays_min_grid_bytes: ... and only for voxel grids of at least this many bytes:
+            smaller ones stay in the cache in any order (examples/fit_density.py's 48³).
+        recompute_chunks_in_backward: a march of several chunks recomputes each chunk in the
+            backward (torch.utils.checkpoint) instead of keeping every chunk's intermediates:
+            memory of one chunk, for more time (bench_memory.py).
+        fuse_without_grad: a march without an autograd graph on a voxel grid without lights runs
+            as one C++ pass per ray (:func:`torchvol.ops.march_rays`, the same values;
+            bench_quadrature.py's ``fused`` part); False marches in chunks of packed samples.
+        fuse_min_lookups_per_voxel: the fused pass reads a channels-last copy of the fields,
+            refilled per render (:func:`torchvol.core.grid.stacked_scratch`); a render of fewer
+            lookups per voxel than this marches unfused, looking the fields up in place (the same
+            bits; renders within :func:`torchvol.reuse_prepared_fields`, and renders without
+            emission, always fuse; bench_tolerance.py's scenes).
     """
 
     skip_min_empty_fraction: float = 0.1
