@@ -95,3 +95,32 @@ def special_rays(dtype):
         [-0.0, -0.0, -1.0],
     ]
     return torch.tensor(o, dtype=dtype), torch.nn.functional.normalize(torch.tensor(d, dtype=dtype), dim=-1)
+
+
+# --------------------------------------------------------------------------- CI: nothing skips
+# Under the TORCHVOL_REQUIRE_* flags (.ci/run sets them) a run in which any test was skipped or
+# deselected fails: a missing optional package or a forgotten marker must not pass silently.
+_SKIPPED = []
+_DESELECTED = []
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: takes more than a few seconds (pytest -m 'not slow': the fast tier)")
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped:
+        _SKIPPED.append(f"{report.nodeid}: {report.longrepr[-1] if isinstance(report.longrepr, tuple) else ''}")
+
+
+def pytest_deselected(items):
+    _DESELECTED.extend(item.nodeid for item in items)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_sessionfinish(session, exitstatus):
+    if not (REQUIRE_EXTENSION or REQUIRE_MITSUBA) or not (_SKIPPED or _DESELECTED):
+        return
+    lines = [f"  skipped {s}" for s in _SKIPPED] + [f"  deselected {d}" for d in _DESELECTED[:20]]
+    print("\nTORCHVOL_REQUIRE_* is set and tests did not run:\n" + "\n".join(lines), flush=True)
+    session.exitstatus = pytest.ExitCode.TESTS_FAILED

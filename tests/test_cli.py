@@ -32,6 +32,7 @@ def test_fit_help_explains_every_option(capsys):
         assert action.help, action.dest
 
 
+@pytest.mark.slow
 def test_python_m_torchvol_is_the_command():
     """``python -m torchvol`` runs the same parser as the console script."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))

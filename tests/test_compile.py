@@ -150,6 +150,7 @@ def check_graph_count(compiled_graphs: int, scene: str, settings: str) -> None:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene, settings", COMPILED_ROWS, ids=ids(COMPILED_ROWS))
 def test_compiled_step_is_bitwise_eager_with_aot_eager(scene, settings):
     density, emission, origins, directions, lights, albedo, target = make_scene(scene)
@@ -168,6 +169,7 @@ def test_compiled_step_is_bitwise_eager_with_aot_eager(scene, settings):
         check_graph_count(counter.frame_count, scene, settings)
 
 
+@pytest.mark.slow
 def test_compiled_training_loop_with_fresh_rays_is_bitwise_eager():
     """Three SGD steps on a sparse grid with a sun (skipping, early termination, single
     scattering), a new ray batch each: the sample counts change from step to step, so dynamo
@@ -207,6 +209,7 @@ def test_compiled_training_loop_with_fresh_rays_is_bitwise_eager():
         check_graph_count(graphs_of_first_step[0], scene, settings)
 
 
+@pytest.mark.slow
 @needs_extension
 @pytest.mark.parametrize("scene, settings", EXPLAINED_ROWS, ids=ids(EXPLAINED_ROWS))
 def test_graph_break_count_is_documented(scene, settings):
@@ -225,6 +228,7 @@ def test_graph_break_count_is_documented(scene, settings):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")  # inductor's import
 def test_compiled_step_matches_eager_with_inductor():
     """The default backend. Inductor generates C++ kernels for the glue between the torchvol ops
@@ -241,6 +245,7 @@ def test_compiled_step_matches_eager_with_inductor():
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5 * a.abs().max().item(), msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("settings", ["defaults", "skip_empty=False, stop_transmittance=0"])
 def test_dense_step_compiles_with_dynamic_output_shapes_captured(settings):
     """With dynamo told to capture data-dependent output sizes (fewer graph breaks), the dense step
@@ -256,6 +261,7 @@ def test_dense_step_compiles_with_dynamic_output_shapes_captured(settings):
         assert torch.equal(a, b), f"{name}: max abs diff {(a - b).abs().max().item():.3e}"
 
 
+@pytest.mark.slow
 def test_exact_shadows_compile_bitwise():
     # Exact shadow rays: segmented_sum's backward passes segment_broadcast its output size
     # (total=), so AOTAutograd can trace that backward (docs/compile.md); eager's numbers, bit for bit.

@@ -37,6 +37,7 @@ def test_fit_single_scattering_tiny(tmp_path):
     assert (tmp_path / "heldout.png").exists()
 
 
+@pytest.mark.slow
 def test_fit_hash_field_tiny(tmp_path):
     # A medium that is no grid (hash encoding + MLP), skipped through an estimated occupancy.
     pytest.importorskip("kornia")

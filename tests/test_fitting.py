@@ -74,6 +74,7 @@ def test_config_rejects_bad_settings():
         FitConfig(max_seconds=0.0).check()
 
 
+@pytest.mark.slow
 def test_fit_from_all_zero_grid_writes_every_output(demo, tmp_path):
     """From exactly zero density (every coarse cell empty: skipping acts everywhere) the fit must
     move: the gradient through skipped stretches is the full march's. Checks every output."""
@@ -195,6 +196,7 @@ def grid_of(folder: Path) -> np.ndarray:
         return data["density"]
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_matches_an_uninterrupted_fit(demo, tmp_path):
     """A fit killed with SIGKILL after a checkpoint and resumed with --resume ends with the same grid,
     bitwise (one thread, CPU), as a fit that was never stopped: everything that decides a step
@@ -224,6 +226,7 @@ def test_resume_after_sigkill_matches_an_uninterrupted_fit(demo, tmp_path):
     assert np.array_equal(grid_of(out), grid_of(tmp_path / "whole"))
 
 
+@pytest.mark.slow
 def test_a_kill_during_a_checkpoint_write_leaves_a_readable_checkpoint(tmp_path):
     """SIGKILL at random moments of a process that rewrites a 40 MB checkpoint in a loop: the
     checkpoint file is always the last complete one (written to a temporary, then renamed). The
@@ -259,6 +262,7 @@ def test_a_kill_during_a_checkpoint_write_leaves_a_readable_checkpoint(tmp_path)
     assert list(tmp_path.glob(f".{CHECKPOINT_NAME}.*.tmp")), "no kill landed during a write"
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_checkpoint_of_other_settings(demo, tmp_path):
     run_command("fit", demo, *TINY, "--steps", "4", "--eval-every", "0", "--out", tmp_path)
     result = run_command("fit", demo, *TINY, "--steps", "4", "--lr", "0.01", "--resume", "--out", tmp_path,
@@ -266,6 +270,7 @@ def test_resume_refuses_a_checkpoint_of_other_settings(demo, tmp_path):
     assert result.returncode != 0 and "lr None (now 0.01)" in result.stderr
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_data_and_unreadable_checkpoints(demo, tmp_path):
     """A checkpoint of a fit to other data (here: the same images over another background) is
     refused, naming what differs; a file that is not a checkpoint is one line, not a traceback."""
@@ -312,6 +317,7 @@ def test_a_non_finite_loss_stops_the_fit_with_a_message(demo, monkeypatch):
         fitter.train_step()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("grid", ["tiny", "128"])
 def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path, grid):
     """torchrun with 2 gloo processes, each rendering half of every global batch, ends with the grid

@@ -180,6 +180,7 @@ def test_in_chunks_is_the_unchunked_render():
     torch.testing.assert_close(d2.grad, d1.grad, rtol=1e-10, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_bench_peer_times_each_lights_own_renders(tmp_path):
     """bench_peer's single-scattering part on its quick scenes: every timed job renders the image
     its row reports (the script checks it before the rounds; jobs that a later light's loop pass

@@ -92,6 +92,7 @@ def test_replan_resizes_the_rest_to_the_time_left(demo):
     assert not plan_module.replan(Fitter(demo, FitConfig(lr=1.0, steps=400, **SMALL), CPU))  # --steps: never
 
 
+@pytest.mark.slow
 def test_a_planned_fit_fills_its_budget_and_resumes_its_own_plan(demo, tmp_path):
     """The plan is recorded in the checkpoint: a resumed fit continues it (no new probe, no new
     timing) and ends with the grid of the fit that was never stopped."""
@@ -126,6 +127,7 @@ def test_a_planned_fit_fills_its_budget_and_resumes_its_own_plan(demo, tmp_path)
     assert written["plan"]["probe"] == planned.probe
 
 
+@pytest.mark.slow
 def test_a_planned_fit_uses_its_budget(demo, tmp_path):
     metrics = fit(demo, FitConfig(max_seconds=5.0, eval_every=0, **SMALL), tmp_path, progress=False)
     assert metrics["steps"] == metrics["plan"]["steps"] or metrics["stopped_by_time"]

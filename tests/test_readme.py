@@ -21,3 +21,12 @@ def test_ci_runs_the_readme_test_command():
     assert len(commands) == 2 and "torchvol fit" in commands[0] and "pytest" in commands[1]
     ci = (ROOT / ".ci" / "run").read_text()
     assert commands[1] in ci.splitlines()
+
+
+def test_ci_requires_everything_it_tests():
+    """.ci/run sets the flags under which a missing extension or Mitsuba fails the run, and under
+    which any skipped or deselected test fails it too (tests/conftest.py)."""
+    ci = (ROOT / ".ci" / "run").read_text()
+    exports = [line for line in ci.splitlines() if line.startswith("export ")]
+    assert any("TORCHVOL_REQUIRE_EXTENSION=1" in line and "TORCHVOL_REQUIRE_MITSUBA=1" in line for line in exports)
+
