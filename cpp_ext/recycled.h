@@ -1,8 +1,8 @@
 // Dense gradient volumes whose memory is recycled: trilinear_backward returns one per chunk of
 // a march (the whole grid's gradient, zeroed, then scattered into), autograd adds them up and
-// frees them. A fresh 32 MB tensor (128³ with 4 channels) costs ~30 ms of page faults on the
-// 2-core VMs this library is measured on, against ~3 ms to zero warm memory, and glibc maps
-// every allocation of that size afresh. So the memory of large volumes goes back to a small
+// frees them. glibc maps every allocation of 32 MB and more afresh, and faulting a fresh
+// tensor's pages in costs several times zeroing warm memory (docs/design.md §6, "Memory"). So
+// the memory of large volumes goes back to a small
 // pool when the tensor dies (at most kKeepPerSize buffers of each size, kMaxPooledBytes in
 // all: it stays held by the process while the pool holds it, as a caching allocator's does),
 // and zeros_like / empty hand it out again.

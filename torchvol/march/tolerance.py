@@ -29,15 +29,7 @@ method the answer uses. Five pilot marches at least then, light volumes shared b
 
 This chooses one step per batch (and one shadow resolution), which is exact to state and to
 test; the answer's error lies within 2x of ε on smooth and sparse scenes and with lights
-(tests/test_tolerance.py). Steps per coarse cell would need fewer intervals only where the
-errors of the cells differ a lot: with an oracle that knows each segment's error
-(benchmarks/bench_step_bound.py), the benchmark scenes need 0.77–0.93 of the intervals of one
-step for the same error on the dense scene and 0.52–0.91 on the sparse one (segments of 4–16
-voxels; 8 at most on the sparse one, whose blobs longer segments straddle), so even that oracle,
-with no pilot, would take at least 0.68x the fixed step's time; the transmittance reached alone
-needs about as many intervals as one step or more (0.95-1.70x: the midpoint errors of
-neighbouring intervals cancel along a ray, and weights that only know where light is lost do
-not know where).
+(tests/test_tolerance.py). Why not a step per coarse cell: ``benchmarks/results/step_bound.md``.
 """
 import dataclasses
 import math
