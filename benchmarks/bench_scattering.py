@@ -5,7 +5,7 @@ lumps made of a few Gaussian blobs modulated by five octaves of sinusoidal
 noise (wavelengths from ~2 down to ~0.13, i.e. 4 fine cells), cut at a level so
 that about half of the cells are exactly empty, rescaled to peak σ_t = 10 —
 albedo 0.8, Henyey–Greenstein g = 0.5, in the box [-1, 1] × [-0.8, 0.8] ×
-[-0.6, 1] of ``tests/test_scattering_mitsuba.py``, seen by that test's camera
+[-0.6, 1] of ``tests/march/test_scattering_mitsuba.py``, seen by that test's camera
 (Mitsuba ``perspective`` sensor, horizontal fov 40°, square images), lit by
 
 * ``directional``: a directional light travelling along (0.4, 0.3, -1), E = 3;
@@ -44,7 +44,7 @@ step 2/256 (``--ref-steps``), skipping on (exact: only cells where σ_t = 0 are
 skipped) and no early termination; its own error is estimated from a second
 render at twice the step as |R(2h) − R(h)| / 3 (second-order convergence).
 This renderer matches Mitsuba within Mitsuba's noise in
-``tests/test_scattering_mitsuba.py``.
+``tests/march/test_scattering_mitsuba.py``.
 
 Time to 1 % RMSE per method: log-log interpolation of time against error
 between the two consecutive steps whose errors bracket 1 % (the fastest

@@ -6,7 +6,7 @@
   ``bench_tracking.py``, ``bench_peer.py``), :func:`make_rays` (one pinhole camera), and the
   forward / forward+backward renders they time (:func:`fwd`, :func:`fwd_bwd`), and the frozen
   peer's on the same work (:func:`peer_jobs`).
-* **Single scattering** in the box of ``tests/test_scattering_mitsuba.py``
+* **Single scattering** in the box of ``tests/march/test_scattering_mitsuba.py``
   (``SCATTERING_BOUNDS``; ``bench_scattering.py``, ``bench_peer.py``): :func:`scattering_density`,
   :func:`scattering_camera`, :func:`pinhole_rays` (the numpy twin of Mitsuba's sensor), the
   lights ``LIGHTS`` (:func:`tv_light`), :func:`render_image` and the float64
@@ -224,7 +224,7 @@ def scattering_density(n: int) -> np.ndarray:
 
 
 def scattering_camera(width: int) -> dict:
-    """The sensor of ``tests/test_scattering_mitsuba.py`` with square images ``width`` wide."""
+    """The sensor of ``tests/march/test_scattering_mitsuba.py`` with square images ``width`` wide."""
     return dict(SCATTERING_CAMERA, width=width, height=width)
 
 

@@ -1,4 +1,4 @@
-"""Scenes and rays of the skipping and early-termination tests (``tests/test_tracking.py``) and of
+"""Scenes and rays of the skipping and early-termination tests (``tests/march/test_tracking.py``) and of
 the tests of the ops that walk them (``tests/ops/``)."""
 import torch
 

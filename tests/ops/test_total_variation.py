@@ -1,6 +1,6 @@
 """``torchvol.ops.total_variation_3d``: the fit's prior, C++ against the twin (the gradient bit for
 bit, whatever the thread count), opcheck, errors. (Its value and gradient against the plain
-expression, gradcheck included: tests/test_fitting.py.)"""
+expression, gradcheck included: tests/fit/test_fitting.py.)"""
 import pytest
 import torch
 

@@ -228,7 +228,7 @@ def render(
             error at most ε. Gradients are bounded alike: per ray of length ℓ in the
             box and per channel, the L1 norm over grid values of the error of ∂L/∂σ is
             at most 2 ε ℓ (L_bg + ℓ max L_s + max ∂L_s/∂σ), of ∂L/∂L_e at most ε ℓ, of
-            ∂T/∂σ at most 2 ε ℓ (docs/physics.md; ``tests/test_skipped.py`` checks it).
+            ∂T/∂σ at most 2 ε ℓ (docs/physics.md; ``tests/march/test_skipped.py`` checks it).
             Default :data:`DEFAULT_STOP_TRANSMITTANCE`. Applies to shadow rays too.
         majorant: a :class:`MajorantGrid` of ``grid`` to reuse across renders of an
             unchanged grid (it is rebuilt here if the grid's density or emission changed

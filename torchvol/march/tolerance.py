@@ -29,7 +29,7 @@ method the answer uses. Five pilot marches at least then, light volumes shared b
 
 This chooses one step per batch (and one shadow resolution), which is exact to state and to
 test; the answer's error lies within 2x of ε on smooth and sparse scenes and with lights
-(tests/test_tolerance.py). Why not a step per coarse cell: ``benchmarks/results/step_bound.md``.
+(tests/march/test_tolerance.py). Why not a step per coarse cell: ``benchmarks/results/step_bound.md``.
 """
 import dataclasses
 import math

@@ -15,7 +15,7 @@ from torchvol.fit.cli import main
 pytest.importorskip("imageio")
 pytest.importorskip("tqdm")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_fit_help_explains_every_option(capsys):

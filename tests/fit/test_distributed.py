@@ -1,7 +1,7 @@
 """``torchvol.fit.distributed.ProcessGroup.sum_gradients`` over 2 gloo processes: sparse gradients (a
 step's rays touch a small part of a large grid) travel as (index, value) pairs, dense ones in one
 all-reduce; either way every rank gets the same sum, the sum of the ranks' gradients.
-(The fit over 2 processes against 1: tests/test_fitting.py.)"""
+(The fit over 2 processes against 1: tests/fit/test_fitting.py.)"""
 import os
 
 import pytest

@@ -26,7 +26,7 @@ pytest.importorskip("imageio")
 pytest.importorskip("tqdm")
 pytest.importorskip("matplotlib")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: A fit small enough for tests: 24² images of 8 views, 16³ at the end.
 TINY = ["--resolution", "16", "--start-resolution", "8", "--batch-rays", "512", "--threads", "1", "--quiet"]
 
@@ -96,7 +96,7 @@ def test_fit_from_all_zero_grid_writes_every_output(demo, tmp_path):
     assert metadata["physics"]["model"] == "absorption" and metadata["torchvol_version"] == tv.__version__
     from torchvol.fit.export import read_mitsuba_vol
 
-    volume, box = read_mitsuba_vol(tmp_path / "grid.vol")  # what Mitsuba reads (tests/test_export.py)
+    volume, box = read_mitsuba_vol(tmp_path / "grid.vol")  # what Mitsuba reads (tests/fit/test_export.py)
     assert np.array_equal(volume[0], grid.density.numpy()) and np.array_equal(box, grid.bounds.numpy())
     written = json.loads((tmp_path / "metrics.json").read_text())
     assert [e["step"] for e in written["evaluations"]] == [40, 80]
@@ -323,7 +323,7 @@ def test_two_processes_fit_the_same_grid_as_one(demo, tmp_path, grid):
     """torchrun with 2 gloo processes, each rendering half of every global batch, ends with the grid
     of one process with the same global batch (the summed gradient is the same up to the order
     of the sums), and only rank 0 writes. At 128³ with 512 rays a step the gradients are sparse
-    and travel as (index, value) pairs (tests/test_distributed.py); on the tiny grid, dense."""
+    and travel as (index, value) pairs (tests/fit/test_distributed.py); on the tiny grid, dense."""
     size = TINY + ["--steps", "20"] if grid == "tiny" else [
         "--resolution", "128", "--start-resolution", "128", "--batch-rays", "512", "--threads", "1", "--quiet",
         "--steps", "4", "--lr", "0.3"]

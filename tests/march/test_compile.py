@@ -19,7 +19,7 @@ from torch._dynamo.testing import CompileCounterWithBackend
 
 import torchvol as tv
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "compile.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "compile.md"
 
 # Dynamo warns that it traces through render's lru_cache'd signature check (docs/compile.md).
 pytestmark = pytest.mark.filterwarnings("ignore:Dynamo detected a call to a `functools.lru_cache`:UserWarning")
