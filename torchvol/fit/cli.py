@@ -56,7 +56,8 @@ def _fit_parser(commands) -> None:
     parser.add_argument("--lr-decay", type=float, default=defaults.lr_decay,
                         help="learning rate at the last step, as a fraction of --lr (exponential decay)")
     parser.add_argument("--field-lr-scale", type=float, default=defaults.field_lr_scale,
-                        help="learning rate of emission and albedo, as a fraction of the density's")
+                        help="learning rate of emission and albedo, as a fraction of the density's (default: "
+                             "0.03; 0.01 for emission as a colour)")
     parser.add_argument("--tv-weight", type=float, default=defaults.tv_weight,
                         help="weight of the 3-D total-variation prior on density and emission")
     parser.add_argument("--sparsity-weight", type=float, default=defaults.sparsity_weight,

@@ -65,6 +65,11 @@ PARAMETRISATIONS = ("projected", "softplus")
 #: Emission (softplus), colour (emission_mode "color") and albedo the fit starts from.
 START_EMISSION, START_COLOR, START_ALBEDO = 0.01, 0.5, 0.5
 
+#: Learning rate of each other field / that of density, without ``field_lr_scale`` (docs/fitting.md §2):
+#: emission as a source per unit length, emission as a colour (the source is σ_t·c: a step in c
+#: moves it σ_t times as far), albedo.
+FIELD_LR_SCALES = {"emission": 0.03, "color": 0.01, "albedo": 0.03}
+
 #: File name of the checkpoint in the output folder.
 CHECKPOINT_NAME = "checkpoint.pt"
 _CHECKPOINT_FORMAT = 2
@@ -80,7 +85,7 @@ class FitConfig:
     batch_rays: int = 4096  #: rays per step, over all processes
     lr: Optional[float] = None  #: initial Adam learning rate in units of the fields (None: chosen by a probe)
     lr_decay: float = 0.01  #: learning rate at the last step / the initial one
-    field_lr_scale: float = 0.03  #: learning rate of emission and albedo / that of density
+    field_lr_scale: Optional[float] = None  #: learning rate of emission and albedo / that of density (None: FIELD_LR_SCALES)
     tv_weight: float = 1e-4  #: weight of the 3-D total variation of the fields
     sparsity_weight: float = 0.0  #: weight of the mean density
     start_resolution: int = 16  #: cells along the longest side at the first level
@@ -102,7 +107,7 @@ class FitConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         for name in ("lr", "lr_decay", "cell_step", "field_lr_scale"):
-            if name == "lr" and self.lr is None:
+            if name in ("lr", "field_lr_scale") and getattr(self, name) is None:
                 continue
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
@@ -286,10 +291,16 @@ class Fitter:
         return {name: self._physical(name, raw) for name, raw in fields.items()}
 
     def _optimizer(self) -> torch.optim.Adam:
-        """Adam with one parameter group per field; emission and albedo steps are scaled by
-        ``field_lr_scale`` (their values are smaller than a density's)."""
-        groups = [{"params": [p], "name": name, "scale": 1.0 if name == "density" else self.config.field_lr_scale}
-                  for name, p in self.fields.items()]
+        """Adam with one parameter group per field; emission and albedo steps are a fraction of the
+        density's (``field_lr_scale``, else :data:`FIELD_LR_SCALES`)."""
+        def scale(name: str) -> float:
+            if name == "density":
+                return 1.0
+            if self.config.field_lr_scale is not None:
+                return self.config.field_lr_scale
+            return FIELD_LR_SCALES["color" if name == "emission" and self.physics.emission_mode == "color" else name]
+
+        groups = [{"params": [p], "name": name, "scale": scale(name)} for name, p in self.fields.items()]
         # Fused: one pass over each field per step (at 256³, 16 ms against 140 for the per-op form;
         # the same update up to rounding).
         return torch.optim.Adam(groups, lr=self.plan.lr, fused=self.device.type in ("cpu", "cuda"))
