@@ -70,6 +70,11 @@ START_EMISSION, START_COLOR, START_ALBEDO = 0.01, 0.5, 0.5
 #: moves it σ_t times as far), albedo.
 FIELD_LR_SCALES = {"emission": 0.03, "color": 0.01, "albedo": 0.03}
 
+#: Field lookups per chunk of a training render: a step of 4096 rays is one chunk up to 384³ (a second
+#: chunk brings a second whole-grid gradient volume, its zeroing and its sum), and a chunk's
+#: intermediates stay a few hundred MB (benchmarks/bench_fit_step.py).
+FIT_MAX_SAMPLES = 1 << 22
+
 #: File name of the checkpoint in the output folder.
 CHECKPOINT_NAME = "checkpoint.pt"
 _CHECKPOINT_FORMAT = 2
@@ -197,7 +202,7 @@ def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float, cell: fl
     # against 42 ms) for shadows finer than the density they are of.
     spacing = cell if lights else None
     return render(grid, rays, step, lights=lights, phase=phase, background=physics.background.to(device),
-                  light_volume_spacing=spacing, validate=False, max_samples=1 << 23).radiance
+                  light_volume_spacing=spacing, validate=False, max_samples=FIT_MAX_SAMPLES).radiance
 
 
 class Fitter:
