@@ -46,4 +46,5 @@ def test_fit_hash_field_tiny(tmp_path):
          "--occupancy-every", "4", "--out", str(tmp_path)]
     )
     assert results["hash_field_heldout_psnr"] > results["initial_heldout_psnr"]
-    assert results["dense_grid_heldout_psnr"] > 0 and (tmp_path / "metrics.json").exists()
+    assert results["dense_grid_heldout_psnr"] > results["initial_heldout_psnr"]
+    assert (tmp_path / "metrics.json").exists()

@@ -86,12 +86,9 @@ def test_skipping_gives_the_full_march_answer(make_grid, quadrature, step):
 
 
 def test_skipping_gradients_match_the_full_march():
-    """Exact for every grid value that is not 0 and for parameters behind relu / softplus.
-
-    A zero grid value inside an empty coarse cell gets no gradient with skipping
-    (the full march gives it the gradient that would grow matter there); relu
-    has derivative 0 there anyway, and softplus / exp never give exactly 0.
-    """
+    """Equal to rounding for every grid value, zeros inside empty coarse cells included (skipping
+    restores the gradient that would grow matter there, docs/physics.md G1–G4), and so for
+    parameters behind relu (derivative 0 at the zeros anyway)."""
     dtype = torch.float64
     base = sparse_grid(dtype, emission=True)
     generator = torch.Generator().manual_seed(5)
@@ -105,9 +102,11 @@ def test_skipping_gradients_match_the_full_march():
         out = tracked_render(grid, rays, 0.03, background=0.5, skip_empty=skip, stop_transmittance=0)
         loss = out.radiance.square().sum() + out.depth.sum()
         grads.append(torch.autograd.grad(loss, (raw_density, raw_emission, density, emission)))
-    for a, b in zip(grads[0][:2], grads[1][:2]):  # parameters behind relu: exact everywhere
+    for a, b in zip(grads[0], grads[1]):  # raw parameters behind relu, then the grid values themselves
         torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
         assert a.abs().sum() > 0
+    zeros = (grads[0][2] != 0) & (base.density == 0)
+    assert zeros.any()  # zeros that the full march gives a gradient: skipping keeps it
     for a, b, values in zip(grads[0][2:], grads[1][2:], (base.density, base.emission)):  # grid values that are not 0
         nonzero = values != 0
         torch.testing.assert_close(b[nonzero], a[nonzero], rtol=1e-12, atol=1e-12)
