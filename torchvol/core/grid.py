@@ -45,9 +45,8 @@ _FORMAT_VERSION = 1
 
 #: A render with emission stacks density and emission channels-last (one copy of the
 #: grid) when it looks up at least this many points per grid cell; below, it reads both
-#: in place (two lookups, the channels-first one ~1.8x slower per point). Measured on a
-#: 128³ grid with 3 emission channels, points along rays: the copy costs ~14 ms, as much
-#: as the slower lookups of ~0.6M points.
+#: in place (two lookups, the channels-first one slower per point): the break-even where the
+#: copy costs as much as the slower lookups (128³, 3 emission channels, points along rays).
 STACK_MIN_POINTS_PER_CELL = 0.3
 
 
@@ -472,8 +471,8 @@ def stacked_scratch(density: Tensor, emission: Tensor):
     use that ends with the context (the fused march reads it, nothing keeps it), where no
     gradient flows through them: written into a buffer kept while ``density`` lives and refilled
     on every entry, so it is never stale (the same bits as a fresh copy). A fresh buffer of a large
-    grid costs several times the copy in page faults (128³ with 3 emission channels: ~50 ms
-    against ~7 ms, ``torchvol.ops.stack_channels_into``). The buffer is freed with ``density``.
+    grid costs several times the copy in page faults (docs/design.md §6). The buffer is freed with
+    ``density``.
     With gradients, or while another thread (or a :func:`reuse_prepared_fields` context) holds the
     buffer, the copy is :func:`stack_channels_last`'s, and within such a context it is the
     context's."""

@@ -198,8 +198,8 @@ def _render(grid: DenseGrid, physics: Physics, rays: Rays, step: float, cell: fl
     lights = [light.to(device) for light in physics.lights] if physics.model == "single_scattering" else []
     phase = physics.phase.to(device) if physics.phase is not None else None
     # Light volumes as fine as the grid's cells: the renderer's default is no coarser than 1/64 of the
-    # box, which on the coarse levels of a fit costs most of a step (a point light's 32³ step: 182 ms
-    # against 42 ms) for shadows finer than the density they are of.
+    # box, which on the coarse levels of a fit costs most of a step for shadows finer than the density
+    # they are of (docs/fitting.md, "Shadows on coarse levels").
     spacing = cell if lights else None
     return render(grid, rays, step, lights=lights, phase=phase, background=physics.background.to(device),
                   light_volume_spacing=spacing, validate=False, max_samples=FIT_MAX_SAMPLES).radiance
@@ -306,8 +306,8 @@ class Fitter:
             return FIELD_LR_SCALES["color" if name == "emission" and self.physics.emission_mode == "color" else name]
 
         groups = [{"params": [p], "name": name, "scale": scale(name)} for name, p in self.fields.items()]
-        # Fused: one pass over each field per step (at 256³, 16 ms against 140 for the per-op form;
-        # the same update up to rounding).
+        # Fused: one pass over each field per step (benchmarks/results/fit_step.md; the same update up
+        # to rounding).
         return torch.optim.Adam(groups, lr=self.plan.lr, fused=self.device.type in ("cpu", "cuda"))
 
     @property

@@ -39,7 +39,7 @@ def ray_order_keys(
     origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, bounds: Tensor, bits: int
 ) -> Tensor:
     """Sort keys `(R,)` of rays by where they cross the box (see :func:`ray_order_keys_torch`):
-    the C++ op on CPU (one pass; 65536 rays: ~0.9 ms, the twin's chain of tensor ops ~7.6 ms),
+    the C++ op on CPU (one pass, several times faster than the twin's chain of tensor ops),
     the twin elsewhere. Everything is taken in ``origins``' dtype. Carries no gradient."""
     args = tuple(t.detach().to(origins.dtype) for t in (origins, directions, t_near, path_length, bounds))
     if use_cpp(origins):

@@ -47,7 +47,7 @@ def stack_channels_into(density: Tensor, emission: Tensor, out: Tensor) -> Tenso
     dtype and device), which is returned; not differentiable (the inputs' gradients do not flow
     to ``out``). The C++ op on CPU, the twin's ``copy_`` elsewhere. A buffer kept from call to
     call costs no fresh pages: on a large volume, faulting a fresh buffer's pages in costs
-    several times the copy (128³ with 4 channels, 32 MB, one thread: ~50 ms fresh, ~7 ms reused)."""
+    several times the copy (docs/design.md §6)."""
     shape = (*density.shape, 1 + emission.shape[0]) if density.dim() == 3 and emission.dim() == 4 else None
     if shape is None or tuple(out.shape) != shape or out.dtype != density.dtype or not out.is_contiguous():
         raise ValueError(f"stack_channels_into: out must be a contiguous {density.dtype} tensor of shape "
