@@ -125,3 +125,38 @@ def test_bad_option_is_named(tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["fit", "--steps", "0", "--out", str(tmp_path)])
     assert "--steps must be an integer >= 1" in str(exit_.value.code)
+
+
+def test_render_step_is_the_march_step_and_is_checked(tmp_path):
+    """``torchvol render --step S`` marches at S world units (the images are render_views' at S, and a
+    coarse S gives other images than the default half cell); a step that is not > 0 is named."""
+    import imageio.v2 as imageio
+    import numpy as np
+
+    from torchvol.fit.dataset import load_cameras, physics_from_json
+    from torchvol.fit.demo import procedural_density, write_demo_dataset
+    from torchvol.fit.fitting import render_views
+    from torchvol.fit.outputs import to_uint8
+
+    write_demo_dataset(tmp_path / "data", views=12, image_size=16, truth_resolution=16)
+    physics = physics_from_json({"model": "absorption", "background": 1.0, "bounds": [[-1, -1, -1], [1, 1, 1]]},
+                                channels=1)
+    grid = tv.DenseGrid(procedural_density(16) * 3, physics.bounds)
+    grid.save(tmp_path / "grid.npz", metadata={"physics": physics.to_json()})
+    cameras = tmp_path / "data" / "transforms_test.json"
+    for name, step in (("coarse", ["--step", "0.4"]), ("default", [])):
+        assert main(["render", str(tmp_path / "grid.npz"), "--cameras", str(cameras), "--out", str(tmp_path / name),
+                     "--threads", "1", *step]) == 0
+    coarse, default = (imageio.imread(tmp_path / name / "view_000.png") for name in ("coarse", "default"))
+    assert not np.array_equal(coarse, default)
+    K, poses, height, width = load_cameras(cameras)
+    expected = render_views(grid, physics, tv.rays_from_pinhole(K, poses, height, width)[0], 0.4)
+    written = np.asarray(coarse).reshape(height, width, -1)[..., :1]
+    assert np.array_equal(written, np.asarray(to_uint8(expected, max(1.0, float(expected.max())), min_size=0))
+                          .reshape(height, width, -1)[..., :1])
+    for bad in ("0", "-1", "nan"):
+        with pytest.raises(SystemExit) as exit_:
+            main(["render", str(tmp_path / "grid.npz"), "--cameras", str(cameras), "--out", str(tmp_path / "bad"),
+                  "--step", bad])
+        assert "--step must be a finite number > 0" in str(exit_.value.code)
+

@@ -702,3 +702,32 @@ def test_heldout_split_choice(tmp_path):
     make_folder(tmp_path, [rgb8(seed=2), rgb8(seed=3)], split="test")
     data = load_dataset(tmp_path)
     assert data.heldout_split == "test" and data.heldout.pixels.shape == (2, 4, 5, 3)
+
+
+def test_corrupt_pngs_fail_with_a_message_naming_the_file(tmp_path):
+    """A file that is no PNG, a flipped byte in a 16-bit colour PNG's data (its CRC), a truncated one,
+    image data shorter than the header says, and a truncated 8-bit PNG (imageio's reader): each a
+    DatasetError naming the file, none a crash or a silently wrong image."""
+    from torchvol.fit.dataset import _read_raw_image
+
+    image = (np.arange(4 * 5 * 3, dtype=np.uint16).reshape(4, 5, 3) * 997)
+    good = png_with_filters(image)
+    idat = good.index(b"IDAT")
+    cases = {
+        "text.png": b"this is not a PNG file at all, only text",
+        "flipped.png": good[: idat + 6] + bytes([good[idat + 6] ^ 0xFF]) + good[idat + 7:],
+        "truncated.png": good[: idat + 10],
+    }
+    short = png_with_filters(image[:2])  # 2 rows of data under a header (valid CRC) that says 4
+    header = short[16:20] + struct.pack(">I", 4) + short[24:29]
+    cases["short.png"] = short[:16] + header + struct.pack(">I", zlib.crc32(b"IHDR" + header) & 0xFFFFFFFF) + short[33:]
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+    imageio.imwrite(tmp_path / "eight.png", (image // 257).astype(np.uint8))
+    (tmp_path / "eight_truncated.png").write_bytes((tmp_path / "eight.png").read_bytes()[:60])
+    expected = {"text.png": "not a PNG file", "flipped.png": "corrupt PNG", "truncated.png": "corrupt PNG",
+                "short.png": "image data shorter than its header says", "eight_truncated.png": "cannot read this image"}
+    for name, message in expected.items():
+        with pytest.raises(DatasetError, match=re.escape(str(tmp_path / name)) + ".*" + message):
+            _read_raw_image(tmp_path / name)
+    np.testing.assert_array_equal(_read_raw_image(tmp_path / "eight.png"), (image // 257).astype(np.float32) / 255)

@@ -12,6 +12,7 @@ the dataset format is :mod:`torchvol.fit.dataset`'s (a NeRF-synthetic folder wit
 ``"torchvol"`` object for the physics, or an ``.npz`` of rays and pixels).
 """
 import argparse
+import math
 import sys
 import tempfile
 import time
@@ -199,6 +200,8 @@ def _run_render(args: argparse.Namespace) -> int:
     from ..core.rays import rays_from_pinhole
 
     _set_threads(args.threads)
+    if args.step is not None and not (math.isfinite(args.step) and args.step > 0):
+        raise SystemExit(f"torchvol render: --step must be a finite number > 0 (world units), got {args.step!r}")
     device = torch.device(args.device)
     try:
         grid = DenseGrid.load(args.grid, device=device)
