@@ -123,9 +123,10 @@ def test_shadow_rays_are_fused(dtype, light, fused_calls):
 
 
 @needs_extension
-def test_gradients_take_the_unfused_march(fused_calls):
-    """With a gradient to build the unfused march runs (and so the gradients are its own); without
-    one, the same leaf requiring grad is marched fused."""
+def test_gradients_take_the_unfused_march(fused_calls, monkeypatch):
+    """With a gradient to build the unfused march runs, and its gradients are those of the pure-torch
+    twins (an implementation of their own: no C++ op at all); without one, the same leaf requiring
+    grad is marched fused."""
     grid = dense_grid(torch.float64)
     density, emission = (t.clone().requires_grad_() for t in grid.voxel_fields())
     rays = hard_rays(torch.float64, n=200)
@@ -134,8 +135,12 @@ def test_gradients_take_the_unfused_march(fused_calls):
     assert not fused_calls
     grads = density.grad.clone(), emission.grad.clone()
     density.grad = emission.grad = None
-    tv.render(tv.DenseGrid(density, BOUNDS, emission=emission), rays, 0.05, policy=UNFUSED).radiance.sum().backward()
-    assert torch.equal(grads[0], density.grad) and torch.equal(grads[1], emission.grad)
+    with monkeypatch.context() as patch:
+        patch.setattr(tv.ops._ext, "_LOADED", False)  # every op's torch twin
+        tv.render(tv.DenseGrid(density, BOUNDS, emission=emission), rays, 0.05, policy=FUSED).radiance.sum().backward()
+    assert grads[0].abs().sum() > 0 and grads[1].abs().sum() > 0
+    torch.testing.assert_close(grads[0], density.grad, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(grads[1], emission.grad, rtol=1e-10, atol=1e-12)
     origins = rays.origins.clone().requires_grad_()
     tv.render(grid, tv.Rays(origins, rays.directions), 0.05, policy=FUSED).radiance.sum().backward()
     assert not fused_calls and origins.grad is not None
