@@ -401,7 +401,7 @@ class Fitter:
         self.optimizer.zero_grad(set_to_none=False)
         squared_error.backward()
         group.sum_gradients(self.fields.values())  # the data term's, over ranks
-        self._add_prior_gradients()  # the same on every rank: the priors' never travel
+        self._add_prior_gradients(physical)  # the same on every rank: the priors' never travel
         self.optimizer.step()
         self._project()
         self.step += 1
@@ -411,11 +411,11 @@ class Fitter:
         return mse
 
     @torch.no_grad()
-    def _add_prior_gradients(self) -> None:
+    def _add_prior_gradients(self, physical: Dict[str, Tensor]) -> None:
         """Adds the priors' gradients to the fields': ``tv_weight`` × the total variation of density and
         emission (:func:`~torchvol.ops.total_variation.total_variation_3d`), ``sparsity_weight`` × the
-        mean density. In place, one pass per field; the priors' values are never computed (nothing
-        reads them)."""
+        mean density, of the step's ``physical`` fields (:meth:`physical_fields`). In place, one pass
+        per field; the priors' values are never computed (nothing reads them)."""
         config = self.config
         for name, raw in self.fields.items():
             tv_weight = config.tv_weight if name != "albedo" else 0.0
@@ -427,9 +427,8 @@ class Fitter:
             projected = config.parametrisation == "projected"
             # (softplus: the physical field's gradient, then softplus' backward, as autograd would)
             gradient = raw.grad if projected else torch.zeros_like(raw)
-            physical = raw if projected else self._physical(name, raw)
             if tv_weight > 0:
-                total_variation_3d_accumulate_(gradient, physical, tv_weight)
+                total_variation_3d_accumulate_(gradient, physical[name].detach(), tv_weight)
             if sparsity > 0:
                 gradient.add_(torch.tensor(sparsity, dtype=raw.dtype, device=raw.device) / raw.numel())
             if not projected:
