@@ -27,7 +27,7 @@ from .core.phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
 from .ops.rules import QUADRATURES, QuadratureRule
 from .core.rays import Rays, rays_from_pinhole
 from .march.integrate import DEFAULT_MAX_SAMPLES
-from .march.placement import PlacementPolicy
+from .core.policy import PlacementPolicy
 from .march.render import (
     DEFAULT_STOP_TRANSMITTANCE, RenderOutput, ToleranceSteps, VolumeRenderer, render, tolerance_step, tolerance_steps,
 )

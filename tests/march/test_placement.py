@@ -1,8 +1,9 @@
 """Placement (torchvol/march/placement.py): which intervals a march keeps, and the policy that picks the walk.
 
 Skipping and early termination keep the full march's answer (or stay within its bound); these
-tests check the walk choices themselves: the stop search by blocks, the pre-checks that avoid
-the search or the majorant grid when they cannot pay, and the empty-fraction threshold.
+tests check the walk choices themselves: the stop search, the pre-checks that avoid it or the
+majorant grid when they cannot pay, the reuse of a given majorant, and the empty-fraction
+thresholds.
 """
 import dataclasses
 import math
@@ -23,21 +24,18 @@ def place_intervals(*args, **kwargs):
     return placement.place_intervals(*args, policy=ALWAYS_TRACK, **kwargs)
 
 
-def test_render_placement_on_a_fully_occupied_grid_stops_by_blocks():
-    # Every coarse cell occupied: render finds the stop in blocks of stop_search_block_cells
-    # coarse cells (here 16³ fine -> 8³ coarse cells of 0.25, 25 steps of 0.01 each), at or
-    # after the per-interval walk's stop and at most one block later.
+def test_render_placement_on_a_fully_occupied_grid_stops_where_the_minorant_says():
+    # Every coarse cell occupied: render's walk reads only the minorant (pooled over each
+    # interval's reach) and keeps each ray's intervals up to its stop: the per-interval walk's.
     grid, tracker, ray_args, args = opaque_cube_walk_args()
     per_interval = occupied_intervals(*args, -math.log(1e-5))[2].diff()
     placed = place_intervals(grid, *ray_args, 0.01, True, 1e-5, tracker)
-    interval_index, by_blocks = placed.interval_index, placed.offsets.diff()
     t_near, t_far = ray_args[2], ray_args[2] + ray_args[3]
     full = torch.ceil((t_far - t_near).clamp_min(0) / 0.01).long()
-    block = 25 * ALWAYS_TRACK.stop_search_block_cells
-    assert torch.all(by_blocks >= per_interval) and torch.all(by_blocks <= torch.minimum(per_interval + block, full))
-    assert int(by_blocks.sum()) < 0.5 * int(full.sum())
+    assert torch.equal(placed.offsets.diff(), per_interval)
+    assert int(per_interval.sum()) < 0.5 * int(full.sum())
     # A prefix of each ray's march: no interval index is written (None, the offsets tell it).
-    assert interval_index is None
+    assert placed.interval_index is None
 
 
 @pytest.mark.parametrize("majorant", [False, True], ids=["built", "given"])
@@ -100,31 +98,21 @@ def test_a_march_too_small_for_any_grid_builds_none(monkeypatch):
     assert built
 
 
-def test_a_small_march_pools_a_given_grid_only_where_it_already_is():
-    # A given majorant not yet pooled for the step: a small march (fewer samples than
-    # small_march_samples_per_cell of the voxels) marches every step, with the skipping walk's
-    # values (skipping is exact); once pooled (by a large march) the small one skips with it.
-    # An estimated OccupancyGrid (skipping not exact) is always used: values must not depend on size.
+def test_a_given_majorant_is_pooled_once_and_reused():
+    # A given majorant pools its occupancy for the march's step once, whatever the march's size;
+    # later marches of the same grid reuse it, and the answer is the full march's (skipping is exact).
     grid = sparse_grid(torch.float64, emission=True)
     majorant = tv.MajorantGrid(grid)
     rays, step = hard_rays(torch.float64, n=4), 0.05
-    t_near, t_far = ray_box_intersect(rays.origins, rays.directions, grid.bounds)
-    assert float((t_far - t_near).sum()) / step < grid.density.numel() / 8  # (the default policy: 1/8)
-    small = tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=majorant)
-    assert majorant._pooled == {}  # nothing pooled for it
-    full = tv.render(grid, rays, step, background=0.5, skip_empty=False, stop_transmittance=0.0)
-    skipped = tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=tv.MajorantGrid(grid),
-                        policy=tv.PlacementPolicy(small_march_samples_per_cell=0.0))
-    for a, b, c in zip(small, full, skipped):
-        assert torch.equal(a, b) and torch.equal(a, c)
-    tv.render(grid, hard_rays(torch.float64, n=2000), step, background=0.5, stop_transmittance=0.0, majorant=majorant)
+    skipped = tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=majorant)
     pooled = dict(majorant._pooled)
     assert pooled
-    tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=majorant)  # (reuses them)
+    again = tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=majorant)
     assert majorant._pooled.keys() == pooled.keys()
-    estimated = tv.OccupancyGrid(grid, resolution=8)
-    tv.render(grid, rays, step, background=0.5, stop_transmittance=0.0, majorant=estimated)
-    assert estimated._pooled
+    full = tv.render(grid, rays, step, background=0.5, skip_empty=False, stop_transmittance=0.0)
+    for a, b, c in zip(skipped, again, full):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, c, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -142,10 +130,9 @@ def test_stop_check_never_changes_the_placement(dtype):
         args = (rays.origins, rays.directions, t_near, t_far - t_near)
         checked = place_intervals(grid, *args, 0.01, True, 1e-5, None)
         margin = 1e-3 * float(tracker.cell.min())
-        per_block = max(1, int(ALWAYS_TRACK.stop_search_block_cells * float(tracker.cell.min()) // 0.01))
         searched = occupied_intervals(
-            *args, torch.ones_like(tracker.occupancy), tracker.pooled("minorant", per_block * 0.01, margin), tracker.lo,
-            1 / tracker.cell, 0.01, margin, -math.log(1e-5), lookup_every=per_block,
+            *args, torch.ones_like(tracker.occupancy), tracker.pooled("minorant", 0.01, margin), tracker.lo,
+            1 / tracker.cell, 0.01, margin, -math.log(1e-5),
         )
         # (Both are prefixes of the march: the placement writes no interval index.)
         assert checked.interval_index is None and torch.equal(checked.offsets, searched[2]), target
@@ -222,18 +209,3 @@ def test_marches_with_gradients_skip_only_where_most_cells_are_empty(monkeypatch
         full_march = tv.render(grid, rays, 0.01, background=1.0, skip_empty=False, stop_transmittance=0.0)
         torch.testing.assert_close(ours, torch.autograd.grad(full_march.radiance.sum(), density)[0],
                                    rtol=1e-10, atol=1e-12)
-
-
-def test_shared_majorant_is_built_only_where_something_can_be_skipped_or_stop():
-    from torchvol.march.placement import shared_majorant
-
-    positive = tv.DenseGrid(torch.rand(8, 8, 8, dtype=torch.float64) + 0.1, BOUNDS)
-    # Density > 0 everywhere and no stop: nothing to skip, and the marches are told so.
-    assert shared_majorant(positive, None, True, 0.0) == (None, False)
-    majorant, skip = shared_majorant(positive, None, True, 1e-5)  # rays may stop
-    assert isinstance(majorant, tv.MajorantGrid) and skip
-    majorant, skip = shared_majorant(sparse_grid(torch.float64), None, True, 0.0)  # empty cells
-    assert isinstance(majorant, tv.MajorantGrid) and skip
-    assert shared_majorant(positive, None, False, 0.0) == (None, False)
-    given = tv.MajorantGrid(positive)
-    assert shared_majorant(positive, given, True, 0.0) == (given, True)

@@ -182,7 +182,9 @@ def test_the_pilot_goes_from_coarse_to_fine_only_as_far_as_the_tolerance_needs()
     """Richardson on a pure power law (order 2): the step meets the budget exactly; a loose ε
     marches 4, 2 and 1 cells only, a tight one halves on until the step is no more than 2x below
     the finest marched, and changes that do not shrink at the predicted rate refine as well."""
-    from torchvol.march.tolerance import SAFETY, step_for_tolerance
+    from torchvol.march.tolerance import step_for_tolerance
+
+    SAFETY = tv.PlacementPolicy().tolerance_safety
 
     grid = smooth_medium()  # 16³ over [-1, 1]³: cells of 0.125
     batch = rays(64)

@@ -72,7 +72,7 @@ def test_render_fused_is_bitwise_the_unfused_march(dtype, scene, mode, rule, sto
 @needs_extension
 def test_scenes_take_every_walk(dtype):
     """The scenes above exercise the three walks of placement: the full march, the early-stop
-    search in blocks (dense, with a stop) and skipping with groups and a stop (sparse)."""
+    walk (dense, with a stop: every cell occupied) and skipping with groups and a stop (sparse)."""
     rays = hard_rays(dtype)
 
     def walk(grid, stop):
@@ -82,7 +82,7 @@ def test_scenes_take_every_walk(dtype):
     full = walk(dense_grid(dtype), 0.0)
     assert full.prefixes and full.occupancy.numel() == 1 and math.isinf(full.stop_optical_depth)
     stop_search = walk(dense_grid(dtype), 1e-2)
-    assert stop_search.prefixes and stop_search.lookup_every > 1 and stop_search.stop_optical_depth < math.inf
+    assert stop_search.prefixes and bool(stop_search.occupancy.all()) and stop_search.stop_optical_depth < math.inf
     skipping = walk(sparse_grid(dtype, emission=True), 1e-2)
     assert not skipping.prefixes and not bool(skipping.occupancy.all()) and skipping.group_occupancy is not None
 

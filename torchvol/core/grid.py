@@ -28,6 +28,7 @@ from .checks import (
 )
 from .io import atomic_open
 from .medium import FieldBounds, Fields, voxel_cell
+from .policy import DEFAULT_POLICY
 from ..ops import footprint_bounds, occupied_voxels, stack_channels, stack_channels_into, trilinear
 
 __all__ = ["DenseGrid", "Fields", "EMISSION_MODES", "reuse_prepared_fields"]
@@ -42,13 +43,6 @@ Sampler = Callable[[Tensor], Tuple[Tensor, Optional[Tensor]]]
 
 #: Version of the ``.npz`` layout written by :meth:`DenseGrid.save`.
 _FORMAT_VERSION = 1
-
-#: A render with emission stacks density and emission channels-last (one copy of the
-#: grid) when it looks up at least this many points per grid cell; below, it reads both
-#: in place (two lookups, the channels-first one slower per point): the break-even where the
-#: copy costs as much as the slower lookups (128³, 3 emission channels, points along rays).
-STACK_MIN_POINTS_PER_CELL = 0.3
-
 
 class DenseGrid(nn.Module):
     """A participating medium on a dense grid: extinction, emission, albedo.
@@ -293,7 +287,7 @@ class DenseGrid(nn.Module):
         channels-last into one volume so that each lookup is a single
         :func:`torchvol.ops.trilinear` reading each corner's channels together — unless
         ``expected_points`` says the render looks up fewer than
-        ``1 / STACK_MIN_POINTS_PER_CELL`` points per grid cell, where building that volume
+        ``DEFAULT_POLICY.stack_min_points_per_cell`` points per grid cell, where building that volume
         costs more than it saves and density and emission are looked up in place. Points
         past the box faces (rounding) take the border value; callers clip to the box first.
 
@@ -307,7 +301,7 @@ class DenseGrid(nn.Module):
         with_emission = emission and self.emission is not None
         origin, scale = index_map(self.bounds, self.density.shape)
         stack = with_emission and (
-            expected_points is None or expected_points >= STACK_MIN_POINTS_PER_CELL * self.density.numel()
+            expected_points is None or expected_points >= DEFAULT_POLICY.stack_min_points_per_cell * self.density.numel()
         )
         if stack:
             volume = stack_channels_last(self.density, self.emission)

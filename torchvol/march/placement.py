@@ -4,86 +4,23 @@ Intervals are the fixed steps of a full march from each ray's box entry; skippin
 only drops intervals in coarse cells where the field is exactly 0 (the medium's
 :meth:`~torchvol.Medium.bounds_grid`), so the answer is that of marching every step.
 Early termination drops what lies behind a point where a lower bound of the
-transmittance is below ``stop_transmittance``. :class:`PlacementPolicy` holds the
-thresholds that choose between the walks; none changes a value beyond the documented
-error bounds, only the time it takes.
+transmittance is below ``stop_transmittance``. The thresholds that choose between the walks
+are fields of :class:`~torchvol.PlacementPolicy`; none changes a value beyond early
+termination's bound.
 """
-import dataclasses
 import math
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
 
 from ..core.medium import has_bounds_grid, voxel_cell, voxel_fields
+from ..core.policy import DEFAULT_POLICY, PlacementPolicy
 from ..ops import footprint_bounds, occupied_intervals, optical_depth_reaches
 from ..ops._dispatch import use_cpp
 from .tracking import MajorantGrid
 
-__all__ = ["PackedIntervals", "PlacementPolicy", "DEFAULT_POLICY", "IntervalWalk", "place_intervals", "choose_walk",
-           "shared_majorant"]
-
-
-@dataclasses.dataclass(frozen=True)
-class PlacementPolicy:
-    """The tuning constants of a march. Pass one as ``render(..., policy=...)`` to change them; the
-    defaults are :data:`DEFAULT_POLICY`. They decide how an answer is computed, not what it is: the
-    same values (skipping, ordering, fusing, recomputing), or within early termination's bound (where
-    the stop search ends). The measurements
-    behind each default are in ``benchmarks/results/placement_policy.md``.
-
-    Attributes:
-        skip_min_empty_fraction: skip empty space only where at least this fraction of the
-            (pooled) coarse cells is empty: below it the walk costs more than it saves
-            (bench_tracking.py).
-        skip_min_empty_fraction_with_gradient: the same where the skipped intervals' gradients
-            are restored in the backward (:mod:`torchvol.march.skipped`), which costs a visit per
-            skipped node and a coefficient per kept interval (bench_tracking.py).
-        skip_group_cells: the skipping walk passes empty stretches of about this many coarse
-            cells with one lookup (the kept intervals are the same; bench_tracking.py).
-        stop_search_block_cells: on fully occupied grids early termination searches each ray's
-            stop in blocks of about this many coarse cells (one minorant lookup per block; the
-            stop comes at most a block later; bench_tracking.py).
-        stop_check_cells: before searching where rays stop, each ray's optical depth is bounded
-            on a grid of about this many cells along the longest axis; if no ray can reach the
-            stop, every step is marched without the search (bench_tracking.py).
-        small_march_samples_per_cell: without a given ``majorant``, a march of fewer samples than
-            this fraction of the grid's cells builds no majorant grid and marches every step
-            (exact): the build would cost more than skipping could save (bench_tolerance.py's
-            pilot marches).
-        sort_rays_mean_gap: rays are reordered (their results put back) when consecutive rays'
-            entry and exit points are on average farther apart than this fraction of the box, so
-            that consecutive lookups share cached cells (bench_quadrature.py, shuffled rays).
-        sort_rays_min_grid_bytes: ... and only for voxel grids of at least this many bytes:
-            smaller ones stay in the cache in any order (examples/fit_density.py's 48³).
-        recompute_chunks_in_backward: a march of several chunks recomputes each chunk in the
-            backward (torch.utils.checkpoint) instead of keeping every chunk's intermediates:
-            memory of one chunk, for more time (bench_memory.py).
-        fuse_without_grad: a march without an autograd graph on a voxel grid without lights runs
-            as one C++ pass per ray (:func:`torchvol.ops.march_rays`, the same values;
-            bench_quadrature.py's ``fused`` part); False marches in chunks of packed samples.
-        fuse_min_lookups_per_voxel: the fused pass reads a channels-last copy of the fields,
-            refilled per render (:func:`torchvol.core.grid.stacked_scratch`); a render of fewer
-            lookups per voxel than this marches unfused, looking the fields up in place (the same
-            bits; renders within :func:`torchvol.reuse_prepared_fields`, and renders without
-            emission, always fuse; bench_tolerance.py's scenes).
-    """
-
-    skip_min_empty_fraction: float = 0.1
-    skip_min_empty_fraction_with_gradient: float = 0.8
-    skip_group_cells: int = 4
-    stop_search_block_cells: int = 2
-    stop_check_cells: int = 8
-    small_march_samples_per_cell: float = 1.0 / 8
-    sort_rays_mean_gap: float = 1.0 / 16
-    sort_rays_min_grid_bytes: int = 1 << 20
-    recompute_chunks_in_backward: bool = True
-    fuse_without_grad: bool = True
-    fuse_min_lookups_per_voxel: float = 0.03
-
-
-#: The policy a march uses unless told otherwise.
-DEFAULT_POLICY = PlacementPolicy()
+__all__ = ["PackedIntervals", "IntervalWalk", "place_intervals", "choose_walk"]
 
 
 class IntervalWalk(NamedTuple):
@@ -146,22 +83,6 @@ class PackedIntervals(NamedTuple):
         )
 
 
-def shared_majorant(medium, majorant: Optional[MajorantGrid], skip_empty: bool,
-                    stop_transmittance: float) -> Tuple[Optional[MajorantGrid], bool]:
-    """(majorant, skip_empty) for several marches of ``medium`` to share (a render's shadow rays,
-    the pilot marches of ``tolerance=``): ``majorant`` if given; else, where skipping or a stop
-    can act on a medium with bounds, one :class:`MajorantGrid` of it instead of each march
-    building its own; else None. ``skip_empty`` comes back False where a voxel grid's density is
-    > 0 everywhere and nothing can stop (nothing to skip: the same marches, whose walks then need
-    not test the density again)."""
-    if majorant is None and (skip_empty or stop_transmittance > 0) and has_bounds_grid(medium):
-        voxels = voxel_fields(medium)
-        if stop_transmittance == 0 and voxels is not None and float(voxels[0].detach().min()) > 0:
-            return None, False  # (choose_walk's own test, once for all the marches)
-        return MajorantGrid(medium), skip_empty
-    return majorant, skip_empty
-
-
 def place_intervals(
     medium,
     origins: Tensor,
@@ -187,17 +108,15 @@ def place_intervals(
     medium has no bounds and no ``majorant`` is given, or fewer than
     ``skip_min_empty_fraction`` of the coarse cells are empty); the per-interval walk of
     :func:`~torchvol.ops.occupied_intervals` over the pooled occupancy and minorant;
-    and, where every coarse cell is occupied and only early termination can act,
-    a walk in blocks of about ``stop_search_block_cells`` coarse cells that finds where each
-    ray stops (the minorant pooled over a block bounds each of its intervals, so the stop
-    comes at or after the per-interval walk's, within the same error bound), then a full
-    march up to there. Before that search (and, without a given ``majorant``, before
-    building one when the density is > 0 everywhere) a voxel grid's optical depth along
-    each ray is bounded from above on a grid of about ``stop_check_cells`` cells per axis:
-    if none can reach the stop, no ray would stop and the full march is the same answer,
-    without the search. The same grid's minimum tells, without a majorant grid, that the
-    density is > 0 everywhere (nothing to skip); without a stop, the density's own minimum
-    does (one pass, no bounds).
+    and, where every coarse cell is occupied and only early termination can act, the same
+    walk over the minorant alone, which keeps each ray's intervals up to its stop. Before that
+    search (and, without a given ``majorant``, before building one when the density is > 0
+    everywhere) a voxel grid's optical depth along each ray is bounded from above on a grid of
+    about ``stop_check_cells`` cells per axis: if none can reach the stop, no ray would stop and
+    the full march is the same answer, without the search. Without a given ``majorant``, a march
+    of fewer samples than ``small_march_samples_per_cell`` of a voxel grid's cells marches every
+    step (no grid could pay for itself), and so does one without a stop whose density is > 0
+    everywhere (its minimum: one pass; nothing to skip).
 
     Example:
         >>> import torchvol as tv, torchvol.march.functional as F
@@ -223,10 +142,11 @@ def place_intervals(
 def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, path_length: Tensor, step: float,
                 skip_empty: bool = True, stop_transmittance: float = 0.0, majorant: Optional[MajorantGrid] = None,
                 policy: PlacementPolicy = DEFAULT_POLICY, restores_gradients: bool = False) -> IntervalWalk:
-    """The walk :func:`place_intervals` takes for these rays (see there for the choice), as the
-    arguments of :func:`~torchvol.ops.occupied_intervals` (which the fused march,
-    :func:`~torchvol.ops.march_rays`, takes too). Where the march will restore the skipped
-    intervals' gradients (``restores_gradients``), skipping needs
+    """The walk :func:`place_intervals` takes for flat rays `(R, 3)` with box entry ``t_near`` and
+    length ``path_length`` `(R,)` in the box (see there for the choice), as the arguments of
+    :func:`~torchvol.ops.occupied_intervals` (which the fused march, :func:`~torchvol.ops.march_rays`,
+    takes too). Where the march will
+    restore the skipped intervals' gradients (``restores_gradients``), skipping needs
     ``policy.skip_min_empty_fraction_with_gradient`` of the coarse cells empty instead of
     ``policy.skip_min_empty_fraction``."""
     stop_optical_depth = -math.log(stop_transmittance) if stop_transmittance > 0 else math.inf
@@ -240,14 +160,13 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
 
     def stop_reachable(bound: Tensor, cell: Tensor) -> bool:
         """Whether some ray's optical depth may reach the stop, with ``bound`` a majorant per cell."""
-        # (The threshold lowered by a margin for the walk's rounding.)
-        threshold = stop_optical_depth / (1.0 + 1e-4)
+        threshold = stop_optical_depth / (1.0 + 1e-4)  # (lowered by a margin for the walk's rounding)
         if not use_cpp(origins, dtypes=None):
-            # The torch twin's lockstep walk costs more than the search it could save: only
-            # the global maximum is checked (either way the answer is the same; this picks the path).
+            # The torch twin's lockstep walk costs more than the search it could save: only the
+            # global maximum is checked (either way the answer is the same; this picks the path).
             return path_length.numel() > 0 and float(path_length.max()) * float(bound.max()) >= threshold
-        reaches = optical_depth_reaches(origins, directions, t_near, path_length, bound, bounds[0], cell, threshold)
-        return bool(reaches.any())
+        return bool(optical_depth_reaches(origins, directions, t_near, path_length, bound, bounds[0], cell,
+                                          threshold).any())
 
     if majorant is None and not has_bounds_grid(medium):
         return full_march()
@@ -261,7 +180,7 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
             density = voxels[0].detach()
             if float(path_length.sum()) < step * policy.small_march_samples_per_cell * density.numel():
                 return full_march()  # too few samples for any grid to pay
-            if stop_optical_depth == math.inf:  # skipping alone (skip_empty: see above)
+            if stop_optical_depth == math.inf:  # skipping alone
                 if float(density.min()) > 0:
                     return full_march()  # density > 0 everywhere: nothing to skip
             else:
@@ -275,21 +194,11 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
                     if not stop_reachable(*coarse):
                         return full_march()
                     checked = True
-        majorant, given = MajorantGrid(medium), False
+        majorant = MajorantGrid(medium)
     else:
         majorant.ensure_current(medium)
-        given = True
     # Widen intervals by a small fraction of a coarse cell against rounding in the cell lookup.
     margin = 1e-3 * float(majorant.cell.min())
-    # A given grid not yet pooled for this step: a small march (the pilot of tolerance=, a few
-    # shadow rays) costs less in full than the pooling for skipping (small_march_samples_per_cell).
-    # Only where skipping is exact, so that the values do not depend on the march's size.
-    if given and skip_empty and not majorant.all_occupied and majorant.skips_exactly \
-            and not majorant.is_pooled("occupancy", step, margin) \
-            and float(path_length.sum()) < step * policy.small_march_samples_per_cell * majorant.cell_size ** 3 \
-            * majorant.occupancy.numel():
-        return full_march()  # (the test above, against the voxels its coarse cells cover; inline: a helper's
-        # frame would cost torch.compile one more graph, docs/compile.md)
     grid_lo, inv_cell = majorant.lo, 1.0 / majorant.cell
     occupancy = None
     if skip_empty and not majorant.all_occupied:
@@ -304,11 +213,9 @@ def choose_walk(medium, origins: Tensor, directions: Tensor, t_near: Tensor, pat
             return full_march()
         if not checked and not stop_reachable(*(coarse or majorant.coarse_majorant(policy.stop_check_cells))):
             return full_march()
-        per_block = max(1, int(policy.stop_search_block_cells * float(majorant.cell.min()) // step))
-        block = per_block * step
-        everywhere = torch.ones_like(majorant.occupancy)
-        return IntervalWalk(everywhere, majorant.pooled("minorant", block, margin), grid_lo, inv_cell, margin,
-                            stop_optical_depth, lookup_every=per_block, prefixes=True)
+        everywhere = torch.ones_like(majorant.occupancy)  # (only the stop acts)
+        return IntervalWalk(everywhere, majorant.pooled("minorant", step, margin), grid_lo, inv_cell, margin,
+                            stop_optical_depth, prefixes=True)
     # Without a stop the minorant is not read: the unpooled one has the right shape.
     minorant = majorant.pooled("minorant", step, margin) if stop_optical_depth < math.inf else majorant.minorant
     per_group = max(1, int(policy.skip_group_cells * float(majorant.cell.min()) // step))

@@ -21,20 +21,20 @@ from typing import NamedTuple, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from ..core.checks import as_floating_tensor, check_finite, check_positive_number, check_same_float_dtype
-from ..core.lights import Light
+from ..core.checks import check_positive_number
 from ..core.grid import preparing_fields, reuse_prepared_fields
-from .integrate import DEFAULT_MAX_SAMPLES, integrate_rays
-from ..core.medium import Medium, albedo_channels, check_medium, scatters
-from ..ops import ray_box_intersect
+from ..core.lights import Light
+from ..core.medium import Medium, scatters
 from ..core.phase import PhaseFunction
-from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
-from ..ops.rules import QuadratureRule, as_rule
+from ..core.policy import DEFAULT_POLICY, PlacementPolicy
 from ..core.rays import Rays
-from .scattering import InScattering, LightSpaceVolume, check_shadow, default_volume_spacing
-from .tolerance import (
-    check_tolerance, pilot_policy, pilot_step, rule_order, step_for_tolerance, steps_for_tolerance,
-)
+from ..ops import ray_box_intersect
+from ..ops.rules import QuadratureRule
+from .checks import check_lights, check_medium_and_rays, flat_background, scene_channels
+from .integrate import integrate_rays
+from .scattering import InScattering, check_shadow
+from .settings import DEFAULT_MAX_SAMPLES, DEFAULT_STOP_TRANSMITTANCE, MarchSettings
+from .tolerance import ToleranceSteps, check_tolerance, choose_steps
 from .tracking import MajorantGrid
 
 __all__ = [
@@ -44,12 +44,9 @@ __all__ = [
     "ToleranceSteps",
     "VolumeRenderer",
     "RenderOutput",
-        "DEFAULT_MAX_SAMPLES",
+    "DEFAULT_MAX_SAMPLES",
     "DEFAULT_STOP_TRANSMITTANCE",
 ]
-
-#: Default early-termination threshold on the transmittance (0 disables it).
-DEFAULT_STOP_TRANSMITTANCE = 1e-5
 
 
 class RenderOutput(NamedTuple):
@@ -73,75 +70,6 @@ class RenderOutput(NamedTuple):
     def opacity(self) -> Tensor:
         """`(...)` 1 - T, computed as -expm1(-τ) (accurate for thin media)."""
         return -torch.expm1(-self.optical_depth)
-
-
-def _background(
-    background, batch_shape: torch.Size, like: Tensor, channels: Optional[int], validate: bool = True
-) -> Optional[Tensor]:
-    """Background radiance (a number, `(C,)` or `(..., C)`) broadcast to `(R, C)`, or None;
-    ValueError for NaN / inf entries where ``validate``."""
-    if background is None:
-        return None
-    background = as_floating_tensor("background", background, like=like)
-    check_same_float_dtype(("rays", "background"), (like, background))
-    if validate:
-        check_finite("background", background)
-    background = background.reshape(1) if background.dim() == 0 else background
-    n_channels = channels if channels is not None else background.shape[-1]
-    try:
-        return torch.broadcast_to(background, (*batch_shape, n_channels)).reshape(-1, n_channels)
-    except RuntimeError:
-        want = "C" if channels is None else str(channels)
-        raise ValueError(
-            f"background must broadcast to the ray batch shape {tuple(batch_shape)} with {want} channels: "
-            f"a number, ({want},) or {(*batch_shape, want)}; got {tuple(background.shape)}"
-        ) from None
-
-
-def check_grid_and_rays(grid, rays) -> None:
-    """TypeError unless ``grid`` is a medium (:class:`~torchvol.Medium`) and ``rays`` are Rays of its dtype."""
-    check_medium(grid)
-    if not isinstance(rays, Rays):
-        raise TypeError(f"rays must be a torchvol.Rays, got {type(rays).__name__}")
-    check_same_float_dtype(("grid.bounds", "rays.origins"), (grid.bounds, rays.origins))
-
-
-def check_march_settings(
-    step_size, quadrature: "str | QuadratureRule", max_samples, stop_transmittance=0.0, majorant: Optional[MajorantGrid] = None,
-    policy: PlacementPolicy = DEFAULT_POLICY,
-) -> float:
-    """Validate the marching settings shared by render and transmittance; returns the step."""
-    if not isinstance(policy, PlacementPolicy):
-        raise TypeError(f"policy must be a torchvol.PlacementPolicy, got {type(policy).__name__}")
-    step = check_positive_number("step_size", step_size)
-    as_rule(quadrature)  # ValueError for an unknown rule
-    if isinstance(max_samples, bool) or not isinstance(max_samples, int) or max_samples < 1:
-        raise ValueError(f"max_samples must be an int >= 1, got {max_samples!r}")
-    if isinstance(stop_transmittance, bool) or not isinstance(stop_transmittance, (int, float)) or not (
-        0 <= stop_transmittance < 1
-    ):
-        raise ValueError(f"stop_transmittance must be a number in [0, 1), got {stop_transmittance!r}")
-    if majorant is not None and not isinstance(majorant, MajorantGrid):
-        raise TypeError(f"majorant must be a torchvol.MajorantGrid or None, got {type(majorant).__name__}")
-    return step
-
-
-def _scene_channels(grid, lights: Sequence[Light], scattering: bool) -> Optional[int]:
-    """The radiance channel count the scene implies (None if nothing sets one), or ValueError."""
-    counts = {}
-    if grid.channels is not None:
-        counts["emission"] = grid.channels
-    if scattering:
-        albedo = albedo_channels(grid)
-        if albedo is not None:
-            counts["albedo"] = albedo
-        for i, light in enumerate(lights):
-            counts[f"lights[{i}]"] = light.channels
-    n = max(counts.values()) if counts else None  # (no default=: torch.compile cannot trace it)
-    bad = {name: c for name, c in counts.items() if c not in (1, n)}
-    if bad:
-        raise ValueError(f"channel counts must be 1 or one common C, got {counts}")
-    return n
 
 
 def _prepared_under_tolerance(render_fn):
@@ -215,8 +143,7 @@ def render(
             (when at least ``policy.skip_min_empty_fraction`` = 10 % of the cells are empty,
             ``policy.skip_min_empty_fraction_with_gradient`` = 80 % where the skipped
             intervals' gradients are restored; with fewer, skipping costs more than it saves
-            and every step is marched; so it is, without a given ``majorant``, for marches of
-            fewer samples than ``policy.small_march_samples_per_cell`` = 1/8 of the grid's cells).
+            and every step is marched).
             Neither values nor gradients change: the skipped intervals' derivatives
             (not 0: raising a zero density dims what lies behind) are restored in the
             backward without looking anything up (:mod:`torchvol.march.skipped`), so a grid of
@@ -247,7 +174,7 @@ def render(
             ``DenseGrid(..., validate=False)``) propagate: a NaN density or emission makes
             the radiance of every ray that crosses it NaN, never a silent 0.
         policy: the march's tuning constants (:class:`~torchvol.march.placement.PlacementPolicy`):
-            when skipping, the stop search and ray reordering pay; time only.
+            when skipping, fusing and ray reordering pay; time only.
         tolerance: the relative RMS radiance error ε the caller accepts, instead of a step:
             ``step_size`` is then ignored and the step chosen from pilot marches of a few
             rays (:mod:`torchvol.march.tolerance`; :func:`tolerance_steps` gives the same steps without
@@ -268,50 +195,37 @@ def render(
         >>> torch.allclose(out.transmittance, torch.exp(torch.tensor([-4.0])))
         True
     """
-    check_grid_and_rays(grid, rays)
-    step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
+    check_medium_and_rays(grid, rays)
+    march = MarchSettings.checked(step_size, quadrature, max_samples, skip_empty, stop_transmittance, majorant, policy)
     lights = check_lights(lights, phase)
     shadow = check_shadow(shadow, len(lights))
-    given_shadow_step = None if shadow_step is None else check_positive_number("shadow_step", shadow_step)
-
+    shadow_step = None if shadow_step is None else check_positive_number("shadow_step", shadow_step)
+    if light_volume_spacing is not None:
+        light_volume_spacing = check_positive_number("light_volume_spacing", light_volume_spacing)
     batch = rays.shape
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     scattering = bool(lights) and scatters(grid)
-    channels = _scene_channels(grid, lights, scattering)
-    background = _background(background, batch, rays.origins, channels, validate)
+    channels = scene_channels(grid, lights, scattering)
+    background = flat_background(background, batch, rays.origins, channels, validate)
     n_channels = channels or (background.shape[-1] if background is not None else 1)
-    if tolerance is not None or scattering:  # one majorant grid for the pilot, the camera and the shadow rays
-        majorant, skip_empty = shared_majorant(grid, majorant, skip_empty, stop_transmittance)
-    if tolerance is not None:
-        chosen = _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, background, dict(
+
+    if tolerance is not None:  # the steps from pilot marches (torchvol.march.tolerance)
+        chosen = choose_steps(grid, origins, directions, tolerance, scattering, background, dict(
             lights=lights, phase=phase, quadrature=quadrature, max_samples=max_samples, skip_empty=skip_empty,
-            stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=given_shadow_step,
-            light_volume_spacing=light_volume_spacing, validate=False, policy=policy))
-        step = chosen.step
+            stop_transmittance=stop_transmittance, majorant=majorant, shadow=shadow, shadow_step=shadow_step,
+            light_volume_spacing=light_volume_spacing, validate=False, policy=policy), render)
+        march = march.replace(step=chosen.step)
         if scattering:
-            given_shadow_step, light_volume_spacing, shadow = (chosen.shadow_step, chosen.light_volume_spacing,
-                                                               chosen.shadow)
-    shadow_step = step if given_shadow_step is None else given_shadow_step
+            shadow_step, light_volume_spacing, shadow = chosen.shadow_step, chosen.light_volume_spacing, chosen.shadow
     scatter, clipped = None, None
-    if scattering:
-
-        def shadow_optical_depth(points: Tensor, towards_light: Tensor, distance: Tensor) -> Tensor:
-            return integrate_rays(
-                grid, points, towards_light, shadow_step, quadrature, False, max_samples, skip_empty,
-                stop_transmittance, majorant, t_max=distance, optical_depth_only=True, policy=policy,
-            )[1]
-
+    if scattering:  # the lights' in-scattered radiance at the camera's nodes
+        shadow_march = march if shadow_step is None else march.replace(step=shadow_step)
         clipped = t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
-        camera_samples = int(torch.ceil((t_far - t_near) / step).sum()) * as_rule(quadrature).size
-        if light_volume_spacing is not None:
-            light_volume_spacing = check_positive_number("light_volume_spacing", light_volume_spacing)
-        scatter = InScattering(
-            grid, lights, phase, shadow_optical_depth, shadow, camera_samples, shadow_step, light_volume_spacing
-        )
-    emitted, optical_depth, depth = integrate_rays(
-        grid, origins, directions, step, quadrature, grid.channels is not None, max_samples,
-        skip_empty, stop_transmittance, majorant, scatter=scatter, clipped=clipped, policy=policy,
-    )
+        camera_samples = int(torch.ceil((t_far - t_near) / march.step).sum()) * march.rule.size
+        scatter = InScattering(grid, lights, phase, _shadow_march(grid, shadow_march), shadow, camera_samples,
+                               shadow_march.step, light_volume_spacing)
+    emitted, optical_depth, depth = integrate_rays(grid, origins, directions, march, emission=grid.channels is not None,
+                                                   scatter=scatter, clipped=clipped)
     if emitted is None:
         emitted = origins.new_zeros(origins.shape[0], n_channels)
     emitted = emitted.expand(-1, n_channels)
@@ -325,22 +239,14 @@ def render(
     )
 
 
-class ToleranceSteps(NamedTuple):
-    """What ``render(..., tolerance=ε)`` marches with (:func:`tolerance_steps`).
+def _shadow_march(grid, settings: MarchSettings):
+    """``(points (P, 3), directions to the light (P, 3), distance (P,)) -> τ (P,)``: shadow rays."""
 
-    Attributes:
-        step: the camera step.
-        shadow_step: the step of shadow rays (None without scattering lights).
-        light_volume_spacing: the spacing of light volumes (None without scattering lights).
-        shadow: the shadow argument it renders with: with lights, each light's method
-            (``"volume"`` or ``"exact"``) where the shadows got a resolution of their own, else
-            as given.
-    """
+    def shadow_optical_depth(points: Tensor, towards_light: Tensor, distance: Tensor) -> Tensor:
+        return integrate_rays(grid, points, towards_light, settings, emission=False, t_max=distance,
+                              optical_depth_only=True)[1]
 
-    step: float
-    shadow_step: Optional[float] = None
-    light_volume_spacing: Optional[float] = None
-    shadow: "str | tuple" = "auto"
+    return shadow_optical_depth
 
 
 def tolerance_steps(
@@ -366,18 +272,16 @@ def tolerance_steps(
         >>> tolerance_steps(grid, many, 1e-3, lights=[sun]).shadow
         ('volume',)
     """
-    check_grid_and_rays(grid, rays)
-    quadrature = settings.get("quadrature", "midpoint")
-    as_rule(quadrature)
+    check_medium_and_rays(grid, rays)
+    MarchSettings.checked(1.0, settings.get("quadrature", "midpoint"))  # (ValueError for an unknown rule)
     lights = check_lights(lights, phase)
     settings["shadow"] = check_shadow(settings.get("shadow", "auto"), len(lights))
     scattering = bool(lights) and scatters(grid)
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    flat_background = _background(background, rays.shape, rays.origins, _scene_channels(grid, lights, scattering))
+    flat = flat_background(background, rays.shape, rays.origins, scene_channels(grid, lights, scattering))
     settings = dict(settings, lights=lights, phase=phase, validate=False)
     with reuse_prepared_fields():
-        return _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, flat_background,
-                                settings)
+        return choose_steps(grid, origins, directions, tolerance, scattering, flat, settings, render)
 
 
 def tolerance_step(
@@ -395,79 +299,6 @@ def tolerance_step(
         0.5
     """
     return tolerance_steps(grid, rays, tolerance, lights, phase, background, **settings).step
-
-
-#: The most nodes a light volume of the pilot of ``render(..., tolerance=)`` has (see ``_tolerance_steps``).
-PILOT_VOLUME_NODES = 1 << 20
-
-
-def _tolerance_steps(grid, origins, directions, tolerance, quadrature, scattering, background,
-                     settings) -> ToleranceSteps:
-    """The steps of ``render(..., tolerance=)`` (:func:`torchvol.march.tolerance.step_for_tolerance`, or with
-    scattering lights and neither ``shadow_step`` nor ``light_volume_spacing`` given,
-    :func:`~torchvol.march.tolerance.steps_for_tolerance`)."""
-    epsilon = check_tolerance(tolerance)
-    rule = as_rule(quadrature)
-    order = rule_order(rule, emission=grid.channels is not None or scattering)
-
-    # (The pilot's few rays are never reordered: a sort would cost more than their lookups save.)
-    settings = dict(settings, policy=pilot_policy(settings.get("policy", DEFAULT_POLICY)))
-
-    def pilot(index: Tensor, step: float, **shadows) -> Tensor:
-        rays = Rays(origins[index], directions[index], validate=False)
-        return render(grid, rays, step, background=None if background is None else background[index],
-                      **dict(settings, **shadows)).radiance
-
-    def miss(index: Tensor) -> Tensor:  # (rays that miss the box see the background)
-        return origins.new_zeros(len(index), 1) if background is None else background[index]
-
-    given_step, given_spacing = settings.get("shadow_step"), settings.get("light_volume_spacing")
-    if not scattering or given_step is not None or given_spacing is not None:
-        step = step_for_tolerance(grid, origins, directions, epsilon, order, pilot, miss)
-        if not scattering:
-            return ToleranceSteps(step, shadow=settings["shadow"])
-        shadow_step = step if given_step is None else given_step
-        spacing = default_volume_spacing(grid, shadow_step) if given_spacing is None else given_spacing
-        return ToleranceSteps(step, shadow_step, spacing, settings["shadow"])
-    # Each light's method, for the whole batch at the pilot's first step, is held throughout.
-    lights, h = settings["lights"], pilot_step(grid)
-    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
-    camera_samples = int(torch.ceil((t_far - t_near).clamp_min(0) / h).sum()) * rule.size
-    modes = InScattering.resolve_modes(grid, lights, settings["shadow"], camera_samples, h,
-                                       default_volume_spacing(grid, h))
-    base_step = h / 4  # the pilot's finest shadow resolution: shadow rays at h / 4, volumes at their default
-    base_spacing = default_volume_spacing(grid, base_step)
-    # ... coarser where a light's lattice would have more than PILOT_VOLUME_NODES nodes (a point
-    # light's perspective lattice at one voxel's spacing: 4.3 M nodes, 0.14 s, for a 64³ grid).
-    nodes = [LightSpaceVolume(grid, light, base_spacing).nodes for light, mode in zip(lights, modes) if mode == "volume"]
-    if nodes and max(nodes) > PILOT_VOLUME_NODES:
-        base_spacing *= (max(nodes) / PILOT_VOLUME_NODES) ** (1 / 3)
-    shadow_order = 2.0 if "volume" in modes else float(rule.order)  # (trilinear τ: second order)
-    largest = pilot_step(grid, largest=True)
-
-    def march(index: Tensor, step: float, scale: float) -> Tensor:
-        return pilot(index, step, shadow=modes, shadow_step=scale * base_step,
-                     light_volume_spacing=scale * base_spacing)
-
-    step, scale = steps_for_tolerance(grid, origins, directions, epsilon, order, shadow_order, march,
-                                      largest / max(base_step, base_spacing), miss)
-    return ToleranceSteps(step, scale * base_step, scale * base_spacing, modes)
-
-
-def check_lights(lights, phase) -> list:
-    """The lights as a list, or TypeError; phase must be a PhaseFunction or None."""
-    if isinstance(lights, Light):
-        lights = [lights]
-    try:
-        lights = list(lights)
-    except TypeError:
-        raise TypeError(f"lights must be a sequence of torchvol lights, got {type(lights).__name__}") from None
-    for i, light in enumerate(lights):
-        if not isinstance(light, Light):
-            raise TypeError(f"lights[{i}] must be a DirectionalLight or PointLight, got {type(light).__name__}")
-    if phase is not None and not isinstance(phase, PhaseFunction):
-        raise TypeError(f"phase must be a torchvol phase function (Isotropic, HenyeyGreenstein, ...), got {type(phase).__name__}")
-    return lights
 
 
 class VolumeRenderer(nn.Module):
@@ -506,7 +337,8 @@ class VolumeRenderer(nn.Module):
         self.light_volume_spacing = light_volume_spacing
         self.shadow = check_shadow(shadow, 0) if isinstance(shadow, str) else tuple(shadow)
         self.shadow_step = shadow_step
-        self.step_size = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, policy=policy)
+        self.step_size = MarchSettings.checked(step_size, quadrature, max_samples, skip_empty, stop_transmittance,
+                                               policy=policy).step
         self.policy = policy
         self.quadrature = quadrature
         self.max_samples = max_samples

@@ -3,8 +3,8 @@
 The caller states the error it accepts instead of a step: ε is the relative RMS error of the
 batch — the RMS over rays (and channels) of the radiance error, divided by the RMS of the
 converged radiance (for ``transmittance``, the same of T). The step is chosen by Richardson
-extrapolation on a pilot subset of the rays (at most ``PILOT_RAYS``, spread over the batch), coarse
-to fine: they are marched at three steps h, h/2, h/4 (h = ``START_CELLS`` cells of a voxel medium,
+extrapolation on a pilot subset of the rays (at most ``policy.tolerance_pilot_rays``, spread over the
+batch), coarse to fine: they are marched at three steps h, h/2, h/4 (h = ``policy.tolerance_start_cells`` cells of a voxel medium,
 else as many 1/32 of the box), the error at the finest step f is estimated from the last two
 (``e ≈ ‖L(2f) − L(f)‖ / (2^p − 1)`` with p the rule's order for what is measured: the optical
 depth's for the transmittance, at most 2 for radiance with emission or lights, docs/physics.md),
@@ -13,7 +13,7 @@ and the step follows from the error's power law, ``h* = f (ε / e)^(1/p)``. Whil
 (not yet asymptotic), one more march at f/2 refines it, down to a quarter cell. A homogeneous
 medium (e = 0 to rounding) gets the largest step the model allows. Rays that miss the box have no
 error but count in the batch's RMS with the value they have without a march (the background,
-T = 1). The pilot costs three marches of ``PILOT_RAYS`` rays at 4, 2 and 1 cells where ε needs
+T = 1). The pilot costs three marches of its rays at 4, 2 and 1 cells where ε needs
 no finer step than half a cell (one more per halving below), within one
 :func:`~torchvol.reuse_prepared_fields` context with the answer.
 
@@ -31,38 +31,21 @@ This chooses one step per batch (and one shadow resolution), which is exact to s
 test; the answer's error lies within 2x of ε on smooth and sparse scenes and with lights
 (tests/march/test_tolerance.py). Why not a step per coarse cell: ``benchmarks/results/step_bound.md``.
 """
-import dataclasses
 import math
-from typing import Callable, Optional, Tuple
+from typing import Callable, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
 
 from ..core.medium import finest_cell
+from ..core.policy import DEFAULT_POLICY, PlacementPolicy
+from ..core.rays import Rays
+from ..ops import ray_box_intersect
+from ..ops.rules import as_rule
+from .scattering import InScattering, LightSpaceVolume, default_volume_spacing
 
-__all__ = ["step_for_tolerance", "steps_for_tolerance", "pilot_step", "rule_order", "relative_rms", "check_tolerance", "pilot_policy", "PILOT_RAYS"]
-
-#: Rays of the pilot marches (spread evenly over the rays that meet the box).
-PILOT_RAYS = 512
-
-#: The pilot's first step, in voxels of a voxel medium (else in 1/32 of the box's longest side).
-START_CELLS = 4
-
-#: The chosen step aims at this fraction of ε (the pilot's estimate scatters a little).
-SAFETY = 0.8
-
-#: The largest step, as a fraction of the box's longest side (a homogeneous medium is exact at any step).
-MAX_STEP_FRACTION = 0.25
-
-#: The finest shadow resolution :func:`steps_for_tolerance` chooses, as a fraction of its pilot's finest
-#: (light volumes grow with the cube of their resolution).
-MIN_SHADOW_SCALE = 0.5
-
-
-def pilot_policy(policy):
-    """``policy`` for the pilot marches: their rays, spread over the batch, are never reordered."""
-    return dataclasses.replace(policy, sort_rays_mean_gap=math.inf)
-
+__all__ = ["step_for_tolerance", "steps_for_tolerance", "choose_steps", "ToleranceSteps", "pilot_step", "rule_order",
+           "relative_rms", "check_tolerance"]
 
 def check_tolerance(tolerance) -> float:
     """ε as a float, or ValueError / TypeError naming ``tolerance``."""
@@ -80,33 +63,34 @@ def relative_rms(value: Tensor, reference: Tensor) -> float:
     return 0.0 if error == 0 else error / max(scale, 1e-300)
 
 
-def pilot_step(medium, largest: bool = False) -> float:
-    """The pilot's first step h: one cell of a voxel medium, else 1/32 of the box's longest side
-    (``largest``: the largest step any tolerance gets, ``MAX_STEP_FRACTION`` of that side)."""
+def pilot_step(medium, largest: bool = False, policy: PlacementPolicy = DEFAULT_POLICY) -> float:
+    """The pilot's unit step h: one cell of a voxel medium, else 1/32 of the box's longest side
+    (``largest``: the largest step any tolerance gets, ``policy.tolerance_max_step_fraction`` of that side)."""
     extent = float((medium.bounds.detach()[1] - medium.bounds.detach()[0]).max())
     if largest:
-        return MAX_STEP_FRACTION * extent
+        return policy.tolerance_max_step_fraction * extent
     cell = finest_cell(medium)
     return cell if cell is not None else extent / 32
 
 
 class _Pilot:
-    """The pilot of a batch: its steps (from ``START_CELLS`` cells of a voxel medium, or as many
+    """The pilot of a batch: its steps (from ``tolerance_start_cells`` cells of a voxel medium, or as many
     1/32 of the box, down to a quarter of that unit), the largest step, the rays it marches
     (``pick``, spread over those that meet the box) and the batch's RMS of the values (from the
     finest values of ``pick`` and a few rays that miss)."""
 
-    def __init__(self, medium, origins: Tensor, directions: Tensor):
+    def __init__(self, medium, origins: Tensor, directions: Tensor, policy: PlacementPolicy):
         bounds = medium.bounds.detach()
         self.extent = float((bounds[1] - bounds[0]).max())
         unit = pilot_step(medium)
-        self.largest = pilot_step(medium, largest=True)
-        self.start, self.finest = min(START_CELLS * unit, self.largest), unit / 4
+        self.largest = pilot_step(medium, largest=True, policy=policy)
+        self.start, self.finest = min(policy.tolerance_start_cells * unit, self.largest), unit / 4
+        self.rays = policy.tolerance_pilot_rays
         # Rays that meet the box, evenly spread (deterministic); those that miss have no error
         # but count in the batch's RMS, so a few of them give their share of the scale.
         meets = _meets_box(origins, directions, bounds)
         hit = torch.nonzero(meets).reshape(-1)
-        self.pick = None if hit.numel() == 0 else _spread(hit, PILOT_RAYS)
+        self.pick = None if hit.numel() == 0 else _spread(hit, self.rays)
         self.miss = torch.nonzero(~meets).reshape(-1)
         self.hit_share = hit.numel() / max(meets.numel(), 1)
 
@@ -114,7 +98,7 @@ class _Pilot:
         """The share of the rays that miss the box in the batch's mean square value."""
         if not self.miss.numel():
             return 0.0
-        return (1 - self.hit_share) * _mean_square(march_miss(_spread(self.miss, PILOT_RAYS)))
+        return (1 - self.hit_share) * _mean_square(march_miss(_spread(self.miss, self.rays)))
 
     def error(self, coarse: Tensor, mid: Tensor, fine: Tensor, scale2: float, order: float) -> float:
         """Richardson: the relative RMS error left at the finest of three resolutions 2x apart (0 where
@@ -156,6 +140,7 @@ class _Pilot:
 def step_for_tolerance(
     medium, origins: Tensor, directions: Tensor, tolerance: float, order: float,
     march: Callable[[Tensor, float], Tensor], miss: Optional[Callable[[Tensor], Tensor]] = None,
+    policy: PlacementPolicy = DEFAULT_POLICY,
 ) -> float:
     """The step at which ``march`` reaches relative RMS error ``tolerance`` on these rays.
 
@@ -168,16 +153,17 @@ def step_for_tolerance(
             transmittance `(R',)`).
         miss: ``(ray indices) -> values`` of rays that miss the box, known without a march (the
             background, T = 1); None: ``march`` at the first step.
+        policy: the pilot's constants (``tolerance_*``).
 
     Returns:
         The step (world units), deterministic for the same arguments.
     """
-    pilot = _Pilot(medium, origins, directions)
+    pilot = _Pilot(medium, origins, directions, policy)
     if pilot.pick is None:
         return pilot.largest
     miss_values = miss if miss is not None else (lambda rays: march(rays, pilot.start))
     step, _, _, _ = pilot.converge(lambda h: march(pilot.pick, h), pilot.miss_scale2(miss_values),
-                                   SAFETY * tolerance, order)
+                                   policy.tolerance_safety * tolerance, order)
     return step
 
 
@@ -185,7 +171,7 @@ def step_for_tolerance(
 def steps_for_tolerance(
     medium, origins: Tensor, directions: Tensor, tolerance: float, order: float, shadow_order: float,
     march: Callable[[Tensor, float, float], Tensor], largest_shadow_scale: float = math.inf,
-    miss: Optional[Callable[[Tensor], Tensor]] = None,
+    miss: Optional[Callable[[Tensor], Tensor]] = None, policy: PlacementPolicy = DEFAULT_POLICY,
 ) -> Tuple[float, float]:
     """The camera step and the shadow resolution at which ``march`` reaches relative RMS error
     ``tolerance`` on these rays, each pass with ε/√2 (see the module).
@@ -196,22 +182,22 @@ def steps_for_tolerance(
         march: ``(ray indices, step, shadow scale m) -> radiance`` with the shadows at m times the
             pilot's finest shadow resolution (m = 1, 2, 4 here).
         largest_shadow_scale: the largest m to return.
-        miss: as :func:`step_for_tolerance`'s.
+        miss, policy: as :func:`step_for_tolerance`'s.
 
     Returns:
         (step, m): the camera step and the shadow scale to render with.
     """
-    pilot = _Pilot(medium, origins, directions)
+    pilot = _Pilot(medium, origins, directions, policy)
     if pilot.pick is None:
         return pilot.largest, min(largest_shadow_scale, pilot.largest / pilot.finest)
-    budget = SAFETY * tolerance / math.sqrt(2.0)
+    budget = policy.tolerance_safety * tolerance / math.sqrt(2.0)
     miss_values = miss if miss is not None else (lambda rays: march(rays, pilot.start, 1.0))
     step, h, fine, scale2 = pilot.converge(lambda h: march(pilot.pick, h, 1.0), pilot.miss_scale2(miss_values),
                                            budget, order)
     shadow4, shadow2 = (march(pilot.pick, h, m) for m in (4.0, 2.0))
     shadow_error = pilot.error(shadow4, shadow2, fine, scale2, shadow_order)
     scale = largest_shadow_scale if shadow_error == 0 else (budget / shadow_error) ** (1.0 / float(shadow_order))
-    return step, float(min(max(scale, MIN_SHADOW_SCALE), largest_shadow_scale))
+    return step, float(min(max(scale, policy.tolerance_min_shadow_scale), largest_shadow_scale))
 
 
 def _spread(index: Tensor, n: int) -> Tensor:
@@ -225,8 +211,6 @@ def _mean_square(values: Tensor) -> float:
 
 def _meets_box(origins: Tensor, directions: Tensor, bounds: Tensor) -> Tensor:
     """bool `(R,)`: whether each ray meets the box ahead of its origin."""
-    from ..ops import ray_box_intersect
-
     t_near, t_far = ray_box_intersect(origins, directions, bounds)
     return t_far > t_near
 
@@ -236,3 +220,79 @@ def rule_order(rule, emission: bool) -> float:
     in-scattered light) is integrated (docs/physics.md)."""
     return float(min(rule.order, 2) if emission else rule.order)
 
+
+
+class ToleranceSteps(NamedTuple):
+    """What ``render(..., tolerance=ε)`` marches with (:func:`torchvol.tolerance_steps`).
+
+    Attributes:
+        step: the camera step.
+        shadow_step: the step of shadow rays (None without scattering lights).
+        light_volume_spacing: the spacing of light volumes (None without scattering lights).
+        shadow: the shadow argument it renders with: with lights, each light's method
+            (``"volume"`` or ``"exact"``) where the shadows got a resolution of their own, else
+            as given.
+    """
+
+    step: float
+    shadow_step: Optional[float] = None
+    light_volume_spacing: Optional[float] = None
+    shadow: "str | tuple" = "auto"
+
+
+def choose_steps(grid, origins: Tensor, directions: Tensor, tolerance: float, scattering: bool,
+                 background: Optional[Tensor], settings: dict, render) -> ToleranceSteps:
+    """The steps of ``render(..., tolerance=)`` for flat rays `(R, 3)`: :func:`step_for_tolerance`,
+    or, with scattering lights and neither ``shadow_step`` nor ``light_volume_spacing`` in
+    ``settings``, :func:`steps_for_tolerance`.
+
+    Args:
+        scattering: whether the scene scatters light (lights and a non-zero albedo).
+        background: `(R, C)` flat background or None.
+        settings: ``render``'s keyword arguments but the step and the background (``lights``,
+            ``shadow`` and ``policy`` among them).
+        render: :func:`torchvol.render`, which the pilot marches call.
+    """
+    epsilon = check_tolerance(tolerance)
+    policy = settings.get("policy", DEFAULT_POLICY)
+    rule = as_rule(settings.get("quadrature", "midpoint"))
+    order = rule_order(rule, emission=grid.channels is not None or scattering)
+
+    def pilot(index: Tensor, step: float, **shadows) -> Tensor:
+        rays = Rays(origins[index], directions[index], validate=False)
+        return render(grid, rays, step, background=None if background is None else background[index],
+                      **dict(settings, **shadows)).radiance
+
+    def miss(index: Tensor) -> Tensor:  # (rays that miss the box see the background)
+        return origins.new_zeros(len(index), 1) if background is None else background[index]
+
+    given_step, given_spacing = settings.get("shadow_step"), settings.get("light_volume_spacing")
+    if not scattering or given_step is not None or given_spacing is not None:
+        step = step_for_tolerance(grid, origins, directions, epsilon, order, pilot, miss, policy)
+        if not scattering:
+            return ToleranceSteps(step, shadow=settings["shadow"])
+        shadow_step = step if given_step is None else given_step
+        spacing = default_volume_spacing(grid, shadow_step) if given_spacing is None else given_spacing
+        return ToleranceSteps(step, shadow_step, spacing, settings["shadow"])
+    # Each light's method, for the whole batch at the pilot's first step, is held throughout.
+    lights, h = settings["lights"], pilot_step(grid)
+    t_near, t_far = ray_box_intersect(origins, directions, grid.bounds)
+    camera_samples = int(torch.ceil((t_far - t_near).clamp_min(0) / h).sum()) * rule.size
+    modes = InScattering.resolve_modes(grid, lights, settings["shadow"], camera_samples, h,
+                                       default_volume_spacing(grid, h))
+    base_step = h / 4  # the pilot's finest shadow resolution: shadow rays at h / 4, volumes at their default
+    base_spacing = default_volume_spacing(grid, base_step)
+    # ... coarser where a light's lattice would have more than tolerance_pilot_volume_nodes nodes.
+    nodes = [LightSpaceVolume(grid, light, base_spacing).nodes for light, mode in zip(lights, modes) if mode == "volume"]
+    if nodes and max(nodes) > policy.tolerance_pilot_volume_nodes:
+        base_spacing *= (max(nodes) / policy.tolerance_pilot_volume_nodes) ** (1 / 3)
+    shadow_order = 2.0 if "volume" in modes else float(rule.order)  # (trilinear τ: second order)
+    largest = pilot_step(grid, largest=True, policy=policy)
+
+    def march(index: Tensor, step: float, scale: float) -> Tensor:
+        return pilot(index, step, shadow=modes, shadow_step=scale * base_step,
+                     light_volume_spacing=scale * base_spacing)
+
+    step, scale = steps_for_tolerance(grid, origins, directions, epsilon, order, shadow_order, march,
+                                      largest / max(base_step, base_spacing), miss, policy)
+    return ToleranceSteps(step, scale * base_step, scale * base_spacing, modes)

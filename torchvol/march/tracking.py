@@ -196,13 +196,6 @@ class MajorantGrid:
             self._pooled[(what, span)] = cached
         return cached[2]
 
-    def is_pooled(self, what: str, step: float, margin: float) -> bool:
-        """Whether :meth:`pooled` of these arguments is cached and current (costs nothing)."""
-        source = getattr(self, what)
-        cached = self._pooled.get((what, self._span(step, margin)))
-        return (cached is not None and cached[0] is source and not source.is_inference()
-                and cached[1] == source._version)
-
     def pooled_groups(self, step: float, margin: float, every: int) -> Tensor:
         """``pooled("occupancy", step, margin)`` pooled once more over the windows of ``every``
         intervals: false where a whole group of intervals can skip at once (cached with it)."""

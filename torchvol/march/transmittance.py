@@ -36,11 +36,11 @@ from ..core.medium import Medium, field_sampler, has_bounds_grid, view_dependent
 from ..ops import ray_box_intersect, sample_collisions
 from ..ops.random import ray_key, seed_from, uniform53
 from ..core.rays import Rays
-from .integrate import DEFAULT_MAX_SAMPLES, integrate_rays
-from .placement import DEFAULT_POLICY, PlacementPolicy, shared_majorant
-from .render import check_grid_and_rays, check_march_settings
-from ..ops.rules import as_rule
-from .tolerance import check_tolerance, pilot_policy, rule_order, step_for_tolerance
+from ..core.policy import DEFAULT_POLICY, PlacementPolicy
+from .checks import check_medium_and_rays
+from .integrate import integrate_rays
+from .settings import DEFAULT_MAX_SAMPLES, MarchSettings
+from .tolerance import check_tolerance, rule_order, step_for_tolerance
 from .tracking import MajorantGrid
 
 __all__ = ["transmittance", "ESTIMATORS"]
@@ -150,30 +150,28 @@ def transmittance(
         ...               "residual_ratio_tracking", seed=0)
         tensor([0.6065])
     """
-    check_grid_and_rays(grid, rays)
+    check_medium_and_rays(grid, rays)
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    step = check_march_settings(step_size, quadrature, max_samples, stop_transmittance, majorant, policy)
+    settings = MarchSettings.checked(step_size, quadrature, max_samples, skip_empty, stop_transmittance, majorant,
+                                     policy)
+    step = settings.step
     origins, directions = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     if tolerance is not None and estimator != "quadrature":
         raise ValueError(f"tolerance is for the quadrature estimator, got estimator={estimator!r}")
     if estimator == "quadrature":
         if return_lookups:
             raise ValueError("return_lookups is for the tracking estimators")
-        def march(o: Tensor, d: Tensor, h: float, policy: PlacementPolicy = policy) -> Tensor:
-            _, optical_depth, _ = integrate_rays(
-                grid, o, d, h, quadrature, False, max_samples, skip_empty, stop_transmittance, majorant,
-                optical_depth_only=True, policy=policy,
-            )
+        def march(o: Tensor, d: Tensor, h: float) -> Tensor:
+            _, optical_depth, _ = integrate_rays(grid, o, d, settings.replace(step=h), emission=False,
+                                                 optical_depth_only=True)
             return torch.exp(-optical_depth)
 
         if tolerance is not None:
-            majorant, skip_empty = shared_majorant(grid, majorant, skip_empty, stop_transmittance)  # pilot, answer
-            pilot = pilot_policy(policy)
             step = step_for_tolerance(grid, origins, directions, check_tolerance(tolerance),
-                                      rule_order(as_rule(quadrature), emission=False),
-                                      lambda index, h: march(origins[index], directions[index], h, pilot),
-                                      lambda index: origins.new_ones(len(index)))  # (misses: T = 1)
+                                      rule_order(settings.rule, emission=False),
+                                      lambda index, h: march(origins[index], directions[index], h),
+                                      lambda index: origins.new_ones(len(index)), policy)  # (misses: T = 1)
         return march(origins, directions, step).reshape(rays.shape)
     if majorant is None and not has_bounds_grid(grid):
         raise TypeError(f"tracking estimators need bounds of the density: a medium with bounds_grid (a DenseGrid), "
