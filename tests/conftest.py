@@ -99,7 +99,9 @@ def special_rays(dtype):
 
 # --------------------------------------------------------------------------- CI: nothing skips
 # Under the TORCHVOL_REQUIRE_* flags (.ci/run sets them) a run in which any test was skipped or
-# deselected fails: a missing optional package or a forgotten marker must not pass silently.
+# deselected fails: a missing optional package or a forgotten marker must not pass silently. The
+# one allowed skip: tests/test_cuda.py where no CUDA device is present.
+ALLOWED_SKIP = "no CUDA device"
 _SKIPPED = []
 _DESELECTED = []
 
@@ -109,7 +111,7 @@ def pytest_configure(config):
 
 
 def pytest_runtest_logreport(report):
-    if report.skipped:
+    if report.skipped and not (isinstance(report.longrepr, tuple) and report.longrepr[-1].endswith(ALLOWED_SKIP)):
         _SKIPPED.append(f"{report.nodeid}: {report.longrepr[-1] if isinstance(report.longrepr, tuple) else ''}")
 
 
