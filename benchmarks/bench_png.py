@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import RESULTS, command_line, machine_info, markdown_header, write_markdown  # noqa: E402
 import torch  # noqa: E402
 
-from torchvol.fit.dataset import _decode_png  # noqa: E402  (the reader the loader uses)
+from torchvol.fit.png import decode_png  # noqa: E402  (the reader the loader uses)
 
 folder = Path(tempfile.mkdtemp())
 rng = np.random.default_rng(0)
@@ -59,7 +59,7 @@ def imageio_read(p):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return np.asarray(imageio.imread(p))
-readers = {"torchvol (numpy + zlib)": _decode_png, "imageio (Pillow)": imageio_read, "pypng": pypng_read, "OpenCV": cv2_read}
+readers = {"torchvol (numpy + zlib)": decode_png, "imageio (Pillow)": imageio_read, "pypng": pypng_read, "OpenCV": cv2_read}
 lines = ["| reader | written by | exact | read as | ms (median of 5) |", "|---|---|---|---|---:|"]
 for written, p in files.items():
     for name, fn in readers.items():

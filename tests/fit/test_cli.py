@@ -96,7 +96,24 @@ def test_render_reads_the_channels_of_any_fitted_grid(tmp_path, model):
     grid.save(tmp_path / "grid.npz", metadata={"physics": physics.to_json()})
     assert main(["render", str(tmp_path / "grid.npz"), "--cameras", str(tmp_path / "data" / "transforms_test.json"),
                  "--out", str(tmp_path / "out"), "--threads", "1"]) == 0
-    assert (tmp_path / "out" / "view_001.png").exists() and (tmp_path / "out" / "turntable.gif").exists()
+    assert (tmp_path / "out" / "turntable.gif").stat().st_size > 0
+    # Each view is tv.render of the grid with the stored physics (lights, background), at half a
+    # cell's step, encoded as the command encodes (peak: the first view's, at least 1).
+    import imageio.v2 as imageio
+    from torchvol.fit.dataset import load_cameras
+    from torchvol.fit.outputs import to_uint8
+
+    K, poses, height, width = load_cameras(tmp_path / "data" / "transforms_test.json")
+    rays = tv.rays_from_pinhole(K, poses, height, width)
+    lights = list(physics.lights) if model != "emission" else []
+    images = [tv.render(grid, rays[v], 0.5 * float(grid.cell_size.min()), lights=lights, phase=physics.phase,
+                        background=physics.background).radiance for v in (0, 1)]
+    peak = max(1.0, float(images[0].max()))
+    written = torch.from_numpy(imageio.imread(tmp_path / "out" / "view_001.png").astype("int64"))
+    assert written.shape == (height, width, 3)
+    expected = torch.from_numpy(to_uint8(images[1], peak, min_size=0).astype("int64"))
+    assert int((written - expected).abs().max()) <= 1
+    assert int(written.max()) > 0  # (not a black image)
 
 
 def test_bad_data_fails_before_fitting(tmp_path):

@@ -18,10 +18,10 @@ import pytest
 import torch
 
 import torchvol as tv
+from torchvol.fit.png import decode_png
 from torchvol.fit.dataset import (
     DatasetError,
     Physics,
-    _decode_png,
     load_cameras,
     load_dataset,
     opengl_to_opencv,
@@ -435,10 +435,10 @@ def test_png_decoder_all_filters(tmp_path):
                 image[: height // 2] //= 3  # some smooth structure so the predictors differ
                 path = tmp_path / f"x{channels}_{height}_{width}_{image.itemsize}.png"
                 path.write_bytes(png_with_filters(image))
-                np.testing.assert_array_equal(_decode_png(path), image)
+                np.testing.assert_array_equal(decode_png(path), image)
     ties = rng.integers(0, 4, (25, 25, 3)).astype(np.uint8)  # few values: many Paeth ties between distinct ones
     (tmp_path / "ties.png").write_bytes(png_with_filters(ties))
-    np.testing.assert_array_equal(_decode_png(tmp_path / "ties.png"), ties)
+    np.testing.assert_array_equal(decode_png(tmp_path / "ties.png"), ties)
 
 
 def test_png_decoder_matches_pillow(tmp_path):
@@ -447,7 +447,7 @@ def test_png_decoder_matches_pillow(tmp_path):
     yy, xx = np.mgrid[0:20, 0:30]
     image = np.stack([xx * 8, yy * 12, (xx * yy) % 256, 255 - xx], -1).astype(np.uint8)
     imageio.imwrite(tmp_path / "p.png", image)
-    np.testing.assert_array_equal(_decode_png(tmp_path / "p.png"), image)
+    np.testing.assert_array_equal(decode_png(tmp_path / "p.png"), image)
 
 
 # ----------------------------------------------------------------------------- .npz

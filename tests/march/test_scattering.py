@@ -313,10 +313,26 @@ def test_stress_light_inside_grazing_extreme_g_and_albedo(dtype):
         assert bool(torch.isfinite(out.radiance).all()) and bool((out.radiance >= 0).all())
         scale = float(ref.radiance.abs().max())
         assert float((out.radiance.double() - ref.radiance).abs().max()) <= (rtol if dtype == torch.float32 else 1e-12) * scale
+    # The gradient with the light inside the volume: central differences of the same march
+    # (float64, no early termination: where a ray stops moves with the density) on the voxel
+    # of the largest derivative and three random ones.
     density = grid64.density.clone().requires_grad_()
-    out = tv.render(tv.DenseGrid(density, BOX, albedo=1.0), rays64, 0.02, lights=cases[0][0])
-    (grad,) = torch.autograd.grad(out.radiance.sum(), density)
+
+    def loss(d):
+        return tv.render(tv.DenseGrid(d, BOX, albedo=1.0), rays64, 0.02, lights=cases[0][0],
+                         stop_transmittance=0.0).radiance.sum()
+
+    (grad,) = torch.autograd.grad(loss(density), density)
     assert bool(torch.isfinite(grad).all())
+    flat = grad.flatten()
+    picks = [int(flat.abs().argmax())] + torch.randint(flat.numel(), (3,), generator=generator).tolist()
+    with torch.no_grad():
+        for index in picks:
+            bump = torch.zeros(flat.numel(), dtype=torch.float64)
+            bump[index] = 1e-5
+            bump = bump.view_as(density)
+            central = (loss(density + bump) - loss(density - bump)) / 2e-5
+            assert float(central) == pytest.approx(float(flat[index]), rel=1e-6, abs=1e-9 * float(flat.abs().max()))
 
 
 # --------------------------------------------------------------------------- bad input

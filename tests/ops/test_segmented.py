@@ -17,7 +17,6 @@ from torchvol.ops.segmented import (
     segmented_sum_torch,
 )
 from torchvol.ops.rules import QUADRATURES, RULES
-from torchvol.ops.segmented import interval_geometry
 
 needs_extension = pytest.mark.skipif(not tv.has_extension(), reason="torchvol._C not built")
 
@@ -142,11 +141,20 @@ def test_interval_nodes_cpp_matches_twin_bitwise(dtype, rule, with_midpoint):
             assert g.dtype == dtype and torch.equal(g, w) and torch.equal(b, w)
     lengths = want[0]
     assert bool((lengths > 0).all()) and bool((lengths <= step * (1 + 1e-6)).all())
-    # The same as interval_geometry on per-interval path lengths.
-    geometry = interval_geometry(interval_index, path_length[ids], step, rule)
-    assert torch.equal(geometry.length, lengths) and torch.equal(geometry.nodes, want[1])
-    if with_midpoint:
-        assert torch.equal(want[2], t_near[ids] + geometry.start + 0.5 * geometry.length)
+    # Against the definition, written out in float64 per interval (not the helper the twin
+    # calls): interval k of a ray of length L is [k step, min((k + 1) step, L)], node j at
+    # start + f_j length, the midpoint distance t_near + start + length / 2.
+    atol = 2e-6 if dtype == torch.float32 else 1e-13  # (distances up to ~6: float32 rounds at ~4e-7)
+    fractions = RULES[rule].nodes
+    for m in range(0, len(interval_index), 7):
+        k, r = int(interval_index[m]), int(ids[m])
+        L = float(path_length[r])
+        start, end = k * step, min((k + 1) * step, L)
+        assert float(lengths[m]) == pytest.approx(end - start, abs=atol)
+        for j, f in enumerate(fractions):
+            assert float(want[1][m, j]) == pytest.approx(start + f * (end - start), abs=atol)
+        if with_midpoint:
+            assert float(want[2][m]) == pytest.approx(float(t_near[r]) + (start + end) / 2, abs=atol)
     if tv.has_extension():
         args = (interval_index, offsets, path_length, t_near, step, list(RULES[rule].nodes))
         torch.library.opcheck(torch.ops.torchvol.interval_nodes.default, args,

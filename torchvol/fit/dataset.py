@@ -46,7 +46,7 @@ torchvol's OpenCV convention (x right, y down, z forward): ``cam_to_world @ diag
 **Images**: ``file_path`` with an extension names the file (``.png``, ``.npy``, ``.exr``;
 ``.jpg`` too); without one, ``.png`` is tried, then ``.npy``, then ``.exr``.
 
-- PNG: 8- or 16-bit, values / 255 or / 65535 (16-bit colour PNGs are decoded here, since
+- PNG: 8- or 16-bit, values / 255 or / 65535 (16-bit colour PNGs are decoded by :mod:`torchvol.fit.png`, since
   Pillow reads them as 8-bit); the PNG's own colour chunks (gAMA, sRGB, iCCP) are ignored;
 - ``.npy``: floating point, (H, W) or (H, W, C), taken as they are (HDR values allowed);
 - ``.exr``: read through imageio where it has a plugin that reads OpenEXR (else a
@@ -104,7 +104,6 @@ file (for ``torchvol render GRID --cameras transforms.json``), at the file's siz
 import json
 import math
 import os
-import struct
 import warnings
 import zipfile
 import zlib
@@ -120,6 +119,7 @@ from ..core.io import atomic_open
 from ..core.lights import DirectionalLight, Light, PointLight
 from ..core.phase import HenyeyGreenstein, Isotropic, PhaseFunction, Rayleigh
 from ..core.rays import Rays, rays_from_pinhole
+from .png import PNGError, decode_png, encode_png, png_header
 
 __all__ = [
     "DatasetError",
@@ -704,114 +704,6 @@ def _resolve_image(json_path: Path, frame: _Frame) -> Path:
                 f"image {frame.file_path!r} not found; tried {', '.join(str(c) for c in candidates)}")
 
 
-# --------------------------------------------------------------------------- PNG
-
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> channels (3, palette, is not decoded here)
-
-
-def _png_header(data: bytes, path: Path) -> Tuple[int, int, int, int, int]:
-    """(width, height, bit depth, colour type, interlace) from a PNG's IHDR."""
-    if len(data) < 33 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
-        raise _fail(path, None, "not a PNG file (bad signature or header)")
-    width, height, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", data[16:29])
-    return width, height, depth, ctype, interlace
-
-
-def _unfilter(rows: np.ndarray, bpp: int) -> np.ndarray:
-    """Undo PNG row filters: `(H, 1 + W * bpp)` uint8 filtered rows -> `(H, W * bpp)` uint8.
-
-    Each pixel depends on its left, upper and upper-left neighbours, so pixels are decoded an
-    anti-diagonal (a wavefront) at a time, every filter type at once; the image is sheared so
-    that each anti-diagonal is one contiguous slice.
-    """
-    kinds, raw = rows[:, 0], rows[:, 1:]
-    if not kinds.any():
-        return raw
-    if kinds.max() > 4:
-        raise ValueError(f"bad PNG filter type {int(kinds.max())}")
-    height, width = raw.shape[0], raw.shape[1] // bpp
-    diagonals = height + width - 1
-    row, column = np.arange(height)[:, None], np.arange(width)[None, :]
-    # sheared[t, r + 1] = pixel (r, t - r); row 0 and the cells off the image stay 0.
-    sheared = np.zeros((diagonals, height + 1, bpp), np.int16)
-    sheared[row + column, row + 1] = raw.reshape(height, width, bpp)
-    out = np.zeros((diagonals + 1, height + 1, bpp), np.int16)  # out[t + 1] is diagonal t
-    masks = [np.zeros((height + 1, 1), np.int16) for _ in range(5)]
-    for kind in range(1, 5):
-        masks[kind][1:, 0] = kinds == kind
-    for t in range(diagonals):
-        here = slice(max(0, t - width + 1) + 1, min(height - 1, t) + 2)  # rows r + 1
-        up = slice(here.start - 1, here.stop - 1)
-        a, b = out[t, here], out[t, up]  # left (r, i - 1), up (r - 1, i)
-        c = out[t - 1, up] if t else np.zeros_like(a)  # upper-left (r - 1, i - 1)
-        p = a + b - c
-        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
-        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-        predicted = masks[1][here] * a + masks[2][here] * b + masks[3][here] * ((a + b) >> 1) + masks[4][here] * paeth
-        out[t + 1, here] = (sheared[t, here] + predicted) & 0xFF
-    return out[row + column + 1, row + 1].astype(np.uint8).reshape(height, width * bpp)
-
-
-def _decode_png(path: Path) -> np.ndarray:
-    """A non-interlaced 8- or 16-bit grey / grey+alpha / RGB / RGBA PNG -> `(H, W, C)` uint8 or uint16.
-
-    Pillow (imageio's PNG reader) reduces 16-bit colour to 8 bits; this reads it exactly.
-    """
-    data = path.read_bytes()
-    width, height, depth, ctype, interlace = _png_header(data, path)
-    if depth not in (8, 16) or ctype not in _PNG_CHANNELS:
-        raise _fail(path, None, f"PNG of bit depth {depth} and colour type {ctype} is not decoded here")
-    if interlace:
-        raise _fail(path, None, "interlaced (Adam7) 16-bit colour PNGs are not supported: save it without interlacing")
-    chunks, offset = [], 8
-    while offset + 8 <= len(data):
-        length, kind = struct.unpack(">I4s", data[offset:offset + 8])
-        body = data[offset + 8:offset + 8 + length]
-        crc = data[offset + 8 + length:offset + 12 + length]
-        if len(body) != length or len(crc) != 4 or zlib.crc32(kind + body) & 0xFFFFFFFF != struct.unpack(">I", crc)[0]:
-            raise _fail(path, None, f"corrupt PNG (chunk {kind!r} truncated or bad CRC)")
-        if kind == b"IDAT":
-            chunks.append(body)
-        elif kind == b"IEND":
-            break
-        offset += 12 + length
-    channels = _PNG_CHANNELS[ctype]
-    bpp = channels * depth // 8
-    try:
-        raw = zlib.decompress(b"".join(chunks))
-    except zlib.error as error:
-        raise _fail(path, None, f"corrupt PNG image data: {error}") from error
-    if len(raw) < height * (1 + width * bpp):
-        raise _fail(path, None, "corrupt PNG: image data shorter than its header says")
-    rows = np.frombuffer(raw, np.uint8, count=height * (1 + width * bpp)).reshape(height, 1 + width * bpp)
-    try:
-        pixels = _unfilter(rows, bpp)
-    except ValueError as error:
-        raise _fail(path, None, f"corrupt PNG: {error}") from error
-    if depth == 16:
-        pixels = np.ascontiguousarray(pixels).view(">u2").astype(np.uint16)
-    return pixels.reshape(height, width, channels)
-
-
-def _encode_png(image: np.ndarray) -> bytes:
-    """`(H, W)` / `(H, W, C)` uint8 or uint16, C in 1..4 -> PNG bytes (filter None, zlib level 6)."""
-    image = image[..., None] if image.ndim == 2 else image
-    height, width, channels = image.shape
-    depth = 16 if image.dtype == np.uint16 else 8
-    ctype = {1: 0, 2: 4, 3: 2, 4: 6}[channels]
-    raw = np.ascontiguousarray(image.astype(">u2" if depth == 16 else np.uint8)).view(np.uint8).reshape(height, -1)
-    raw = np.concatenate([np.zeros((height, 1), np.uint8), raw], axis=1)
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-
-    header = struct.pack(">IIBBBBB", width, height, depth, ctype, 0, 0, 0)
-    return (_PNG_SIGNATURE + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6))
-            + chunk(b"IEND", b""))
-
-
 # --------------------------------------------------------------------------- images
 
 
@@ -850,9 +742,12 @@ def _read_raw_image(path: Path) -> np.ndarray:
         head = path.read_bytes()[:33] if suffix == ".png" else b""
         array = None
         if suffix == ".png":
-            _, _, depth, ctype, _ = _png_header(head, path)
-            if depth == 16 and ctype in (2, 4, 6):
-                array = _decode_png(path)
+            try:
+                _, _, depth, ctype, _ = png_header(head)
+                if depth == 16 and ctype in (2, 4, 6):
+                    array = decode_png(path)
+            except PNGError as error:
+                raise _fail(path, None, str(error)) from error
         if array is None:
             try:
                 array = _imageio_read(path)
@@ -883,7 +778,10 @@ def _image_size(path: Path) -> Tuple[int, int]:
     suffix = path.suffix.lower()
     if suffix == ".png":
         with open(path, "rb") as handle:
-            width, height, _, _, _ = _png_header(handle.read(33), path)
+            try:
+                width, height, _, _, _ = png_header(handle.read(33))
+            except PNGError as error:
+                raise _fail(path, None, str(error)) from error
         return height, width
     if suffix == ".npy":
         try:
@@ -1225,7 +1123,7 @@ def write_dataset(
         shared = all(entry == intrinsics[0] for entry in intrinsics)
         frames = []
         for view in range(views):
-            _write_atomic(folder / name / f"r_{view}.png", _encode_png(quantised[view]))
+            _write_atomic(folder / name / f"r_{view}.png", encode_png(quantised[view]))
             frame: Dict[str, Any] = {"file_path": f"./{name}/r_{view}",
                                      "transform_matrix": [[_pretty(v) for v in row] for row in gl[view].tolist()]}
             if not shared:

@@ -17,7 +17,7 @@ __all__ = ["MarchSettings", "DEFAULT_MAX_SAMPLES", "DEFAULT_STOP_TRANSMITTANCE"]
 #: Default cap on field lookups per chunk of rays (about a million): with 4 channels in float32,
 #: each chunk's intermediates take about a hundred MB with autograd; larger chunks pay page
 #: faults, smaller ones the dense volume gradient each chunk's backward zeroes
-#: (benchmarks/results/placement_policy.md, "chunks").
+#: (benchmarks/results/placement_policy.md, "Chunks").
 DEFAULT_MAX_SAMPLES = 1 << 20
 
 #: Default early-termination threshold on the transmittance (0 disables it).
