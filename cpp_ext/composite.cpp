@@ -10,7 +10,7 @@
 //   emitted_r = sum_k f_k e_k,  optical_depth_r = sum_k tau_k,  depth_r = sum_k w_k m_k.
 //
 // This is torchvol/march/quadrature.py's `composite` plus the depth sum in one pass,
-// which is its torch twin (tests/test_composite.py). Everything is accumulated in
+// which is its torch twin (tests/ops/test_composite.py). Everything is accumulated in
 // double and rounded once. The backward walks each ray from its end, carrying
 // the suffix sum of what every later interval contributes (each depends on
 // tau_k through its transmittance): d loss / d tau_k = local terms - suffix_k + g_tau.

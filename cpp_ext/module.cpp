@@ -1,6 +1,6 @@
 // torchvol._C: the operator schemas and an (empty) Python module so that
 // `import torchvol._C` loads the shared library and runs the registrations.
-// Python wrappers call the ops through torch.ops.torchvol.<op> (torchvol/ops.py),
+// Python wrappers call the ops through torch.ops.torchvol.<op> (torchvol/ops/),
 // where their fake (meta) kernels, autograd formulas and torch twins live too.
 #include <Python.h>
 #include <torch/library.h>

@@ -3,7 +3,7 @@
 // points are close are close everywhere in a convex box), `bits` bits per coordinate;
 // rays that miss the box (path length not > 0) get 1 << 6 bits, after every other key.
 // The same arithmetic, in the input's precision, as the torch twin
-// (torchvol/ops.py, ray_order_keys_torch): the keys are equal.
+// (torchvol/ops/ray_order.py, ray_order_keys_torch): the keys are equal.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>

@@ -4,7 +4,7 @@
 // a point p has continuous index i = (p - origin) * scale per axis (x -> W,
 // y -> H, z -> D), clamped to [0, n - 1] (border padding), and takes the
 // trilinear blend of its 8 neighbours. torch.nn.functional.grid_sample with
-// padding_mode="border" is the same map (torchvol/ops.py, trilinear_torch).
+// padding_mode="border" is the same map (torchvol/ops/trilinear.py, trilinear_torch).
 // The volume is read with its strides where it is a dense permutation (a channels-first
 // grid seen channels-last), so no copy is needed. The forward and the points' gradient
 // are parallel over points; the volume gradient over slabs of z (each task scatters

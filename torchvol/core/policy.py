@@ -72,8 +72,8 @@ class PlacementPolicy:
         tolerance_min_shadow_scale: the finest shadow resolution the pilot chooses, as a
             fraction of its finest (light volumes grow with the cube of their resolution).
         tolerance_pilot_volume_nodes: the most nodes a light volume of the pilot has (coarser
-            beyond: a point light's perspective lattice at one voxel's spacing has 4.3 M nodes,
-            0.14 s, for a 64³ grid; bench_tolerance.py).
+            beyond: a point light's perspective lattice at one voxel's spacing of a 64³ grid has
+            4.3 M; bench_tolerance.py).
     """
 
     skip_min_empty_fraction: float = 0.1
