@@ -81,7 +81,7 @@ from .segmented import (
 from .trilinear import trilinear, trilinear_torch  # (the function shadows its module's name here)
 from . import segmented
 
-#: The accumulator dtype of scans and sums (float64 for float32 values).
+#: The accumulator dtype of scans and sums: float64 where the device has it.
 accumulation_dtype = segmented.accumulation_dtype
 
 __all__ = [
