@@ -36,9 +36,9 @@ def run(command, timeout: float) -> tuple:
     try:
         done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
         code, output = done.returncode, done.stdout + done.stderr
-    except subprocess.TimeoutExpired as expired:
-        code, output = "timeout", (expired.stdout or b"").decode(errors="replace") if isinstance(
-            expired.stdout, bytes) else (expired.stdout or "")
+    except subprocess.TimeoutExpired as expired:  # (its output may come back as bytes even with text=True)
+        output = expired.stdout or ""
+        code, output = "timeout", output.decode(errors="replace") if isinstance(output, bytes) else output
     return code, time.perf_counter() - started, output[-4000:]
 
 

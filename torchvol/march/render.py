@@ -29,7 +29,7 @@ from ..core.phase import PhaseFunction
 from ..core.policy import DEFAULT_POLICY, PlacementPolicy
 from ..core.rays import Rays
 from ..ops import ray_box_intersect
-from ..ops.rules import QuadratureRule
+from ..ops.rules import QuadratureRule, as_rule
 from .checks import check_lights, check_medium_and_rays, flat_background, scene_channels
 from .integrate import integrate_rays
 from .scattering import InScattering, check_shadow
@@ -273,7 +273,7 @@ def tolerance_steps(
         ('volume',)
     """
     check_medium_and_rays(grid, rays)
-    MarchSettings.checked(1.0, settings.get("quadrature", "midpoint"))  # (ValueError for an unknown rule)
+    as_rule(settings.get("quadrature", "midpoint"))  # (ValueError for an unknown rule)
     lights = check_lights(lights, phase)
     settings["shadow"] = check_shadow(settings.get("shadow", "auto"), len(lights))
     scattering = bool(lights) and scatters(grid)
